@@ -1,0 +1,139 @@
+"""Continuous-force cart pole with the paper's three disturbance scenarios (Sec. IV-A).
+
+The physics are gymnasium's ``CartPole-v1`` (Euler, tau = 0.02 s) with a continuous
+force in [-10, 10] N. The plant adds a disturbance to the state after each Euler
+step; the approximate model (:class:`CartPoleModel`, ``env.unwrapped.approx_model``)
+is the undisturbed physics with a full additive disturbance ``x_next = f(x, u) + w``,
+``w`` in R^4, whose set W the litmus test identifies from data.
+
+The plant is written separately in numpy, as a real system would be: it agrees with
+the model to floating-point round-off, not bit for bit.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import casadi as ca
+import gymnasium as gym
+import numpy as np
+
+from gym_litmus.model import ControlTask, Model, QuadraticCost, lqr_terminal_cost
+from gym_litmus.type_aliases import Array, Symbolic
+
+__all__ = ["CartPoleEnv", "CartPoleModel", "SCENARIOS", "cartpole_task"]
+
+Scenario = Literal["velocity-noise", "state-noise", "constant-bias", "none"]
+SCENARIOS: tuple[str, ...] = ("velocity-noise", "state-noise", "constant-bias")
+
+GRAVITY, MASS_CART, MASS_POLE, HALF_LENGTH, TAU, FORCE_MAX = 9.8, 1.0, 0.1, 0.5, 0.02, 10.0
+TOTAL_MASS = MASS_CART + MASS_POLE
+POLEMASS_LENGTH = MASS_POLE * HALF_LENGTH
+X0_LB = (-0.3, -0.2, -0.2, -0.2)
+X0_UB = (0.3, 0.2, 0.2, 0.2)
+#: Stage-cost weights (ours; the paper does not publish its tuned MPC cost).
+Q_WEIGHTS = (1.0, 0.1, 1.0, 0.1)
+R_WEIGHT = 0.01
+
+
+class CartPoleModel(Model):
+    """Nominal cart-pole physics with an additive disturbance on all four states."""
+
+    nx, nu, nw, dt = 4, 1, 4, TAU
+    disturbance_matrix = np.eye(4)
+
+    def __init__(self) -> None:
+        self.task = cartpole_task(self)
+
+    def f(self, x: Symbolic, u: Symbolic, w: Symbolic) -> Symbolic:
+        s, v, th, om = x[0], x[1], x[2], x[3]
+        force = u[0]
+        sin, cos = ca.sin(th), ca.cos(th)
+        temp = (force + POLEMASS_LENGTH * om**2 * sin) / TOTAL_MASS
+        th_acc = (GRAVITY * sin - cos * temp) / (HALF_LENGTH * (4.0 / 3.0 - MASS_POLE * cos**2 / TOTAL_MASS))
+        x_acc = temp - POLEMASS_LENGTH * th_acc * cos / TOTAL_MASS
+        return ca.vertcat(s + TAU * v, v + TAU * x_acc, th + TAU * om, om + TAU * th_acc) + w
+
+    def __reduce__(self) -> tuple[type, tuple[()]]:
+        return (CartPoleModel, ())
+
+
+def cartpole_task(model: Model | None = None, horizon: int = 20, n_steps: int = 200) -> ControlTask:
+    """The cart-pole regulation task: quadratic cost, LQR terminal cost, X0 of the paper."""
+    model = CartPoleModel() if model is None else model
+    Q, R = np.diag(Q_WEIGHTS), np.array([[R_WEIGHT]])
+    return ControlTask(
+        u_lb=(-FORCE_MAX,),
+        u_ub=(FORCE_MAX,),
+        x0_lb=X0_LB,
+        x0_ub=X0_UB,
+        stage_cost=QuadraticCost.from_arrays(Q, R),
+        terminal_cost=lqr_terminal_cost(model, Q, R),
+        horizon=horizon,
+        n_steps=n_steps,
+    )
+
+
+class CartPoleEnv(gym.Env[np.ndarray, np.ndarray]):
+    """Cart pole with a continuous force and a disturbance scenario.
+
+    Observation: the state ``[s, v, theta, omega]`` (float64, so residuals keep full
+    precision). Action: force in N, ``Box(-10, 10, (1,))``. Reward: minus the task's
+    stage cost, so that the return of an episode is ``-J``. Episodes never terminate;
+    the registered env truncates them at 200 steps.
+
+    Args:
+        scenario: ``"velocity-noise"`` (uniform on v in [-0.01, 0.01]), ``"state-noise"``
+            (uniform on all states in [-0.002, 0.002]^4), ``"constant-bias"``
+            (+0.005 rad/s on omega every step) or ``"none"``.
+        render_mode: Unused; accepted for gymnasium compatibility.
+
+    ``reset(options={"initial_state": x0})`` starts from ``x0``; otherwise the initial
+    state is drawn uniformly from X0 = [-0.3, 0.3] x [-0.2, 0.2]^3.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, scenario: Scenario = "velocity-noise", render_mode: str | None = None) -> None:
+        if scenario not in (*SCENARIOS, "none"):
+            raise ValueError(f"scenario must be one of {(*SCENARIOS, 'none')}, got {scenario!r}")
+        self.scenario = scenario
+        self.render_mode = render_mode
+        self.approx_model = CartPoleModel()
+        self.action_space = gym.spaces.Box(-FORCE_MAX, FORCE_MAX, shape=(1,), dtype=np.float32)
+        big = np.finfo(np.float64).max  # finite bounds: the state is unbounded in principle
+        self.observation_space = gym.spaces.Box(-big, big, shape=(4,), dtype=np.float64)
+        self._cost = self.approx_model.task.stage_cost
+        self.state: Array = np.zeros(4)
+
+    def _disturbance(self) -> Array:
+        if self.scenario == "velocity-noise":
+            return np.array([0.0, self.np_random.uniform(-0.01, 0.01), 0.0, 0.0])
+        if self.scenario == "state-noise":
+            return self.np_random.uniform(-0.002, 0.002, size=4)
+        if self.scenario == "constant-bias":
+            return np.array([0.0, 0.0, 0.0, 0.005])
+        return np.zeros(4)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        x0 = None if options is None else options.get("initial_state")
+        if x0 is None:
+            self.state = self.np_random.uniform(X0_LB, X0_UB)
+        else:
+            x0 = np.asarray(x0, dtype=np.float64)
+            if x0.shape != (4,) or not np.isfinite(x0).all():
+                raise ValueError(f"options['initial_state'] must be 4 finite floats, got {x0!r}")
+            self.state = x0.copy()
+        return self.state.copy(), {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        force = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -FORCE_MAX, FORCE_MAX))
+        s, v, th, om = self.state
+        sin, cos = np.sin(th), np.cos(th)
+        temp = (force + POLEMASS_LENGTH * om**2 * sin) / TOTAL_MASS
+        th_acc = (GRAVITY * sin - cos * temp) / (HALF_LENGTH * (4.0 / 3.0 - MASS_POLE * cos**2 / TOTAL_MASS))
+        x_acc = temp - POLEMASS_LENGTH * th_acc * cos / TOTAL_MASS
+        reward = -float(self._cost(ca.DM(self.state), ca.DM([force])))
+        self.state = np.array([s + TAU * v, v + TAU * x_acc, th + TAU * om, om + TAU * th_acc]) + self._disturbance()
+        return self.state.copy(), reward, False, False, {}

@@ -1,0 +1,84 @@
+"""gym_litmus: should you train an RL agent for this system, or will model-based control do?
+
+A litmus test after Schulte, Eichelbeck and Althoff, "To Learn or Not to Learn":
+:func:`check` runs it on a gymnasium env and an approximate model and returns a
+:class:`LitmusReport` with the knowledge advantage kappa, the learnability rho and a
+verdict. Importing the package registers the benchmark envs (``gym_litmus/...``).
+It does not import torch or stable-baselines3.
+"""
+
+from __future__ import annotations
+
+import gym_litmus_envs  # noqa: F401  (registers the benchmark envs)
+from gym_litmus.check import check
+from gym_litmus.closed_loop import ScenarioResult, run_scenarios
+from gym_litmus.data import Trajectory, Transitions
+from gym_litmus.errors import (
+    ConformanceError,
+    DimensionMismatchError,
+    IdentificationError,
+    InvalidArgumentError,
+    InvalidModelError,
+    LitmusError,
+    NegativeCostError,
+    NoDataError,
+    NonFiniteDataError,
+)
+from gym_litmus.identify import DisturbanceSet, Identification, identify_disturbance_set
+from gym_litmus.knowledge import KnowledgeAdvantage, knowledge_advantage
+from gym_litmus.learnability import Learnability, learnability
+from gym_litmus.model import (
+    ApproxModel,
+    ControlTask,
+    Model,
+    ModelFunctions,
+    ODEModel,
+    QuadraticCost,
+    discretize,
+    lqr_terminal_cost,
+)
+from gym_litmus.mpc import MPC, SolverStats
+from gym_litmus.rdc import rdc, rdc_permutation_null
+from gym_litmus.report import VERDICTS, LitmusReport
+from gym_litmus.wrapper import LitmusWrapper
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "check",
+    "LitmusWrapper",
+    "LitmusReport",
+    "VERDICTS",
+    "ApproxModel",
+    "Model",
+    "ODEModel",
+    "ControlTask",
+    "QuadraticCost",
+    "ModelFunctions",
+    "discretize",
+    "lqr_terminal_cost",
+    "MPC",
+    "SolverStats",
+    "DisturbanceSet",
+    "Identification",
+    "identify_disturbance_set",
+    "KnowledgeAdvantage",
+    "knowledge_advantage",
+    "ScenarioResult",
+    "run_scenarios",
+    "Learnability",
+    "learnability",
+    "rdc",
+    "rdc_permutation_null",
+    "Trajectory",
+    "Transitions",
+    "LitmusError",
+    "InvalidArgumentError",
+    "InvalidModelError",
+    "DimensionMismatchError",
+    "NonFiniteDataError",
+    "NegativeCostError",
+    "NoDataError",
+    "ConformanceError",
+    "IdentificationError",
+]

@@ -1,0 +1,244 @@
+"""``check(env, model)``: the whole litmus test in one call.
+
+record -> identify W -> nominal and oracle closed loops -> kappa; residuals -> rho;
+-> :class:`~gym_litmus.report.LitmusReport` with a verdict.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from concurrent.futures import Executor, ProcessPoolExecutor
+from importlib import metadata
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from gym_litmus.collect import Behaviour, collect_trajectories
+from gym_litmus.data import Transitions
+from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, NegativeCostError
+from gym_litmus.identify import identify_disturbance_set
+from gym_litmus.knowledge import knowledge_advantage
+from gym_litmus.learnability import learnability
+from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
+from gym_litmus.mpc import SolverName, SolverStats
+from gym_litmus.report import LitmusReport
+from gym_litmus.type_aliases import StateFn, WCenter
+from gym_litmus.wrapper import LitmusWrapper
+
+__all__ = ["check"]
+
+_VERSIONED = ("gym-litmus", "gymnasium", "casadi", "numpy", "scipy", "pandas")
+
+
+def _versions() -> dict[str, str]:
+    out = {}
+    for name in _VERSIONED:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def _check_stage_cost(fns: ModelFunctions, task: ControlTask, rng: np.random.Generator) -> None:
+    """Evaluate the stage cost on random points of X0 x U: reject a negative cost early."""
+    import casadi as ca
+
+    x, u = ca.SX.sym("x", fns.nx), ca.SX.sym("u", fns.nu)
+    try:
+        cost = ca.Function("l", [x, u], [task.stage_cost(x, u)])
+    except Exception as exc:
+        raise InvalidArgumentError(
+            f"task.stage_cost must accept CasADi symbols x ({fns.nx}), u ({fns.nu}): {exc!r}"
+        ) from exc
+    if cost.size_out(0) != (1, 1):
+        raise DimensionMismatchError(f"task.stage_cost must return a scalar, got shape {cost.size_out(0)}")
+    X = rng.uniform(task.array("x0_lb"), task.array("x0_ub"), size=(64, fns.nx))
+    U = rng.uniform(task.array("u_lb"), task.array("u_ub"), size=(64, fns.nu))
+    values = np.asarray(cost.map(64)(X.T, U.T)).ravel()
+    if np.any(values < 0):
+        i = int(np.argmin(values))
+        raise NegativeCostError(
+            f"task.stage_cost must be >= 0, got {values[i]!r} at x={X[i].tolist()}, u={U[i].tolist()}"
+        )
+
+
+def check(
+    env: gym.Env[Any, Any],
+    model: ApproxModel | None = None,
+    *,
+    task: ControlTask | None = None,
+    seed: int = 0,
+    n_trajectories: int = 50,
+    behaviour: Behaviour = "mpc",
+    exploration_noise: float = 0.1,
+    state_fn: StateFn | None = None,
+    w_center: WCenter = "identified",
+    batch_size: int = 10,
+    tol: float = 1e-3,
+    min_batches: int = 3,
+    max_batches: int = 50,
+    kappa_threshold: float = 0.1,
+    rho_threshold: float = 0.1,
+    bias_z: float = 5.0,
+    deterministic_tol: float = 1e-6,
+    n_permutations: int = 20,
+    rdc_features: int = 20,
+    rdc_scale: float = 1 / 6,
+    solver: SolverName = "sqp",
+    executor: Executor | None = None,
+    n_workers: int | None = None,
+    progress: bool = False,
+) -> LitmusReport:
+    """Run the litmus test: should you train an RL agent for ``env``?
+
+    Args:
+        env: A gymnasium env, or a :class:`LitmusWrapper` holding recorded episodes.
+        model: The approximate model; defaults to the wrapper's model.
+        task: The control task; defaults to ``model.task``.
+        seed: Root seed of every random draw; the same seed gives the same report.
+        n_trajectories: Measured trajectories to use (paper: 50). If the wrapper holds
+            fewer finished episodes, the missing ones are collected by driving the env.
+        behaviour: Policy for collection: ``"mpc"`` (nominal MPC + noise), ``"random"``
+            or ``policy(state, rng) -> action``.
+        exploration_noise: Collection noise std, as a fraction of the half input range.
+        state_fn: Observation -> model state, for a bare env (a wrapper has its own).
+        w_center: ``"identified"`` (default): W is the smallest box around the measured
+            disturbances. ``"zero"``: the smallest box centred at 0. They differ for a
+            constant disturbance, which the first keeps as a constant and the second
+            turns into symmetric noise.
+        batch_size: kappa scenarios per batch (paper: 10).
+        tol: kappa convergence threshold per batch (paper: 0.001).
+        min_batches: kappa batches always run.
+        max_batches: Cap on kappa batches.
+        kappa_threshold: kappa below this means model-based control is sufficient
+            (default 0.1: less than 10 % cost to gain even with perfect knowledge).
+        rho_threshold: Required excess of rho over its permutation null.
+        bias_z: |t| above which a mean residual is a learnable bias.
+        deterministic_tol: Relative spread below which a residual is deterministic.
+        n_permutations: Permutations of the RDC null.
+        rdc_features: RDC random features k (20).
+        rdc_scale: RDC projection scale s (1/6).
+        solver: MPC solver, ``"sqp"`` (default) or ``"ipopt"``.
+        executor: A ``concurrent.futures.Executor`` for the kappa scenarios.
+        n_workers: Without ``executor``: 1 runs the scenarios in this process; more
+            runs them in a process pool of that size, closed afterwards. ``None``
+            (default) uses every core (``os.cpu_count()``).
+        progress: Show progress bars.
+
+    Returns:
+        The :class:`LitmusReport`; also stored as ``wrapper.report`` when ``env`` is a
+        :class:`LitmusWrapper`.
+    """
+    t_start = time.perf_counter()
+    if not isinstance(env, gym.Env):
+        raise TypeError(f"env must be a gymnasium.Env, got {type(env).__name__}")
+    if isinstance(env, LitmusWrapper):
+        wrapper = env
+        if model is not None and model is not wrapper.model:
+            raise InvalidArgumentError("model differs from the LitmusWrapper's model; pass one or the other")
+        model = wrapper.model
+    else:
+        if model is None:
+            model = getattr(env.unwrapped, "approx_model", None)
+            if model is None:
+                raise TypeError("model is required for an env without an approx_model attribute")
+        wrapper = LitmusWrapper(env, model, state_fn=state_fn)
+    task = getattr(model, "task", None) if task is None else task
+    if not isinstance(task, ControlTask):
+        raise TypeError(f"task must be a ControlTask (or model.task must be set), got {type(task).__name__}")
+    if w_center not in ("identified", "zero"):
+        raise InvalidArgumentError(f"w_center must be 'identified' or 'zero', got {w_center!r}")
+    if not (isinstance(seed, (int, np.integer)) and seed >= 0):
+        raise InvalidArgumentError(f"seed must be a non-negative int, got {seed!r}")
+    if not (isinstance(n_trajectories, (int, np.integer)) and n_trajectories >= 0):
+        raise InvalidArgumentError(f"n_trajectories must be an int >= 0, got {n_trajectories!r}")
+    if not (np.isfinite(kappa_threshold) and 0 <= kappa_threshold <= 1):
+        raise InvalidArgumentError(f"kappa_threshold must be in [0, 1], got {kappa_threshold!r}")
+    if n_workers is None:
+        n_workers = os.cpu_count() or 1
+    if not (isinstance(n_workers, (int, np.integer)) and n_workers >= 1):
+        raise InvalidArgumentError(f"n_workers must be an int >= 1 or None, got {n_workers!r}")
+    if executor is not None and not isinstance(executor, Executor):
+        raise TypeError(f"executor must be a concurrent.futures.Executor, got {type(executor).__name__}")
+    fns = ModelFunctions(model)
+    ss_collect, ss_check, ss_kappa, ss_rho = np.random.SeedSequence(seed).spawn(4)
+    _check_stage_cost(fns, task, np.random.default_rng(ss_check))
+    timings: dict[str, float] = {}
+
+    t0 = time.perf_counter()
+    missing = max(0, n_trajectories - len(wrapper.trajectories))
+    summary = collect_trajectories(
+        wrapper,
+        task,
+        missing,
+        seed=ss_collect,
+        behaviour=behaviour,
+        exploration_noise=exploration_noise,
+        solver=solver,
+        progress=progress,
+    )
+    timings["collect"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    trajectories = wrapper.trajectories[-n_trajectories:] if n_trajectories else []
+    data = Transitions.from_trajectories(trajectories)
+    ident = identify_disturbance_set(fns, data, center=w_center)
+    timings["identify"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    with contextlib.ExitStack() as stack:
+        if executor is None and n_workers > 1:
+            executor = stack.enter_context(ProcessPoolExecutor(n_workers))
+        knowledge = knowledge_advantage(
+            model,
+            ident.W,
+            task,
+            seed=ss_kappa,
+            batch_size=batch_size,
+            tol=tol,
+            min_batches=min_batches,
+            max_batches=max_batches,
+            solver=solver,
+            executor=executor,
+            progress=progress,
+        )
+    timings["kappa"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    learn = learnability(
+        fns,
+        data,
+        seed=ss_rho,
+        rho_threshold=rho_threshold,
+        bias_z=bias_z,
+        deterministic_tol=deterministic_tol,
+        n_permutations=n_permutations,
+        k=rdc_features,
+        s=rdc_scale,
+    )
+    timings["rho"] = time.perf_counter() - t0
+    timings["total"] = time.perf_counter() - t_start
+
+    spec = getattr(env, "spec", None)
+    report = LitmusReport(
+        knowledge=knowledge,
+        learnability=learn,
+        W=ident.W,
+        w_center=w_center,
+        max_containment_violation=ident.max_violation,
+        n_trajectories=len(trajectories),
+        n_samples=len(data),
+        initial_states_from_x0=summary.initial_states_from_x0,
+        collection_solver=summary.solver if missing else SolverStats(),
+        kappa_threshold=float(kappa_threshold),
+        timings=timings,
+        seed=int(seed),
+        versions=_versions(),
+        env_id=None if spec is None else spec.id,
+    )
+    wrapper.report = report
+    return report

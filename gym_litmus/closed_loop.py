@@ -1,0 +1,150 @@
+"""Scenario sampling and the nominal-versus-oracle closed loops on the model.
+
+A scenario is an initial state drawn uniformly from X0 and a disturbance sequence
+drawn uniformly from W, both from the scenario's own ``SeedSequence``, so a scenario's
+outcome does not depend on which worker runs it or in which order.
+
+The disturbance sequence is ``n_steps + N - 1`` long: the plant uses the first
+``n_steps`` values, and the oracle, at step ``k``, sees ``w_k .. w_{k+N-1}``. Past the
+end of the episode it therefore sees further draws from W, so its last plans are made
+under the same information as every other plan (our padding rule).
+"""
+
+from __future__ import annotations
+
+import pickle
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from gym_litmus.errors import NegativeCostError, NonFiniteDataError
+from gym_litmus.identify import DisturbanceSet
+from gym_litmus.model import ApproxModel, ControlTask
+from gym_litmus.mpc import MPC, SolverName, SolverStats
+from gym_litmus.type_aliases import Array
+
+__all__ = ["ScenarioResult", "ClosedLoopRunner", "sample_scenario", "run_scenarios"]
+
+
+@dataclass(frozen=True)
+class ScenarioResult:
+    """Costs of one scenario under both controllers.
+
+    Attributes:
+        index: Scenario number (its position in the seed spawn order).
+        nominal_cost: ``J`` of the nominal MPC (plans with ``w = 0``).
+        oracle_cost: ``J`` of the oracle MPC (knows the future ``w``).
+    """
+
+    index: int
+    nominal_cost: float
+    oracle_cost: float
+
+    @property
+    def delta(self) -> float:
+        """Relative cost difference ``1 - c_oracle / c_nominal`` (0 when ``c_nominal = 0``)."""
+        return 0.0 if self.nominal_cost == 0.0 else 1.0 - self.oracle_cost / self.nominal_cost
+
+
+def sample_scenario(seed: np.random.SeedSequence, task: ControlTask, W: DisturbanceSet) -> tuple[Array, Array]:
+    """Draw ``x0 ~ U(X0)`` and ``w ~ U(W)`` for ``n_steps + N - 1`` steps from ``seed``."""
+    rng = np.random.default_rng(seed)
+    x0 = rng.uniform(task.array("x0_lb"), task.array("x0_ub"))
+    w = W.sample(rng, task.n_steps + task.horizon - 1)
+    return x0, w
+
+
+class ClosedLoopRunner:
+    """Runs both closed loops of scenarios with one MPC (and its warm starts)."""
+
+    def __init__(self, model: ApproxModel, task: ControlTask, solver: SolverName = "sqp") -> None:
+        self.model, self.task, self.solver = model, task, solver
+        self.mpc = MPC(model, task, solver=solver)
+        self.fns = self.mpc.fns
+        x, u = ca.SX.sym("x", self.fns.nx), ca.SX.sym("u", self.fns.nu)
+        self._cost = ca.Function("l", [x, u], [task.stage_cost(x, u)]).map(task.n_steps)
+
+    def episode_cost(self, x0: Array, w: Array, oracle: bool) -> float:
+        """``J`` of one closed-loop episode from ``x0`` under the disturbance sequence ``w``."""
+        n, N = self.task.n_steps, self.task.horizon
+        X = np.empty((n, self.fns.nx))
+        U = np.empty((n, self.fns.nu))
+        x = x0
+        self.mpc.reset(0)
+        for k in range(n):
+            u = self.mpc.solve(x, w[k : k + N] if oracle else None, slot=0)
+            X[k], U[k] = x, u
+            x = self.fns.step(x, u, w[k])
+        if not np.isfinite(X).all():
+            raise NonFiniteDataError(f"closed loop diverged to a non-finite state from x0 = {x0.tolist()}")
+        costs = np.asarray(self._cost(X.T, U.T)).ravel()
+        if np.any(costs < 0):
+            k = int(np.argmin(costs))
+            raise NegativeCostError(
+                f"task.stage_cost must be >= 0, got {costs[k]!r} at x = {X[k].tolist()}, u = {U[k].tolist()}"
+            )
+        return float(costs.sum())
+
+    def run(self, index: int, seed: np.random.SeedSequence, W: DisturbanceSet) -> ScenarioResult:
+        x0, w = sample_scenario(seed, self.task, W)
+        return ScenarioResult(index, self.episode_cost(x0, w, oracle=False), self.episode_cost(x0, w, oracle=True))
+
+
+# The last runner of this process, so batches (and pool workers) build the NLP once.
+_LAST: list[tuple[object, ClosedLoopRunner]] = []
+
+
+def _runner(model: ApproxModel, task: ControlTask, solver: SolverName) -> ClosedLoopRunner:
+    try:  # equal problems pickle equally, also after a trip to a worker process
+        key: object = pickle.dumps((model, task, solver))
+    except (pickle.PicklingError, AttributeError, TypeError):
+        key = None  # in-process only (e.g. a lambda cost): match by identity below
+    if _LAST:
+        last_key, runner = _LAST[0]
+        same = last_key == key if key is not None else (runner.model is model and runner.task is task)
+        if same and runner.solver == solver:
+            return runner
+    runner = ClosedLoopRunner(model, task, solver)
+    _LAST[:] = [(key, runner)]
+    return runner
+
+
+def _run_chunk(
+    model: ApproxModel,
+    task: ControlTask,
+    solver: SolverName,
+    W: DisturbanceSet,
+    jobs: list[tuple[int, np.random.SeedSequence]],
+) -> tuple[list[ScenarioResult], SolverStats]:
+    runner = _runner(model, task, solver)
+    before = runner.mpc.stats()
+    results = [runner.run(i, s, W) for i, s in jobs]
+    after = runner.mpc.stats()
+    stats = SolverStats(
+        after.n_solves - before.n_solves,
+        after.n_retried - before.n_retried,
+        after.n_failed - before.n_failed,
+        after.median_solve_ms,
+    )
+    return results, stats
+
+
+def run_scenarios(
+    model: ApproxModel,
+    task: ControlTask,
+    W: DisturbanceSet,
+    jobs: list[tuple[int, np.random.SeedSequence]],
+    *,
+    solver: SolverName = "sqp",
+    executor: object | None = None,
+) -> tuple[list[ScenarioResult], SolverStats]:
+    """Run the scenarios ``jobs`` (index, seed), serially or on a ``concurrent.futures.Executor``.
+
+    Results come back in the order of ``jobs`` whatever the executor does.
+    """
+    if executor is None:
+        return _run_chunk(model, task, solver, W, jobs)
+    futures = [executor.submit(_run_chunk, model, task, solver, W, [job]) for job in jobs]  # type: ignore[attr-defined]
+    outs = [f.result() for f in futures]
+    return [r for res, _ in outs for r in res], SolverStats.merge([s for _, s in outs])

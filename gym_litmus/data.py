@@ -1,0 +1,104 @@
+"""Recorded trajectories and their stacked one-step transitions."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from gym_litmus.errors import NoDataError, NonFiniteDataError
+from gym_litmus.type_aliases import Array
+
+__all__ = ["Trajectory", "Transitions", "trajectories_to_frame"]
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """One recorded episode.
+
+    Attributes:
+        observations: Shape ``(T + 1, obs_dim)``: the reset observation, then one per step.
+        states: Model states of the observations, shape ``(T + 1, nx)``.
+        actions: Shape ``(T, nu)``: the action passed to ``env.step``.
+        rewards: Shape ``(T,)``.
+        terminated: Whether the episode ended with ``terminated=True``.
+        truncated: Whether the episode ended with ``truncated=True``.
+    """
+
+    observations: Array
+    states: Array
+    actions: Array
+    rewards: Array
+    terminated: bool
+    truncated: bool
+
+    def __len__(self) -> int:
+        return int(self.actions.shape[0])
+
+
+@dataclass(frozen=True, eq=False)
+class Transitions:
+    """All one-step transitions of some trajectories, stacked.
+
+    Attributes:
+        x: States ``x_k``, shape ``(n, nx)``.
+        u: Inputs ``u_k``, shape ``(n, nu)``.
+        x_next: Next states ``x_{k+1}``, shape ``(n, nx)``.
+        y_next: Next observations ``y_{k+1}``, shape ``(n, obs_dim)``.
+        episode: Episode index of each row.
+    """
+
+    x: Array
+    u: Array
+    x_next: Array
+    y_next: Array
+    episode: np.ndarray
+
+    @classmethod
+    def from_trajectories(cls, trajectories: Sequence[Trajectory]) -> Transitions:
+        """Stack the transitions; raise :class:`NoDataError` if there are none."""
+        trajs = [t for t in trajectories if len(t) > 0]
+        if not trajs:
+            raise NoDataError(
+                f"trajectories hold no transition ({len(trajectories)} trajectories given); "
+                "record episodes with LitmusWrapper or let check() collect them (n_trajectories > 0)"
+            )
+        out = cls(
+            x=np.concatenate([t.states[:-1] for t in trajs]),
+            u=np.concatenate([t.actions for t in trajs]),
+            x_next=np.concatenate([t.states[1:] for t in trajs]),
+            y_next=np.concatenate([t.observations[1:] for t in trajs]),
+            episode=np.concatenate([np.full(len(t), i) for i, t in enumerate(trajs)]),
+        )
+        for name in ("x", "u", "x_next", "y_next"):
+            arr = getattr(out, name)
+            bad = ~np.isfinite(arr).all(axis=1)
+            if bad.any():
+                row = int(np.argmax(bad))
+                raise NonFiniteDataError(
+                    f"{name} has a non-finite value in episode {int(out.episode[row])}: {arr[row].tolist()}"
+                )
+        return out
+
+    def __len__(self) -> int:
+        return int(self.x.shape[0])
+
+
+def trajectories_to_frame(trajectories: Sequence[Trajectory]) -> pd.DataFrame:
+    """One row per transition: episode, step, ``x_i``, ``u_j``, ``x_next_i``, reward, flags."""
+    frames = []
+    for i, t in enumerate(trajectories):
+        T = len(t)
+        cols: dict[str, object] = {"episode": np.full(T, i), "step": np.arange(T)}
+        cols.update({f"x_{j}": t.states[:-1, j] for j in range(t.states.shape[1])})
+        cols.update({f"u_{j}": t.actions[:, j] for j in range(t.actions.shape[1])})
+        cols.update({f"x_next_{j}": t.states[1:, j] for j in range(t.states.shape[1])})
+        cols["reward"] = t.rewards
+        cols["terminated"] = np.arange(T) == T - 1 if t.terminated else np.zeros(T, bool)
+        cols["truncated"] = np.arange(T) == T - 1 if t.truncated else np.zeros(T, bool)
+        frames.append(pd.DataFrame(cols))
+    if not frames:
+        return pd.DataFrame(columns=["episode", "step", "reward", "terminated", "truncated"])
+    return pd.concat(frames, ignore_index=True)

@@ -1,0 +1,194 @@
+"""Reachset-conformant identification of an interval disturbance set W.
+
+Each measured transition ``(x_k, u_k, x_{k+1})`` is explained by a disturbance
+``w_k`` with ``f(x_k, u_k, w_k) = x_{k+1}``: by the pseudo-inverse of ``E`` for an
+additive disturbance, by a per-sample Gauss-Newton least squares otherwise. W is the
+smallest box containing every ``w_k``, so every measured trajectory lies in the
+model's one-step reachable set. The box is computed as a linear program (HiGHS); its
+closed form, the componentwise min and max, is what the tests check it against.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.optimize
+import scipy.sparse as sp
+
+from gym_litmus.data import Transitions
+from gym_litmus.errors import ConformanceError, IdentificationError, InvalidArgumentError
+from gym_litmus.model import ModelFunctions
+from gym_litmus.type_aliases import Array, WCenter
+
+__all__ = ["DisturbanceSet", "Identification", "identify_disturbance_set", "disturbances_from_transitions"]
+
+#: Containment is verified with this margin, relative to max(1, max |w|).
+CONTAINMENT_MARGIN = 1e-9
+
+
+@dataclass(frozen=True)
+class DisturbanceSet:
+    """An interval (box) disturbance set ``W = [lower, upper]``."""
+
+    lower: tuple[float, ...]
+    upper: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        lo, hi = np.asarray(self.lower, float), np.asarray(self.upper, float)
+        if lo.shape != hi.shape or lo.ndim != 1:
+            raise InvalidArgumentError(f"lower and upper must be 1-D of equal length, got {lo.shape} and {hi.shape}")
+        if not (np.isfinite(lo).all() and np.isfinite(hi).all()) or np.any(lo > hi):
+            raise InvalidArgumentError(f"need finite lower <= upper, got lower={lo.tolist()}, upper={hi.tolist()}")
+        object.__setattr__(self, "lower", tuple(lo.tolist()))
+        object.__setattr__(self, "upper", tuple(hi.tolist()))
+
+    @classmethod
+    def zero(cls, nw: int) -> DisturbanceSet:
+        """The set {0}: a perfect model."""
+        return cls((0.0,) * nw, (0.0,) * nw)
+
+    @property
+    def nw(self) -> int:
+        return len(self.lower)
+
+    @property
+    def center(self) -> Array:
+        return (np.asarray(self.lower) + np.asarray(self.upper)) / 2
+
+    @property
+    def width(self) -> Array:
+        return np.asarray(self.upper) - np.asarray(self.lower)
+
+    def sample(self, rng: np.random.Generator, n: int) -> Array:
+        """``n`` draws, uniform on the box, shape ``(n, nw)``."""
+        return rng.uniform(self.lower, self.upper, size=(n, self.nw))
+
+    def contains(self, w: Array, margin: float = 0.0) -> np.ndarray:
+        """Row-wise membership of ``w`` (shape ``(n, nw)``) with an absolute ``margin``."""
+        w = np.atleast_2d(w)
+        return np.all((w >= np.asarray(self.lower) - margin) & (w <= np.asarray(self.upper) + margin), axis=1)
+
+
+@dataclass(frozen=True)
+class Identification:
+    """Result of :func:`identify_disturbance_set`.
+
+    Attributes:
+        W: The identified box.
+        center: ``"identified"`` or ``"zero"``.
+        n_transitions: Transitions used.
+        max_violation: Largest distance by which some ``w_k`` lies outside W (0 when all
+            are inside); verified to be within the containment margin.
+        max_reconstruction_error: ``max |f(x_k, u_k, w_k) - x_{k+1}|`` over all k.
+    """
+
+    W: DisturbanceSet
+    center: WCenter
+    n_transitions: int
+    max_violation: float
+    max_reconstruction_error: float
+
+
+def disturbances_from_transitions(fns: ModelFunctions, data: Transitions, gn_iters: int = 20) -> tuple[Array, float]:
+    """The disturbance ``w_k`` that explains each transition, and the worst reconstruction error."""
+    n = len(data)
+    zeros = np.zeros((n, fns.nw))
+    residual = data.x_next - fns.f_batch(data.x, data.u, zeros)
+    if fns.disturbance_matrix is not None:
+        w = residual @ np.linalg.pinv(fns.disturbance_matrix).T
+    else:
+        # Per-sample Gauss-Newton on ||f(x, u, w) - x_next||^2, batched through CasADi maps.
+        w = zeros.copy()
+        jac = fns.jac_f_w.map(n)
+        for _ in range(gn_iters):
+            r = fns.f_batch(data.x, data.u, w) - data.x_next
+            J = np.asarray(jac(data.x.T, data.u.T, w.T)).reshape(fns.nx, n, fns.nw).transpose(1, 0, 2)
+            step = np.stack([np.linalg.lstsq(J[i], r[i], rcond=None)[0] for i in range(n)])
+            w = w - step
+            if np.max(np.abs(step)) <= 1e-14 * max(1.0, float(np.max(np.abs(w)))):
+                break
+    err = np.abs(fns.f_batch(data.x, data.u, w) - data.x_next)
+    return w, float(err.max())
+
+
+def _smallest_box(w: Array, center: WCenter) -> tuple[Array, Array]:
+    """Smallest box containing every row of ``w``, by linear programming (HiGHS)."""
+    n, nw = w.shape
+    rows = np.arange(n * nw)
+    cols = np.tile(np.arange(nw), n)
+    ones = np.ones(n * nw)
+    if center == "identified":
+        # variables [lo, hi]; minimise sum(hi - lo) s.t. lo_j <= w_kj <= hi_j
+        A = sp.vstack(
+            [
+                sp.csr_matrix((ones, (rows, cols)), shape=(n * nw, 2 * nw)),
+                sp.csr_matrix((-ones, (rows, cols + nw)), shape=(n * nw, 2 * nw)),
+            ]
+        )
+        b = np.concatenate([w.ravel(), -w.ravel()])
+        c = np.concatenate([-np.ones(nw), np.ones(nw)])
+        bounds = [(None, None)] * (2 * nw)
+    else:
+        # variables a >= 0; minimise sum(a) s.t. -a_j <= w_kj <= a_j
+        A = sp.vstack([sp.csr_matrix((-ones, (rows, cols)), shape=(n * nw, nw))] * 2)
+        b = np.concatenate([-w.ravel(), w.ravel()])
+        c = np.ones(nw)
+        bounds = [(0, None)] * nw
+    res = scipy.optimize.linprog(
+        c,
+        A_ub=A,
+        b_ub=b,
+        bounds=bounds,
+        method="highs",
+        options={"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10},
+    )
+    if res.status != 0:
+        raise IdentificationError(f"the disturbance-set LP failed: {res.message}")
+    if center == "identified":
+        return res.x[:nw], res.x[nw:]
+    return -res.x, res.x.copy()
+
+
+def identify_disturbance_set(
+    fns: ModelFunctions,
+    data: Transitions,
+    *,
+    center: WCenter = "identified",
+    conformance_tol: float = 1e-8,
+) -> Identification:
+    """Identify the smallest interval W that makes the model reachset-conformant.
+
+    Args:
+        fns: Compiled model functions.
+        data: Measured transitions.
+        center: ``"identified"`` (default): the smallest box, wherever its centre lies.
+            ``"zero"``: the smallest box centred at 0, i.e. ``[-max|w|, max|w|]``; it
+            always contains the nominal MPC's assumption ``w = 0``.
+        conformance_tol: Largest acceptable reconstruction error, relative to
+            ``max(1, max |x_next|)``; above it the model cannot reproduce the data with
+            any disturbance, and :class:`ConformanceError` is raised.
+
+    Raises:
+        ConformanceError: Some transition cannot be explained by any ``w``.
+        IdentificationError: The LP failed or its box misses a sample by more than the margin.
+    """
+    if center not in ("identified", "zero"):
+        raise InvalidArgumentError(f"center must be 'identified' or 'zero', got {center!r}")
+    w, rec_err = disturbances_from_transitions(fns, data)
+    scale = max(1.0, float(np.max(np.abs(data.x_next))))
+    if rec_err > conformance_tol * scale:
+        raise ConformanceError(
+            f"the model cannot reproduce the data: max |f(x, u, w) - x_next| = {rec_err:.3g} with the best w "
+            f"(tolerance {conformance_tol * scale:.3g}); the disturbance does not reach every state it needs to"
+        )
+    if fns.nw == 0:
+        return Identification(DisturbanceSet((), ()), center, len(data), 0.0, rec_err)
+    lo, hi = _smallest_box(w, center)
+    hi = np.maximum(hi, lo)
+    W = DisturbanceSet(tuple(lo), tuple(hi))
+    viol = float(np.max(np.maximum(np.asarray(W.lower) - w, w - np.asarray(W.upper)).clip(min=0.0)))
+    margin = CONTAINMENT_MARGIN * max(1.0, float(np.max(np.abs(w))))
+    if viol > margin:
+        raise IdentificationError(f"identified W misses a disturbance sample by {viol:.3g} > margin {margin:.3g}")
+    return Identification(W, center, len(data), viol, rec_err)

@@ -1,0 +1,158 @@
+"""Part 1 of the litmus test: the knowledge advantage kappa (paper Sec. III-A).
+
+Scenarios are run in batches of ``batch_size``; after each batch kappa is the mean of
+all relative cost differences so far. Sampling stops once a batch changes kappa by
+less than ``tol`` (and at least ``min_batches`` batches ran), or at ``max_batches``,
+in which case ``converged`` is False. Scenario ``i`` always gets the ``i``-th child
+of the seed, so kappa is the same whatever the executor or worker count.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from gym_litmus.closed_loop import ScenarioResult, run_scenarios
+from gym_litmus.collect import _progress
+from gym_litmus.errors import InvalidArgumentError
+from gym_litmus.identify import DisturbanceSet
+from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
+from gym_litmus.mpc import SolverName, SolverStats
+
+__all__ = ["KnowledgeAdvantage", "knowledge_advantage", "scenario_seed"]
+
+
+@dataclass(frozen=True)
+class KnowledgeAdvantage:
+    """Result of the knowledge-advantage test.
+
+    Attributes:
+        kappa: Mean relative cost difference ``1 - c_oracle / c_nominal``.
+        stderr: Standard error of kappa over scenarios.
+        ci_low: Lower end of the 95 % normal confidence interval.
+        ci_high: Upper end.
+        n_scenarios: Scenarios run.
+        converged: Whether the last batch changed kappa by less than ``tol``.
+        history: kappa after each batch.
+        n_negative: Scenarios where the oracle did worse than the nominal MPC (delta < 0,
+            e.g. a local minimum); kept in the mean, not clipped.
+        min_delta: Smallest delta seen.
+        nominal_cost: Mean ``J`` of the nominal MPC.
+        oracle_cost: Mean ``J`` of the oracle MPC.
+        solver: MPC solver counts over all closed loops.
+    """
+
+    kappa: float
+    stderr: float
+    ci_low: float
+    ci_high: float
+    n_scenarios: int
+    converged: bool
+    history: tuple[float, ...]
+    n_negative: int
+    min_delta: float
+    nominal_cost: float
+    oracle_cost: float
+    solver: SolverStats
+
+    @classmethod
+    def from_results(
+        cls, results: list[ScenarioResult], history: list[float], converged: bool, solver: SolverStats
+    ) -> KnowledgeAdvantage:
+        deltas = np.array([r.delta for r in results])
+        kappa = float(deltas.mean())
+        se = float(deltas.std(ddof=1) / np.sqrt(len(deltas))) if len(deltas) > 1 else float("inf")
+        return cls(
+            kappa=kappa,
+            stderr=se,
+            ci_low=kappa - 1.96 * se,
+            ci_high=kappa + 1.96 * se,
+            n_scenarios=len(results),
+            converged=converged,
+            history=tuple(history),
+            n_negative=int(np.sum(deltas < 0)),
+            min_delta=float(deltas.min()),
+            nominal_cost=float(np.mean([r.nominal_cost for r in results])),
+            oracle_cost=float(np.mean([r.oracle_cost for r in results])),
+            solver=solver,
+        )
+
+
+def scenario_seed(root: np.random.SeedSequence, index: int) -> np.random.SeedSequence:
+    """The seed of scenario ``index``: what ``root.spawn`` would give as its ``index``-th child."""
+    return np.random.SeedSequence(root.entropy, spawn_key=(*root.spawn_key, index), pool_size=root.pool_size)
+
+
+def knowledge_advantage(
+    model: ApproxModel,
+    W: DisturbanceSet,
+    task: ControlTask | None = None,
+    *,
+    seed: np.random.SeedSequence | int = 0,
+    batch_size: int = 10,
+    tol: float = 1e-3,
+    min_batches: int = 3,
+    max_batches: int = 50,
+    solver: SolverName = "sqp",
+    executor: object | None = None,
+    progress: bool = False,
+) -> KnowledgeAdvantage:
+    """Estimate the knowledge advantage of an oracle MPC over the nominal MPC.
+
+    Args:
+        model: The approximate model; closed loops run on it with the sampled ``w``.
+        W: Disturbance set to sample from.
+        task: Control task (``model.task`` by default).
+        seed: Root seed; scenario ``i`` uses its ``i``-th child.
+        batch_size: Scenarios per batch (paper: ``n_b = 10``).
+        tol: Convergence threshold on the change of kappa per batch (paper: 0.001).
+        min_batches: Batches always run, so a lucky first change cannot stop sampling.
+        max_batches: Cap on the number of batches.
+        solver: MPC solver (``"sqp"`` or ``"ipopt"``).
+        executor: A ``concurrent.futures.Executor`` to run scenarios on; serial if None.
+        progress: Show a progress bar over batches.
+    """
+    task = getattr(model, "task", None) if task is None else task
+    if not isinstance(task, ControlTask):
+        raise TypeError(f"task must be a ControlTask (or model.task must be set), got {type(task).__name__}")
+    fns = ModelFunctions(model)
+    if W.nw != fns.nw:
+        raise InvalidArgumentError(f"W has dimension {W.nw} but model.nw is {fns.nw}")
+    for name, v, lo in (
+        ("batch_size", batch_size, 1),
+        ("min_batches", min_batches, 1),
+        ("max_batches", max_batches, 1),
+    ):
+        if not (isinstance(v, (int, np.integer)) and v >= lo):
+            raise InvalidArgumentError(f"{name} must be an int >= {lo}, got {v!r}")
+    if max_batches < min_batches:
+        raise InvalidArgumentError(f"max_batches ({max_batches}) must be >= min_batches ({min_batches})")
+    if not (np.isfinite(tol) and tol > 0):
+        raise InvalidArgumentError(f"tol must be a positive number, got {tol!r}")
+    root = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
+    results: list[ScenarioResult] = []
+    stats: list[SolverStats] = []
+    history: list[float] = []
+    converged = False
+    bar = _progress(max_batches, "kappa batches", progress)
+    for b in range(max_batches):
+        jobs = [(i, scenario_seed(root, i)) for i in range(b * batch_size, (b + 1) * batch_size)]
+        batch, st = run_scenarios(model, task, W, jobs, solver=solver, executor=executor)
+        results.extend(batch)
+        stats.append(st)
+        history.append(float(np.mean([r.delta for r in results])))
+        bar.update(1)
+        if b + 1 >= max(min_batches, 2) and abs(history[-1] - history[-2]) < tol:
+            converged = True
+            break
+    bar.close()
+    if not converged:
+        warnings.warn(
+            f"kappa did not converge to tol={tol} within max_batches={max_batches} "
+            f"({len(results)} scenarios); the report says converged=False",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    return KnowledgeAdvantage.from_results(results, history, converged, SolverStats.merge(stats))

@@ -1,0 +1,255 @@
+"""A generic multiple-shooting MPC over an :class:`ApproxModel`.
+
+One NLP serves both controllers of the knowledge-advantage test: the disturbance
+sequence over the horizon is a parameter, zero for the nominal MPC and the true
+future for the oracle. The default solver is CasADi's ``sqpmethod`` with the
+``qrqp`` QP solver on an SX graph (well under a millisecond per solve for cart pole);
+a solve that reports failure is retried with IPOPT, and both events are counted.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import casadi as ca
+import numpy as np
+
+from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, NonFiniteDataError
+from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
+from gym_litmus.type_aliases import Array, StateFn
+
+__all__ = ["MPC", "SolverStats"]
+
+SolverName = Literal["sqp", "ipopt"]
+
+
+@dataclass(frozen=True)
+class SolverStats:
+    """Counts and timings of MPC solves.
+
+    Attributes:
+        n_solves: Solves attempted.
+        n_retried: Solves where the primary solver failed and IPOPT was tried.
+        n_failed: Solves where every solver failed; the shifted previous plan was applied.
+        median_solve_ms: Median wall time of one solve, milliseconds (a timing, so it
+            is left out of equality: the same seed gives equal stats).
+    """
+
+    n_solves: int = 0
+    n_retried: int = 0
+    n_failed: int = 0
+    median_solve_ms: float = field(default=0.0, compare=False)
+
+    @staticmethod
+    def merge(stats: list[SolverStats]) -> SolverStats:
+        """Combine stats of several runs (median weighted by solve count)."""
+        n = sum(s.n_solves for s in stats)
+        med = float(np.median(np.repeat([s.median_solve_ms for s in stats], [s.n_solves for s in stats]))) if n else 0.0
+        return SolverStats(n, sum(s.n_retried for s in stats), sum(s.n_failed for s in stats), med)
+
+
+class MPC:
+    """Multiple-shooting MPC with input bounds, optional state bounds and warm start.
+
+    Args:
+        model: The approximate model the MPC plans with.
+        task: Cost, bounds and horizon. Defaults to ``model.task``.
+        solver: ``"sqp"`` (sqpmethod + qrqp, default, IPOPT retry on failure) or
+            ``"ipopt"``.
+        state_fn: Maps an observation to the model state in :meth:`predict`.
+
+    The SB3-style :meth:`predict` makes the nominal MPC a ``PolicyPredictor``, so
+    ``stable_baselines3.common.evaluation.evaluate_policy`` can score it.
+    """
+
+    def __init__(
+        self,
+        model: ApproxModel,
+        task: ControlTask | None = None,
+        *,
+        solver: SolverName = "sqp",
+        state_fn: StateFn | None = None,
+    ) -> None:
+        self.fns = ModelFunctions(model)
+        task = getattr(model, "task", None) if task is None else task
+        if not isinstance(task, ControlTask):
+            raise TypeError(f"task must be a ControlTask (or model.task must be set), got {type(task).__name__}")
+        if solver not in ("sqp", "ipopt"):
+            raise InvalidArgumentError(f"solver must be 'sqp' or 'ipopt', got {solver!r}")
+        if state_fn is not None and not callable(state_fn):
+            raise TypeError(f"state_fn must be callable or None, got {type(state_fn).__name__}")
+        nx, nu = self.fns.nx, self.fns.nu
+        for name, dim in (("u_lb", nu), ("u_ub", nu), ("x0_lb", nx), ("x0_ub", nx), ("x_lb", nx), ("x_ub", nx)):
+            arr = task.array(name)
+            if arr is not None and arr.shape != (dim,):
+                raise DimensionMismatchError(f"task.{name} has shape {arr.shape}, expected ({dim},) from the model")
+        self.model, self.task, self.solver_name, self.state_fn = model, task, solver, state_fn
+        self.horizon = int(task.horizon)
+        self._build()
+        self._warm: dict[int, dict[str, Any]] = {}
+        self._times: list[float] = []
+        self._n_solves = self._n_retried = self._n_failed = 0
+
+    # --- construction -------------------------------------------------------------
+    def _build(self) -> None:
+        nx, nu, nw, N = self.fns.nx, self.fns.nu, self.fns.nw, self.horizon
+        X = ca.SX.sym("X", nx, N + 1)
+        U = ca.SX.sym("U", nu, N)
+        x0 = ca.SX.sym("x0", nx)
+        W = ca.SX.sym("W", nw, N)
+        cost = 0
+        cons = [X[:, 0] - x0]
+        for k in range(N):
+            cost += self.task.stage_cost(X[:, k], U[:, k])
+            cons.append(X[:, k + 1] - self.fns.f(X[:, k], U[:, k], W[:, k]))
+        if self.task.terminal_cost is not None:
+            cost += self.task.terminal_cost(X[:, N])
+        z = ca.vertcat(ca.vec(X), ca.vec(U))
+        p = ca.vertcat(x0, ca.vec(W))
+        nlp = {"x": z, "p": p, "f": cost, "g": ca.vertcat(*cons)}
+        quiet = {"print_time": False, "error_on_fail": False}
+        ipopt_opts = {**quiet, "ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-10, "max_iter": 200}}
+        sqp_opts = {
+            **quiet,
+            "qpsol": "qrqp",
+            "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False},
+            "print_header": False,
+            "print_iteration": False,
+            "print_status": False,
+            "max_iter": 50,
+            "tol_pr": 1e-8,
+            "tol_du": 1e-8,
+        }
+        self._ipopt = ca.nlpsol("mpc_ipopt", "ipopt", nlp, ipopt_opts)
+        self._primary = self._ipopt if self.solver_name == "ipopt" else ca.nlpsol("mpc_sqp", "sqpmethod", nlp, sqp_opts)
+        inf = np.inf
+        x_lb = self.task.array("x_lb")
+        x_ub = self.task.array("x_ub")
+        lbX = np.tile(x_lb if x_lb is not None else np.full(nx, -inf), N + 1)
+        ubX = np.tile(x_ub if x_ub is not None else np.full(nx, inf), N + 1)
+        # The initial state is fixed by an equality constraint, so its bounds stay free.
+        lbX[:nx], ubX[:nx] = -inf, inf
+        self._lbz = np.concatenate([lbX, np.tile(self.task.array("u_lb"), N)])
+        self._ubz = np.concatenate([ubX, np.tile(self.task.array("u_ub"), N)])
+        self._ng = nx * (N + 1)
+        self._nz = nx * (N + 1) + nu * N
+
+    # --- solving ------------------------------------------------------------------
+    def reset(self, slot: int | None = None) -> None:
+        """Forget the warm start (of one ``slot``, or of all)."""
+        if slot is None:
+            self._warm.clear()
+        else:
+            self._warm.pop(slot, None)
+
+    def solve(self, x: Array, w: Array | None = None, *, slot: int = 0) -> Array:
+        """The first input of the optimal plan from state ``x``.
+
+        Args:
+            x: Current state, shape ``(nx,)``.
+            w: Disturbances over the horizon, shape ``(N, nw)`` (oracle); ``None``
+                plans with ``w = 0`` (nominal).
+            slot: Warm-start slot, one per independent closed loop.
+        """
+        nx, nu, nw, N = self.fns.nx, self.fns.nu, self.fns.nw, self.horizon
+        x = np.asarray(x, dtype=float).ravel()
+        if x.shape != (nx,):
+            raise DimensionMismatchError(f"x has shape {x.shape}, expected ({nx},)")
+        if not np.isfinite(x).all():
+            raise NonFiniteDataError(f"x must be finite, got {x.tolist()}")
+        if w is None:
+            w_flat = np.zeros(nw * N)
+        else:
+            w = np.asarray(w, dtype=float)
+            if w.shape != (N, nw):
+                raise DimensionMismatchError(f"w has shape {w.shape}, expected (horizon, nw) = ({N}, {nw})")
+            w_flat = w.ravel()  # row k is w_k, matching vec(W) of the nw x N matrix
+        warm = self._warm.get(slot)
+        if warm is None:
+            z0 = np.concatenate(
+                [np.tile(x, N + 1), np.clip(np.zeros(nu * N), self._lbz[-nu * N :], self._ubz[-nu * N :])]
+            )
+            lam_x0, lam_g0 = np.zeros(self._nz), np.zeros(self._ng)
+        else:
+            z0, lam_x0, lam_g0 = warm["z"], warm["lam_x"], warm["lam_g"]
+            z0 = z0.copy()
+            z0[:nx] = x
+        args = dict(
+            x0=z0,
+            p=np.concatenate([x, w_flat]),
+            lbx=self._lbz,
+            ubx=self._ubz,
+            lbg=0.0,
+            ubg=0.0,
+            lam_x0=lam_x0,
+            lam_g0=lam_g0,
+        )
+        t0 = time.perf_counter()
+        sol, ok = self._call(self._primary, args)
+        if not ok and self._primary is not self._ipopt:
+            self._n_retried += 1
+            sol, ok = self._call(self._ipopt, args)
+        self._times.append(time.perf_counter() - t0)
+        self._n_solves += 1
+        if not ok:
+            self._n_failed += 1
+            if warm is None:
+                raise RuntimeError(f"MPC failed at the first solve from x = {x.tolist()} with no plan to fall back on")
+            # Counted and reported: apply the previous plan shifted by one step.
+            z = warm["z"]
+            self._warm[slot] = self._shift(z, warm["lam_x"], warm["lam_g"])
+            return z[nx * (N + 1) + nu : nx * (N + 1) + 2 * nu].copy() if N > 1 else z[nx * (N + 1) :].copy()
+        z = np.asarray(sol["x"], dtype=float).ravel()
+        self._warm[slot] = self._shift(z, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
+        return z[nx * (N + 1) : nx * (N + 1) + nu].copy()
+
+    @staticmethod
+    def _call(solver: ca.Function, args: dict[str, Any]) -> tuple[dict[str, Any], bool]:
+        sol = solver(**args)
+        ok = bool(solver.stats()["success"]) and bool(np.isfinite(np.asarray(sol["x"])).all())
+        return sol, ok
+
+    def _shift(self, z: Array, lam_x: Array, lam_g: Array) -> dict[str, Array]:
+        nx, nu, N = self.fns.nx, self.fns.nu, self.horizon
+
+        def shift(v: Array, n_x: int) -> Array:
+            Xp, Up = v[: nx * (N + 1)], v[nx * (N + 1) :] if n_x else v
+            Xs = np.concatenate([Xp[nx:], Xp[-nx:]])
+            if not n_x:
+                return Xs
+            Us = np.concatenate([Up[nu:], Up[-nu:]])
+            return np.concatenate([Xs, Us])
+
+        return {"z": shift(z, 1), "lam_x": shift(lam_x, 1), "lam_g": shift(lam_g, 0)}
+
+    # --- bookkeeping --------------------------------------------------------------
+    def stats(self) -> SolverStats:
+        """Counts and median time of the solves so far."""
+        med = float(np.median(self._times) * 1e3) if self._times else 0.0
+        return SolverStats(self._n_solves, self._n_retried, self._n_failed, med)
+
+    # --- SB3 PolicyPredictor ------------------------------------------------------
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """SB3 ``PolicyPredictor.predict``: the nominal MPC action for each observation.
+
+        Accepts one observation or a batch ``(n_envs, obs_dim)``; keeps one warm start
+        per env index and drops it where ``episode_start`` is True.
+        """
+        obs = np.asarray(observation, dtype=float)
+        single = obs.ndim <= 1
+        batch = obs.reshape(1, -1) if single else obs
+        actions = np.empty((batch.shape[0], self.fns.nu))
+        for i, o in enumerate(batch):
+            if episode_start is not None and bool(np.asarray(episode_start).reshape(-1)[i]):
+                self.reset(i)
+            x = self.state_fn(o) if self.state_fn is not None else o
+            actions[i] = self.solve(x, slot=i)
+        return (actions[0] if single else actions).astype(np.float32), state

@@ -1,0 +1,206 @@
+"""``LitmusReport``: the result of the litmus test, and its verdict."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+import pandas as pd
+
+from gym_litmus.errors import InvalidArgumentError
+from gym_litmus.identify import DisturbanceSet
+from gym_litmus.knowledge import KnowledgeAdvantage
+from gym_litmus.learnability import Learnability, ResidualColumn
+from gym_litmus.mpc import SolverStats
+from gym_litmus.type_aliases import Verdict
+
+__all__ = ["LitmusReport", "VERDICTS"]
+
+VERDICTS: tuple[Verdict, ...] = ("model-based-sufficient", "rl-unlikely-to-help", "rl-recommended")
+
+
+@dataclass(frozen=True)
+class LitmusReport:
+    """Everything the litmus test measured, and the verdict it implies.
+
+    Attributes:
+        knowledge: Part 1, the knowledge advantage kappa with its interval and history.
+        learnability: Part 2, rho with its permutation null, and the bias finding.
+        W: The identified disturbance set.
+        w_center: How its centre was chosen (``"identified"`` or ``"zero"``).
+        max_containment_violation: Largest distance of a measured ``w`` outside W.
+        n_trajectories: Measured trajectories used.
+        n_samples: Measured transitions used.
+        initial_states_from_x0: Whether collected episodes started from X0 draws.
+        collection_solver: MPC solver stats of the data-collection policy.
+        kappa_threshold: kappa below which model-based control is judged sufficient.
+        timings: Wall seconds per phase (left out of equality: the same seed gives an
+            equal report).
+        seed: The root seed.
+        versions: Package versions.
+        env_id: The env's registered id, if any.
+    """
+
+    knowledge: KnowledgeAdvantage
+    learnability: Learnability
+    W: DisturbanceSet
+    w_center: str
+    max_containment_violation: float
+    n_trajectories: int
+    n_samples: int
+    initial_states_from_x0: bool
+    collection_solver: SolverStats
+    kappa_threshold: float
+    timings: dict[str, float] = field(compare=False)
+    seed: int
+    versions: dict[str, str]
+    env_id: str | None = None
+
+    # --- headline numbers ---------------------------------------------------------
+    @property
+    def kappa(self) -> float:
+        return self.knowledge.kappa
+
+    @property
+    def kappa_ci(self) -> tuple[float, float]:
+        return (self.knowledge.ci_low, self.knowledge.ci_high)
+
+    @property
+    def rho(self) -> float:
+        return self.learnability.rho
+
+    @property
+    def rho_null(self) -> float:
+        return self.learnability.rho_null
+
+    @property
+    def bias_detected(self) -> bool:
+        return self.learnability.bias_detected
+
+    @property
+    def n_scenarios(self) -> int:
+        return self.knowledge.n_scenarios
+
+    @property
+    def verdict(self) -> Verdict:
+        """``"model-based-sufficient"`` when kappa < kappa_threshold; otherwise
+        ``"rl-recommended"`` if the uncertainty is learnable, else ``"rl-unlikely-to-help"``."""
+        if self.kappa < self.kappa_threshold:
+            return "model-based-sufficient"
+        return "rl-recommended" if self.learnability.learnable else "rl-unlikely-to-help"
+
+    @property
+    def passed(self) -> bool:
+        """True only for ``"rl-recommended"``: training an RL agent is worth it."""
+        return self.verdict == "rl-recommended"
+
+    # --- serialisation ------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready dict (the verdict and headline numbers included)."""
+        d = dataclasses.asdict(self)
+        d["W"] = {"lower": list(self.W.lower), "upper": list(self.W.upper)}
+        d["knowledge"]["history"] = list(self.knowledge.history)
+        d["summary"] = {
+            "verdict": self.verdict,
+            "passed": self.passed,
+            "kappa": self.kappa,
+            "rho": self.rho,
+            "rho_null": self.rho_null,
+            "bias_detected": self.bias_detected,
+        }
+        return d
+
+    def to_json(self, **kwargs: Any) -> str:
+        """JSON text; ``kwargs`` go to :func:`json.dumps` (``indent=2`` by default)."""
+        kwargs.setdefault("indent", 2)
+        return json.dumps(self.to_dict(), **kwargs)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> LitmusReport:
+        """Inverse of :meth:`to_dict`."""
+        try:
+            d = dict(d)
+            d.pop("summary", None)
+            k = dict(d.pop("knowledge"))
+            k["history"] = tuple(k["history"])
+            k["solver"] = SolverStats(**k["solver"])
+            lr = dict(d.pop("learnability"))
+            lr["columns"] = tuple(ResidualColumn(**c) for c in lr["columns"])
+            W = d.pop("W")
+            return cls(
+                knowledge=KnowledgeAdvantage(**k),
+                learnability=Learnability(**lr),
+                W=DisturbanceSet(tuple(W["lower"]), tuple(W["upper"])),
+                collection_solver=SolverStats(**d.pop("collection_solver")),
+                **d,
+            )
+        except (KeyError, TypeError) as exc:
+            raise InvalidArgumentError(f"not a LitmusReport dict: {exc}") from exc
+
+    @classmethod
+    def from_json(cls, text: str) -> LitmusReport:
+        """Inverse of :meth:`to_json`."""
+        return cls.from_dict(json.loads(text))
+
+    def to_frame(self) -> pd.DataFrame:
+        """One row of headline figures; ``pd.concat`` several reports into a table."""
+        k, lr = self.knowledge, self.learnability
+        return pd.DataFrame(
+            [
+                {
+                    "env_id": self.env_id,
+                    "verdict": self.verdict,
+                    "passed": self.passed,
+                    "kappa": k.kappa,
+                    "kappa_ci_low": k.ci_low,
+                    "kappa_ci_high": k.ci_high,
+                    "kappa_converged": k.converged,
+                    "n_scenarios": k.n_scenarios,
+                    "n_negative_delta": k.n_negative,
+                    "nominal_cost": k.nominal_cost,
+                    "oracle_cost": k.oracle_cost,
+                    "rho": lr.rho,
+                    "rho_null": lr.rho_null,
+                    "rho_p_value": lr.p_value,
+                    "naive_rho": lr.naive_rho,
+                    "bias_detected": lr.bias_detected,
+                    "n_trajectories": self.n_trajectories,
+                    "n_samples": self.n_samples,
+                    "solver_failures": k.solver.n_failed,
+                    "median_solve_ms": k.solver.median_solve_ms,
+                    "seconds": self.timings["total"],
+                    "seed": self.seed,
+                }
+            ]
+        )
+
+    def __str__(self) -> str:
+        k, lr = self.knowledge, self.learnability
+        bias = [c for c in lr.columns if c.biased]
+        bias_txt = ", ".join(f"r[{c.index}] mean {c.mean:.3g} ({c.kind})" for c in bias) or "none"
+        kinds = " ".join(f"r[{c.index}]:{c.kind}" for c in lr.columns)
+        w = ", ".join(f"[{lo:.4g}, {hi:.4g}]" for lo, hi in zip(self.W.lower, self.W.upper, strict=True))
+        t = self.timings
+        lines = [
+            f"LitmusReport{f' for {self.env_id}' if self.env_id else ''}",
+            f"  verdict         {self.verdict}  (passed={self.passed})",
+            f"  kappa           {k.kappa:.4f}  95% CI [{k.ci_low:.4f}, {k.ci_high:.4f}]  "
+            f"threshold {self.kappa_threshold}",
+            f"                  {k.n_scenarios} scenarios, converged={k.converged}, "
+            f"mean J nominal {k.nominal_cost:.4g} / oracle {k.oracle_cost:.4g}, delta<0 in {k.n_negative}",
+            f"  rho             {lr.rho:.4f}  null {lr.rho_null:.4f} (q95 {lr.rho_null_q95:.4f}, p={lr.p_value:.3g}), "
+            f"excess threshold {lr.rho_threshold}; naive rho {lr.naive_rho:.4f}",
+            f"  residuals       {kinds}",
+            f"  bias            {bias_txt}",
+            f"  learnable       {lr.learnable}",
+            f"  W ({self.w_center})  {w}",
+            f"  data            {self.n_trajectories} trajectories, {self.n_samples} transitions, "
+            f"X0 starts={self.initial_states_from_x0}",
+            f"  MPC solves      {k.solver.n_solves} (median {k.solver.median_solve_ms:.3f} ms, "
+            f"{k.solver.n_retried} retried with IPOPT, {k.solver.n_failed} failed)",
+            "  time            " + ", ".join(f"{name} {sec:.1f}s" for name, sec in t.items()),
+            f"  seed            {self.seed}",
+        ]
+        return "\n".join(lines)

@@ -1,0 +1,155 @@
+"""``LitmusWrapper``: records measured trajectories without changing the env."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+
+from gym_litmus.data import Trajectory, Transitions, trajectories_to_frame
+from gym_litmus.errors import DimensionMismatchError, NonFiniteDataError
+from gym_litmus.model import ApproxModel, validate_model
+from gym_litmus.type_aliases import StateFn
+
+if TYPE_CHECKING:
+    from gym_litmus.report import LitmusReport
+
+__all__ = ["LitmusWrapper"]
+
+
+class LitmusWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructorArgs):
+    """Record every transition of an env for the litmus test, changing nothing the agent sees.
+
+    Each episode (from ``reset`` to ``terminated``/``truncated``, or to the next
+    ``reset``) is kept as a :class:`~gym_litmus.data.Trajectory` of observations,
+    model states, actions and rewards. Observations, rewards and infos pass through
+    untouched.
+
+    Example:
+        >>> env = LitmusWrapper(gym.make("gym_litmus/CartPole-v0"), model)
+        >>> ... drive env with any policy ...
+        >>> report = gym_litmus.check(env)   # uses the recorded episodes
+        >>> env.report is report
+        True
+
+    Args:
+        env: The env to record.
+        model: The approximate model of the env (its dimensions are checked against the
+            spaces).
+        state_fn: Maps an observation to the model state, for envs whose observation
+            is not the state. Identity by default.
+        max_episodes: Keep at most this many finished episodes (oldest dropped);
+            ``None`` keeps all.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env[Any, Any],
+        model: ApproxModel,
+        state_fn: StateFn | None = None,
+        max_episodes: int | None = None,
+    ) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, model=model, state_fn=state_fn, max_episodes=max_episodes)
+        gym.Wrapper.__init__(self, env)
+        if not isinstance(env, gym.Env):
+            raise TypeError(f"env must be a gymnasium.Env, got {type(env).__name__}")
+        validate_model(model)
+        if state_fn is not None and not callable(state_fn):
+            raise TypeError(f"state_fn must be callable or None, got {type(state_fn).__name__}")
+        if max_episodes is not None and (not isinstance(max_episodes, int) or max_episodes < 1):
+            raise ValueError(f"max_episodes must be a positive int or None, got {max_episodes!r}")
+        self.model = model
+        self.state_fn = state_fn
+        self.max_episodes = max_episodes
+        self._check_spaces()
+        self.trajectories: list[Trajectory] = []
+        self.report: LitmusReport | None = None
+        self._obs: list[np.ndarray] = []
+        self._states: list[np.ndarray] = []
+        self._actions: list[np.ndarray] = []
+        self._rewards: list[float] = []
+
+    def _check_spaces(self) -> None:
+        act = self.env.action_space
+        if not isinstance(act, gym.spaces.Box) or act.shape != (self.model.nu,):
+            raise DimensionMismatchError(
+                f"env.action_space must be a Box of shape (model.nu,) = ({self.model.nu},), got {act}"
+            )
+        obs = self.env.observation_space
+        if not isinstance(obs, gym.spaces.Box):
+            if self.state_fn is None:
+                raise DimensionMismatchError(f"env.observation_space {obs} is not a Box; pass state_fn to map it")
+            return
+        state = self._to_state(np.zeros(obs.shape, dtype=obs.dtype), check_finite=False)
+        if state.shape != (self.model.nx,):
+            raise DimensionMismatchError(
+                f"the model state of an observation has shape {state.shape}, expected (model.nx,) = "
+                f"({self.model.nx},); observation_space is {obs}" + ("" if self.state_fn else "; pass state_fn")
+            )
+
+    def _to_state(self, obs: Any, check_finite: bool = True) -> np.ndarray:
+        state = np.asarray(self.state_fn(obs) if self.state_fn is not None else obs, dtype=np.float64).ravel()
+        if check_finite and not np.isfinite(state).all():
+            raise NonFiniteDataError(
+                f"observation has a non-finite value at step {len(self._actions)} of episode "
+                f"{len(self.trajectories)}: {np.asarray(obs).tolist()}"
+            )
+        return state
+
+    # --- gymnasium API ------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._finish_episode(terminated=False, truncated=False)
+        self._obs = [np.array(obs, dtype=np.float64, copy=True).ravel()]
+        self._states = [self._to_state(obs)]
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if self._states:  # stepping before reset is the env's business, not ours
+            a = np.asarray(action, dtype=np.float64).ravel()
+            if not np.isfinite(a).all():
+                raise NonFiniteDataError(f"action has a non-finite value: {a.tolist()}")
+            self._actions.append(a)
+            self._rewards.append(float(reward))
+            self._obs.append(np.array(obs, dtype=np.float64, copy=True).ravel())
+            self._states.append(self._to_state(obs))
+            if terminated or truncated:
+                self._finish_episode(bool(terminated), bool(truncated))
+        return obs, reward, terminated, truncated, info
+
+    def _finish_episode(self, terminated: bool, truncated: bool) -> None:
+        if self._actions:
+            self.trajectories.append(
+                Trajectory(
+                    observations=np.stack(self._obs),
+                    states=np.stack(self._states),
+                    actions=np.stack(self._actions),
+                    rewards=np.asarray(self._rewards, dtype=np.float64),
+                    terminated=terminated,
+                    truncated=truncated,
+                )
+            )
+            if self.max_episodes is not None and len(self.trajectories) > self.max_episodes:
+                del self.trajectories[0]
+        self._obs, self._states, self._actions, self._rewards = [], [], [], []
+
+    # --- data access --------------------------------------------------------------
+    @property
+    def n_transitions(self) -> int:
+        return sum(len(t) for t in self.trajectories)
+
+    def transitions(self) -> Transitions:
+        """All recorded transitions of finished episodes, stacked."""
+        return Transitions.from_trajectories(self.trajectories)
+
+    def to_frame(self) -> pd.DataFrame:
+        """Recorded trajectories as a pandas DataFrame, one row per transition."""
+        return trajectories_to_frame(self.trajectories)
+
+    def clear(self) -> None:
+        """Drop every recorded episode."""
+        self.trajectories.clear()
+        self._obs, self._states, self._actions, self._rewards = [], [], [], []

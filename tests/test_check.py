@@ -1,0 +1,135 @@
+import json
+import subprocess
+import sys
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import gym_litmus
+from gym_litmus import LitmusReport, LitmusWrapper, NegativeCostError, NoDataError
+
+SMALL = dict(n_trajectories=4, batch_size=4, min_batches=2, max_batches=2, n_workers=1)
+
+
+@pytest.fixture(scope="module")
+def reports():
+    """One small check per scenario, shared by the tests below."""
+    out = {}
+    for scenario in ("velocity-noise", "state-noise", "constant-bias"):
+        env = gym.make("gym_litmus/CartPole-v0", scenario=scenario)
+        task = env.unwrapped.approx_model.task.replace(n_steps=100, horizon=15)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # two batches are not meant to converge
+            out[scenario] = gym_litmus.check(env, env.unwrapped.approx_model, task=task, seed=0, **SMALL)
+    return out
+
+
+def test_constant_bias_is_recommended_for_rl(reports):
+    r = reports["constant-bias"]
+    assert r.verdict == "rl-recommended" and r.passed
+    assert r.bias_detected and r.rho == 0.0 and r.learnability.naive_rho > 0.3
+    assert r.kappa > 0.1
+    np.testing.assert_allclose(r.W.lower, [0, 0, 0, 0.005], atol=1e-12)
+
+
+@pytest.mark.parametrize("scenario", ["velocity-noise", "state-noise"])
+def test_random_noise_is_not_worth_rl(reports, scenario):
+    r = reports[scenario]
+    assert not r.passed
+    assert not r.learnability.learnable
+    assert 0.0 <= r.kappa < reports["constant-bias"].kappa
+    assert r.n_trajectories == 4 and r.n_samples == 400 and r.initial_states_from_x0
+    assert r.max_containment_violation <= 1e-9
+
+
+def test_report_survives_a_json_round_trip(reports):
+    for r in reports.values():
+        again = LitmusReport.from_json(r.to_json())
+        assert again == r
+        assert again.verdict == r.verdict
+        assert json.loads(r.to_json())["summary"]["verdict"] == r.verdict
+    frame = reports["state-noise"].to_frame()
+    assert frame.loc[0, "verdict"] == reports["state-noise"].verdict and len(frame) == 1
+    assert "kappa" in str(reports["state-noise"]) and "rho" in str(reports["state-noise"])
+
+
+def test_same_seed_gives_the_same_report():
+    def run(seed):
+        env = gym.make("gym_litmus/CartPole-v0", scenario="state-noise")
+        task = env.unwrapped.approx_model.task.replace(n_steps=30, horizon=10)
+        kw = dict(SMALL, n_trajectories=2, max_batches=2, batch_size=2, tol=1.0)
+        return gym_litmus.check(env, task=task, seed=seed, **kw)
+
+    a, b, c = run(3), run(3), run(4)
+    assert a == b  # equality leaves out timings only
+    assert a.to_json() != c.to_json() and a != c
+    da, db = a.to_dict(), b.to_dict()
+    for d in (da, db):
+        d.pop("timings")
+        d["knowledge"]["solver"].pop("median_solve_ms")
+        d["collection_solver"].pop("median_solve_ms")
+    assert da == db
+
+
+def test_check_uses_the_episodes_a_wrapper_recorded(cartpole_model):
+    env = LitmusWrapper(gym.make("gym_litmus/CartPole-v0", scenario="velocity-noise"), cartpole_model)
+    mpc = gym_litmus.MPC(cartpole_model)
+    for ep in range(3):
+        obs, _ = env.reset(seed=ep)
+        mpc.reset()
+        for _ in range(50):
+            obs, *_ = env.step(mpc.predict(obs)[0])
+        env.reset()
+    task = cartpole_model.task.replace(n_steps=30, horizon=10)
+    report = gym_litmus.check(env, task=task, n_trajectories=3, batch_size=2, tol=1.0, n_workers=1)
+    assert env.report is report
+    assert len(env.trajectories) == 3 and report.n_samples == 150  # nothing new was collected
+    assert report.collection_solver.n_solves == 0
+
+
+def test_no_data_is_a_typed_error(cartpole_model):
+    env = gym.make("gym_litmus/CartPole-v0")
+    with pytest.raises(NoDataError):
+        gym_litmus.check(env, cartpole_model, n_trajectories=0, n_workers=1)
+
+
+def test_negative_stage_cost_is_rejected_before_any_work(cartpole_model):
+    env = gym.make("gym_litmus/CartPole-v0")
+    task = cartpole_model.task.replace(stage_cost=lambda x, u: x[0] - 1.0)
+    with pytest.raises(NegativeCostError, match="stage_cost"):
+        gym_litmus.check(env, cartpole_model, task=task, n_workers=1)
+
+
+def test_model_env_mismatch_is_a_typed_error(double_integrator):
+    with pytest.raises(gym_litmus.DimensionMismatchError, match="model.nx"):
+        gym_litmus.check(gym.make("gym_litmus/CartPole-v0"), double_integrator, n_workers=1)
+
+
+def test_bad_options_are_typed_errors(cartpole_model):
+    env = gym.make("gym_litmus/CartPole-v0")
+    with pytest.raises(gym_litmus.InvalidArgumentError, match="w_center"):
+        gym_litmus.check(env, cartpole_model, w_center="middle", n_trajectories=1, n_workers=1)
+    with pytest.raises(gym_litmus.InvalidArgumentError, match="kappa_threshold"):
+        gym_litmus.check(env, cartpole_model, kappa_threshold=2.0)
+    with pytest.raises(TypeError, match="env"):
+        gym_litmus.check("CartPole-v1", cartpole_model)
+
+
+def test_import_does_not_pull_in_torch_or_sb3():
+    code = "import sys, gym_litmus; bad = {'torch', 'stable_baselines3'} & set(sys.modules); print(sorted(bad))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+
+
+def test_cli_quick_run_prints_a_report_for_each_scenario(tmp_path):
+    out = subprocess.run(
+        [sys.executable, "-m", "gym_litmus.cli", "--quick", "--json", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=300,
+    ).stdout
+    assert out.count("LitmusReport for gym_litmus/CartPole-v0") == 3
+    assert len(list(tmp_path.glob("*.json"))) == 4

@@ -1,0 +1,60 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from gym_litmus import MPC, DimensionMismatchError, InvalidArgumentError, ModelFunctions
+
+
+def test_mpc_stabilises_the_cartpole_and_respects_input_bounds(cartpole_model, short_cartpole_task):
+    mpc = MPC(cartpole_model, short_cartpole_task)
+    fns = ModelFunctions(cartpole_model)
+    x = np.array([0.3, 0.2, 0.2, 0.2])
+    for _ in range(300):
+        u = mpc.solve(x)
+        assert -10.0 - 1e-9 <= u[0] <= 10.0 + 1e-9
+        x = fns.step(x, u, np.zeros(4))
+    assert np.max(np.abs(x)) < 1e-2
+    stats = mpc.stats()
+    assert stats.n_solves == 300 and stats.n_failed == 0 and stats.median_solve_ms > 0
+
+
+def test_sqp_and_ipopt_agree(cartpole_model, short_cartpole_task):
+    x = np.array([0.2, -0.1, 0.15, 0.0])
+    u_sqp = MPC(cartpole_model, short_cartpole_task).solve(x)
+    u_ipopt = MPC(cartpole_model, short_cartpole_task, solver="ipopt").solve(x)
+    np.testing.assert_allclose(u_sqp, u_ipopt, atol=1e-5)
+
+
+def test_oracle_uses_the_disturbance_it_is_given(cartpole_model, short_cartpole_task):
+    mpc = MPC(cartpole_model, short_cartpole_task)
+    x = np.zeros(4)
+    assert mpc.solve(x) == pytest.approx(0.0, abs=1e-9)
+    w = np.tile([0.0, 0.0, 0.0, 0.005], (short_cartpole_task.horizon, 1))
+    mpc.reset()
+    assert abs(mpc.solve(x, w)[0]) > 1e-3  # it acts against a bias it knows about
+    mpc.reset()
+    np.testing.assert_array_equal(mpc.solve(x, np.zeros_like(w)), MPC(cartpole_model, short_cartpole_task).solve(x))
+
+
+def test_mpc_validates_inputs(cartpole_model, short_cartpole_task):
+    mpc = MPC(cartpole_model, short_cartpole_task)
+    with pytest.raises(DimensionMismatchError, match="x has shape"):
+        mpc.solve(np.zeros(3))
+    with pytest.raises(DimensionMismatchError, match="w has shape"):
+        mpc.solve(np.zeros(4), np.zeros((2, 4)))
+    with pytest.raises(InvalidArgumentError, match="solver"):
+        MPC(cartpole_model, short_cartpole_task, solver="acados")
+
+
+def test_mpc_is_scored_by_sb3_evaluate_policy(cartpole_model, short_cartpole_task):
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    def make():
+        return Monitor(gym.make("gym_litmus/CartPole-v0", scenario="none", max_episode_steps=50))
+
+    venv = DummyVecEnv([make, make])
+    venv.seed(0)
+    mean, std = evaluate_policy(MPC(cartpole_model, short_cartpole_task), venv, n_eval_episodes=2)
+    assert -20.0 < mean <= 0.0
