@@ -92,9 +92,11 @@ class CartPoleEnv(gym.Env[np.ndarray, np.ndarray]):
     state is drawn uniformly from X0 = [-0.3, 0.3] x [-0.2, 0.2]^3.
     """
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1 / TAU))}
 
     def __init__(self, scenario: Scenario = "velocity-noise", render_mode: str | None = None) -> None:
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if scenario not in (*SCENARIOS, "none"):
             raise ValueError(f"scenario must be one of {(*SCENARIOS, 'none')}, got {scenario!r}")
         self.scenario = scenario
@@ -137,3 +139,18 @@ class CartPoleEnv(gym.Env[np.ndarray, np.ndarray]):
         reward = -float(self._cost(ca.DM(self.state), ca.DM([force])))
         self.state = np.array([s + TAU * v, v + TAU * x_acc, th + TAU * om, om + TAU * th_acc]) + self._disturbance()
         return self.state.copy(), reward, False, False, {}
+
+    def render(self) -> np.ndarray | None:
+        """An RGB frame (``render_mode="rgb_array"``): the track, the cart and the pole."""
+        if self.render_mode != "rgb_array":
+            return None
+        h, w, scale = 200, 400, 400 / 4.8  # pixels per metre over a 4.8 m track
+        img = np.full((h, w, 3), 255, dtype=np.uint8)
+        img[150, :] = 0
+        cx = int(np.clip(w / 2 + self.state[0] * scale, 0, w - 1))
+        img[140:160, max(cx - 20, 0) : cx + 20] = (60, 60, 60)
+        t = np.linspace(0.0, 2 * HALF_LENGTH * scale, 200)
+        px = np.clip((cx + t * np.sin(self.state[2])).astype(int), 0, w - 1)
+        py = np.clip((140 - t * np.cos(self.state[2])).astype(int), 0, h - 1)
+        img[py, px] = (200, 80, 40)
+        return img

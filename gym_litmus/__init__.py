@@ -23,6 +23,7 @@ from gym_litmus.errors import (
     NegativeCostError,
     NoDataError,
     NonFiniteDataError,
+    TrainingAborted,
 )
 from gym_litmus.identify import DisturbanceSet, Identification, identify_disturbance_set
 from gym_litmus.knowledge import KnowledgeAdvantage, knowledge_advantage
@@ -40,12 +41,15 @@ from gym_litmus.model import (
 from gym_litmus.mpc import MPC, SolverStats
 from gym_litmus.rdc import rdc, rdc_permutation_null
 from gym_litmus.report import VERDICTS, LitmusReport
+from gym_litmus.validate import ValidationResult, validate
 from gym_litmus.wrapper import LitmusWrapper
 
 __version__ = "0.1.0"
 
 __all__ = [
     "check",
+    "validate",
+    "ValidationResult",
     "LitmusWrapper",
     "LitmusReport",
     "VERDICTS",
@@ -81,4 +85,5 @@ __all__ = [
     "NoDataError",
     "ConformanceError",
     "IdentificationError",
+    "TrainingAborted",
 ]

@@ -17,6 +17,7 @@ __all__ = [
     "IdentificationError",
     "InvalidArgumentError",
     "InvalidModelError",
+    "TrainingAborted",
 ]
 
 
@@ -54,3 +55,15 @@ class ConformanceError(LitmusError, ValueError):
 
 class IdentificationError(LitmusError, RuntimeError):
     """The disturbance-set identification failed (LP failure or containment violated)."""
+
+
+class TrainingAborted(LitmusError, RuntimeError):
+    """Raised by :class:`gym_litmus.sb3.LitmusCallback` (``on_fail="raise"``) when RL is not worth it.
+
+    Attributes:
+        report: The :class:`~gym_litmus.report.LitmusReport` that failed.
+    """
+
+    def __init__(self, message: str, report: object) -> None:
+        super().__init__(message)
+        self.report = report

@@ -69,3 +69,10 @@ def test_reset_accepts_an_initial_state_and_registration_truncates_at_200():
         env.reset(options={"initial_state": [0.0, 1.0]})
     with pytest.raises(ValueError, match="scenario"):
         gym.make("gym_litmus/CartPole-v0", scenario="wind")
+
+
+def test_rgb_array_render_draws_a_frame():
+    env = gym.make("gym_litmus/CartPole-v0", render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (200, 400, 3) and frame.dtype == np.uint8 and (frame != 255).any()

@@ -1,0 +1,22 @@
+"""Command-line arguments from a dataclass, CleanRL style (``--field value``, ``--flag``)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from typing import TypeVar
+
+T = TypeVar("T")
+
+
+def parse_args(cls: type[T]) -> T:
+    """Build an ``argparse`` parser from the fields of the dataclass ``cls`` and parse ``sys.argv``."""
+    parser = argparse.ArgumentParser(description=cls.__doc__)
+    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+        name = "--" + f.name.replace("_", "-")
+        if f.type in (bool, "bool"):
+            parser.add_argument(name, action=argparse.BooleanOptionalAction, default=f.default)
+        else:
+            kind = {"int": int, "float": float, "str": str}.get(str(f.type), str)
+            parser.add_argument(name, type=kind, default=f.default)
+    return cls(**vars(parser.parse_args()))

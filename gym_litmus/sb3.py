@@ -1,0 +1,139 @@
+"""The litmus test as a Stable-Baselines3 callback: stop a training run that would be wasted.
+
+Import it explicitly (``from gym_litmus.sb3 import LitmusCallback``); ``import
+gym_litmus`` does not import stable-baselines3 or torch.
+
+Example:
+    >>> model = PPO("MlpPolicy", "gym_litmus/CartPole-v0")
+    >>> gate = LitmusCallback(None)           # the env's approx_model, check() defaults
+    >>> model.learn(100_000, callback=gate)   # returns at once unless RL is recommended
+    >>> gate.aborted, gate.abort_reason, gate.report.verdict
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any, Literal
+
+import gymnasium as gym
+from stable_baselines3.common.callbacks import BaseCallback
+
+from gym_litmus.check import check
+from gym_litmus.errors import InvalidArgumentError, TrainingAborted
+from gym_litmus.model import ApproxModel
+from gym_litmus.report import LitmusReport
+
+__all__ = ["LitmusCallback"]
+
+
+class LitmusCallback(BaseCallback):
+    """Run the litmus test when training starts, and stop training unless RL is recommended.
+
+    When the verdict is not ``"rl-recommended"``, ``_on_step`` returns False on its
+    first call, so ``learn()`` returns after one vectorised step (``n_envs`` env steps)
+    and before any gradient update. SB3's ``learn()`` returns normally after a stop;
+    :attr:`aborted` and :attr:`abort_reason` say that it happened and why. With
+    ``on_fail="raise"`` a :class:`~gym_litmus.errors.TrainingAborted` is raised from
+    ``learn()`` instead, before any env step.
+
+    The test runs on a fresh copy of the training env, made from its spec (reached
+    through ``VecEnv.get_attr``, so it works with ``DummyVecEnv`` and ``SubprocVecEnv``),
+    or from ``env_fn``; the training env itself is not stepped, so SB3's first
+    observation stays valid.
+
+    Args:
+        approx_model: The approximate model; ``None`` takes the training env's
+            ``approx_model`` attribute. (Not ``model``: SB3 callbacks use ``self.model``
+            for the RL algorithm.)
+        report: A report computed earlier; honoured without running the test again.
+        env_fn: Makes the env to test, instead of a copy of the training env.
+        on_fail: ``"stop"`` (default) or ``"raise"``.
+        verbose: SB3 verbosity; 1 prints the report when the test ran.
+        **check_options: Passed to :func:`gym_litmus.check` (``seed``, thresholds, ...).
+
+    Attributes:
+        report: The :class:`LitmusReport`, once training started.
+        aborted: Whether this callback stopped training.
+        abort_reason: Why, in words (``None`` while not aborted).
+    """
+
+    def __init__(
+        self,
+        approx_model: ApproxModel | None = None,
+        *,
+        report: LitmusReport | None = None,
+        env_fn: Callable[[], gym.Env[Any, Any]] | None = None,
+        on_fail: Literal["stop", "raise"] = "stop",
+        verbose: int = 0,
+        **check_options: Any,
+    ) -> None:
+        super().__init__(verbose)
+        if report is not None and not isinstance(report, LitmusReport):
+            raise TypeError(f"report must be a LitmusReport or None, got {type(report).__name__}")
+        if env_fn is not None and not callable(env_fn):
+            raise TypeError(f"env_fn must be callable or None, got {type(env_fn).__name__}")
+        if on_fail not in ("stop", "raise"):
+            raise InvalidArgumentError(f"on_fail must be 'stop' or 'raise', got {on_fail!r}")
+        for reserved in ("env", "model"):
+            if reserved in check_options:
+                raise InvalidArgumentError(f"{reserved!r} is not a check option here; use approx_model/env_fn")
+        self.approx_model = approx_model
+        self.report = report
+        self.env_fn = env_fn
+        self.on_fail = on_fail
+        self.check_options = check_options
+        self.aborted = False
+        self.abort_reason: str | None = None
+        self.ran_check = False
+
+    # --- reaching the env -----------------------------------------------------------
+    def _test_env(self) -> gym.Env[Any, Any]:
+        if self.env_fn is not None:
+            return self.env_fn()
+        spec = self.training_env.get_attr("spec", indices=[0])[0]
+        if spec is None:
+            raise InvalidArgumentError(
+                "the training env has no spec (it was not made with gymnasium.make); pass env_fn to LitmusCallback"
+            )
+        # The env as registered, without the training wrappers (Monitor, ...).
+        return gym.make(dataclasses.replace(spec, additional_wrappers=()))
+
+    def _model_for(self, env: gym.Env[Any, Any]) -> ApproxModel:
+        if self.approx_model is not None:
+            return self.approx_model
+        model = getattr(env.unwrapped, "approx_model", None)
+        if model is None:
+            raise InvalidArgumentError("approx_model is None and the env has no approx_model attribute")
+        return model
+
+    # --- SB3 hooks --------------------------------------------------------------------
+    def _on_training_start(self) -> None:
+        if self.report is None:
+            env = self._test_env()
+            try:
+                self.report = check(env, self._model_for(env), **self.check_options)
+            finally:
+                env.close()
+            self.ran_check = True
+            if self.verbose >= 1:
+                print(self.report)
+        r = self.report
+        self.logger.record("litmus/kappa", r.kappa)
+        self.logger.record("litmus/rho", r.rho)
+        self.logger.record("litmus/rho_null", r.rho_null)
+        self.logger.record("litmus/bias_detected", int(r.bias_detected))
+        self.logger.record("litmus/verdict", r.verdict)
+        self.logger.record("litmus/passed", int(r.passed))
+        self.logger.dump(step=self.num_timesteps)
+        if not r.passed:
+            self.aborted = True
+            self.abort_reason = (
+                f"litmus verdict {r.verdict!r} (kappa={r.kappa:.4f}, rho={r.rho:.4f} vs null {r.rho_null:.4f}, "
+                f"bias={'yes' if r.bias_detected else 'no'}): training an RL agent is not expected to pay off"
+            )
+            if self.on_fail == "raise":
+                raise TrainingAborted(self.abort_reason, r)
+
+    def _on_step(self) -> bool:
+        return not self.aborted

@@ -1,0 +1,243 @@
+"""A bounded RL-versus-MPC comparison, to check a verdict by experiment.
+
+:func:`validate` trains a Stable-Baselines3 agent whose reward is ``-l(x, u)``, the
+task's stage cost (so its return is ``-J``), then scores the agent and the nominal
+MPC on the same initial states and env seeds (hence the same disturbance draws in an
+env that draws one per step) by the same ``J``. stable-baselines3 is imported only
+when :func:`validate` is called.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, SupportsFloat
+
+import casadi as ca
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+
+from gym_litmus.errors import InvalidArgumentError
+from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
+from gym_litmus.mpc import MPC
+from gym_litmus.type_aliases import Array, StateFn
+
+__all__ = ["CostReward", "ValidationResult", "validate"]
+
+
+class CostReward(gym.Wrapper[Any, Any, Any, Any]):
+    """Replace the env's reward with ``-l(x, u)``, the task's stage cost.
+
+    ``x`` is the state before the step (from the observation through ``state_fn``) and
+    ``u`` the action clipped to the task's input bounds, as the MPC's ``J`` counts it.
+    """
+
+    def __init__(self, env: gym.Env[Any, Any], task: ControlTask, nx: int, state_fn: StateFn | None = None) -> None:
+        super().__init__(env)
+        x, u = ca.SX.sym("x", nx), ca.SX.sym("u", len(task.u_lb))
+        self._cost = ca.Function("l", [x, u], [task.stage_cost(x, u)])
+        self._lb, self._ub = task.array("u_lb"), task.array("u_ub")
+        self._state_fn = state_fn
+        self._state: Array | None = None
+
+    def _to_state(self, obs: Any) -> Array:
+        return np.asarray(self._state_fn(obs) if self._state_fn else obs, dtype=float).ravel()
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self._state = self._to_state(obs)
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        u = np.clip(np.asarray(action, dtype=float).ravel(), self._lb, self._ub)
+        cost = float(self._cost(self._state, u))
+        obs, _, terminated, truncated, info = self.env.step(action)
+        self._state = self._to_state(obs)
+        return obs, -cost, terminated, truncated, info
+
+
+@dataclass(frozen=True)
+class ValidationResult:
+    """RL and MPC costs on the same evaluation scenarios.
+
+    Attributes:
+        algo: SB3 algorithm name.
+        total_timesteps: Training budget.
+        seed: Root seed.
+        rl_costs: ``J`` of the trained agent per evaluation scenario.
+        mpc_costs: ``J`` of the nominal MPC on the same scenarios.
+        learning_curve: ``(timesteps, mean RL J)`` after each training chunk.
+        train_seconds: Wall time of training.
+    """
+
+    algo: str
+    total_timesteps: int
+    seed: int
+    rl_costs: tuple[float, ...]
+    mpc_costs: tuple[float, ...]
+    learning_curve: tuple[tuple[int, float], ...]
+    train_seconds: float
+
+    @property
+    def rl_mean(self) -> float:
+        return float(np.mean(self.rl_costs))
+
+    @property
+    def mpc_mean(self) -> float:
+        return float(np.mean(self.mpc_costs))
+
+    @property
+    def rl_std(self) -> float:
+        return float(np.std(self.rl_costs, ddof=1)) if len(self.rl_costs) > 1 else 0.0
+
+    @property
+    def mpc_std(self) -> float:
+        return float(np.std(self.mpc_costs, ddof=1)) if len(self.mpc_costs) > 1 else 0.0
+
+    @property
+    def rl_better(self) -> bool:
+        """The agent's mean cost is below the MPC's."""
+        return self.rl_mean < self.mpc_mean
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d.update(rl_mean=self.rl_mean, rl_std=self.rl_std, mpc_mean=self.mpc_mean, mpc_std=self.mpc_std)
+        return d
+
+    def to_frame(self) -> pd.DataFrame:
+        """One row per evaluation scenario: RL and MPC cost side by side."""
+        return pd.DataFrame(
+            {"scenario": range(len(self.rl_costs)), "rl_cost": self.rl_costs, "mpc_cost": self.mpc_costs}
+        )
+
+    def __str__(self) -> str:
+        curve = ", ".join(f"{t}: {c:.3g}" for t, c in self.learning_curve)
+        return (
+            f"ValidationResult ({self.algo}, {self.total_timesteps} steps, {self.train_seconds:.0f}s training, "
+            f"{len(self.rl_costs)} scenarios)\n"
+            f"  RL  J = {self.rl_mean:.4g} +- {self.rl_std:.3g}\n"
+            f"  MPC J = {self.mpc_mean:.4g} +- {self.mpc_std:.3g}\n"
+            f"  learning curve (steps: mean RL J)  {curve}"
+        )
+
+
+def _algo_class(algo: str | type) -> type:
+    if isinstance(algo, type):
+        return algo
+    import stable_baselines3
+
+    cls = getattr(stable_baselines3, str(algo).upper(), None)
+    if cls is None:
+        raise InvalidArgumentError(f"algo must name a stable_baselines3 algorithm (PPO, SAC, TD3, ...), got {algo!r}")
+    return cls
+
+
+def _episode_cost(
+    env: gym.Env[Any, Any],
+    act: Callable[[Any], Array],
+    x0: Array,
+    env_seed: int,
+    task: ControlTask,
+    cost: ca.Function,
+    state_fn: StateFn | None,
+) -> float:
+    obs, _ = env.reset(seed=env_seed, options={"initial_state": x0})
+    lb, ub = task.array("u_lb"), task.array("u_ub")
+    X, U = [], []
+    for _ in range(task.n_steps):
+        u = np.clip(np.asarray(act(obs), dtype=float).ravel(), lb, ub)
+        X.append(np.asarray(state_fn(obs) if state_fn else obs, dtype=float).ravel())
+        U.append(u)
+        obs, _, terminated, truncated, _ = env.step(u.astype(env.action_space.dtype))
+        if terminated or truncated:
+            break
+    return float(np.sum(np.asarray(cost.map(len(X))(np.array(X).T, np.array(U).T))))
+
+
+def validate(
+    env: gym.Env[Any, Any],
+    model: ApproxModel | None = None,
+    *,
+    task: ControlTask | None = None,
+    algo: str | type = "SAC",
+    total_timesteps: int = 20_000,
+    n_eval: int = 20,
+    seed: int = 0,
+    state_fn: StateFn | None = None,
+    algo_kwargs: dict[str, Any] | None = None,
+    curve_points: int = 5,
+    eval_env: gym.Env[Any, Any] | None = None,
+) -> ValidationResult:
+    """Train an SB3 agent on ``env`` for a bounded budget and compare it with the nominal MPC.
+
+    Args:
+        env: The training env (its reward is replaced by ``-l(x, u)``).
+        model: Approximate model for the MPC; ``env.unwrapped.approx_model`` by default.
+        task: Control task; ``model.task`` by default.
+        algo: ``"SAC"``, ``"TD3"``, ``"PPO"``, ... or an SB3 algorithm class.
+        total_timesteps: Training budget.
+        n_eval: Evaluation scenarios (initial state from X0 and env seed).
+        seed: Root seed of the agent, the scenarios and the env seeds.
+        state_fn: Observation -> model state, for envs whose observation is not the state.
+        algo_kwargs: Extra keyword arguments of the algorithm (``policy_kwargs``, ...).
+        curve_points: The budget is trained in this many chunks, each followed by an
+            evaluation of the agent, giving the learning curve.
+        eval_env: Env to evaluate on; by default a fresh copy made from ``env.spec``.
+    """
+    if model is None:
+        model = getattr(env.unwrapped, "approx_model", None)
+        if model is None:
+            raise TypeError("model is required for an env without an approx_model attribute")
+    task = getattr(model, "task", None) if task is None else task
+    if not isinstance(task, ControlTask):
+        raise TypeError(f"task must be a ControlTask (or model.task must be set), got {type(task).__name__}")
+    for name, v in (("total_timesteps", total_timesteps), ("n_eval", n_eval), ("curve_points", curve_points)):
+        if not (isinstance(v, (int, np.integer)) and v >= 1):
+            raise InvalidArgumentError(f"{name} must be an int >= 1, got {v!r}")
+    if eval_env is None:
+        if env.spec is None:
+            raise InvalidArgumentError("env has no spec to copy for evaluation; pass eval_env")
+        eval_env = gym.make(dataclasses.replace(env.spec, additional_wrappers=()))
+    fns = ModelFunctions(model)
+    x, u = ca.SX.sym("x", fns.nx), ca.SX.sym("u", fns.nu)
+    cost = ca.Function("l", [x, u], [task.stage_cost(x, u)])
+
+    ss_agent, ss_x0, ss_env = np.random.SeedSequence(seed).spawn(3)
+    x0s = np.random.default_rng(ss_x0).uniform(task.array("x0_lb"), task.array("x0_ub"), size=(n_eval, fns.nx))
+    env_seeds = [int(s) for s in ss_env.generate_state(n_eval)]
+
+    def score(act: Callable[[Any], Array], reset: Callable[[], None] = lambda: None) -> list[float]:
+        out = []
+        for x0, s in zip(x0s, env_seeds, strict=True):
+            reset()
+            out.append(_episode_cost(eval_env, act, x0, s, task, cost, state_fn))
+        return out
+
+    mpc = MPC(model, task, state_fn=state_fn)
+    mpc_costs = score(lambda obs: mpc.predict(obs)[0], mpc.reset)
+
+    cls = _algo_class(algo)
+    kwargs = {"verbose": 0, "device": "cpu", **(algo_kwargs or {})}
+    agent = cls("MlpPolicy", CostReward(env, task, fns.nx, state_fn), seed=int(ss_agent.generate_state(1)[0]), **kwargs)
+    curve: list[tuple[int, float]] = []
+    t0 = time.perf_counter()
+    chunk = max(1, total_timesteps // curve_points)
+    train_seconds = 0.0
+    while agent.num_timesteps < total_timesteps:
+        t0 = time.perf_counter()
+        agent.learn(min(chunk, total_timesteps - agent.num_timesteps), reset_num_timesteps=False)
+        train_seconds += time.perf_counter() - t0
+        costs = score(lambda obs: agent.predict(obs, deterministic=True)[0])
+        curve.append((int(agent.num_timesteps), float(np.mean(costs))))
+    return ValidationResult(
+        algo=cls.__name__,
+        total_timesteps=int(total_timesteps),
+        seed=int(seed),
+        rl_costs=tuple(costs),
+        mpc_costs=tuple(mpc_costs),
+        learning_curve=tuple(curve),
+        train_seconds=train_seconds,
+    )

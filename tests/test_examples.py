@@ -1,0 +1,42 @@
+"""Every example runs end to end in --quick mode."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+def run_example(name, out):
+    proc = subprocess.run(
+        [sys.executable, str(EXAMPLES / name), "--quick", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc.stdout
+
+
+def test_sb3_gate_example_stops_the_runs_the_test_rejects(tmp_path):
+    out = run_example("sb3_gate.py", tmp_path / "gate.json")
+    rows = {r["scenario"]: r for r in json.loads((tmp_path / "gate.json").read_text())}
+    assert set(rows) == {"velocity-noise", "state-noise", "constant-bias"}
+    for r in rows.values():
+        assert r["aborted"] == (r["verdict"] != "rl-recommended")
+        if r["aborted"]:
+            assert r["timesteps"] <= 4  # one vectorised step of 4 envs
+    assert "STOPPED" in out
+
+
+@pytest.mark.filterwarnings("ignore")
+def test_validate_example_scores_rl_and_mpc_side_by_side(tmp_path):
+    out = run_example("validate_cartpole.py", tmp_path / "v.json")
+    res = json.loads((tmp_path / "v.json").read_text())
+    assert set(res) == {"constant-bias", "velocity-noise"}
+    for r in res.values():
+        assert len(r["rl_costs"]) == len(r["mpc_costs"]) == 2
+    assert "ours vs paper" in out

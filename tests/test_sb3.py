@@ -1,0 +1,209 @@
+"""The SB3 gate with real SB3 models (tiny networks, one torch thread)."""
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import PPO, SAC, TD3
+from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import KVWriter, Logger
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+import gym_litmus
+from gym_litmus import TrainingAborted
+from gym_litmus.sb3 import LitmusCallback
+
+torch.set_num_threads(1)
+TINY = {"net_arch": [8]}  # copied per model: SB3 adds keys to policy_kwargs in place
+# small but real check settings: short episodes, few trajectories and scenarios
+CHECK = dict(n_trajectories=4, batch_size=4, min_batches=2, max_batches=2, n_workers=1, seed=0)
+
+
+def short_task(scenario):
+    return gym.make("gym_litmus/CartPole-v0", scenario=scenario).unwrapped.approx_model.task.replace(
+        n_steps=100, horizon=15
+    )
+
+
+@pytest.fixture(scope="module")
+def failing_report():
+    env = gym.make("gym_litmus/CartPole-v0", scenario="velocity-noise")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        report = gym_litmus.check(env, task=short_task("velocity-noise"), **CHECK)
+    assert not report.passed
+    return report
+
+
+@pytest.fixture(scope="module")
+def passing_report():
+    env = gym.make("gym_litmus/CartPole-v0", scenario="constant-bias")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        report = gym_litmus.check(env, task=short_task("constant-bias"), **CHECK)
+    assert report.passed
+    return report
+
+
+class Collect(KVWriter):
+    """An SB3 logger output that keeps what was dumped."""
+
+    def __init__(self, records):
+        self.records = records
+
+    def write(self, key_values, key_excluded, step=0):
+        self.records.append(dict(key_values))
+
+
+def params(model):
+    return [p.detach().clone() for p in model.policy.parameters()]
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+@pytest.mark.parametrize("n_envs", [1, 3])
+def test_a_failing_litmus_stops_ppo_before_any_update(n_envs):
+    venv = make_vec_env("gym_litmus/CartPole-v0", n_envs=n_envs, env_kwargs={"scenario": "velocity-noise"}, seed=0)
+    model = PPO("MlpPolicy", venv, n_steps=16, batch_size=16, policy_kwargs=dict(TINY), seed=0, device="cpu")
+    records = []
+    model.set_logger(Logger(folder=None, output_formats=[Collect(records)]))
+    before = params(model)
+    gate = LitmusCallback(None, task=short_task("velocity-noise"), **CHECK)
+    model.learn(10_000, callback=gate)
+    assert gate.ran_check and gate.aborted and not gate.report.passed
+    assert "model-based-sufficient" in gate.abort_reason
+    assert model.num_timesteps <= n_envs
+    assert all(torch.equal(a, b) for a, b in zip(before, params(model), strict=True))
+    assert records[0]["litmus/verdict"] == "model-based-sufficient"
+    assert records[0]["litmus/kappa"] == gate.report.kappa and records[0]["litmus/passed"] == 0
+    venv.close()
+
+
+def test_a_passing_litmus_lets_training_run(passing_report):
+    venv = make_vec_env("gym_litmus/CartPole-v0", n_envs=2, env_kwargs={"scenario": "constant-bias"}, seed=0)
+    model = PPO(
+        "MlpPolicy", venv, n_steps=16, batch_size=32, n_epochs=1, policy_kwargs=dict(TINY), seed=0, device="cpu"
+    )
+    before = params(model)
+    gate = LitmusCallback(None, report=passing_report)
+    model.learn(64, callback=gate)
+    assert not gate.aborted and gate.abort_reason is None
+    assert model.num_timesteps >= 64
+    assert not all(torch.equal(a, b) for a, b in zip(before, params(model), strict=True))
+
+
+def test_a_report_passed_in_is_honoured_without_running_the_test(failing_report, monkeypatch):
+    def boom(*args, **kwargs):
+        raise AssertionError("check() must not run when a report is given")
+
+    monkeypatch.setattr("gym_litmus.sb3.check", boom)
+    venv = make_vec_env("gym_litmus/CartPole-v0", n_envs=1, seed=0)
+    model = PPO("MlpPolicy", venv, n_steps=16, batch_size=16, policy_kwargs=dict(TINY), device="cpu")
+    gate = LitmusCallback(None, report=failing_report, env_fn=boom)
+    model.learn(1000, callback=gate)
+    assert gate.aborted and not gate.ran_check and gate.report is failing_report
+    assert model.num_timesteps == 1
+
+
+@pytest.mark.parametrize("algo", [SAC, TD3])
+def test_off_policy_algorithms_in_a_callback_list_stop_before_training(algo, failing_report, tmp_path):
+    venv = DummyVecEnv([lambda: gym.make("gym_litmus/CartPole-v0")] * 2)
+    model = algo("MlpPolicy", venv, learning_starts=0, policy_kwargs=dict(TINY), buffer_size=1000, seed=0, device="cpu")
+    before = params(model)
+    gate = LitmusCallback(None, report=failing_report)
+    model.learn(500, callback=CallbackList([CheckpointCallback(10_000, str(tmp_path)), gate]))
+    assert gate.aborted and model.num_timesteps <= 2
+    assert all(torch.equal(a, b) for a, b in zip(before, params(model), strict=True))
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_subproc_vec_env_is_reached_through_get_attr():
+    # "module:id" makes the worker processes import gym_litmus, which registers the env there
+    venv = make_vec_env(
+        "gym_litmus:gym_litmus/CartPole-v0",
+        n_envs=2,
+        env_kwargs={"scenario": "constant-bias"},
+        vec_env_cls=SubprocVecEnv,
+    )
+    model = PPO("MlpPolicy", venv, n_steps=8, batch_size=16, n_epochs=1, policy_kwargs=dict(TINY), seed=0, device="cpu")
+    gate = LitmusCallback(None, task=short_task("constant-bias"), **CHECK)
+    model.learn(16, callback=gate)
+    assert gate.ran_check and gate.report.passed and not gate.aborted
+    assert model.num_timesteps >= 16
+    venv.close()
+
+
+def test_on_fail_raise_raises_a_typed_error_from_learn(failing_report):
+    model = PPO(
+        "MlpPolicy", make_vec_env("gym_litmus/CartPole-v0"), n_steps=16, batch_size=16, policy_kwargs=dict(TINY)
+    )
+    with pytest.raises(TrainingAborted, match="rl-unlikely-to-help|model-based-sufficient") as info:
+        model.learn(100, callback=LitmusCallback(None, report=failing_report, on_fail="raise"))
+    assert info.value.report is failing_report
+    assert model.num_timesteps == 0
+
+
+def test_env_fn_and_explicit_model_are_used(failing_report):
+    calls = []
+
+    def env_fn():
+        calls.append(1)
+        return gym.make("gym_litmus/CartPole-v0", scenario="state-noise")
+
+    model = PPO(
+        "MlpPolicy", make_vec_env("gym_litmus/CartPole-v0"), n_steps=16, batch_size=16, policy_kwargs=dict(TINY)
+    )
+    cartpole = gym.make("gym_litmus/CartPole-v0").unwrapped.approx_model
+    gate = LitmusCallback(cartpole, env_fn=env_fn, task=short_task("state-noise"), **dict(CHECK, tol=1.0))
+    model.learn(100, callback=gate)
+    assert calls == [1] and gate.report.learnability.columns[0].kind == "random"
+
+
+def test_callback_validates_its_arguments():
+    with pytest.raises(TypeError, match="report"):
+        LitmusCallback(None, report="yes")
+    with pytest.raises(ValueError, match="on_fail"):
+        LitmusCallback(None, on_fail="ignore")
+    with pytest.raises(ValueError, match="env"):
+        LitmusCallback(None, env=gym.make("gym_litmus/CartPole-v0"))
+
+
+def test_validate_compares_rl_and_mpc_on_the_same_scenarios():
+    env = gym.make("gym_litmus/CartPole-v0", scenario="constant-bias", max_episode_steps=30)
+    task = env.unwrapped.approx_model.task.replace(n_steps=30, horizon=10)
+    res = gym_litmus.validate(
+        env,
+        task=task,
+        algo="PPO",
+        total_timesteps=64,
+        n_eval=3,
+        curve_points=2,
+        algo_kwargs={"n_steps": 32, "batch_size": 32, "n_epochs": 1, "policy_kwargs": dict(TINY)},
+    )
+    assert len(res.rl_costs) == len(res.mpc_costs) == 3
+    assert [t for t, _ in res.learning_curve] == [32, 64]
+    assert all(c > 0 for c in res.rl_costs + res.mpc_costs)
+    # the MPC's J equals the MPC closed loop's return on the same env seed and initial state
+    assert res.mpc_mean < res.rl_mean  # 64 steps of PPO do not beat an MPC
+    assert "RL  J" in str(res) and len(res.to_frame()) == 3
+    again = gym_litmus.validate(
+        env,
+        task=task,
+        algo="PPO",
+        total_timesteps=64,
+        n_eval=3,
+        curve_points=2,
+        algo_kwargs={"n_steps": 32, "batch_size": 32, "n_epochs": 1, "policy_kwargs": dict(TINY)},
+    )
+    assert again.mpc_costs == res.mpc_costs
+
+
+def test_cost_reward_gives_minus_the_stage_cost():
+    env = gym.make("gym_litmus/CartPole-v0", scenario="none")
+    task = env.unwrapped.approx_model.task
+    wrapped = gym_litmus.validate.__globals__["CostReward"](env, task, 4)
+    obs, _ = wrapped.reset(seed=0)
+    _, r, *_ = wrapped.step(np.array([20.0], np.float32))  # clipped to 10 N for the cost
+    assert r == pytest.approx(-float(task.stage_cost(obs, np.array([10.0]))))
