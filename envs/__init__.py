@@ -10,11 +10,14 @@ from gymnasium.envs.registration import register, registry
 
 __all__ = ["ENV_IDS"]
 
-ENV_IDS = ("gym_litmus/CartPole-v0",)
+#: Registered id -> (entry point, episode length).
+_ENVS = {
+    "gym_litmus/CartPole-v0": ("gym_litmus_envs.cartpole:CartPoleEnv", 200),
+    "gym_litmus/CSTR-v0": ("gym_litmus_envs.cstr:CSTREnv", 600),
+    "gym_litmus/Quadrotor2D-v0": ("gym_litmus_envs.quadrotor2d:Quadrotor2DEnv", 150),
+}
+ENV_IDS = tuple(_ENVS)
 
-if "gym_litmus/CartPole-v0" not in registry:
-    register(
-        id="gym_litmus/CartPole-v0",
-        entry_point="gym_litmus_envs.cartpole:CartPoleEnv",
-        max_episode_steps=200,
-    )
+for _id, (_entry, _steps) in _ENVS.items():
+    if _id not in registry:
+        register(id=_id, entry_point=_entry, max_episode_steps=_steps)

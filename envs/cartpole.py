@@ -12,14 +12,14 @@ the model to floating-point round-off, not bit for bit.
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Literal
 
 import casadi as ca
-import gymnasium as gym
 import numpy as np
 
 from gym_litmus.model import ControlTask, Model, QuadraticCost, lqr_terminal_cost
 from gym_litmus.type_aliases import Array, Symbolic
+from gym_litmus_envs._base import ModelEnv
 
 __all__ = ["CartPoleEnv", "CartPoleModel", "SCENARIOS", "cartpole_task"]
 
@@ -74,19 +74,18 @@ def cartpole_task(model: Model | None = None, horizon: int = 20, n_steps: int = 
     )
 
 
-class CartPoleEnv(gym.Env[np.ndarray, np.ndarray]):
+class CartPoleEnv(ModelEnv):
     """Cart pole with a continuous force and a disturbance scenario.
 
-    Observation: the state ``[s, v, theta, omega]`` (float64, so residuals keep full
-    precision). Action: force in N, ``Box(-10, 10, (1,))``. Reward: minus the task's
-    stage cost, so that the return of an episode is ``-J``. Episodes never terminate;
-    the registered env truncates them at 200 steps.
+    Observation: the state ``[s, v, theta, omega]``. Action: force in N,
+    ``Box(-10, 10, (1,))``. Reward: minus the task's stage cost. The registered env
+    truncates episodes at 200 steps.
 
     Args:
         scenario: ``"velocity-noise"`` (uniform on v in [-0.01, 0.01]), ``"state-noise"``
             (uniform on all states in [-0.002, 0.002]^4), ``"constant-bias"``
             (+0.005 rad/s on omega every step) or ``"none"``.
-        render_mode: Unused; accepted for gymnasium compatibility.
+        render_mode: ``None`` or ``"rgb_array"``.
 
     ``reset(options={"initial_state": x0})`` starts from ``x0``; otherwise the initial
     state is drawn uniformly from X0 = [-0.3, 0.3] x [-0.2, 0.2]^3.
@@ -95,18 +94,10 @@ class CartPoleEnv(gym.Env[np.ndarray, np.ndarray]):
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1 / TAU))}
 
     def __init__(self, scenario: Scenario = "velocity-noise", render_mode: str | None = None) -> None:
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if scenario not in (*SCENARIOS, "none"):
             raise ValueError(f"scenario must be one of {(*SCENARIOS, 'none')}, got {scenario!r}")
+        super().__init__(CartPoleModel(), render_mode)
         self.scenario = scenario
-        self.render_mode = render_mode
-        self.approx_model = CartPoleModel()
-        self.action_space = gym.spaces.Box(-FORCE_MAX, FORCE_MAX, shape=(1,), dtype=np.float32)
-        big = np.finfo(np.float64).max  # finite bounds: the state is unbounded in principle
-        self.observation_space = gym.spaces.Box(-big, big, shape=(4,), dtype=np.float64)
-        self._cost = self.approx_model.task.stage_cost
-        self.state: Array = np.zeros(4)
 
     def _disturbance(self) -> Array:
         if self.scenario == "velocity-noise":
@@ -117,28 +108,14 @@ class CartPoleEnv(gym.Env[np.ndarray, np.ndarray]):
             return np.array([0.0, 0.0, 0.0, 0.005])
         return np.zeros(4)
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
-        super().reset(seed=seed)
-        x0 = None if options is None else options.get("initial_state")
-        if x0 is None:
-            self.state = self.np_random.uniform(X0_LB, X0_UB)
-        else:
-            x0 = np.asarray(x0, dtype=np.float64)
-            if x0.shape != (4,) or not np.isfinite(x0).all():
-                raise ValueError(f"options['initial_state'] must be 4 finite floats, got {x0!r}")
-            self.state = x0.copy()
-        return self.state.copy(), {}
-
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
-        force = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -FORCE_MAX, FORCE_MAX))
-        s, v, th, om = self.state
+    def plant_step(self, x: Array, u: Array) -> Array:
+        s, v, th, om = x
+        force = u[0]
         sin, cos = np.sin(th), np.cos(th)
         temp = (force + POLEMASS_LENGTH * om**2 * sin) / TOTAL_MASS
         th_acc = (GRAVITY * sin - cos * temp) / (HALF_LENGTH * (4.0 / 3.0 - MASS_POLE * cos**2 / TOTAL_MASS))
         x_acc = temp - POLEMASS_LENGTH * th_acc * cos / TOTAL_MASS
-        reward = -float(self._cost(ca.DM(self.state), ca.DM([force])))
-        self.state = np.array([s + TAU * v, v + TAU * x_acc, th + TAU * om, om + TAU * th_acc]) + self._disturbance()
-        return self.state.copy(), reward, False, False, {}
+        return np.array([s + TAU * v, v + TAU * x_acc, th + TAU * om, om + TAU * th_acc]) + self._disturbance()
 
     def render(self) -> np.ndarray | None:
         """An RGB frame (``render_mode="rgb_array"``): the track, the cart and the pole."""

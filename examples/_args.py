@@ -20,3 +20,15 @@ def parse_args(cls: type[T]) -> T:
             kind = {"int": int, "float": float, "str": str}.get(str(f.type), str)
             parser.add_argument(name, type=kind, default=f.default)
     return cls(**vars(parser.parse_args()))
+
+
+def quick_check_options(task, n_steps: int = 60) -> dict:
+    """Tiny settings for a smoke test of an example (``--quick``): not a real verdict."""
+    return {
+        "task": task.replace(n_steps=n_steps),
+        "n_trajectories": 3,
+        "batch_size": 3,
+        "min_batches": 2,
+        "max_batches": 2,
+        "n_workers": 1,
+    }

@@ -20,7 +20,10 @@ import gym_litmus
 __all__ = ["main"]
 
 DEFAULT_ENV = "gym_litmus/CartPole-v0"
-DEFAULT_SCENARIOS = {DEFAULT_ENV: ("velocity-noise", "state-noise", "constant-bias")}
+DEFAULT_SCENARIOS = {
+    DEFAULT_ENV: ("velocity-noise", "state-noise", "constant-bias"),
+    "gym_litmus/Quadrotor2D-v0": ("standard", "near-ground"),
+}
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -50,6 +50,12 @@ class SolverStats:
         return SolverStats(n, sum(s.n_retried for s in stats), sum(s.n_failed for s in stats), med)
 
 
+def _magnitude(lb: Array, ub: Array) -> Array:
+    """Per-component scale: the largest bound magnitude, 1 where both bounds are 0."""
+    m = np.maximum(np.abs(lb), np.abs(ub))
+    return np.where(m > 0, m, 1.0)
+
+
 class MPC:
     """Multiple-shooting MPC with input bounds, optional state bounds and warm start.
 
@@ -95,18 +101,26 @@ class MPC:
     # --- construction -------------------------------------------------------------
     def _build(self) -> None:
         nx, nu, nw, N = self.fns.nx, self.fns.nu, self.fns.nw, self.horizon
-        X = ca.SX.sym("X", nx, N + 1)
-        U = ca.SX.sym("U", nu, N)
+        # The NLP works on scaled variables X = sx * Xs, U = su * Us, with scales from the
+        # magnitudes of X0 and of the input bounds, so that a reactor temperature in K and
+        # a heat flow in kJ/min are as well conditioned as a cart position in m.
+        self._sx = _magnitude(self.task.array("x0_lb"), self.task.array("x0_ub"))
+        self._su = _magnitude(self.task.array("u_lb"), self.task.array("u_ub"))
+        sx, su = ca.DM(self._sx), ca.DM(self._su)
+        Xs = ca.SX.sym("X", nx, N + 1)
+        Us = ca.SX.sym("U", nu, N)
         x0 = ca.SX.sym("x0", nx)
         W = ca.SX.sym("W", nw, N)
+        X = [sx * Xs[:, k] for k in range(N + 1)]
+        U = [su * Us[:, k] for k in range(N)]
         cost = 0
-        cons = [X[:, 0] - x0]
+        cons = [(X[0] - x0) / sx]
         for k in range(N):
-            cost += self.task.stage_cost(X[:, k], U[:, k])
-            cons.append(X[:, k + 1] - self.fns.f(X[:, k], U[:, k], W[:, k]))
+            cost += self.task.stage_cost(X[k], U[k])
+            cons.append((X[k + 1] - self.fns.f(X[k], U[k], W[:, k])) / sx)
         if self.task.terminal_cost is not None:
-            cost += self.task.terminal_cost(X[:, N])
-        z = ca.vertcat(ca.vec(X), ca.vec(U))
+            cost += self.task.terminal_cost(X[N])
+        z = ca.vertcat(ca.vec(Xs), ca.vec(Us))
         p = ca.vertcat(x0, ca.vec(W))
         nlp = {"x": z, "p": p, "f": cost, "g": ca.vertcat(*cons)}
         quiet = {"print_time": False, "error_on_fail": False}
@@ -127,12 +141,12 @@ class MPC:
         inf = np.inf
         x_lb = self.task.array("x_lb")
         x_ub = self.task.array("x_ub")
-        lbX = np.tile(x_lb if x_lb is not None else np.full(nx, -inf), N + 1)
-        ubX = np.tile(x_ub if x_ub is not None else np.full(nx, inf), N + 1)
+        lbX = np.tile((x_lb if x_lb is not None else np.full(nx, -inf)) / self._sx, N + 1)
+        ubX = np.tile((x_ub if x_ub is not None else np.full(nx, inf)) / self._sx, N + 1)
         # The initial state is fixed by an equality constraint, so its bounds stay free.
         lbX[:nx], ubX[:nx] = -inf, inf
-        self._lbz = np.concatenate([lbX, np.tile(self.task.array("u_lb"), N)])
-        self._ubz = np.concatenate([ubX, np.tile(self.task.array("u_ub"), N)])
+        self._lbz = np.concatenate([lbX, np.tile(self.task.array("u_lb") / self._su, N)])
+        self._ubz = np.concatenate([ubX, np.tile(self.task.array("u_ub") / self._su, N)])
         self._ng = nx * (N + 1)
         self._nz = nx * (N + 1) + nu * N
 
@@ -167,15 +181,16 @@ class MPC:
                 raise DimensionMismatchError(f"w has shape {w.shape}, expected (horizon, nw) = ({N}, {nw})")
             w_flat = w.ravel()  # row k is w_k, matching vec(W) of the nw x N matrix
         warm = self._warm.get(slot)
+        xs = x / self._sx  # the solver works on scaled variables
         if warm is None:
             z0 = np.concatenate(
-                [np.tile(x, N + 1), np.clip(np.zeros(nu * N), self._lbz[-nu * N :], self._ubz[-nu * N :])]
+                [np.tile(xs, N + 1), np.clip(np.zeros(nu * N), self._lbz[-nu * N :], self._ubz[-nu * N :])]
             )
             lam_x0, lam_g0 = np.zeros(self._nz), np.zeros(self._ng)
         else:
             z0, lam_x0, lam_g0 = warm["z"], warm["lam_x"], warm["lam_g"]
             z0 = z0.copy()
-            z0[:nx] = x
+            z0[:nx] = xs
         args = dict(
             x0=z0,
             p=np.concatenate([x, w_flat]),
@@ -200,10 +215,11 @@ class MPC:
             # Counted and reported: apply the previous plan shifted by one step.
             z = warm["z"]
             self._warm[slot] = self._shift(z, warm["lam_x"], warm["lam_g"])
-            return z[nx * (N + 1) + nu : nx * (N + 1) + 2 * nu].copy() if N > 1 else z[nx * (N + 1) :].copy()
+            u_next = z[nx * (N + 1) + nu : nx * (N + 1) + 2 * nu] if N > 1 else z[nx * (N + 1) :]
+            return u_next * self._su
         z = np.asarray(sol["x"], dtype=float).ravel()
         self._warm[slot] = self._shift(z, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
-        return z[nx * (N + 1) : nx * (N + 1) + nu].copy()
+        return z[nx * (N + 1) : nx * (N + 1) + nu] * self._su
 
     @staticmethod
     def _call(solver: ca.Function, args: dict[str, Any]) -> tuple[dict[str, Any], bool]:

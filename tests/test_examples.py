@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 
+import gym_litmus
+
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
@@ -40,3 +42,15 @@ def test_validate_example_scores_rl_and_mpc_side_by_side(tmp_path):
     for r in res.values():
         assert len(r["rl_costs"]) == len(r["mpc_costs"]) == 2
     assert "ours vs paper" in out
+
+
+@pytest.mark.filterwarnings("ignore")
+@pytest.mark.parametrize(("name", "n_reports"), [("cartpole.py", 3), ("cstr.py", 1), ("quadrotor2d.py", 2)])
+def test_benchmark_examples_print_reports_and_save_json(name, n_reports, tmp_path):
+    out = run_example(name, tmp_path)
+    assert out.count("LitmusReport") == n_reports
+    assert out.count("ours vs paper") == n_reports
+    reports = list(tmp_path.glob("*.json"))
+    assert len(reports) == n_reports
+    for path in reports:
+        gym_litmus.LitmusReport.from_json(path.read_text())

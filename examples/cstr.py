@@ -1,0 +1,45 @@
+"""The litmus test on the CSTR with mismatched rate constants (paper Sec. IV-B).
+
+python examples/cstr.py            # 20 trajectories of 600 min, kappa to 0.001
+python examples/cstr.py --quick    # tiny settings, seconds
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+from _args import parse_args, quick_check_options
+
+import gym_litmus
+
+PAPER = {"kappa": 0.011, "verdict": "model-based-sufficient"}
+
+
+@dataclass
+class Args:
+    """CSTR litmus test."""
+
+    seed: int = 0
+    n_trajectories: int = 20
+    quick: bool = False
+    out: str = "litmus-reports/cstr"
+
+
+args = parse_args(Args)
+Path(args.out).mkdir(parents=True, exist_ok=True)
+env = gym.make("gym_litmus/CSTR-v0")
+model = env.unwrapped.approx_model
+options = {"seed": args.seed, "n_trajectories": args.n_trajectories}
+if args.quick:
+    options.update(quick_check_options(model.task))
+    warnings.simplefilter("ignore", RuntimeWarning)  # two kappa batches do not converge
+report = gym_litmus.check(env, model, **options)
+print(report)
+print(
+    f"  ours vs paper: kappa {report.kappa:.3f} vs {PAPER['kappa']:.3f}, verdict {report.verdict} vs {PAPER['verdict']}"
+)
+(Path(args.out) / "cstr.json").write_text(report.to_json())
+print(f"report saved in {args.out}/")
