@@ -72,7 +72,9 @@ def test_quadrotor_ground_effect_is_tiny_at_one_metre_and_large_near_the_ground(
 
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
-@pytest.mark.parametrize(("env_id", "kwargs", "disturbed"), [(*e, d) for e, d in zip(ENVS, [True, False, True])])
+@pytest.mark.parametrize(
+    ("env_id", "kwargs", "disturbed"), [(*e, d) for e, d in zip(ENVS, [True, False, True], strict=True)]
+)
 def test_oracle_does_no_worse_than_nominal_on_each_benchmark(env_id, kwargs, disturbed):
     env = gym.make(env_id, **kwargs)
     model = env.unwrapped.approx_model
