@@ -18,6 +18,7 @@ import numpy as np
 
 from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, NonFiniteDataError
 from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
+from gym_litmus.nlp import MPCProblem
 from gym_litmus.type_aliases import Array, StateFn
 
 __all__ = ["MPC", "SolverStats"]
@@ -48,12 +49,6 @@ class SolverStats:
         n = sum(s.n_solves for s in stats)
         med = float(np.median(np.repeat([s.median_solve_ms for s in stats], [s.n_solves for s in stats]))) if n else 0.0
         return SolverStats(n, sum(s.n_retried for s in stats), sum(s.n_failed for s in stats), med)
-
-
-def _magnitude(lb: Array, ub: Array) -> Array:
-    """Per-component scale: the largest bound magnitude, 1 where both bounds are 0."""
-    m = np.maximum(np.abs(lb), np.abs(ub))
-    return np.where(m > 0, m, 1.0)
 
 
 class MPC:
@@ -100,29 +95,7 @@ class MPC:
 
     # --- construction -------------------------------------------------------------
     def _build(self) -> None:
-        nx, nu, nw, N = self.fns.nx, self.fns.nu, self.fns.nw, self.horizon
-        # The NLP works on scaled variables X = sx * Xs, U = su * Us, with scales from the
-        # magnitudes of X0 and of the input bounds, so that a reactor temperature in K and
-        # a heat flow in kJ/min are as well conditioned as a cart position in m.
-        self._sx = _magnitude(self.task.array("x0_lb"), self.task.array("x0_ub"))
-        self._su = _magnitude(self.task.array("u_lb"), self.task.array("u_ub"))
-        sx, su = ca.DM(self._sx), ca.DM(self._su)
-        Xs = ca.SX.sym("X", nx, N + 1)
-        Us = ca.SX.sym("U", nu, N)
-        x0 = ca.SX.sym("x0", nx)
-        W = ca.SX.sym("W", nw, N)
-        X = [sx * Xs[:, k] for k in range(N + 1)]
-        U = [su * Us[:, k] for k in range(N)]
-        cost = 0
-        cons = [(X[0] - x0) / sx]
-        for k in range(N):
-            cost += self.task.stage_cost(X[k], U[k])
-            cons.append((X[k + 1] - self.fns.f(X[k], U[k], W[:, k])) / sx)
-        if self.task.terminal_cost is not None:
-            cost += self.task.terminal_cost(X[N])
-        z = ca.vertcat(ca.vec(Xs), ca.vec(Us))
-        p = ca.vertcat(x0, ca.vec(W))
-        nlp = {"x": z, "p": p, "f": cost, "g": ca.vertcat(*cons)}
+        self.problem = prob = MPCProblem.build(self.fns, self.task)
         quiet = {"print_time": False, "error_on_fail": False}
         ipopt_opts = {**quiet, "ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-10, "max_iter": 200}}
         sqp_opts = {
@@ -136,19 +109,11 @@ class MPC:
             "tol_pr": 1e-8,
             "tol_du": 1e-8,
         }
+        nlp = prob.nlp_dict()
         self._ipopt = ca.nlpsol("mpc_ipopt", "ipopt", nlp, ipopt_opts)
         self._primary = self._ipopt if self.solver_name == "ipopt" else ca.nlpsol("mpc_sqp", "sqpmethod", nlp, sqp_opts)
-        inf = np.inf
-        x_lb = self.task.array("x_lb")
-        x_ub = self.task.array("x_ub")
-        lbX = np.tile((x_lb if x_lb is not None else np.full(nx, -inf)) / self._sx, N + 1)
-        ubX = np.tile((x_ub if x_ub is not None else np.full(nx, inf)) / self._sx, N + 1)
-        # The initial state is fixed by an equality constraint, so its bounds stay free.
-        lbX[:nx], ubX[:nx] = -inf, inf
-        self._lbz = np.concatenate([lbX, np.tile(self.task.array("u_lb") / self._su, N)])
-        self._ubz = np.concatenate([ubX, np.tile(self.task.array("u_ub") / self._su, N)])
-        self._ng = nx * (N + 1)
-        self._nz = nx * (N + 1) + nu * N
+        self._lbz, self._ubz, self._sx, self._su = prob.lbz, prob.ubz, prob.sx, prob.su
+        self._ng, self._nz = prob.ng, prob.nz
 
     # --- solving ------------------------------------------------------------------
     def reset(self, slot: int | None = None) -> None:
@@ -167,7 +132,7 @@ class MPC:
                 plans with ``w = 0`` (nominal).
             slot: Warm-start slot, one per independent closed loop.
         """
-        nx, nu, nw, N = self.fns.nx, self.fns.nu, self.fns.nw, self.horizon
+        nx, nw, N = self.fns.nx, self.fns.nw, self.horizon
         x = np.asarray(x, dtype=float).ravel()
         if x.shape != (nx,):
             raise DimensionMismatchError(f"x has shape {x.shape}, expected ({nx},)")
@@ -181,16 +146,12 @@ class MPC:
                 raise DimensionMismatchError(f"w has shape {w.shape}, expected (horizon, nw) = ({N}, {nw})")
             w_flat = w.ravel()  # row k is w_k, matching vec(W) of the nw x N matrix
         warm = self._warm.get(slot)
-        xs = x / self._sx  # the solver works on scaled variables
         if warm is None:
-            z0 = np.concatenate(
-                [np.tile(xs, N + 1), np.clip(np.zeros(nu * N), self._lbz[-nu * N :], self._ubz[-nu * N :])]
-            )
+            z0 = self.problem.initial_guess(x)
             lam_x0, lam_g0 = np.zeros(self._nz), np.zeros(self._ng)
         else:
-            z0, lam_x0, lam_g0 = warm["z"], warm["lam_x"], warm["lam_g"]
-            z0 = z0.copy()
-            z0[:nx] = xs
+            z0, lam_x0, lam_g0 = warm["z"].copy(), warm["lam_x"], warm["lam_g"]
+            z0[:nx] = x / self._sx  # the solver works on scaled variables
         args = dict(
             x0=z0,
             p=np.concatenate([x, w_flat]),
@@ -213,13 +174,12 @@ class MPC:
             if warm is None:
                 raise RuntimeError(f"MPC failed at the first solve from x = {x.tolist()} with no plan to fall back on")
             # Counted and reported: apply the previous plan shifted by one step.
-            z = warm["z"]
-            self._warm[slot] = self._shift(z, warm["lam_x"], warm["lam_g"])
-            u_next = z[nx * (N + 1) + nu : nx * (N + 1) + 2 * nu] if N > 1 else z[nx * (N + 1) :]
-            return u_next * self._su
+            # (warm already holds the previous plan shifted by one step)
+            self._warm[slot] = self._shift(warm["z"], warm["lam_x"], warm["lam_g"])
+            return warm["z"][self.problem.u0_slice] * self._su
         z = np.asarray(sol["x"], dtype=float).ravel()
         self._warm[slot] = self._shift(z, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
-        return z[nx * (N + 1) : nx * (N + 1) + nu] * self._su
+        return z[self.problem.u0_slice] * self._su
 
     @staticmethod
     def _call(solver: ca.Function, args: dict[str, Any]) -> tuple[dict[str, Any], bool]:
@@ -228,17 +188,8 @@ class MPC:
         return sol, ok
 
     def _shift(self, z: Array, lam_x: Array, lam_g: Array) -> dict[str, Array]:
-        nx, nu, N = self.fns.nx, self.fns.nu, self.horizon
-
-        def shift(v: Array, n_x: int) -> Array:
-            Xp, Up = v[: nx * (N + 1)], v[nx * (N + 1) :] if n_x else v
-            Xs = np.concatenate([Xp[nx:], Xp[-nx:]])
-            if not n_x:
-                return Xs
-            Us = np.concatenate([Up[nu:], Up[-nu:]])
-            return np.concatenate([Xs, Us])
-
-        return {"z": shift(z, 1), "lam_x": shift(lam_x, 1), "lam_g": shift(lam_g, 0)}
+        shift = self.problem.shift
+        return {"z": shift(z), "lam_x": shift(lam_x), "lam_g": shift(lam_g, with_inputs=False)}
 
     # --- bookkeeping --------------------------------------------------------------
     def stats(self) -> SolverStats:
