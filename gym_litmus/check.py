@@ -16,6 +16,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from gym_litmus.closed_loop import LOOPS, Loop
 from gym_litmus.collect import Behaviour, collect_trajectories
 from gym_litmus.data import Transitions
 from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, NegativeCostError
@@ -89,9 +90,10 @@ def check(
     rdc_features: int = 20,
     rdc_scale: float = 1 / 6,
     solver: SolverName = "sqp",
+    loop: Loop = "compiled",
     executor: Executor | None = None,
     n_workers: int | None = None,
-    progress: bool = False,
+    progress: bool | None = None,
 ) -> LitmusReport:
     """Run the litmus test: should you train an RL agent for ``env``?
 
@@ -122,12 +124,18 @@ def check(
         n_permutations: Permutations of the RDC null.
         rdc_features: RDC random features k (20).
         rdc_scale: RDC projection scale s (1/6).
-        solver: MPC solver, ``"sqp"`` (default) or ``"ipopt"``.
-        executor: A ``concurrent.futures.Executor`` for the kappa scenarios.
+        solver: Stepwise MPC solver, ``"sqp"`` (default) or ``"ipopt"``: drives data
+            collection and re-runs any scenario whose compiled loop was flagged.
+        loop: How the kappa closed loops run: ``"compiled"`` (default; converged SQP,
+            one CasADi call per batch), ``"rti"`` (one SQP iteration per step: fastest,
+            may bias J slightly) or ``"stepwise"`` (the MPC called from Python).
+        executor: Any ``concurrent.futures.Executor`` for the kappa scenarios, e.g. Dask's
+            ``Client.get_executor(pure=False)``. kappa is the same whatever runs it.
         n_workers: Without ``executor``: 1 runs the scenarios in this process; more
             runs them in a process pool of that size, closed afterwards. ``None``
             (default) uses every core (``os.cpu_count()``).
-        progress: Show progress bars.
+        progress: Progress bars (collection, kappa batches); ``None`` (default) shows them
+            only when attached to a terminal.
 
     Returns:
         The :class:`LitmusReport`; also stored as ``wrapper.report`` when ``env`` is a
@@ -150,6 +158,8 @@ def check(
     task = getattr(model, "task", None) if task is None else task
     if not isinstance(task, ControlTask):
         raise TypeError(f"task must be a ControlTask (or model.task must be set), got {type(task).__name__}")
+    if loop not in LOOPS:
+        raise InvalidArgumentError(f"loop must be one of {LOOPS}, got {loop!r}")
     if w_center not in ("identified", "zero"):
         raise InvalidArgumentError(f"w_center must be 'identified' or 'zero', got {w_center!r}")
     if not (isinstance(seed, (int, np.integer)) and seed >= 0):
@@ -203,6 +213,7 @@ def check(
             min_batches=min_batches,
             max_batches=max_batches,
             solver=solver,
+            loop=loop,
             executor=executor,
             progress=progress,
         )

@@ -34,6 +34,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--n-trajectories", type=int, default=50, help="measured trajectories (default 50)")
     p.add_argument("--w-center", choices=("identified", "zero"), default="identified", help="centre of W")
     p.add_argument("--workers", type=int, default=None, help="processes for the kappa loops (default: all cores)")
+    p.add_argument("--loop", choices=("compiled", "rti", "stepwise"), default="compiled", help="kappa closed loops")
     p.add_argument("--quick", action="store_true", help="tiny settings for a smoke test (not a real verdict)")
     p.add_argument("--json", type=Path, default=None, help="directory to write one JSON report per run")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -48,7 +49,8 @@ def main(argv: list[str] | None = None) -> int:
         "n_trajectories": args.n_trajectories,
         "w_center": args.w_center,
         "n_workers": args.workers,
-        "progress": not args.no_progress and sys.stderr.isatty(),
+        "loop": args.loop,
+        "progress": False if args.no_progress else None,
     }
     if args.quick:
         options.update(n_trajectories=3, batch_size=4, min_batches=2, max_batches=2, n_workers=1)

@@ -13,18 +13,22 @@ under the same information as every other plan (our padding rule).
 from __future__ import annotations
 
 import pickle
+import time
+from concurrent.futures import Executor
 from dataclasses import dataclass
+from typing import Literal
 
 import casadi as ca
 import numpy as np
 
-from gym_litmus.errors import NegativeCostError, NonFiniteDataError
+from gym_litmus.compiled import CompiledClosedLoop
+from gym_litmus.errors import InvalidArgumentError, NegativeCostError, NonFiniteDataError
 from gym_litmus.identify import DisturbanceSet
 from gym_litmus.model import ApproxModel, ControlTask
 from gym_litmus.mpc import MPC, SolverName, SolverStats
 from gym_litmus.type_aliases import Array
 
-__all__ = ["ScenarioResult", "ClosedLoopRunner", "sample_scenario", "run_scenarios"]
+__all__ = ["LOOPS", "Loop", "ScenarioResult", "ClosedLoopRunner", "sample_scenario", "run_scenarios"]
 
 
 @dataclass(frozen=True)
@@ -91,33 +95,53 @@ class ClosedLoopRunner:
         return ScenarioResult(index, self.episode_cost(x0, w, oracle=False), self.episode_cost(x0, w, oracle=True))
 
 
-# The last runner of this process, so batches (and pool workers) build the NLP once.
-_LAST: list[tuple[object, ClosedLoopRunner]] = []
+#: How the closed loops run: ``"compiled"`` (converged SQP in one CasADi call per batch),
+#: ``"rti"`` (one SQP iteration per step: fastest, may bias J slightly) or
+#: ``"stepwise"`` (the :class:`MPC` from Python, sqpmethod with an IPOPT retry).
+Loop = Literal["compiled", "rti", "stepwise"]
+LOOPS: tuple[str, ...] = ("compiled", "rti", "stepwise")
 
 
-def _runner(model: ApproxModel, task: ControlTask, solver: SolverName) -> ClosedLoopRunner:
+class _Runners:
+    """The closed-loop machinery of one problem in this process, built on first use."""
+
+    def __init__(self, model: ApproxModel, task: ControlTask, solver: SolverName) -> None:
+        self.model, self.task, self.solver = model, task, solver
+        self._stepwise: ClosedLoopRunner | None = None
+        self._compiled: dict[int, CompiledClosedLoop] = {}
+
+    @property
+    def stepwise(self) -> ClosedLoopRunner:
+        if self._stepwise is None:
+            self._stepwise = ClosedLoopRunner(self.model, self.task, self.solver)
+        return self._stepwise
+
+    def compiled(self, iterations: int) -> CompiledClosedLoop:
+        if iterations not in self._compiled:
+            self._compiled[iterations] = CompiledClosedLoop(self.model, self.task, iterations=iterations)
+        return self._compiled[iterations]
+
+
+# The last problem's runners in this process, so batches (and pool workers) build them once.
+_LAST: list[tuple[object, _Runners]] = []
+
+
+def _runners(model: ApproxModel, task: ControlTask, solver: SolverName) -> _Runners:
     try:  # equal problems pickle equally, also after a trip to a worker process
         key: object = pickle.dumps((model, task, solver))
     except (pickle.PicklingError, AttributeError, TypeError):
         key = None  # in-process only (e.g. a lambda cost): match by identity below
     if _LAST:
-        last_key, runner = _LAST[0]
-        same = last_key == key if key is not None else (runner.model is model and runner.task is task)
-        if same and runner.solver == solver:
-            return runner
-    runner = ClosedLoopRunner(model, task, solver)
-    _LAST[:] = [(key, runner)]
-    return runner
+        last_key, runners = _LAST[0]
+        same = last_key == key if key is not None else (runners.model is model and runners.task is task)
+        if same and runners.solver == solver:
+            return runners
+    runners = _Runners(model, task, solver)
+    _LAST[:] = [(key, runners)]
+    return runners
 
 
-def _run_chunk(
-    model: ApproxModel,
-    task: ControlTask,
-    solver: SolverName,
-    W: DisturbanceSet,
-    jobs: list[tuple[int, np.random.SeedSequence]],
-) -> tuple[list[ScenarioResult], SolverStats]:
-    runner = _runner(model, task, solver)
+def _stepwise_chunk(runner: ClosedLoopRunner, W: DisturbanceSet, jobs: list[tuple[int, np.random.SeedSequence]]):
     before = runner.mpc.stats()
     results = [runner.run(i, s, W) for i, s in jobs]
     after = runner.mpc.stats()
@@ -125,8 +149,54 @@ def _run_chunk(
         after.n_solves - before.n_solves,
         after.n_retried - before.n_retried,
         after.n_failed - before.n_failed,
-        after.median_solve_ms,
+        median_solve_ms=after.median_solve_ms,
     )
+    return results, stats
+
+
+def _run_chunk(
+    model: ApproxModel,
+    task: ControlTask,
+    solver: SolverName,
+    loop: Loop,
+    W: DisturbanceSet,
+    jobs: list[tuple[int, np.random.SeedSequence]],
+) -> tuple[list[ScenarioResult], SolverStats]:
+    runners = _runners(model, task, solver)
+    if loop == "stepwise":
+        return _stepwise_chunk(runners.stepwise, W, jobs)
+    compiled = runners.compiled(1 if loop == "rti" else 4)
+    scenarios = [sample_scenario(seed, task, W) for _, seed in jobs]
+    x0s = np.stack([x0 for x0, _ in scenarios])
+    ws = np.stack([w for _, w in scenarios])
+    t0 = time.perf_counter()
+    J_nom, flags_nom, low_nom = compiled.run(x0s, ws, oracle=False)
+    J_or, flags_or, low_or = compiled.run(x0s, ws, oracle=True)
+    per_step_ms = (time.perf_counter() - t0) * 1e3 / (2 * len(jobs) * task.n_steps)
+    low = np.minimum(low_nom, low_or)
+    if np.any(low < 0):
+        i = int(np.argmin(low))
+        raise NegativeCostError(
+            f"task.stage_cost must be >= 0, got {low[i]!r} in the closed loops of scenario {jobs[i][0]}"
+        )
+    results: list[ScenarioResult] = []
+    redo: list[tuple[int, np.random.SeedSequence]] = []
+    for k, (index, seed) in enumerate(jobs):
+        trusted = flags_nom[k] == 0 and flags_or[k] == 0 and np.isfinite(J_nom[k]) and np.isfinite(J_or[k])
+        if trusted:
+            results.append(ScenarioResult(index, float(J_nom[k]), float(J_or[k])))
+        else:
+            redo.append((index, seed))
+    stats = SolverStats(
+        2 * len(jobs) * task.n_steps,
+        n_flagged=int(flags_nom.sum() + flags_or.sum()),
+        n_rerun=len(redo),
+        median_solve_ms=per_step_ms,
+    )
+    if redo:  # counted in the report; the stepwise MPC is slower but retries with IPOPT
+        again, stepwise_stats = _stepwise_chunk(runners.stepwise, W, redo)
+        results = sorted(results + again, key=lambda r: r.index)
+        stats = SolverStats.merge([stats, stepwise_stats])
     return results, stats
 
 
@@ -137,14 +207,21 @@ def run_scenarios(
     jobs: list[tuple[int, np.random.SeedSequence]],
     *,
     solver: SolverName = "sqp",
-    executor: object | None = None,
+    loop: Loop = "compiled",
+    executor: Executor | None = None,
+    n_chunks: int = 1,
 ) -> tuple[list[ScenarioResult], SolverStats]:
-    """Run the scenarios ``jobs`` (index, seed), serially or on a ``concurrent.futures.Executor``.
+    """Run the scenarios ``jobs`` (index, seed), here or in ``n_chunks`` pieces on an executor.
 
-    Results come back in the order of ``jobs`` whatever the executor does.
+    Every scenario's outcome depends only on its seed, so results are identical whatever
+    the executor and chunking; they come back in the order of ``jobs``.
     """
+    if loop not in LOOPS:
+        raise InvalidArgumentError(f"loop must be one of {LOOPS}, got {loop!r}")
     if executor is None:
-        return _run_chunk(model, task, solver, W, jobs)
-    futures = [executor.submit(_run_chunk, model, task, solver, W, [job]) for job in jobs]  # type: ignore[attr-defined]
+        return _run_chunk(model, task, solver, loop, W, jobs)
+    size = -(-len(jobs) // max(1, n_chunks))
+    chunks = [jobs[i : i + size] for i in range(0, len(jobs), size)]
+    futures = [executor.submit(_run_chunk, model, task, solver, loop, W, chunk) for chunk in chunks]
     outs = [f.result() for f in futures]
     return [r for res, _ in outs for r in res], SolverStats.merge([s for _, s in outs])

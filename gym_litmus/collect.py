@@ -18,6 +18,7 @@ import numpy as np
 from gym_litmus.errors import InvalidArgumentError
 from gym_litmus.model import ControlTask
 from gym_litmus.mpc import MPC, SolverName, SolverStats
+from gym_litmus.progress import progress_bar
 from gym_litmus.type_aliases import Array
 from gym_litmus.wrapper import LitmusWrapper
 
@@ -52,7 +53,7 @@ def collect_trajectories(
     exploration_noise: float = 0.1,
     solver: SolverName = "sqp",
     max_steps: int | None = None,
-    progress: bool = False,
+    progress: bool | None = None,
 ) -> CollectionSummary:
     """Record ``n_episodes`` more episodes in ``env``.
 
@@ -68,7 +69,7 @@ def collect_trajectories(
         solver: MPC solver for the ``"mpc"`` behaviour.
         max_steps: Steps per episode if the env does not end it first (``task.n_steps``
             by default).
-        progress: Show a progress bar.
+        progress: Progress bar; ``None`` shows it only on a terminal.
     """
     if not (isinstance(n_episodes, int) and n_episodes >= 0):
         raise InvalidArgumentError(f"n_episodes must be an int >= 0, got {n_episodes!r}")
@@ -84,7 +85,7 @@ def collect_trajectories(
     x0_rng, noise_rng = np.random.default_rng(x0_seq), np.random.default_rng(noise_seq)
     mpc = MPC(env.model, task, solver=solver, state_fn=None) if behaviour == "mpc" else None
     from_x0 = True
-    bar = _progress(n_episodes, "collecting", progress)
+    bar = progress_bar(n_episodes, "collecting", progress)
     for episode in range(n_episodes):
         x0 = x0_rng.uniform(task.array("x0_lb"), task.array("x0_ub"))
         obs, _ = env.reset(seed=env_seed if episode == 0 else None, options={"initial_state": x0})
@@ -110,21 +111,3 @@ def collect_trajectories(
         bar.update(1)
     bar.close()
     return CollectionSummary(n_episodes, from_x0, mpc.stats() if mpc is not None else SolverStats())
-
-
-class _NoBar:
-    def update(self, n: int) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-
-def _progress(total: int, desc: str, enabled: bool) -> _NoBar:
-    if not enabled:
-        return _NoBar()
-    try:
-        from tqdm.auto import tqdm
-    except ImportError:  # tqdm is optional
-        return _NoBar()
-    return tqdm(total=total, desc=desc, leave=False)  # type: ignore[return-value]

@@ -10,18 +10,19 @@ of the seed, so kappa is the same whatever the executor or worker count.
 from __future__ import annotations
 
 import warnings
+from concurrent.futures import Executor
 from dataclasses import dataclass
 
 import numpy as np
 
-from gym_litmus.closed_loop import ScenarioResult, run_scenarios
-from gym_litmus.collect import _progress
+from gym_litmus.closed_loop import Loop, ScenarioResult, run_scenarios
 from gym_litmus.errors import InvalidArgumentError
 from gym_litmus.identify import DisturbanceSet
 from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.mpc import SolverName, SolverStats
+from gym_litmus.progress import progress_bar
 
-__all__ = ["KnowledgeAdvantage", "knowledge_advantage", "scenario_seed"]
+__all__ = ["KnowledgeAdvantage", "knowledge_advantage", "scenario_seed", "executor_workers"]
 
 
 @dataclass(frozen=True)
@@ -85,6 +86,21 @@ def scenario_seed(root: np.random.SeedSequence, index: int) -> np.random.SeedSeq
     return np.random.SeedSequence(root.entropy, spawn_key=(*root.spawn_key, index), pool_size=root.pool_size)
 
 
+def executor_workers(executor: Executor | None) -> int:
+    """How many workers ``executor`` has (process/thread pools, Dask), 4 when it does not say."""
+    if executor is None:
+        return 1
+    n = getattr(executor, "_max_workers", None)
+    if isinstance(n, int) and n >= 1:
+        return n
+    client = getattr(executor, "_client", None)  # distributed.ClientExecutor
+    if client is not None:
+        threads = client.nthreads()
+        if threads:
+            return int(sum(threads.values()))
+    return 4
+
+
 def knowledge_advantage(
     model: ApproxModel,
     W: DisturbanceSet,
@@ -96,8 +112,9 @@ def knowledge_advantage(
     min_batches: int = 3,
     max_batches: int = 50,
     solver: SolverName = "sqp",
-    executor: object | None = None,
-    progress: bool = False,
+    loop: Loop = "compiled",
+    executor: Executor | None = None,
+    progress: bool | None = None,
 ) -> KnowledgeAdvantage:
     """Estimate the knowledge advantage of an oracle MPC over the nominal MPC.
 
@@ -110,9 +127,15 @@ def knowledge_advantage(
         tol: Convergence threshold on the change of kappa per batch (paper: 0.001).
         min_batches: Batches always run, so a lucky first change cannot stop sampling.
         max_batches: Cap on the number of batches.
-        solver: MPC solver (``"sqp"`` or ``"ipopt"``).
-        executor: A ``concurrent.futures.Executor`` to run scenarios on; serial if None.
-        progress: Show a progress bar over batches.
+        solver: Stepwise MPC solver (``"sqp"`` or ``"ipopt"``), also used to re-run
+            scenarios whose compiled loop was flagged.
+        loop: ``"compiled"`` (default: converged SQP, one CasADi call per batch),
+            ``"rti"`` (one SQP iteration per step, fastest, may bias J slightly) or
+            ``"stepwise"`` (the MPC called from Python every step).
+        executor: Any ``concurrent.futures.Executor`` (a process pool, Dask's
+            ``Client.get_executor(pure=False)``, ...); each batch is split into one chunk
+            per worker. ``None`` runs here.
+        progress: Progress bar over batches; ``None`` shows it only on a terminal.
     """
     task = getattr(model, "task", None) if task is None else task
     if not isinstance(task, ControlTask):
@@ -132,14 +155,15 @@ def knowledge_advantage(
     if not (np.isfinite(tol) and tol > 0):
         raise InvalidArgumentError(f"tol must be a positive number, got {tol!r}")
     root = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
+    n_chunks = executor_workers(executor)
     results: list[ScenarioResult] = []
     stats: list[SolverStats] = []
     history: list[float] = []
     converged = False
-    bar = _progress(max_batches, "kappa batches", progress)
+    bar = progress_bar(max_batches, "kappa batches", progress)
     for b in range(max_batches):
         jobs = [(i, scenario_seed(root, i)) for i in range(b * batch_size, (b + 1) * batch_size)]
-        batch, st = run_scenarios(model, task, W, jobs, solver=solver, executor=executor)
+        batch, st = run_scenarios(model, task, W, jobs, solver=solver, loop=loop, executor=executor, n_chunks=n_chunks)
         results.extend(batch)
         stats.append(st)
         history.append(float(np.mean([r.delta for r in results])))

@@ -16,6 +16,7 @@ from typing import Any, Literal
 import casadi as ca
 import numpy as np
 
+from gym_litmus.compiled import sqp_step_function
 from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, NonFiniteDataError
 from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.nlp import MPCProblem
@@ -23,7 +24,8 @@ from gym_litmus.type_aliases import Array, StateFn
 
 __all__ = ["MPC", "SolverStats"]
 
-SolverName = Literal["sqp", "ipopt"]
+SolverName = Literal["compiled", "sqp", "ipopt"]
+SOLVERS: tuple[str, ...] = ("compiled", "sqp", "ipopt")
 
 
 @dataclass(frozen=True)
@@ -32,8 +34,11 @@ class SolverStats:
 
     Attributes:
         n_solves: Solves attempted.
-        n_retried: Solves where the primary solver failed and IPOPT was tried.
+        n_retried: Solves where the first solver failed and a fallback was tried (the
+            compiled step falls back to sqpmethod, sqpmethod to IPOPT).
         n_failed: Solves where every solver failed; the shifted previous plan was applied.
+        n_flagged: Compiled steps flagged as failed or not converged.
+        n_rerun: Scenarios re-run with the stepwise MPC because a compiled step was flagged.
         median_solve_ms: Median wall time of one solve, milliseconds (a timing, so it
             is left out of equality: the same seed gives equal stats).
     """
@@ -41,6 +46,8 @@ class SolverStats:
     n_solves: int = 0
     n_retried: int = 0
     n_failed: int = 0
+    n_flagged: int = 0
+    n_rerun: int = 0
     median_solve_ms: float = field(default=0.0, compare=False)
 
     @staticmethod
@@ -48,7 +55,8 @@ class SolverStats:
         """Combine stats of several runs (median weighted by solve count)."""
         n = sum(s.n_solves for s in stats)
         med = float(np.median(np.repeat([s.median_solve_ms for s in stats], [s.n_solves for s in stats]))) if n else 0.0
-        return SolverStats(n, sum(s.n_retried for s in stats), sum(s.n_failed for s in stats), med)
+        counts = {f: sum(getattr(s, f) for s in stats) for f in ("n_retried", "n_failed", "n_flagged", "n_rerun")}
+        return SolverStats(n, median_solve_ms=med, **counts)
 
 
 class MPC:
@@ -57,8 +65,9 @@ class MPC:
     Args:
         model: The approximate model the MPC plans with.
         task: Cost, bounds and horizon. Defaults to ``model.task``.
-        solver: ``"sqp"`` (sqpmethod + qrqp, default, IPOPT retry on failure) or
-            ``"ipopt"``.
+        solver: ``"sqp"`` (CasADi's sqpmethod + qrqp, IPOPT retry on failure),
+            ``"compiled"`` (our SQP step as one CasADi Function, about 4x faster from
+            Python; a flagged step is retried with sqpmethod, then IPOPT) or ``"ipopt"``.
         state_fn: Maps an observation to the model state in :meth:`predict`.
 
     The SB3-style :meth:`predict` makes the nominal MPC a ``PolicyPredictor``, so
@@ -77,8 +86,8 @@ class MPC:
         task = getattr(model, "task", None) if task is None else task
         if not isinstance(task, ControlTask):
             raise TypeError(f"task must be a ControlTask (or model.task must be set), got {type(task).__name__}")
-        if solver not in ("sqp", "ipopt"):
-            raise InvalidArgumentError(f"solver must be 'sqp' or 'ipopt', got {solver!r}")
+        if solver not in SOLVERS:
+            raise InvalidArgumentError(f"solver must be one of {SOLVERS}, got {solver!r}")
         if state_fn is not None and not callable(state_fn):
             raise TypeError(f"state_fn must be callable or None, got {type(state_fn).__name__}")
         nx, nu = self.fns.nx, self.fns.nu
@@ -112,6 +121,7 @@ class MPC:
         nlp = prob.nlp_dict()
         self._ipopt = ca.nlpsol("mpc_ipopt", "ipopt", nlp, ipopt_opts)
         self._primary = self._ipopt if self.solver_name == "ipopt" else ca.nlpsol("mpc_sqp", "sqpmethod", nlp, sqp_opts)
+        self._compiled = sqp_step_function(prob) if self.solver_name == "compiled" else None
         self._lbz, self._ubz, self._sx, self._su = prob.lbz, prob.ubz, prob.sx, prob.su
         self._ng, self._nz = prob.ng, prob.nz
 
@@ -163,6 +173,18 @@ class MPC:
             lam_g0=lam_g0,
         )
         t0 = time.perf_counter()
+        if self._compiled is not None:
+            u, z_next, lam_g_next, lam_x_next, step_ok = self._compiled(x, z0, lam_g0, lam_x0, w_flat)
+            if float(step_ok) == 1.0:
+                self._warm[slot] = {
+                    "z": np.asarray(z_next).ravel(),
+                    "lam_g": np.asarray(lam_g_next).ravel(),
+                    "lam_x": np.asarray(lam_x_next).ravel(),
+                }
+                self._times.append(time.perf_counter() - t0)
+                self._n_solves += 1
+                return np.asarray(u, dtype=float).ravel()
+            self._n_retried += 1  # flagged: solve the same NLP with sqpmethod (then IPOPT)
         sol, ok = self._call(self._primary, args)
         if not ok and self._primary is not self._ipopt:
             self._n_retried += 1
@@ -195,7 +217,7 @@ class MPC:
     def stats(self) -> SolverStats:
         """Counts and median time of the solves so far."""
         med = float(np.median(self._times) * 1e3) if self._times else 0.0
-        return SolverStats(self._n_solves, self._n_retried, self._n_failed, med)
+        return SolverStats(self._n_solves, self._n_retried, self._n_failed, median_solve_ms=med)
 
     # --- SB3 PolicyPredictor ------------------------------------------------------
     def predict(

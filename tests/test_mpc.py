@@ -58,3 +58,19 @@ def test_mpc_is_scored_by_sb3_evaluate_policy(cartpole_model, short_cartpole_tas
     venv.seed(0)
     mean, std = evaluate_policy(MPC(cartpole_model, short_cartpole_task), venv, n_eval_episodes=2)
     assert -20.0 < mean <= 0.0
+
+
+def test_compiled_step_matches_sqpmethod_in_closed_loop(cartpole_model, short_cartpole_task):
+    fns = ModelFunctions(cartpole_model)
+    rng = np.random.default_rng(0)
+    w = rng.uniform(-0.002, 0.002, size=(60, 4))
+    traj = {}
+    for solver in ("sqp", "compiled"):
+        mpc = MPC(cartpole_model, short_cartpole_task, solver=solver)
+        x, xs = np.array([0.25, -0.1, 0.15, 0.1]), []
+        for k in range(60):
+            x = fns.step(x, mpc.solve(x), w[k])
+            xs.append(x)
+        traj[solver] = np.array(xs)
+        assert mpc.stats().n_failed == 0
+    np.testing.assert_allclose(traj["compiled"], traj["sqp"], atol=1e-7)

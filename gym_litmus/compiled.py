@@ -1,0 +1,183 @@
+"""Compiled MPC steps and closed loops: no Python round trip per SQP iteration or control step.
+
+:func:`sqp_step_function` is one MPC solve as a CasADi Function: up to ``iterations``
+full SQP steps on the NLP of :class:`~gym_litmus.nlp.MPCProblem` (exact Hessian of
+the Lagrangian, linearised constraints, a ``qrqp`` QP), warm-started from the previous
+plan and multipliers shifted by one step. Once converged, the remaining iterations are
+skipped at run time (a CasADi conditional), so a warm-started step usually costs two.
+
+:class:`CompiledClosedLoop` puts that step, the stage cost and the plant (the model
+with the scenario's ``w``) into a ``mapaccum`` over the control steps, and maps the
+episode over a batch of scenarios: a batch of closed loops costs one call from Python.
+
+Failures are detected inside the graph: a step is *flagged* when its result is not
+finite, when a QP did not satisfy its own linearised constraints, or (with more than
+one iteration) when the plan has not converged (scaled shooting defect above ``tol``
+or last SQP step above ``step_tol``). Callers re-run flagged work with the stepwise
+solver (sqpmethod with an IPOPT retry) and count it, so flags cost time, not accuracy.
+
+With ``iterations=1`` this is the real-time iteration (RTI): the fastest, converged
+only along the trajectory, which can bias J slightly. It is flagged only for failure.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from gym_litmus.errors import InvalidArgumentError
+from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
+from gym_litmus.nlp import MPCProblem
+from gym_litmus.type_aliases import Array
+
+__all__ = ["CompiledClosedLoop", "sqp_step_function"]
+
+
+def sqp_step_function(prob: MPCProblem, iterations: int = 4, tol: float = 1e-8, step_tol: float = 1e-4) -> ca.Function:
+    """One warm-started MPC solve: ``(x, z, lam_g, lam_x, w_window) -> (u, z+, lam_g+, lam_x+, ok)``.
+
+    ``z``, ``lam_g`` and ``lam_x`` are the previous (scaled) plan and multipliers, already
+    shifted; the outputs are this solve's, shifted for the next step. ``ok`` is 1 unless
+    the step is flagged (see the module docstring).
+
+    Args:
+        prob: The NLP.
+        iterations: Most SQP iterations (1 = RTI).
+        tol: Tolerance on the scaled shooting defect and on each QP's own constraints.
+        step_tol: Converged once the last SQP step is below this (scaled units): with
+            Newton-type convergence the remaining error is about its square.
+    """
+    if not (isinstance(iterations, int) and iterations >= 1):
+        raise InvalidArgumentError(f"iterations must be an int >= 1, got {iterations!r}")
+    for name, v in (("tol", tol), ("step_tol", step_tol)):
+        if not (np.isfinite(v) and v > 0):
+            raise InvalidArgumentError(f"{name} must be positive, got {v!r}")
+    fns = prob.fns
+    nx, nu, nw, N, nz, ng = fns.nx, fns.nu, fns.nw, prob.horizon, prob.nz, prob.ng
+    lam = ca.SX.sym("lam", ng)
+    hess, _ = ca.hessian(prob.f + ca.dot(lam, prob.g), prob.z)
+    qp_data = ca.Function(
+        "qp_data", [prob.z, prob.p, lam], [hess, ca.gradient(prob.f, prob.z), prob.g, ca.jacobian(prob.g, prob.z)]
+    )
+    defects = ca.Function("defects", [prob.z, prob.p], [prob.g])
+    qp_opts = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
+    qp = ca.conic("qp", "qrqp", {"h": hess.sparsity(), "a": qp_data.sparsity_out(3)}, qp_opts)
+
+    # One SQP iteration, and a do-nothing twin for the iterations after convergence.
+    zi, pi = ca.MX.sym("z", nz), ca.MX.sym("p", prob.p.numel())
+    lgi, lxi = ca.MX.sym("lam_g", ng), ca.MX.sym("lam_x", nz)
+    lbz, ubz = ca.DM(prob.lbz), ca.DM(prob.ubz)
+    H, grad, g, A = qp_data(zi, pi, lgi)
+    sol = qp(h=H, g=grad, a=A, lba=-g, uba=-g, lbx=lbz - zi, ubx=ubz - zi, lam_x0=lxi, lam_a0=lgi)
+    d = sol["x"]
+    z_new = zi + d
+    qp_residual = ca.norm_inf(g + ca.mtimes(A, d))
+    iterate = ca.Function(
+        "iterate",
+        [zi, pi, lgi, lxi],
+        [z_new, sol["lam_a"], sol["lam_x"], ca.norm_inf(d), qp_residual, ca.norm_inf(defects(z_new, pi))],
+    )
+    skip = ca.Function("skip", [zi, pi, lgi, lxi], [zi, lgi, lxi, 0, 0, ca.norm_inf(defects(zi, pi))])
+    maybe_iterate = ca.Function.conditional("maybe_iterate", [iterate], skip)
+
+    x, z_prev, w_window = ca.MX.sym("x", nx), ca.MX.sym("z", nz), ca.MX.sym("w_window", nw * N)
+    lam_g_prev, lam_x_prev = ca.MX.sym("lam_g", ng), ca.MX.sym("lam_x", nz)
+    p = ca.vertcat(x, w_window)
+    z = ca.vertcat(x / ca.DM(prob.sx), z_prev[nx:])
+    z, lam_g, lam_x, step_norm, qp_res, defect = iterate(z, p, lam_g_prev, lam_x_prev)
+    for _ in range(iterations - 1):
+        converged = ca.logic_and(step_norm <= step_tol, defect <= tol)  # 1 selects skip
+        z, lam_g, lam_x, step_norm, qp_res_i, defect = maybe_iterate(converged, z, p, lam_g, lam_x)
+        qp_res = ca.fmax(qp_res, qp_res_i)
+    u = ca.DM(prob.su) * z[prob.u0_slice]
+    ok = qp_res <= tol  # NaN compares False: a non-finite QP is flagged too
+    if iterations > 1:
+        ok = ca.logic_and(ok, ca.logic_and(step_norm <= step_tol, defect <= tol))
+    ok = ca.logic_and(ok, ca.norm_inf(u) < np.inf)
+
+    def shift(v: ca.MX, with_inputs: bool = True) -> ca.MX:
+        states = ca.vertcat(v[nx : nx * (N + 1)], v[nx * N : nx * (N + 1)])
+        if not with_inputs:
+            return states
+        return ca.vertcat(states, v[nx * (N + 1) + nu :], v[nz - nu :])
+
+    return ca.Function(
+        "sqp_step",
+        [x, z_prev, lam_g_prev, lam_x_prev, w_window],
+        [u, shift(z), shift(lam_g, False), shift(lam_x), ok],
+        ["x", "z", "lam_g", "lam_x", "w_window"],
+        ["u", "z_next", "lam_g_next", "lam_x_next", "ok"],
+    )
+
+
+class CompiledClosedLoop:
+    """Batches of nominal or oracle closed-loop episodes in one CasADi call.
+
+    Args:
+        model: The approximate model (plans and plant).
+        task: Control task.
+        iterations: Most SQP iterations per control step (1 = RTI).
+        tol: See :func:`sqp_step_function`.
+        step_tol: See :func:`sqp_step_function`.
+    """
+
+    def __init__(
+        self, model: ApproxModel, task: ControlTask, *, iterations: int = 4, tol: float = 1e-8, step_tol: float = 1e-4
+    ) -> None:
+        self.fns = fns = ModelFunctions(model)
+        self.task = task
+        self.problem = prob = MPCProblem.build(fns, task)
+        self.iterations = iterations
+        sqp_step = sqp_step_function(prob, iterations, tol, step_tol)
+        nx, nu, nw, N, nz, ng = fns.nx, fns.nu, fns.nw, prob.horizon, prob.nz, prob.ng
+        xs, us = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
+        stage = ca.Function("l", [xs, us], [task.stage_cost(xs, us)])
+
+        x, z, lam_g, lam_x = ca.MX.sym("x", nx), ca.MX.sym("z", nz), ca.MX.sym("lam_g", ng), ca.MX.sym("lam_x", nz)
+        cost, flags, min_stage = ca.MX.sym("J"), ca.MX.sym("flags"), ca.MX.sym("min_l")
+        w_window, w_now = ca.MX.sym("w_window", nw * N), ca.MX.sym("w", nw)
+        u, z_next, lam_g_next, lam_x_next, ok = sqp_step(x, z, lam_g, lam_x, w_window)
+        ell = stage(x, u)
+        step = ca.Function(
+            "closed_loop_step",
+            [x, z, lam_g, lam_x, cost, flags, min_stage, w_window, w_now],
+            [fns.f(x, u, w_now), z_next, lam_g_next, lam_x_next, cost + ell, flags + 1 - ok, ca.fmin(min_stage, ell)],
+        )
+        loop = step.mapaccum("loop", task.n_steps, 7)
+        x0 = ca.MX.sym("x0", nx)
+        W_window = ca.MX.sym("W_window", nw * N, task.n_steps)
+        W_now = ca.MX.sym("W_now", nw, task.n_steps)
+        z0 = ca.vertcat(ca.repmat(x0 / ca.DM(prob.sx), N + 1), ca.DM(prob.initial_guess(np.zeros(nx))[nx * (N + 1) :]))
+        out = loop(x0, z0, ca.DM.zeros(ng), ca.DM.zeros(nz), 0, 0, np.inf, W_window, W_now)
+        last = task.n_steps - 1
+        self._episode = ca.Function(
+            "episode",
+            [x0, W_window, W_now],
+            [out[4][:, last], out[5][:, last], out[6][:, last]],
+            ["x0", "W_window", "W_now"],
+            ["J", "flags", "min_stage_cost"],
+        )
+        self._batched: dict[int, ca.Function] = {}
+
+    def _windows(self, w: Array, oracle: bool) -> tuple[Array, Array]:
+        """The horizon window each step plans with, and the plant's disturbance, for one episode."""
+        T, N, nw = self.task.n_steps, self.problem.horizon, self.fns.nw
+        now = w[:T].T
+        if not oracle:
+            return np.zeros((nw * N, T)), now
+        idx = np.arange(T)[:, None] + np.arange(N)[None, :]
+        return w[idx].reshape(T, N * nw).T, now
+
+    def run(self, x0s: Array, ws: Array, oracle: bool) -> tuple[Array, Array, Array]:
+        """Episodes from ``x0s`` (B, nx) under ``ws`` (B, n_steps + N - 1, nw).
+
+        Returns:
+            ``J`` (B,), flagged steps (B,) and the smallest stage cost of each episode (B,).
+        """
+        B = x0s.shape[0]
+        if B not in self._batched:
+            self._batched[B] = self._episode.map(B)
+        windows, now = zip(*(self._windows(w, oracle) for w in ws), strict=True)
+        out = self._batched[B](x0s.T, np.hstack(windows), np.hstack(now))
+        J, flags, min_l = (np.asarray(o, dtype=float).ravel() for o in out)
+        return J, flags, min_l
