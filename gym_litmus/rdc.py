@@ -15,10 +15,11 @@ independence; :func:`rdc_permutation_null` measures that bias on the data at han
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import rankdata
 
 from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, NonFiniteDataError
 from gym_litmus.type_aliases import Array
@@ -36,21 +37,54 @@ def _as_2d(name: str, a: Array) -> Array:
     return a
 
 
+def _average_ranks(col: Array) -> Array:
+    """Ranks 1..n of one column, ties averaged (as ``scipy.stats.rankdata(method="average")``)."""
+    n = col.shape[0]
+    order = np.argsort(col)  # any order: ties are averaged below
+    ordered = col[order]
+    starts = np.flatnonzero(np.concatenate(([True], ordered[1:] != ordered[:-1])))
+    counts = np.diff(np.append(starts, n))
+    ranks = np.empty(n)
+    ranks[order] = np.repeat(starts + (counts + 1) / 2.0, counts)
+    return ranks
+
+
+def _copula(a: Array) -> Array:
+    """Empirical copula (ranks / n) of each column; columns are sorted in parallel threads."""
+    n, d = a.shape
+    if n * d < 200_000:
+        cols = [_average_ranks(a[:, j]) for j in range(d)]
+    else:  # numpy's sort releases the GIL
+        with ThreadPoolExecutor(min(d, os.cpu_count() or 1)) as pool:
+            cols = list(pool.map(_average_ranks, (np.ascontiguousarray(a[:, j]) for j in range(d))))
+    return np.column_stack(cols) / n
+
+
+def _r_factor(a: Array, block: int = 32_768) -> Array:
+    """R of a tall matrix's QR, block by block (TSQR): cache-friendly, same R up to signs."""
+    if a.shape[0] <= block:
+        return np.linalg.qr(a, mode="r")
+    stacked = np.vstack([np.linalg.qr(a[i : i + block], mode="r") for i in range(0, a.shape[0], block)])
+    return np.linalg.qr(stacked, mode="r")
+
+
 def _basis(a: Array, rng: np.random.Generator, k: int, s: float, rank_tol: float) -> Array:
     """Orthonormal basis of the centred random sine features of the copula of ``a``."""
     n, d = a.shape
     copula = np.empty((n, d + 1))
-    copula[:, :d] = rankdata(a, method="average", axis=0) / n
+    copula[:, :d] = _copula(a)
     copula[:, d] = 1.0
     features = np.sin(copula @ (rng.standard_normal((d + 1, k)) * (s / (d + 1))))
     # The cut-off is relative to the uncentred features, so a constant variable (whose
     # centred features are pure round-off) yields an empty basis, not noise.
     ref = float(np.sqrt(np.sum(features**2)))
     features -= features.mean(axis=0)
-    U, sv, _ = np.linalg.svd(features, full_matrices=False)
     if ref == 0.0:
-        return U[:, :0]
-    return U[:, sv > rank_tol * ref]
+        return np.zeros((n, 0))
+    # SVD through the R factor: F = Q R, R = P S V', so the left singular vectors are F V / S.
+    _, sv, vt = np.linalg.svd(_r_factor(features))
+    keep = sv > rank_tol * ref
+    return features @ (vt[keep].T / sv[keep])
 
 
 def _check(x: Array, y: Array, k: int, s: float) -> tuple[Array, Array]:
