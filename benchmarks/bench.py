@@ -88,7 +88,7 @@ def bench_closed_loops(model: CartPoleModel, n_dompc: int, n_ours: int) -> None:
     rows = []
     t0 = time.perf_counter()
     ref = []
-    for i, seed in jobs[:n_dompc]:
+    for _, seed in jobs[:n_dompc]:
         x0, w = sample_scenario(seed, task, W_STATE_NOISE)
         ref.append((do_mpc_costs(model, x0, w, False), do_mpc_costs(model, x0, w, True)))
     t_dompc = (time.perf_counter() - t0) / n_dompc
@@ -110,15 +110,14 @@ def bench_closed_loops(model: CartPoleModel, n_dompc: int, n_ours: int) -> None:
 
 def bench_check(n_workers: int) -> None:
     section(f"2. full cart-pole check() on defaults, {n_workers} worker(s), wall seconds by phase")
-    print(f"{'scenario':16s} {'collect':>8s} {'identify':>9s} {'kappa':>7s} {'rho':>6s} {'total':>7s} {'scenarios':>10s} {'kappa':>8s}")
+    cols = ("collect", "identify", "kappa", "rho", "total", "scenarios", "kappa")
+    print(f"{'scenario':16s} " + " ".join(f"{c:>9s}" for c in cols))
     for scenario in ("velocity-noise", "state-noise", "constant-bias"):
         env = gym.make("gym_litmus/CartPole-v0", scenario=scenario)
         r = gym_litmus.check(env, seed=0, n_workers=n_workers, progress=False)
         t = r.timings
-        print(
-            f"{scenario:16s} {t['collect']:8.2f} {t['identify']:9.2f} {t['kappa']:7.2f} {t['rho']:6.2f} "
-            f"{t['total']:7.2f} {r.n_scenarios:10d} {r.kappa:8.4f}"
-        )
+        phases = " ".join(f"{t[c]:9.2f}" for c in cols[:5])
+        print(f"{scenario:16s} {phases} {r.n_scenarios:9d} {r.kappa:9.4f}")
 
 
 def bench_workers(model: CartPoleModel, n: int) -> None:
@@ -139,8 +138,10 @@ def bench_workers(model: CartPoleModel, n: int) -> None:
                     t0 = time.perf_counter()
                     kappas[2] = knowledge_advantage(model, W_STATE_NOISE, executor=pool, **kw).kappa
         times[workers] = time.perf_counter() - t0
-    print(f"1 worker {times[1]:.2f}s, 2 workers {times[2]:.2f}s: speedup {times[1] / times[2]:.2f}; "
-          f"kappa identical: {kappas[1] == kappas[2]}")
+    print(
+        f"1 worker {times[1]:.2f}s, 2 workers {times[2]:.2f}s: speedup {times[1] / times[2]:.2f}; "
+        f"kappa identical: {kappas[1] == kappas[2]}"
+    )
 
 
 def bench_rdc() -> None:

@@ -32,7 +32,9 @@ args = parse_args(Args)
 Path(args.out).mkdir(parents=True, exist_ok=True)
 env = gym.make("gym_litmus/CSTR-v0")
 model = env.unwrapped.approx_model
-options = {"seed": args.seed, "n_trajectories": args.n_trajectories}
+# Our compiled SQP takes full steps (no line search) and its QPs fail on this economic
+# cost; the flags would catch that and re-run every scenario stepwise, so go stepwise at once.
+options = {"seed": args.seed, "n_trajectories": args.n_trajectories, "loop": "stepwise"}
 if args.quick:
     options.update(quick_check_options(model.task))
     warnings.simplefilter("ignore", RuntimeWarning)  # two kappa batches do not converge

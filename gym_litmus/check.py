@@ -89,7 +89,7 @@ def check(
     n_permutations: int = 20,
     rdc_features: int = 20,
     rdc_scale: float = 1 / 6,
-    solver: SolverName = "sqp",
+    solver: SolverName = "compiled",
     loop: Loop = "compiled",
     executor: Executor | None = None,
     n_workers: int | None = None,
@@ -124,8 +124,9 @@ def check(
         n_permutations: Permutations of the RDC null.
         rdc_features: RDC random features k (20).
         rdc_scale: RDC projection scale s (1/6).
-        solver: Stepwise MPC solver, ``"sqp"`` (default) or ``"ipopt"``: drives data
-            collection and re-runs any scenario whose compiled loop was flagged.
+        solver: Stepwise MPC solver for data collection and for re-running any scenario
+            whose compiled loop was flagged: ``"compiled"`` (default; our SQP step, falling
+            back to sqpmethod, then IPOPT), ``"sqp"`` (sqpmethod, then IPOPT) or ``"ipopt"``.
         loop: How the kappa closed loops run: ``"compiled"`` (default; converged SQP,
             one CasADi call per batch), ``"rti"`` (one SQP iteration per step: fastest,
             may bias J slightly) or ``"stepwise"`` (the MPC called from Python).

@@ -206,7 +206,7 @@ def run_scenarios(
     W: DisturbanceSet,
     jobs: list[tuple[int, np.random.SeedSequence]],
     *,
-    solver: SolverName = "sqp",
+    solver: SolverName = "compiled",
     loop: Loop = "compiled",
     executor: Executor | None = None,
     n_chunks: int = 1,

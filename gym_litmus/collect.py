@@ -51,7 +51,7 @@ def collect_trajectories(
     seed: np.random.SeedSequence,
     behaviour: Behaviour = "mpc",
     exploration_noise: float = 0.1,
-    solver: SolverName = "sqp",
+    solver: SolverName = "compiled",
     max_steps: int | None = None,
     progress: bool | None = None,
 ) -> CollectionSummary:

@@ -11,7 +11,8 @@ with the scenario's ``w``) into a ``mapaccum`` over the control steps, and maps 
 episode over a batch of scenarios: a batch of closed loops costs one call from Python.
 
 Failures are detected inside the graph: a step is *flagged* when its result is not
-finite, when a QP did not satisfy its own linearised constraints, or (with more than
+finite, when a QP did not satisfy its own KKT conditions (linearised constraints and
+stationarity, relative to the gradient), or (with more than
 one iteration) when the plan has not converged (scaled shooting defect above ``tol``
 or last SQP step above ``step_tol``). Callers re-run flagged work with the stepwise
 solver (sqpmethod with an IPOPT retry) and count it, so flags cost time, not accuracy.
@@ -71,7 +72,10 @@ def sqp_step_function(prob: MPCProblem, iterations: int = 4, tol: float = 1e-8, 
     sol = qp(h=H, g=grad, a=A, lba=-g, uba=-g, lbx=lbz - zi, ubx=ubz - zi, lam_x0=lxi, lam_a0=lgi)
     d = sol["x"]
     z_new = zi + d
-    qp_residual = ca.norm_inf(g + ca.mtimes(A, d))
+    # The QP's own KKT conditions: primal (linearised constraints) and stationarity, so
+    # that a QP solver that stopped early (its iterate merely feasible) is caught too.
+    stationarity = ca.norm_inf(ca.mtimes(H, d) + grad + ca.mtimes(A.T, sol["lam_a"]) + sol["lam_x"])
+    qp_residual = ca.fmax(ca.norm_inf(g + ca.mtimes(A, d)), stationarity / (1 + ca.norm_inf(grad)))
     iterate = ca.Function(
         "iterate",
         [zi, pi, lgi, lxi],

@@ -111,7 +111,7 @@ def knowledge_advantage(
     tol: float = 1e-3,
     min_batches: int = 3,
     max_batches: int = 50,
-    solver: SolverName = "sqp",
+    solver: SolverName = "compiled",
     loop: Loop = "compiled",
     executor: Executor | None = None,
     progress: bool | None = None,
@@ -127,8 +127,8 @@ def knowledge_advantage(
         tol: Convergence threshold on the change of kappa per batch (paper: 0.001).
         min_batches: Batches always run, so a lucky first change cannot stop sampling.
         max_batches: Cap on the number of batches.
-        solver: Stepwise MPC solver (``"sqp"`` or ``"ipopt"``), also used to re-run
-            scenarios whose compiled loop was flagged.
+        solver: Stepwise MPC solver (``"compiled"``, ``"sqp"`` or ``"ipopt"``) for
+            ``loop="stepwise"`` and for re-running scenarios whose compiled loop was flagged.
         loop: ``"compiled"`` (default: converged SQP, one CasADi call per batch),
             ``"rti"`` (one SQP iteration per step, fastest, may bias J slightly) or
             ``"stepwise"`` (the MPC called from Python every step).

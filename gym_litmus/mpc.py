@@ -121,7 +121,12 @@ class MPC:
         nlp = prob.nlp_dict()
         self._ipopt = ca.nlpsol("mpc_ipopt", "ipopt", nlp, ipopt_opts)
         self._primary = self._ipopt if self.solver_name == "ipopt" else ca.nlpsol("mpc_sqp", "sqpmethod", nlp, sqp_opts)
-        self._compiled = sqp_step_function(prob) if self.solver_name == "compiled" else None
+        self._compiled = None
+        if self.solver_name == "compiled":
+            # One packed input and output: each numpy <-> CasADi conversion costs more than the arithmetic.
+            step = sqp_step_function(prob)
+            ins = [ca.MX.sym(step.name_in(i), step.size_in(i)) for i in range(step.n_in())]
+            self._compiled = ca.Function("sqp_step_packed", [ca.vertcat(*ins)], [ca.vertcat(*step(*ins))])
         self._lbz, self._ubz, self._sx, self._su = prob.lbz, prob.ubz, prob.sx, prob.su
         self._ng, self._nz = prob.ng, prob.nz
 
@@ -174,16 +179,17 @@ class MPC:
         )
         t0 = time.perf_counter()
         if self._compiled is not None:
-            u, z_next, lam_g_next, lam_x_next, step_ok = self._compiled(x, z0, lam_g0, lam_x0, w_flat)
-            if float(step_ok) == 1.0:
+            out = np.asarray(self._compiled(np.concatenate([x, z0, lam_g0, lam_x0, w_flat]))).ravel()
+            nu, nz, ng = self.fns.nu, self._nz, self._ng
+            if out[-1] == 1.0:  # the step's ok flag
                 self._warm[slot] = {
-                    "z": np.asarray(z_next).ravel(),
-                    "lam_g": np.asarray(lam_g_next).ravel(),
-                    "lam_x": np.asarray(lam_x_next).ravel(),
+                    "z": out[nu : nu + nz],
+                    "lam_g": out[nu + nz : nu + nz + ng],
+                    "lam_x": out[nu + nz + ng : nu + 2 * nz + ng],
                 }
                 self._times.append(time.perf_counter() - t0)
                 self._n_solves += 1
-                return np.asarray(u, dtype=float).ravel()
+                return out[:nu].copy()
             self._n_retried += 1  # flagged: solve the same NLP with sqpmethod (then IPOPT)
         sol, ok = self._call(self._primary, args)
         if not ok and self._primary is not self._ipopt:
