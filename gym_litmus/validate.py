@@ -223,7 +223,6 @@ def validate(
     kwargs = {"verbose": 0, "device": "cpu", **(algo_kwargs or {})}
     agent = cls("MlpPolicy", CostReward(env, task, fns.nx, state_fn), seed=int(ss_agent.generate_state(1)[0]), **kwargs)
     curve: list[tuple[int, float]] = []
-    t0 = time.perf_counter()
     chunk = max(1, total_timesteps // curve_points)
     train_seconds = 0.0
     while agent.num_timesteps < total_timesteps:

@@ -173,8 +173,7 @@ def test_callback_validates_its_arguments():
 def test_validate_compares_rl_and_mpc_on_the_same_scenarios():
     env = gym.make("gym_litmus/CartPole-v0", scenario="constant-bias", max_episode_steps=30)
     task = env.unwrapped.approx_model.task.replace(n_steps=30, horizon=10)
-    res = gym_litmus.validate(
-        env,
+    kw = dict(
         task=task,
         algo="PPO",
         total_timesteps=64,
@@ -182,22 +181,15 @@ def test_validate_compares_rl_and_mpc_on_the_same_scenarios():
         curve_points=2,
         algo_kwargs={"n_steps": 32, "batch_size": 32, "n_epochs": 1, "policy_kwargs": dict(TINY)},
     )
+    res = gym_litmus.validate(env, **kw)
     assert len(res.rl_costs) == len(res.mpc_costs) == 3
     assert [t for t, _ in res.learning_curve] == [32, 64]
     assert all(c > 0 for c in res.rl_costs + res.mpc_costs)
-    # the MPC's J equals the MPC closed loop's return on the same env seed and initial state
     assert res.mpc_mean < res.rl_mean  # 64 steps of PPO do not beat an MPC
     assert "RL  J" in str(res) and len(res.to_frame()) == 3
-    again = gym_litmus.validate(
-        env,
-        task=task,
-        algo="PPO",
-        total_timesteps=64,
-        n_eval=3,
-        curve_points=2,
-        algo_kwargs={"n_steps": 32, "batch_size": 32, "n_epochs": 1, "policy_kwargs": dict(TINY)},
-    )
-    assert again.mpc_costs == res.mpc_costs
+    again = gym_litmus.validate(env, **dict(kw, algo_kwargs=dict(kw["algo_kwargs"], policy_kwargs=dict(TINY))))
+    assert again.mpc_costs == res.mpc_costs  # same seed: same scenarios, same MPC
+    assert again.rl_costs == res.rl_costs  # and the same agent
 
 
 def test_cost_reward_gives_minus_the_stage_cost():
