@@ -134,7 +134,9 @@ def bench_workers(model: CartPoleModel, n: int) -> None:
                 kappas[1] = knowledge_advantage(model, W_STATE_NOISE, **kw).kappa
             else:
                 with ProcessPoolExecutor(2) as pool:
-                    pool.submit(int).result()
+                    # warm both workers (they build the NLP and loops once), as the 1-worker run is warmed
+                    warm = dict(kw, batch_size=2, min_batches=1, max_batches=1)
+                    knowledge_advantage(model, W_STATE_NOISE, executor=pool, **warm)
                     t0 = time.perf_counter()
                     kappas[2] = knowledge_advantage(model, W_STATE_NOISE, executor=pool, **kw).kappa
         times[workers] = time.perf_counter() - t0

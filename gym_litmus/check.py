@@ -203,7 +203,9 @@ def check(
     t0 = time.perf_counter()
     with contextlib.ExitStack() as stack:
         if executor is None and n_workers > 1:
-            executor = stack.enter_context(ProcessPoolExecutor(n_workers))
+            executor = ProcessPoolExecutor(n_workers)
+            # Do not wait for the speculative batch still running after convergence.
+            stack.callback(executor.shutdown, wait=False, cancel_futures=True)
         knowledge = knowledge_advantage(
             model,
             ident.W,

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import pickle
 import time
-from concurrent.futures import Executor
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass
 from typing import Literal
 
@@ -200,6 +200,45 @@ def _run_chunk(
     return results, stats
 
 
+class PendingScenarios:
+    """Scenarios submitted to an executor (or run at once without one); :meth:`result` waits."""
+
+    def __init__(
+        self,
+        model: ApproxModel,
+        task: ControlTask,
+        W: DisturbanceSet,
+        jobs: list[tuple[int, np.random.SeedSequence]],
+        *,
+        solver: SolverName = "compiled",
+        loop: Loop = "compiled",
+        executor: Executor | None = None,
+        n_chunks: int = 1,
+    ) -> None:
+        if loop not in LOOPS:
+            raise InvalidArgumentError(f"loop must be one of {LOOPS}, got {loop!r}")
+        if executor is None:
+            self._done: tuple[list[ScenarioResult], SolverStats] | None = _run_chunk(model, task, solver, loop, W, jobs)
+            self._futures: list[Future] = []
+            return
+        size = -(-len(jobs) // max(1, n_chunks))
+        chunks = [jobs[i : i + size] for i in range(0, len(jobs), size)]
+        self._done = None
+        self._futures = [executor.submit(_run_chunk, model, task, solver, loop, W, chunk) for chunk in chunks]
+
+    def result(self) -> tuple[list[ScenarioResult], SolverStats]:
+        """Results in the order of the jobs, and the merged solver stats."""
+        if self._done is None:
+            outs = [f.result() for f in self._futures]
+            self._done = ([r for res, _ in outs for r in res], SolverStats.merge([s for _, s in outs]))
+        return self._done
+
+    def cancel(self) -> None:
+        """Drop work not started yet (results not needed after convergence)."""
+        for f in self._futures:
+            f.cancel()
+
+
 def run_scenarios(
     model: ApproxModel,
     task: ControlTask,
@@ -216,12 +255,6 @@ def run_scenarios(
     Every scenario's outcome depends only on its seed, so results are identical whatever
     the executor and chunking; they come back in the order of ``jobs``.
     """
-    if loop not in LOOPS:
-        raise InvalidArgumentError(f"loop must be one of {LOOPS}, got {loop!r}")
-    if executor is None:
-        return _run_chunk(model, task, solver, loop, W, jobs)
-    size = -(-len(jobs) // max(1, n_chunks))
-    chunks = [jobs[i : i + size] for i in range(0, len(jobs), size)]
-    futures = [executor.submit(_run_chunk, model, task, solver, loop, W, chunk) for chunk in chunks]
-    outs = [f.result() for f in futures]
-    return [r for res, _ in outs for r in res], SolverStats.merge([s for _, s in outs])
+    return PendingScenarios(
+        model, task, W, jobs, solver=solver, loop=loop, executor=executor, n_chunks=n_chunks
+    ).result()

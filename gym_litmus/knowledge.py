@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gym_litmus.closed_loop import Loop, ScenarioResult, run_scenarios
+from gym_litmus.closed_loop import Loop, PendingScenarios, ScenarioResult
 from gym_litmus.errors import InvalidArgumentError
 from gym_litmus.identify import DisturbanceSet
 from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
@@ -161,9 +161,18 @@ def knowledge_advantage(
     history: list[float] = []
     converged = False
     bar = progress_bar(max_batches, "kappa batches", progress)
-    for b in range(max_batches):
+
+    def submit(b: int) -> PendingScenarios:
         jobs = [(i, scenario_seed(root, i)) for i in range(b * batch_size, (b + 1) * batch_size)]
-        batch, st = run_scenarios(model, task, W, jobs, solver=solver, loop=loop, executor=executor, n_chunks=n_chunks)
+        return PendingScenarios(model, task, W, jobs, solver=solver, loop=loop, executor=executor, n_chunks=n_chunks)
+
+    # With an executor the next batch is already running while this one is judged, so
+    # workers never wait on the convergence test; its results are used only if needed.
+    pending = {0: submit(0)}
+    for b in range(max_batches):
+        if executor is not None and b + 1 < max_batches:
+            pending[b + 1] = submit(b + 1)
+        batch, st = (pending.pop(b) if b in pending else submit(b)).result()
         results.extend(batch)
         stats.append(st)
         history.append(float(np.mean([r.delta for r in results])))
@@ -171,6 +180,8 @@ def knowledge_advantage(
         if b + 1 >= max(min_batches, 2) and abs(history[-1] - history[-2]) < tol:
             converged = True
             break
+    for rest in pending.values():
+        rest.cancel()
     bar.close()
     if not converged:
         warnings.warn(
