@@ -168,11 +168,12 @@ def knowledge_advantage(
 
     # With an executor the next batch is already running while this one is judged, so
     # workers never wait on the convergence test; its results are used only if needed.
-    pending = {0: submit(0)}
+    pending: dict[int, PendingScenarios] = {}
     for b in range(max_batches):
+        current = pending.pop(b, None) or submit(b)
         if executor is not None and b + 1 < max_batches:
             pending[b + 1] = submit(b + 1)
-        batch, st = (pending.pop(b) if b in pending else submit(b)).result()
+        batch, st = current.result()
         results.extend(batch)
         stats.append(st)
         history.append(float(np.mean([r.delta for r in results])))

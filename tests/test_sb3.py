@@ -28,22 +28,23 @@ def short_task(scenario):
     )
 
 
+def small_report(scenario):
+    env = gym.make("gym_litmus/CartPole-v0", scenario=scenario)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # two kappa batches do not converge
+        return gym_litmus.check(env, task=short_task(scenario), **CHECK)
+
+
 @pytest.fixture(scope="module")
 def failing_report():
-    env = gym.make("gym_litmus/CartPole-v0", scenario="velocity-noise")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        report = gym_litmus.check(env, task=short_task("velocity-noise"), **CHECK)
+    report = small_report("velocity-noise")
     assert not report.passed
     return report
 
 
 @pytest.fixture(scope="module")
 def passing_report():
-    env = gym.make("gym_litmus/CartPole-v0", scenario="constant-bias")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        report = gym_litmus.check(env, task=short_task("constant-bias"), **CHECK)
+    report = small_report("constant-bias")
     assert report.passed
     return report
 
