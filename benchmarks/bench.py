@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import tempfile
 import time
 import warnings
 from concurrent.futures import ProcessPoolExecutor
@@ -26,6 +27,8 @@ import numpy as np
 import gym_litmus
 from gym_litmus import DisturbanceSet, knowledge_advantage, rdc_permutation_null
 from gym_litmus.closed_loop import run_scenarios, sample_scenario
+from gym_litmus.compiled import CompiledClosedLoop
+from gym_litmus.jit import compiler
 from gym_litmus.knowledge import scenario_seed
 from gym_litmus_envs.cartpole import CartPoleModel
 
@@ -94,22 +97,31 @@ def bench_closed_loops(model: CartPoleModel, n_dompc: int, n_ours: int) -> None:
     t_dompc = (time.perf_counter() - t0) / n_dompc
     k_dompc = float(np.mean([1 - o / n for n, o in ref]))
     rows.append(("do-mpc loop (IPOPT)", t_dompc, k_dompc, None))
-    for loop in ("stepwise", "compiled", "rti"):
-        run_scenarios(model, task, W_STATE_NOISE, jobs[:1], loop=loop)  # build outside the timing
+    compilers = (False, True) if compiler() is not None else (False,)
+    t0 = time.perf_counter()
+    if True in compilers:
+        CompiledClosedLoop(model, task, jit=True)  # the one-time C compile (the cache is fresh)
+    t_compile = time.perf_counter() - t0
+    for loop, jit in [("stepwise", j) for j in compilers] + [(lp, j) for lp in ("compiled", "rti") for j in compilers]:
+        run_scenarios(model, task, W_STATE_NOISE, jobs[:1], loop=loop, jit=jit)  # build outside the timing
         n = n_dompc if loop == "stepwise" else n_ours
         t0 = time.perf_counter()
-        res, stats = run_scenarios(model, task, W_STATE_NOISE, jobs[:n], loop=loop)
+        res, stats = run_scenarios(model, task, W_STATE_NOISE, jobs[:n], loop=loop, jit=jit)
         per = (time.perf_counter() - t0) / n
         k_same = float(np.mean([r.delta for r in res[:n_dompc]]))
-        rows.append((f"ours, {loop}", per, k_same, stats))
-    print(f"{'configuration':24s} {'s/scenario':>11s} {'vs do-mpc':>10s} {'kappa (same scenarios)':>24s} {'|dk|':>9s}")
+        rows.append((f"ours, {loop}, {'C' if jit else 'CasADi VM'}", per, k_same, stats))
+    print(f"{'configuration':28s} {'s/scenario':>11s} {'vs do-mpc':>10s} {'kappa (same scenarios)':>24s} {'|dk|':>9s}")
     for name, per, k, stats in rows:
-        note = "" if stats is None else f"  flagged {stats.n_flagged}, rerun {stats.n_rerun}"
-        print(f"{name:24s} {per:11.4f} {t_dompc / per:9.1f}x {k:24.6f} {abs(k - k_dompc):9.1e}{note}")
+        note = "" if stats is None else f"  flagged {stats.n_flagged}, rerun {stats.n_rerun}, qrqp {stats.n_general_qp}"
+        print(f"{name:28s} {per:11.4f} {t_dompc / per:9.1f}x {k:24.6f} {abs(k - k_dompc):9.1e}{note}")
+    if True in compilers:
+        print(f"one-time C compile of the QP data (then cached on disk): {t_compile:.1f}s")
+    else:
+        print("no C compiler found: compiled-C rows skipped")
 
 
 def bench_check(n_workers: int) -> None:
-    section(f"2. full cart-pole check() on defaults, {n_workers} worker(s), wall seconds by phase")
+    section(f"2. full cart-pole check() on defaults, {n_workers} worker(s), wall seconds by phase (C code cached)")
     cols = ("collect", "identify", "kappa", "rho", "total", "scenarios", "kappa")
     print(f"{'scenario':16s} " + " ".join(f"{c:>9s}" for c in cols))
     for scenario in ("velocity-noise", "state-noise", "constant-bias"):
@@ -165,6 +177,8 @@ def main() -> None:
     p.add_argument("--scenarios", type=int, default=40)
     p.add_argument("--skip", nargs="*", default=[], choices=["loops", "check", "workers", "rdc"])
     args = p.parse_args()
+    # A fresh cache, so the one-time compile is measured; later sections reuse it.
+    os.environ["GYM_LITMUS_CACHE"] = tempfile.mkdtemp(prefix="gym_litmus_bench_")
     print(f"cores: {os.cpu_count()}, gym_litmus {gym_litmus.__version__}, casadi {ca.__version__}")
     model = CartPoleModel()
     if "loops" not in args.skip:

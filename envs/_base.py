@@ -15,6 +15,7 @@ import casadi as ca
 import gymnasium as gym
 import numpy as np
 
+from gym_litmus.fastcall import NumpyCall
 from gym_litmus.model import Model
 from gym_litmus.type_aliases import Array
 
@@ -43,7 +44,7 @@ class ModelEnv(gym.Env[np.ndarray, np.ndarray]):
         big = np.finfo(np.float64).max  # finite bounds: the state is unbounded in principle
         self.observation_space = gym.spaces.Box(-big, big, shape=(approx_model.nx,), dtype=np.float64)
         x, u = ca.SX.sym("x", approx_model.nx), ca.SX.sym("u", approx_model.nu)
-        self._cost = ca.Function("l", [x, u], [task.stage_cost(x, u)])
+        self._cost = NumpyCall(ca.Function("l", [x, u], [ca.densify(task.stage_cost(x, u))]))
         self.state: Array = np.zeros(approx_model.nx)
 
     def plant_step(self, x: Array, u: Array) -> Array:
@@ -64,6 +65,6 @@ class ModelEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
         u = np.clip(np.asarray(action, dtype=np.float64).reshape(-1), self.action_space.low, self.action_space.high)
-        reward = -float(self._cost(self.state, u))
+        reward = -float(self._cost(self.state, u)[0])
         self.state = self.plant_step(self.state, u)
         return self.state.copy(), reward, False, False, {}

@@ -14,6 +14,7 @@ from gym_litmus.check import check
 from gym_litmus.closed_loop import ScenarioResult, run_scenarios
 from gym_litmus.data import Trajectory, Transitions
 from gym_litmus.errors import (
+    CompilationError,
     ConformanceError,
     DimensionMismatchError,
     IdentificationError,
@@ -84,6 +85,7 @@ __all__ = [
     "NegativeCostError",
     "NoDataError",
     "ConformanceError",
+    "CompilationError",
     "IdentificationError",
     "TrainingAborted",
 ]

@@ -21,6 +21,7 @@ from gym_litmus.collect import Behaviour, collect_trajectories
 from gym_litmus.data import Transitions
 from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, NegativeCostError
 from gym_litmus.identify import identify_disturbance_set
+from gym_litmus.jit import resolve_jit
 from gym_litmus.knowledge import knowledge_advantage
 from gym_litmus.learnability import learnability
 from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
@@ -91,6 +92,7 @@ def check(
     rdc_scale: float = 1 / 6,
     solver: SolverName = "compiled",
     loop: Loop = "compiled",
+    jit: bool | None = None,
     executor: Executor | None = None,
     n_workers: int | None = None,
     progress: bool | None = None,
@@ -130,6 +132,9 @@ def check(
         loop: How the kappa closed loops run: ``"compiled"`` (default; converged SQP,
             one CasADi call per batch), ``"rti"`` (one SQP iteration per step: fastest,
             may bias J slightly) or ``"stepwise"`` (the MPC called from Python).
+        jit: Compile the MPC's QP data to C with the system's C compiler, cached on disk
+            (:mod:`gym_litmus.jit`): about 3x faster, same result. ``None`` (default) does
+            so if a C compiler is found; the report records which ran.
         executor: Any ``concurrent.futures.Executor`` for the kappa scenarios, e.g. Dask's
             ``Client.get_executor(pure=False)``. kappa is the same whatever runs it.
         n_workers: Without ``executor``: 1 runs the scenarios in this process; more
@@ -175,6 +180,7 @@ def check(
         raise InvalidArgumentError(f"n_workers must be an int >= 1 or None, got {n_workers!r}")
     if executor is not None and not isinstance(executor, Executor):
         raise TypeError(f"executor must be a concurrent.futures.Executor, got {type(executor).__name__}")
+    jit = resolve_jit(jit)
     fns = ModelFunctions(model)
     ss_collect, ss_check, ss_kappa, ss_rho = np.random.SeedSequence(seed).spawn(4)
     _check_stage_cost(fns, task, np.random.default_rng(ss_check))
@@ -190,6 +196,7 @@ def check(
         behaviour=behaviour,
         exploration_noise=exploration_noise,
         solver=solver,
+        jit=jit,
         progress=progress,
     )
     timings["collect"] = time.perf_counter() - t0
@@ -217,6 +224,7 @@ def check(
             max_batches=max_batches,
             solver=solver,
             loop=loop,
+            jit=jit,
             executor=executor,
             progress=progress,
         )
@@ -253,6 +261,7 @@ def check(
         seed=int(seed),
         versions=_versions(),
         env_id=None if spec is None else spec.id,
+        jit=jit,
     )
     wrapper.report = report
     return report

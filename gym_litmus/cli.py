@@ -35,6 +35,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--w-center", choices=("identified", "zero"), default="identified", help="centre of W")
     p.add_argument("--workers", type=int, default=None, help="processes for the kappa loops (default: all cores)")
     p.add_argument("--loop", choices=("compiled", "rti", "stepwise"), default="compiled", help="kappa closed loops")
+    p.add_argument("--no-jit", action="store_true", help="do not compile the MPC to C (slower, same result)")
     p.add_argument("--quick", action="store_true", help="tiny settings for a smoke test (not a real verdict)")
     p.add_argument("--json", type=Path, default=None, help="directory to write one JSON report per run")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -50,6 +51,7 @@ def main(argv: list[str] | None = None) -> int:
         "w_center": args.w_center,
         "n_workers": args.workers,
         "loop": args.loop,
+        "jit": False if args.no_jit else None,
         "progress": False if args.no_progress else None,
     }
     if args.quick:

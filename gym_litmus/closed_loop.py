@@ -62,9 +62,9 @@ def sample_scenario(seed: np.random.SeedSequence, task: ControlTask, W: Disturba
 class ClosedLoopRunner:
     """Runs both closed loops of scenarios with one MPC (and its warm starts)."""
 
-    def __init__(self, model: ApproxModel, task: ControlTask, solver: SolverName = "sqp") -> None:
+    def __init__(self, model: ApproxModel, task: ControlTask, solver: SolverName = "sqp", jit: bool = False) -> None:
         self.model, self.task, self.solver = model, task, solver
-        self.mpc = MPC(model, task, solver=solver)
+        self.mpc = MPC(model, task, solver=solver, jit=jit)
         self.fns = self.mpc.fns
         x, u = ca.SX.sym("x", self.fns.nx), ca.SX.sym("u", self.fns.nu)
         self._cost = ca.Function("l", [x, u], [task.stage_cost(x, u)]).map(task.n_steps)
@@ -105,20 +105,20 @@ LOOPS: tuple[str, ...] = ("compiled", "rti", "stepwise")
 class _Runners:
     """The closed-loop machinery of one problem in this process, built on first use."""
 
-    def __init__(self, model: ApproxModel, task: ControlTask, solver: SolverName) -> None:
-        self.model, self.task, self.solver = model, task, solver
+    def __init__(self, model: ApproxModel, task: ControlTask, solver: SolverName, jit: bool) -> None:
+        self.model, self.task, self.solver, self.jit = model, task, solver, jit
         self._stepwise: ClosedLoopRunner | None = None
         self._compiled: dict[int, CompiledClosedLoop] = {}
 
     @property
     def stepwise(self) -> ClosedLoopRunner:
         if self._stepwise is None:
-            self._stepwise = ClosedLoopRunner(self.model, self.task, self.solver)
+            self._stepwise = ClosedLoopRunner(self.model, self.task, self.solver, self.jit)
         return self._stepwise
 
     def compiled(self, iterations: int) -> CompiledClosedLoop:
         if iterations not in self._compiled:
-            self._compiled[iterations] = CompiledClosedLoop(self.model, self.task, iterations=iterations)
+            self._compiled[iterations] = CompiledClosedLoop(self.model, self.task, iterations=iterations, jit=self.jit)
         return self._compiled[iterations]
 
 
@@ -126,17 +126,40 @@ class _Runners:
 _LAST: list[tuple[object, _Runners]] = []
 
 
-def _runners(model: ApproxModel, task: ControlTask, solver: SolverName) -> _Runners:
-    try:  # equal problems pickle equally, also after a trip to a worker process
-        key: object = pickle.dumps((model, task, solver))
+#: What a chunk of scenarios runs on: (model, task, solver, jit), or that tuple pickled.
+Problem = tuple[ApproxModel, ControlTask, SolverName, bool]
+
+
+def _pack(problem: Problem) -> Problem | bytes:
+    """The problem pickled once for the workers (a tuple if it cannot be pickled, for thread pools)."""
+    try:
+        return pickle.dumps(problem)
     except (pickle.PicklingError, AttributeError, TypeError):
-        key = None  # in-process only (e.g. a lambda cost): match by identity below
-    if _LAST:
-        last_key, runners = _LAST[0]
-        same = last_key == key if key is not None else (runners.model is model and runners.task is task)
-        if same and runners.solver == solver:
-            return runners
-    runners = _Runners(model, task, solver)
+        return problem
+
+
+def _runners(problem: Problem | bytes) -> _Runners:
+    """The runners of ``problem``, reused while the problem stays the same.
+
+    A pickled problem is compared as bytes before it is unpickled: unpickling a model
+    runs its constructor (the cart pole solves a Riccati equation there), and that cost,
+    paid for every chunk, was a fifth of a 2-worker run.
+    """
+    if isinstance(problem, bytes):
+        key: object = problem
+        if _LAST and _LAST[0][0] == key:
+            return _LAST[0][1]
+        model, task, solver, jit = pickle.loads(problem)
+    else:
+        model, task, solver, jit = problem
+        packed = _pack(problem)
+        key = packed if isinstance(packed, bytes) else None  # None: match by identity below
+        if _LAST:
+            last_key, runners = _LAST[0]
+            same = last_key == key if key is not None else (runners.model is model and runners.task is task)
+            if same and runners.solver == solver and runners.jit == jit:
+                return runners
+    runners = _Runners(model, task, solver, jit)
     _LAST[:] = [(key, runners)]
     return runners
 
@@ -155,14 +178,13 @@ def _stepwise_chunk(runner: ClosedLoopRunner, W: DisturbanceSet, jobs: list[tupl
 
 
 def _run_chunk(
-    model: ApproxModel,
-    task: ControlTask,
-    solver: SolverName,
+    problem: Problem | bytes,
     loop: Loop,
     W: DisturbanceSet,
     jobs: list[tuple[int, np.random.SeedSequence]],
 ) -> tuple[list[ScenarioResult], SolverStats]:
-    runners = _runners(model, task, solver)
+    runners = _runners(problem)
+    task = runners.task
     if loop == "stepwise":
         return _stepwise_chunk(runners.stepwise, W, jobs)
     compiled = runners.compiled(1 if loop == "rti" else 4)
@@ -170,8 +192,8 @@ def _run_chunk(
     x0s = np.stack([x0 for x0, _ in scenarios])
     ws = np.stack([w for _, w in scenarios])
     t0 = time.perf_counter()
-    J_nom, flags_nom, low_nom = compiled.run(x0s, ws, oracle=False)
-    J_or, flags_or, low_or = compiled.run(x0s, ws, oracle=True)
+    J_nom, flags_nom, low_nom, general_nom = compiled.run(x0s, ws, oracle=False)
+    J_or, flags_or, low_or, general_or = compiled.run(x0s, ws, oracle=True)
     per_step_ms = (time.perf_counter() - t0) * 1e3 / (2 * len(jobs) * task.n_steps)
     low = np.minimum(low_nom, low_or)
     if np.any(low < 0):
@@ -191,6 +213,7 @@ def _run_chunk(
         2 * len(jobs) * task.n_steps,
         n_flagged=int(flags_nom.sum() + flags_or.sum()),
         n_rerun=len(redo),
+        n_general_qp=int(general_nom.sum() + general_or.sum()),
         median_solve_ms=per_step_ms,
     )
     if redo:  # counted in the report; the stepwise MPC is slower but retries with IPOPT
@@ -212,19 +235,23 @@ class PendingScenarios:
         *,
         solver: SolverName = "compiled",
         loop: Loop = "compiled",
+        jit: bool = False,
         executor: Executor | None = None,
         n_chunks: int = 1,
     ) -> None:
         if loop not in LOOPS:
             raise InvalidArgumentError(f"loop must be one of {LOOPS}, got {loop!r}")
         if executor is None:
-            self._done: tuple[list[ScenarioResult], SolverStats] | None = _run_chunk(model, task, solver, loop, W, jobs)
+            self._done: tuple[list[ScenarioResult], SolverStats] | None = _run_chunk(
+                (model, task, solver, jit), loop, W, jobs
+            )
             self._futures: list[Future] = []
             return
         size = -(-len(jobs) // max(1, n_chunks))
         chunks = [jobs[i : i + size] for i in range(0, len(jobs), size)]
         self._done = None
-        self._futures = [executor.submit(_run_chunk, model, task, solver, loop, W, chunk) for chunk in chunks]
+        problem = _pack((model, task, solver, jit))
+        self._futures = [executor.submit(_run_chunk, problem, loop, W, chunk) for chunk in chunks]
 
     def result(self) -> tuple[list[ScenarioResult], SolverStats]:
         """Results in the order of the jobs, and the merged solver stats."""
@@ -247,6 +274,7 @@ def run_scenarios(
     *,
     solver: SolverName = "compiled",
     loop: Loop = "compiled",
+    jit: bool = False,
     executor: Executor | None = None,
     n_chunks: int = 1,
 ) -> tuple[list[ScenarioResult], SolverStats]:
@@ -256,5 +284,5 @@ def run_scenarios(
     the executor and chunking; they come back in the order of ``jobs``.
     """
     return PendingScenarios(
-        model, task, W, jobs, solver=solver, loop=loop, executor=executor, n_chunks=n_chunks
+        model, task, W, jobs, solver=solver, loop=loop, jit=jit, executor=executor, n_chunks=n_chunks
     ).result()

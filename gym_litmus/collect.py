@@ -52,6 +52,7 @@ def collect_trajectories(
     behaviour: Behaviour = "mpc",
     exploration_noise: float = 0.1,
     solver: SolverName = "compiled",
+    jit: bool | None = None,
     max_steps: int | None = None,
     progress: bool | None = None,
 ) -> CollectionSummary:
@@ -67,6 +68,7 @@ def collect_trajectories(
         exploration_noise: Noise standard deviation as a fraction of the half input range
             (for ``"mpc"``).
         solver: MPC solver for the ``"mpc"`` behaviour.
+        jit: Compile the MPC step to C (see :class:`~gym_litmus.mpc.MPC`).
         max_steps: Steps per episode if the env does not end it first (``task.n_steps``
             by default).
         progress: Progress bar; ``None`` shows it only on a terminal.
@@ -83,7 +85,7 @@ def collect_trajectories(
     env_seed_seq, x0_seq, noise_seq = seed.spawn(3)
     env_seed = int(env_seed_seq.generate_state(1)[0])
     x0_rng, noise_rng = np.random.default_rng(x0_seq), np.random.default_rng(noise_seq)
-    mpc = MPC(env.model, task, solver=solver, state_fn=None) if behaviour == "mpc" else None
+    mpc = MPC(env.model, task, solver=solver, jit=jit) if behaviour == "mpc" else None
     from_x0 = True
     bar = progress_bar(n_episodes, "collecting", progress)
     for episode in range(n_episodes):

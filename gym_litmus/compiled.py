@@ -2,9 +2,12 @@
 
 :func:`sqp_step_function` is one MPC solve as a CasADi Function: up to ``iterations``
 full SQP steps on the NLP of :class:`~gym_litmus.nlp.MPCProblem` (exact Hessian of
-the Lagrangian, linearised constraints, a ``qrqp`` QP), warm-started from the previous
-plan and multipliers shifted by one step. Once converged, the remaining iterations are
-skipped at run time (a CasADi conditional), so a warm-started step usually costs two.
+the Lagrangian, linearised constraints), warm-started from the previous plan and
+multipliers shifted by one step. Each QP is solved by the verified Riccati fast path of
+:mod:`gym_litmus.riccati`, or by ``qrqp`` where that path cannot verify its active set
+(a CasADi conditional runs only the branch taken). Once converged, the remaining
+iterations are skipped at run time, so a warm-started step usually costs two. With
+``jit=True`` the QP data and the fast path are compiled to C (:mod:`gym_litmus.jit`).
 
 :class:`CompiledClosedLoop` puts that step, the stage cost and the plant (the model
 with the scenario's ``w``) into a ``mapaccum`` over the control steps, and maps the
@@ -27,23 +30,36 @@ import casadi as ca
 import numpy as np
 
 from gym_litmus.errors import InvalidArgumentError
+from gym_litmus.jit import compile_function
 from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.nlp import MPCProblem
+from gym_litmus.riccati import riccati_qp
 from gym_litmus.type_aliases import Array
 
 __all__ = ["CompiledClosedLoop", "sqp_step_function"]
 
 
-def sqp_step_function(prob: MPCProblem, iterations: int = 4, tol: float = 1e-8, step_tol: float = 1e-4) -> ca.Function:
-    """One warm-started MPC solve: ``(x, z, lam_g, lam_x, w_window) -> (u, z+, lam_g+, lam_x+, ok)``.
+def sqp_step_function(
+    prob: MPCProblem,
+    iterations: int = 4,
+    tol: float = 1e-8,
+    step_tol: float = 1e-4,
+    *,
+    fast_qp: bool = True,
+    jit: bool = False,
+) -> ca.Function:
+    """One warm-started MPC solve: ``(x, z, lam_g, lam_x, w_window) -> (u, z+, lam_g+, lam_x+, ok, n_qp)``.
 
     ``z``, ``lam_g`` and ``lam_x`` are the previous (scaled) plan and multipliers, already
     shifted; the outputs are this solve's, shifted for the next step. ``ok`` is 1 unless
-    the step is flagged (see the module docstring).
+    the step is flagged (see the module docstring); ``n_qp`` counts the QPs that needed
+    the general solver.
 
     Args:
         prob: The NLP.
         iterations: Most SQP iterations (1 = RTI).
+        fast_qp: Try the Riccati fast path before ``qrqp`` (no effect on the result).
+        jit: Compile the QP data and fast path to C.
         tol: Tolerance on the scaled shooting defect and on each QP's own constraints.
         step_tol: Converged once the last SQP step is below this (scaled units): with
             Newton-type convergence the remaining error is about its square.
@@ -55,44 +71,57 @@ def sqp_step_function(prob: MPCProblem, iterations: int = 4, tol: float = 1e-8, 
             raise InvalidArgumentError(f"{name} must be positive, got {v!r}")
     fns = prob.fns
     nx, nu, nw, N, nz, ng = fns.nx, fns.nu, fns.nw, prob.horizon, prob.nz, prob.ng
-    lam = ca.SX.sym("lam", ng)
-    hess, _ = ca.hessian(prob.f + ca.dot(lam, prob.g), prob.z)
-    qp_data = ca.Function(
-        "qp_data", [prob.z, prob.p, lam], [hess, ca.gradient(prob.f, prob.z), prob.g, ca.jacobian(prob.g, prob.z)]
-    )
+    lam_g_sx, lam_x_sx = ca.SX.sym("lam_g", ng), ca.SX.sym("lam_x", nz)
+    hess, _ = ca.hessian(prob.f + ca.dot(lam_g_sx, prob.g), prob.z)
+    grad_sx, jac_sx = ca.gradient(prob.f, prob.z), ca.jacobian(prob.g, prob.z)
+    fast = riccati_qp(prob, prob.z, lam_x_sx, hess, grad_sx, prob.g, jac_sx) if fast_qp else None
+    fast_out = list(fast) if fast is not None else [ca.SX.zeros(nz), ca.SX.zeros(ng), ca.SX.zeros(nz), ca.SX(0)]
+    qp_data = ca.Function("qp_data", [prob.z, prob.p, lam_g_sx, lam_x_sx], [hess, grad_sx, prob.g, jac_sx, *fast_out])
+    if jit:
+        qp_data = compile_function(qp_data)
     defects = ca.Function("defects", [prob.z, prob.p], [prob.g])
     qp_opts = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
     qp = ca.conic("qp", "qrqp", {"h": hess.sparsity(), "a": qp_data.sparsity_out(3)}, qp_opts)
+
+    # The general QP solver runs only where the Riccati fast path could not verify its guess.
+    Hm, gm, cm, Am = (ca.MX.sym(n, qp_data.sparsity_out(i)) for i, n in enumerate(("H", "grad", "g", "A")))
+    lbd, ubd, lx0, la0 = ca.MX.sym("lbd", nz), ca.MX.sym("ubd", nz), ca.MX.sym("lam_x0", nz), ca.MX.sym("lam_a0", ng)
+    df, laf, lxf = ca.MX.sym("d", nz), ca.MX.sym("lam_a", ng), ca.MX.sym("lam_x", nz)
+    qp_ins = [Hm, gm, Am, cm, lbd, ubd, lx0, la0, df, laf, lxf]
+    sol = qp(h=Hm, g=gm, a=Am, lba=-cm, uba=-cm, lbx=lbd, ubx=ubd, lam_x0=lx0, lam_a0=la0)
+    general = ca.Function("general_qp", qp_ins, [sol["x"], sol["lam_a"], sol["lam_x"]])
+    take_fast = ca.Function("fast_qp", qp_ins, [df, laf, lxf])
+    solve_qp = ca.Function.conditional("solve_qp", [general], take_fast)  # 0 -> general, 1 -> fast
 
     # One SQP iteration, and a do-nothing twin for the iterations after convergence.
     zi, pi = ca.MX.sym("z", nz), ca.MX.sym("p", prob.p.numel())
     lgi, lxi = ca.MX.sym("lam_g", ng), ca.MX.sym("lam_x", nz)
     lbz, ubz = ca.DM(prob.lbz), ca.DM(prob.ubz)
-    H, grad, g, A = qp_data(zi, pi, lgi)
-    sol = qp(h=H, g=grad, a=A, lba=-g, uba=-g, lbx=lbz - zi, ubx=ubz - zi, lam_x0=lxi, lam_a0=lgi)
-    d = sol["x"]
+    H, grad, g, A, d_fast, lam_a_fast, lam_x_fast, verified = qp_data(zi, pi, lgi, lxi)
+    d, lam_a, lam_x = solve_qp(verified, H, grad, A, g, lbz - zi, ubz - zi, lxi, lgi, d_fast, lam_a_fast, lam_x_fast)
     z_new = zi + d
     # The QP's own KKT conditions: primal (linearised constraints) and stationarity, so
     # that a QP solver that stopped early (its iterate merely feasible) is caught too.
-    stationarity = ca.norm_inf(ca.mtimes(H, d) + grad + ca.mtimes(A.T, sol["lam_a"]) + sol["lam_x"])
+    stationarity = ca.norm_inf(ca.mtimes(H, d) + grad + ca.mtimes(A.T, lam_a) + lam_x)
     qp_residual = ca.fmax(ca.norm_inf(g + ca.mtimes(A, d)), stationarity / (1 + ca.norm_inf(grad)))
     iterate = ca.Function(
         "iterate",
         [zi, pi, lgi, lxi],
-        [z_new, sol["lam_a"], sol["lam_x"], ca.norm_inf(d), qp_residual, ca.norm_inf(defects(z_new, pi))],
+        [z_new, lam_a, lam_x, ca.norm_inf(d), qp_residual, ca.norm_inf(defects(z_new, pi)), 1 - verified],
     )
-    skip = ca.Function("skip", [zi, pi, lgi, lxi], [zi, lgi, lxi, 0, 0, ca.norm_inf(defects(zi, pi))])
+    skip = ca.Function("skip", [zi, pi, lgi, lxi], [zi, lgi, lxi, 0, 0, ca.norm_inf(defects(zi, pi)), 0])
     maybe_iterate = ca.Function.conditional("maybe_iterate", [iterate], skip)
 
     x, z_prev, w_window = ca.MX.sym("x", nx), ca.MX.sym("z", nz), ca.MX.sym("w_window", nw * N)
     lam_g_prev, lam_x_prev = ca.MX.sym("lam_g", ng), ca.MX.sym("lam_x", nz)
     p = ca.vertcat(x, w_window)
     z = ca.vertcat(x / ca.DM(prob.sx), z_prev[nx:])
-    z, lam_g, lam_x, step_norm, qp_res, defect = iterate(z, p, lam_g_prev, lam_x_prev)
+    z, lam_g, lam_x, step_norm, qp_res, defect, n_general = iterate(z, p, lam_g_prev, lam_x_prev)
     for _ in range(iterations - 1):
         converged = ca.logic_and(step_norm <= step_tol, defect <= tol)  # 1 selects skip
-        z, lam_g, lam_x, step_norm, qp_res_i, defect = maybe_iterate(converged, z, p, lam_g, lam_x)
+        z, lam_g, lam_x, step_norm, qp_res_i, defect, general_i = maybe_iterate(converged, z, p, lam_g, lam_x)
         qp_res = ca.fmax(qp_res, qp_res_i)
+        n_general = n_general + general_i
     u = ca.DM(prob.su) * z[prob.u0_slice]
     ok = qp_res <= tol  # NaN compares False: a non-finite QP is flagged too
     if iterations > 1:
@@ -108,10 +137,30 @@ def sqp_step_function(prob: MPCProblem, iterations: int = 4, tol: float = 1e-8, 
     return ca.Function(
         "sqp_step",
         [x, z_prev, lam_g_prev, lam_x_prev, w_window],
-        [u, shift(z), shift(lam_g, False), shift(lam_x), ok],
+        [u, shift(z), shift(lam_g, False), shift(lam_x), ok, n_general],
         ["x", "z", "lam_g", "lam_x", "w_window"],
-        ["u", "z_next", "lam_g_next", "lam_x_next", "ok"],
+        ["u", "z_next", "lam_g_next", "lam_x_next", "ok", "n_general_qp"],
     )
+
+
+def _repeat(step: ca.Function, n: int, n_accum: int) -> ca.Function:
+    """``step`` applied ``n`` times to its first ``n_accum`` inputs; returns only the final values.
+
+    ``mapaccum`` keeps every step's outputs (1 MB of work memory for a 200-step cart-pole
+    episode, which two workers then fight over in the shared cache); nesting two of
+    them, about ``sqrt(n)`` steps each, keeps about ``2 sqrt(n)`` steps' worth.
+    """
+    inner_n = max(1, int(round(np.sqrt(n))))
+    while n % inner_n:  # a divisor of n near its square root
+        inner_n -= 1
+
+    def last_only(f: ca.Function, name: str) -> ca.Function:
+        ins = [ca.MX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
+        outs = f(*ins)
+        return ca.Function(name, ins, [o[:, -1] for o in outs])
+
+    inner = last_only(step.mapaccum(f"{step.name()}_x{inner_n}", inner_n, n_accum), f"block{inner_n}")
+    return last_only(inner.mapaccum(f"block_x{n // inner_n}", n // inner_n, n_accum), "repeat")
 
 
 class CompiledClosedLoop:
@@ -123,43 +172,59 @@ class CompiledClosedLoop:
         iterations: Most SQP iterations per control step (1 = RTI).
         tol: See :func:`sqp_step_function`.
         step_tol: See :func:`sqp_step_function`.
+        jit: See :func:`sqp_step_function`.
     """
 
     def __init__(
-        self, model: ApproxModel, task: ControlTask, *, iterations: int = 4, tol: float = 1e-8, step_tol: float = 1e-4
+        self,
+        model: ApproxModel,
+        task: ControlTask,
+        *,
+        iterations: int = 4,
+        tol: float = 1e-8,
+        step_tol: float = 1e-4,
+        jit: bool = False,
     ) -> None:
         self.fns = fns = ModelFunctions(model)
         self.task = task
         self.problem = prob = MPCProblem.build(fns, task)
         self.iterations = iterations
-        sqp_step = sqp_step_function(prob, iterations, tol, step_tol)
+        sqp_step = sqp_step_function(prob, iterations, tol, step_tol, jit=jit)
         nx, nu, nw, N, nz, ng = fns.nx, fns.nu, fns.nw, prob.horizon, prob.nz, prob.ng
         xs, us = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
         stage = ca.Function("l", [xs, us], [task.stage_cost(xs, us)])
 
         x, z, lam_g, lam_x = ca.MX.sym("x", nx), ca.MX.sym("z", nz), ca.MX.sym("lam_g", ng), ca.MX.sym("lam_x", nz)
-        cost, flags, min_stage = ca.MX.sym("J"), ca.MX.sym("flags"), ca.MX.sym("min_l")
+        cost, flags, min_stage, general = ca.MX.sym("J"), ca.MX.sym("flags"), ca.MX.sym("min_l"), ca.MX.sym("n_qp")
         w_window, w_now = ca.MX.sym("w_window", nw * N), ca.MX.sym("w", nw)
-        u, z_next, lam_g_next, lam_x_next, ok = sqp_step(x, z, lam_g, lam_x, w_window)
+        u, z_next, lam_g_next, lam_x_next, ok, n_general = sqp_step(x, z, lam_g, lam_x, w_window)
         ell = stage(x, u)
         step = ca.Function(
             "closed_loop_step",
-            [x, z, lam_g, lam_x, cost, flags, min_stage, w_window, w_now],
-            [fns.f(x, u, w_now), z_next, lam_g_next, lam_x_next, cost + ell, flags + 1 - ok, ca.fmin(min_stage, ell)],
+            [x, z, lam_g, lam_x, cost, flags, min_stage, general, w_window, w_now],
+            [
+                fns.f(x, u, w_now),
+                z_next,
+                lam_g_next,
+                lam_x_next,
+                cost + ell,
+                flags + 1 - ok,
+                ca.fmin(min_stage, ell),
+                general + n_general,
+            ],
         )
-        loop = step.mapaccum("loop", task.n_steps, 7)
+        loop = _repeat(step, task.n_steps, 8)
         x0 = ca.MX.sym("x0", nx)
         W_window = ca.MX.sym("W_window", nw * N, task.n_steps)
         W_now = ca.MX.sym("W_now", nw, task.n_steps)
         z0 = ca.vertcat(ca.repmat(x0 / ca.DM(prob.sx), N + 1), ca.DM(prob.initial_guess(np.zeros(nx))[nx * (N + 1) :]))
-        out = loop(x0, z0, ca.DM.zeros(ng), ca.DM.zeros(nz), 0, 0, np.inf, W_window, W_now)
-        last = task.n_steps - 1
+        out = loop(x0, z0, ca.DM.zeros(ng), ca.DM.zeros(nz), 0, 0, np.inf, 0, W_window, W_now)
         self._episode = ca.Function(
             "episode",
             [x0, W_window, W_now],
-            [out[4][:, last], out[5][:, last], out[6][:, last]],
+            [out[4], out[5], out[6], out[7]],
             ["x0", "W_window", "W_now"],
-            ["J", "flags", "min_stage_cost"],
+            ["J", "flags", "min_stage_cost", "n_general_qp"],
         )
         self._batched: dict[int, ca.Function] = {}
 
@@ -172,16 +237,17 @@ class CompiledClosedLoop:
         idx = np.arange(T)[:, None] + np.arange(N)[None, :]
         return w[idx].reshape(T, N * nw).T, now
 
-    def run(self, x0s: Array, ws: Array, oracle: bool) -> tuple[Array, Array, Array]:
+    def run(self, x0s: Array, ws: Array, oracle: bool) -> tuple[Array, Array, Array, Array]:
         """Episodes from ``x0s`` (B, nx) under ``ws`` (B, n_steps + N - 1, nw).
 
         Returns:
-            ``J`` (B,), flagged steps (B,) and the smallest stage cost of each episode (B,).
+            ``J`` (B,), flagged steps (B,), the smallest stage cost of each episode (B,)
+            and the QPs that needed the general solver (B,).
         """
         B = x0s.shape[0]
         if B not in self._batched:
             self._batched[B] = self._episode.map(B)
         windows, now = zip(*(self._windows(w, oracle) for w in ws), strict=True)
         out = self._batched[B](x0s.T, np.hstack(windows), np.hstack(now))
-        J, flags, min_l = (np.asarray(o, dtype=float).ravel() for o in out)
-        return J, flags, min_l
+        J, flags, min_l, general = (np.asarray(o, dtype=float).ravel() for o in out)
+        return J, flags, min_l, general

@@ -15,6 +15,7 @@ __all__ = [
     "NoDataError",
     "ConformanceError",
     "IdentificationError",
+    "CompilationError",
     "InvalidArgumentError",
     "InvalidModelError",
     "TrainingAborted",
@@ -55,6 +56,10 @@ class ConformanceError(LitmusError, ValueError):
 
 class IdentificationError(LitmusError, RuntimeError):
     """The disturbance-set identification failed (LP failure or containment violated)."""
+
+
+class CompilationError(LitmusError, RuntimeError):
+    """Compiling generated C code failed (``jit=True`` without a working C compiler)."""
 
 
 class TrainingAborted(LitmusError, RuntimeError):

@@ -18,6 +18,7 @@ import numpy as np
 from gym_litmus.closed_loop import Loop, PendingScenarios, ScenarioResult
 from gym_litmus.errors import InvalidArgumentError
 from gym_litmus.identify import DisturbanceSet
+from gym_litmus.jit import resolve_jit
 from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.mpc import SolverName, SolverStats
 from gym_litmus.progress import progress_bar
@@ -113,6 +114,7 @@ def knowledge_advantage(
     max_batches: int = 50,
     solver: SolverName = "compiled",
     loop: Loop = "compiled",
+    jit: bool | None = None,
     executor: Executor | None = None,
     progress: bool | None = None,
 ) -> KnowledgeAdvantage:
@@ -132,6 +134,8 @@ def knowledge_advantage(
         loop: ``"compiled"`` (default: converged SQP, one CasADi call per batch),
             ``"rti"`` (one SQP iteration per step, fastest, may bias J slightly) or
             ``"stepwise"`` (the MPC called from Python every step).
+        jit: Compile the MPC's QP data to C (:mod:`gym_litmus.jit`): about 3x faster
+            loops, same kappa; ``None`` (default) does so if a C compiler is found.
         executor: Any ``concurrent.futures.Executor`` (a process pool, Dask's
             ``Client.get_executor(pure=False)``, ...); each batch is split into one chunk
             per worker. ``None`` runs here.
@@ -154,6 +158,7 @@ def knowledge_advantage(
         raise InvalidArgumentError(f"max_batches ({max_batches}) must be >= min_batches ({min_batches})")
     if not (np.isfinite(tol) and tol > 0):
         raise InvalidArgumentError(f"tol must be a positive number, got {tol!r}")
+    jit = resolve_jit(jit)
     root = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
     n_chunks = executor_workers(executor)
     results: list[ScenarioResult] = []
@@ -164,7 +169,9 @@ def knowledge_advantage(
 
     def submit(b: int) -> PendingScenarios:
         jobs = [(i, scenario_seed(root, i)) for i in range(b * batch_size, (b + 1) * batch_size)]
-        return PendingScenarios(model, task, W, jobs, solver=solver, loop=loop, executor=executor, n_chunks=n_chunks)
+        return PendingScenarios(
+            model, task, W, jobs, solver=solver, loop=loop, jit=jit, executor=executor, n_chunks=n_chunks
+        )
 
     # With an executor the next batch is already running while this one is judged, so
     # workers never wait on the convergence test; its results are used only if needed.

@@ -11,13 +11,14 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal, Protocol, runtime_checkable
+from typing import Literal, Protocol, cast, runtime_checkable
 
 import casadi as ca
 import numpy as np
 import scipy.linalg
 
 from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, InvalidModelError
+from gym_litmus.fastcall import NumpyCall
 from gym_litmus.type_aliases import Array, StageCost, Symbolic, TerminalCost
 
 __all__ = [
@@ -325,6 +326,7 @@ class ModelFunctions:
         self.f = ca.Function("f", [x, u, w], [x_next], ["x", "u", "w"], ["x_next"])
         self.g = ca.Function("g", [x, u, w], [y], ["x", "u", "w"], ["y"])
         self.jac_f_w = ca.Function("jac_f_w", [x, u, w], [ca.jacobian(x_next, w)])
+        self._step = NumpyCall(ca.Function("f_dense", [x, u, w], [ca.densify(x_next)]))
         self.disturbance_matrix = self._additive_matrix(model, x_next, x, u, w)
 
     def _additive_matrix(self, model: ApproxModel, x_next: ca.SX, x: ca.SX, u: ca.SX, w: ca.SX) -> Array | None:
@@ -347,7 +349,7 @@ class ModelFunctions:
 
     def step(self, x: Array, u: Array, w: Array) -> Array:
         """Numeric ``f`` for one sample, as a flat float64 array."""
-        return np.asarray(self.f(x, u, w), dtype=float).ravel()
+        return cast(Array, self._step(x, u, w))
 
     def f_batch(self, X: Array, U: Array, W: Array) -> Array:
         """Numeric ``f`` for rows of ``X``, ``U``, ``W``; returns shape ``(n, nx)``."""

@@ -18,6 +18,7 @@ import numpy as np
 
 from gym_litmus.compiled import sqp_step_function
 from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, NonFiniteDataError
+from gym_litmus.jit import resolve_jit
 from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.nlp import MPCProblem
 from gym_litmus.type_aliases import Array, StateFn
@@ -39,6 +40,8 @@ class SolverStats:
         n_failed: Solves where every solver failed; the shifted previous plan was applied.
         n_flagged: Compiled steps flagged as failed or not converged.
         n_rerun: Scenarios re-run with the stepwise MPC because a compiled step was flagged.
+        n_general_qp: Compiled-loop QPs the Riccati fast path could not verify, solved by
+            the general QP solver instead (slower, same result).
         median_solve_ms: Median wall time of one solve, milliseconds (a timing, so it
             is left out of equality: the same seed gives equal stats).
     """
@@ -48,6 +51,7 @@ class SolverStats:
     n_failed: int = 0
     n_flagged: int = 0
     n_rerun: int = 0
+    n_general_qp: int = 0
     median_solve_ms: float = field(default=0.0, compare=False)
 
     @staticmethod
@@ -55,7 +59,8 @@ class SolverStats:
         """Combine stats of several runs (median weighted by solve count)."""
         n = sum(s.n_solves for s in stats)
         med = float(np.median(np.repeat([s.median_solve_ms for s in stats], [s.n_solves for s in stats]))) if n else 0.0
-        counts = {f: sum(getattr(s, f) for s in stats) for f in ("n_retried", "n_failed", "n_flagged", "n_rerun")}
+        fields = ("n_retried", "n_failed", "n_flagged", "n_rerun", "n_general_qp")
+        counts = {f: sum(getattr(s, f) for s in stats) for f in fields}
         return SolverStats(n, median_solve_ms=med, **counts)
 
 
@@ -69,6 +74,8 @@ class MPC:
             ``"compiled"`` (our SQP step as one CasADi Function, about 4x faster from
             Python; a flagged step is retried with sqpmethod, then IPOPT) or ``"ipopt"``.
         state_fn: Maps an observation to the model state in :meth:`predict`.
+        jit: For ``solver="compiled"``: compile the step's QP data to C
+            (:mod:`gym_litmus.jit`); ``None`` (default) does so if a C compiler is found.
 
     The SB3-style :meth:`predict` makes the nominal MPC a ``PolicyPredictor``, so
     ``stable_baselines3.common.evaluation.evaluate_policy`` can score it.
@@ -81,6 +88,7 @@ class MPC:
         *,
         solver: SolverName = "sqp",
         state_fn: StateFn | None = None,
+        jit: bool | None = None,
     ) -> None:
         self.fns = ModelFunctions(model)
         task = getattr(model, "task", None) if task is None else task
@@ -96,6 +104,7 @@ class MPC:
             if arr is not None and arr.shape != (dim,):
                 raise DimensionMismatchError(f"task.{name} has shape {arr.shape}, expected ({dim},) from the model")
         self.model, self.task, self.solver_name, self.state_fn = model, task, solver, state_fn
+        self.jit = resolve_jit(jit) and solver == "compiled"
         self.horizon = int(task.horizon)
         self._build()
         self._warm: dict[int, dict[str, Any]] = {}
@@ -124,9 +133,15 @@ class MPC:
         self._compiled = None
         if self.solver_name == "compiled":
             # One packed input and output: each numpy <-> CasADi conversion costs more than the arithmetic.
-            step = sqp_step_function(prob)
+            step = sqp_step_function(prob, jit=self.jit)
             ins = [ca.MX.sym(step.name_in(i), step.size_in(i)) for i in range(step.n_in())]
             self._compiled = ca.Function("sqp_step_packed", [ca.vertcat(*ins)], [ca.vertcat(*step(*ins))])
+            # CasADi's buffer interface reads and writes these arrays in place: no conversion per call.
+            self._packed_in = np.zeros(self._compiled.nnz_in(0))
+            self._packed_out = np.zeros(self._compiled.nnz_out(0))
+            self._buffer, self._evaluate = self._compiled.buffer()
+            self._buffer.set_arg(0, memoryview(self._packed_in))
+            self._buffer.set_res(0, memoryview(self._packed_out))
         self._lbz, self._ubz, self._sx, self._su = prob.lbz, prob.ubz, prob.sx, prob.su
         self._ng, self._nz = prob.ng, prob.nz
 
@@ -179,9 +194,11 @@ class MPC:
         )
         t0 = time.perf_counter()
         if self._compiled is not None:
-            out = np.asarray(self._compiled(np.concatenate([x, z0, lam_g0, lam_x0, w_flat]))).ravel()
             nu, nz, ng = self.fns.nu, self._nz, self._ng
-            if out[-1] == 1.0:  # the step's ok flag
+            self._packed_in[:] = np.concatenate([x, z0, lam_g0, lam_x0, w_flat])
+            self._evaluate()
+            out = self._packed_out.copy()
+            if out[-2] == 1.0:  # the step's ok flag (the last output counts general QPs)
                 self._warm[slot] = {
                     "z": out[nu : nu + nz],
                     "lam_g": out[nu + nz : nu + nz + ng],

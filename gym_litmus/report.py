@@ -41,6 +41,7 @@ class LitmusReport:
         seed: The root seed.
         versions: Package versions.
         env_id: The env's registered id, if any.
+        jit: Whether the MPC's QP data ran as compiled C (:mod:`gym_litmus.jit`).
     """
 
     knowledge: KnowledgeAdvantage
@@ -57,6 +58,7 @@ class LitmusReport:
     seed: int
     versions: dict[str, str]
     env_id: str | None = None
+    jit: bool = False
 
     # --- headline numbers ---------------------------------------------------------
     @property
@@ -170,6 +172,7 @@ class LitmusReport:
                     "n_samples": self.n_samples,
                     "solver_failures": k.solver.n_failed,
                     "median_solve_ms": k.solver.median_solve_ms,
+                    "jit": self.jit,
                     "seconds": self.timings["total"],
                     "seed": self.seed,
                 }
@@ -199,7 +202,8 @@ class LitmusReport:
             f"  data            {self.n_trajectories} trajectories, {self.n_samples} transitions, "
             f"X0 starts={self.initial_states_from_x0}",
             f"  MPC solves      {k.solver.n_solves} (median {k.solver.median_solve_ms:.3f} ms, "
-            f"{k.solver.n_retried} retried with IPOPT, {k.solver.n_failed} failed)",
+            f"{k.solver.n_retried} retried with IPOPT, {k.solver.n_failed} failed; "
+            f"{k.solver.n_general_qp} QPs off the Riccati path; compiled C={self.jit})",
             "  time            " + ", ".join(f"{name} {sec:.1f}s" for name, sec in t.items()),
             f"  seed            {self.seed}",
         ]

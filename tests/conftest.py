@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -12,6 +15,9 @@ from gym_litmus_envs.cartpole import CartPoleModel, cartpole_task
 
 
 def pytest_configure(config: pytest.Config) -> None:
+    # Compiled MPC code goes to a cache of this session, not the user's (workers and
+    # example subprocesses inherit the variable).
+    os.environ["GYM_LITMUS_CACHE"] = tempfile.mkdtemp(prefix="gym_litmus_jit_")
     try:  # two torch threads on two busy cores are up to 10x slower
         import torch
 

@@ -26,7 +26,7 @@ def test_converged_compiled_loop_equals_the_stepwise_mpc(scenarios):
     stepwise = ClosedLoopRunner(model, task)
     compiled = CompiledClosedLoop(model, task)
     for oracle in (False, True):
-        J, flags, low = compiled.run(x0s, ws, oracle)
+        J, flags, low, _ = compiled.run(x0s, ws, oracle)
         ref = [stepwise.episode_cost(x0, w, oracle) for x0, w in zip(x0s, ws, strict=True)]
         np.testing.assert_allclose(J, ref, rtol=1e-7)
         assert np.all(flags == 0) and np.all(low >= 0)
@@ -34,8 +34,8 @@ def test_converged_compiled_loop_equals_the_stepwise_mpc(scenarios):
 
 def test_rti_is_close_but_not_exact(scenarios):
     model, task, _, x0s, ws = scenarios
-    exact, _, _ = CompiledClosedLoop(model, task).run(x0s, ws, True)
-    rti, flags, _ = CompiledClosedLoop(model, task, iterations=1).run(x0s, ws, True)
+    exact, *_ = CompiledClosedLoop(model, task).run(x0s, ws, True)
+    rti, flags, *_ = CompiledClosedLoop(model, task, iterations=1).run(x0s, ws, True)
     assert np.all(flags == 0)
     np.testing.assert_allclose(rti, exact, rtol=1e-3)
 
@@ -44,7 +44,7 @@ def test_a_step_that_cannot_converge_is_flagged(scenarios):
     model, task, _, x0s, ws = scenarios
     # one iteration cannot reach a 1e-12 step from a cold start: every first step is flagged
     strict = CompiledClosedLoop(model, task, iterations=2, step_tol=1e-14, tol=1e-14)
-    _, flags, _ = strict.run(x0s, ws, False)
+    _, flags, *_ = strict.run(x0s, ws, False)
     assert np.all(flags >= 1)
 
 
@@ -56,8 +56,8 @@ def test_flagged_scenarios_are_rerun_stepwise_and_counted(scenarios, monkeypatch
     real = cl.CompiledClosedLoop.run
 
     def flag_everything(self, x0s, ws, oracle):
-        J, flags, low = real(self, x0s, ws, oracle)
-        return J, flags + 1, low
+        J, flags, low, general = real(self, x0s, ws, oracle)
+        return J, flags + 1, low, general
 
     kw = dict(seed=2, batch_size=3, min_batches=1, max_batches=1)
     reference = knowledge_advantage(model, W, task, loop="stepwise", **kw)
@@ -77,3 +77,99 @@ def test_kappa_from_compiled_loops_matches_stepwise(scenarios, loop):
     fast = knowledge_advantage(model, W, task, loop=loop, **kw)
     assert abs(fast.kappa - stepwise.kappa) < (1e-9 if loop == "compiled" else 1e-4)
     assert fast.solver.n_rerun == 0
+
+
+def _qp_at(prob, x0, lam_x_guess):
+    """The SQP's first QP from a cold start at x0, solved by qrqp and by the Riccati fast path."""
+    import casadi as ca
+
+    from gym_litmus.riccati import riccati_qp
+
+    lam_g, lam_x = ca.SX.sym("lam_g", prob.ng), ca.SX.sym("lam_x", prob.nz)
+    H, _ = ca.hessian(prob.f + ca.dot(lam_g, prob.g), prob.z)
+    grad, J = ca.gradient(prob.f, prob.z), ca.jacobian(prob.g, prob.z)
+    solution = riccati_qp(prob, prob.z, lam_x, H, grad, prob.g, J)
+    fast = ca.Function("fast", [prob.z, prob.p, lam_g, lam_x], list(solution))
+    data = ca.Function("data", [prob.z, prob.p, lam_g], [H, grad, prob.g, J])
+    z = prob.initial_guess(x0)
+    p = np.concatenate([x0, np.zeros(prob.p.numel() - x0.size)])
+    Hv, gv, cv, Jv = data(z, p, 0)
+    qp = ca.conic("qp", "qrqp", {"h": Hv.sparsity(), "a": Jv.sparsity()}, {"print_iter": False, "print_header": False})
+    ref = qp(h=Hv, g=gv, a=Jv, lba=-cv, uba=-cv, lbx=prob.lbz - z, ubx=prob.ubz - z)
+    d, lg, lx, ok = fast(z, p, 0, lam_x_guess(ref))
+    return ref, (np.asarray(d).ravel(), np.asarray(lg).ravel(), np.asarray(lx).ravel(), float(ok))
+
+
+@pytest.mark.parametrize("x0", [[0.05, 0.0, 0.05, 0.0], [0.0, 0.0, 0.6, 0.0]], ids=["free", "on-bounds"])
+def test_riccati_fast_path_solves_the_qp_exactly_when_it_verifies_its_guess(x0):
+    from gym_litmus.model import ModelFunctions
+    from gym_litmus.nlp import MPCProblem
+    from gym_litmus_envs.cartpole import CartPoleModel, cartpole_task
+
+    model = CartPoleModel()
+    prob = MPCProblem.build(ModelFunctions(model), cartpole_task(model, horizon=15))
+    ref, (d, lam_g, lam_x, ok) = _qp_at(prob, np.array(x0), lambda ref: np.asarray(ref["lam_x"]).ravel())
+    n_active = int(np.sum(np.asarray(ref["lam_x"]) != 0))
+    assert (n_active == 0) == (x0[2] < 0.1)  # the second state saturates the force
+    assert ok == 1.0
+    np.testing.assert_allclose(d, np.asarray(ref["x"]).ravel(), atol=1e-9)
+    np.testing.assert_allclose(lam_g, np.asarray(ref["lam_a"]).ravel(), atol=1e-8)
+    np.testing.assert_allclose(lam_x, np.asarray(ref["lam_x"]).ravel(), atol=1e-8)
+
+
+def test_riccati_fast_path_rejects_a_wrong_active_set():
+    from gym_litmus.model import ModelFunctions
+    from gym_litmus.nlp import MPCProblem
+    from gym_litmus_envs.cartpole import CartPoleModel, cartpole_task
+
+    model = CartPoleModel()
+    prob = MPCProblem.build(ModelFunctions(model), cartpole_task(model, horizon=15))
+    x0 = np.array([0.0, 0.0, 0.6, 0.0])
+    # guessing "no bound active" where bounds are active: infeasible, so not verified
+    _, (*_, ok) = _qp_at(prob, x0, lambda ref: np.zeros(prob.nz))
+    assert ok == 0.0
+    # guessing every input on its upper bound: some multiplier has the wrong sign
+    guess = np.concatenate([np.zeros(prob.nz - 15), np.ones(15)])
+    _, (*_, ok) = _qp_at(prob, np.array([0.05, 0.0, 0.05, 0.0]), lambda ref: guess)
+    assert ok == 0.0
+
+
+def test_compiled_c_gives_the_same_closed_loops_and_is_cached(scenarios, tmp_path, monkeypatch):
+    from gym_litmus.jit import compiler
+
+    if compiler() is None:
+        pytest.skip("no C compiler")
+    model, task, _, x0s, ws = scenarios
+    monkeypatch.setenv("GYM_LITMUS_CACHE", str(tmp_path))
+    vm = CompiledClosedLoop(model, task, jit=False).run(x0s, ws, True)
+    c = CompiledClosedLoop(model, task, jit=True).run(x0s, ws, True)
+    np.testing.assert_allclose(c[0], vm[0], rtol=1e-12)
+    assert np.array_equal(c[1], vm[1]) and np.array_equal(c[3], vm[3])
+    libs = sorted(tmp_path.glob("*.so"))
+    assert len(libs) == 1
+    stamp = libs[0].stat().st_mtime_ns
+    CompiledClosedLoop(model, task, jit=True)  # the same code again: loaded, not compiled
+    assert sorted(tmp_path.glob("*.so")) == libs and libs[0].stat().st_mtime_ns == stamp
+
+
+def test_jit_needs_a_compiler_and_a_clear_choice(monkeypatch):
+    from gym_litmus import CompilationError, InvalidArgumentError
+    from gym_litmus.jit import compile_function, resolve_jit
+
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    assert resolve_jit(None) is False
+    assert resolve_jit(True) is True
+    import casadi as ca
+
+    x = ca.SX.sym("x")
+    with pytest.raises(CompilationError, match="no C compiler"):
+        compile_function(ca.Function("f", [x], [2 * x]))
+    with pytest.raises(InvalidArgumentError, match="jit"):
+        resolve_jit("yes")
+
+
+def test_most_qps_take_the_riccati_path(scenarios):
+    model, task, _, x0s, ws = scenarios
+    _, _, _, general = CompiledClosedLoop(model, task).run(x0s, ws, False)
+    # cold starts and steps where the saturation changes need qrqp; the rest do not
+    assert np.all(general < 0.1 * 2 * task.n_steps)

@@ -59,3 +59,20 @@ def test_executor_worker_count():
     assert executor_workers(None) == 1
     with ThreadPoolExecutor(3) as pool:
         assert executor_workers(pool) == 3
+
+
+def test_a_worker_reuses_its_runners_without_unpickling_the_problem_again(problem, monkeypatch):
+    import pickle
+
+    import gym_litmus.closed_loop as cl
+
+    model, task, _ = problem
+    packed = cl._pack((model, task, "compiled", False))
+    assert isinstance(packed, bytes)
+    cl._LAST.clear()
+    first = cl._runners(packed)
+    real, loads = pickle.loads, []
+    monkeypatch.setattr(pickle, "loads", lambda b: loads.append(1) or real(b))
+    assert cl._runners(packed) is first and loads == []  # same bytes: no model constructor runs
+    other = cl._pack((model, task, "compiled", True))
+    assert cl._runners(other) is not first and loads == [1]
