@@ -63,3 +63,43 @@ def test_rdc_rejects_bad_input():
         rdc(np.array([1.0, np.nan, 2.0]), np.arange(3.0))
     with pytest.raises(DimensionMismatchError, match="rows"):
         rdc(np.arange(4.0), np.arange(5.0))
+
+
+def _reference_rdc(x, y, seed=0, k=20, s=1 / 6, rank_tol=1e-10):
+    """The definition written plainly on whole arrays: scipy ranks, full features, full SVDs."""
+    from scipy.stats import rankdata
+
+    rng = np.random.default_rng(seed)
+    bases = []
+    projections = [rng.standard_normal((a.shape[1] + 1, k)) * (s / (a.shape[1] + 1)) for a in (x, y)]
+    for a, p in zip((x, y), projections, strict=True):
+        c = np.column_stack([rankdata(a, axis=0) / a.shape[0], np.ones(a.shape[0])])
+        f = np.sin(c @ p)
+        ref = np.linalg.norm(f)
+        f = f - f.mean(axis=0)
+        u, sv, _ = np.linalg.svd(f, full_matrices=False)
+        bases.append(u[:, sv > rank_tol * ref])
+    return np.linalg.svd(bases[0].T @ bases[1], compute_uv=False)[0]
+
+
+@pytest.mark.parametrize("n", [300, 70_000])  # one block; several blocks in two threads
+def test_streaming_rdc_equals_the_plain_definition(n):
+    rng = np.random.default_rng(8)
+    x = rng.normal(size=(n, 3))
+    y = np.column_stack([np.tanh(x[:, 0]) + 0.5 * rng.normal(size=n), rng.integers(0, 5, size=n)])  # ties too
+    # not to round-off: the near-collinear directions kept (down to rank_tol) amplify it to ~1e-9
+    assert rdc(x, y, seed=2) == pytest.approx(_reference_rdc(x, y, seed=2), abs=1e-7)
+
+
+def test_blas_threads_restores_the_count():
+    from gym_litmus.blas import _FOUND, blas_threads
+
+    with blas_threads(1) as controlled:
+        pass
+    if not controlled:
+        pytest.skip("numpy's BLAS is not an OpenBLAS we can reach")
+    get, _ = _FOUND[0]
+    before = get()
+    with blas_threads(1):
+        assert get() == 1
+    assert get() == before
