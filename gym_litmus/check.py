@@ -68,6 +68,23 @@ def _check_stage_cost(fns: ModelFunctions, task: ControlTask, rng: np.random.Gen
         )
 
 
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Close a pool we made, stopping the speculative batch still running after convergence.
+
+    Left to finish, it would compete for the cores with the rest of the check (the RDC
+    took 4 s instead of 0.2 s after the CSTR's stepwise loops) and with whatever runs next.
+    """
+    if hasattr(pool, "terminate_workers"):  # Python >= 3.14
+        pool.terminate_workers()
+        return
+    workers = list((getattr(pool, "_processes", None) or {}).values())  # no public handle before 3.14
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in workers:
+        process.terminate()
+    for process in workers:
+        process.join()
+
+
 def check(
     env: gym.Env[Any, Any],
     model: ApproxModel | None = None,
@@ -211,8 +228,7 @@ def check(
     with contextlib.ExitStack() as stack:
         if executor is None and n_workers > 1:
             executor = ProcessPoolExecutor(n_workers)
-            # Do not wait for the speculative batch still running after convergence.
-            stack.callback(executor.shutdown, wait=False, cancel_futures=True)
+            stack.callback(_stop_pool, executor)
         knowledge = knowledge_advantage(
             model,
             ident.W,

@@ -13,6 +13,7 @@ under the same information as every other plan (our padding rule).
 from __future__ import annotations
 
 import pickle
+import threading
 import time
 from concurrent.futures import Executor, Future
 from dataclasses import dataclass
@@ -122,8 +123,18 @@ class _Runners:
         return self._compiled[iterations]
 
 
-# The last problem's runners in this process, so batches (and pool workers) build them once.
-_LAST: list[tuple[object, _Runners]] = []
+# The last problem's runners in this thread, so batches (and pool workers) build them once.
+class _LastRunners(threading.local):
+    """Per thread: a thread pool's workers must not share an MPC's warm starts and buffers."""
+
+    def __init__(self) -> None:
+        self.entry: list[tuple[object, _Runners]] = []
+
+    def clear(self) -> None:
+        self.entry.clear()
+
+
+_LAST = _LastRunners()
 
 
 #: What a chunk of scenarios runs on: (model, task, solver, jit), or that tuple pickled.
@@ -147,20 +158,20 @@ def _runners(problem: Problem | bytes) -> _Runners:
     """
     if isinstance(problem, bytes):
         key: object = problem
-        if _LAST and _LAST[0][0] == key:
-            return _LAST[0][1]
+        if _LAST.entry and _LAST.entry[0][0] == key:
+            return _LAST.entry[0][1]
         model, task, solver, jit = pickle.loads(problem)
     else:
         model, task, solver, jit = problem
         packed = _pack(problem)
         key = packed if isinstance(packed, bytes) else None  # None: match by identity below
-        if _LAST:
-            last_key, runners = _LAST[0]
+        if _LAST.entry:
+            last_key, runners = _LAST.entry[0]
             same = last_key == key if key is not None else (runners.model is model and runners.task is task)
             if same and runners.solver == solver and runners.jit == jit:
                 return runners
     runners = _Runners(model, task, solver, jit)
-    _LAST[:] = [(key, runners)]
+    _LAST.entry[:] = [(key, runners)]
     return runners
 
 
@@ -172,6 +183,7 @@ def _stepwise_chunk(runner: ClosedLoopRunner, W: DisturbanceSet, jobs: list[tupl
         after.n_solves - before.n_solves,
         after.n_retried - before.n_retried,
         after.n_failed - before.n_failed,
+        n_general_qp=after.n_general_qp - before.n_general_qp,
         median_solve_ms=after.median_solve_ms,
     )
     return results, stats

@@ -58,11 +58,11 @@ def sqp_step_function(
     Args:
         prob: The NLP.
         iterations: Most SQP iterations (1 = RTI).
-        fast_qp: Try the Riccati fast path before ``qrqp`` (no effect on the result).
-        jit: Compile the QP data and fast path to C.
         tol: Tolerance on the scaled shooting defect and on each QP's own constraints.
         step_tol: Converged once the last SQP step is below this (scaled units): with
             Newton-type convergence the remaining error is about its square.
+        fast_qp: Try the Riccati fast path before ``qrqp`` (no effect on the result).
+        jit: Compile the QP data and fast path to C (:func:`gym_litmus.jit.compile_function`).
     """
     if not (isinstance(iterations, int) and iterations >= 1):
         raise InvalidArgumentError(f"iterations must be an int >= 1, got {iterations!r}")
@@ -199,9 +199,10 @@ class CompiledClosedLoop:
         w_window, w_now = ca.MX.sym("w_window", nw * N), ca.MX.sym("w", nw)
         u, z_next, lam_g_next, lam_x_next, ok, n_general = sqp_step(x, z, lam_g, lam_x, w_window)
         ell = stage(x, u)
-        step = ca.Function(
+        step_ins = [x, z, lam_g, lam_x, cost, flags, min_stage, general, w_window, w_now]
+        active = ca.Function(
             "closed_loop_step",
-            [x, z, lam_g, lam_x, cost, flags, min_stage, general, w_window, w_now],
+            step_ins,
             [
                 fns.f(x, u, w_now),
                 z_next,
@@ -213,7 +214,11 @@ class CompiledClosedLoop:
                 general + n_general,
             ],
         )
-        loop = _repeat(step, task.n_steps, 8)
+        # After the first flagged step the episode is re-run stepwise anyway: skip the rest.
+        idle = ca.Function("flagged_step", step_ins, step_ins[:8])
+        step = ca.Function.conditional("maybe_step", [active], idle)
+        flagged_steps = ca.Function("closed_loop_step_or_skip", step_ins, step(ca.fmin(flags, 1), *step_ins))
+        loop = _repeat(flagged_steps, task.n_steps, 8)
         x0 = ca.MX.sym("x0", nx)
         W_window = ca.MX.sym("W_window", nw * N, task.n_steps)
         W_now = ca.MX.sym("W_now", nw, task.n_steps)

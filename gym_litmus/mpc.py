@@ -2,9 +2,10 @@
 
 One NLP serves both controllers of the knowledge-advantage test: the disturbance
 sequence over the horizon is a parameter, zero for the nominal MPC and the true
-future for the oracle. The default solver is CasADi's ``sqpmethod`` with the
-``qrqp`` QP solver on an SX graph (well under a millisecond per solve for cart pole);
-a solve that reports failure is retried with IPOPT, and both events are counted.
+future for the oracle. Solvers: CasADi's ``sqpmethod`` with the ``qrqp`` QP solver on
+an SX graph, our compiled SQP step (:mod:`gym_litmus.compiled`, called through CasADi's
+buffer interface, 0.07 ms per cart-pole solve with its C code), or IPOPT. A solve that
+fails falls back down that chain, and every event is counted.
 """
 
 from __future__ import annotations
@@ -109,7 +110,7 @@ class MPC:
         self._build()
         self._warm: dict[int, dict[str, Any]] = {}
         self._times: list[float] = []
-        self._n_solves = self._n_retried = self._n_failed = 0
+        self._n_solves = self._n_retried = self._n_failed = self._n_general = 0
 
     # --- construction -------------------------------------------------------------
     def _build(self) -> None:
@@ -198,7 +199,8 @@ class MPC:
             self._packed_in[:] = np.concatenate([x, z0, lam_g0, lam_x0, w_flat])
             self._evaluate()
             out = self._packed_out.copy()
-            if out[-2] == 1.0:  # the step's ok flag (the last output counts general QPs)
+            self._n_general += int(out[-1])  # QPs off the Riccati path
+            if out[-2] == 1.0:  # the step's ok flag
                 self._warm[slot] = {
                     "z": out[nu : nu + nz],
                     "lam_g": out[nu + nz : nu + nz + ng],
@@ -240,7 +242,9 @@ class MPC:
     def stats(self) -> SolverStats:
         """Counts and median time of the solves so far."""
         med = float(np.median(self._times) * 1e3) if self._times else 0.0
-        return SolverStats(self._n_solves, self._n_retried, self._n_failed, median_solve_ms=med)
+        return SolverStats(
+            self._n_solves, self._n_retried, self._n_failed, n_general_qp=self._n_general, median_solve_ms=med
+        )
 
     # --- SB3 PolicyPredictor ------------------------------------------------------
     def predict(

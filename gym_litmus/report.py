@@ -202,7 +202,7 @@ class LitmusReport:
             f"  data            {self.n_trajectories} trajectories, {self.n_samples} transitions, "
             f"X0 starts={self.initial_states_from_x0}",
             f"  MPC solves      {k.solver.n_solves} (median {k.solver.median_solve_ms:.3f} ms, "
-            f"{k.solver.n_retried} retried with IPOPT, {k.solver.n_failed} failed; "
+            f"{k.solver.n_retried} retried by a fallback solver, {k.solver.n_failed} failed; "
             f"{k.solver.n_general_qp} QPs off the Riccati path; compiled C={self.jit})",
             "  time            " + ", ".join(f"{name} {sec:.1f}s" for name, sec in t.items()),
             f"  seed            {self.seed}",

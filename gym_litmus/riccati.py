@@ -17,6 +17,8 @@ active set that changed, an indefinite Hessian) falls back to the general QP sol
 
 from __future__ import annotations
 
+from typing import Any
+
 import casadi as ca
 import numpy as np
 
@@ -88,10 +90,19 @@ def riccati_qp(
     if not _blocks_ok(prob, H, J):
         return None
     nx, nu, N = prob.fns.nx, prob.fns.nu, prob.horizon
-    X = lambda v, k: v[k * nx : (k + 1) * nx]  # noqa: E731 - slices of the stacked vectors
-    U = lambda v, k: v[nx * (N + 1) + k * nu : nx * (N + 1) + (k + 1) * nu]  # noqa: E731
-    xs = lambda k: slice(k * nx, (k + 1) * nx)  # noqa: E731
-    us = lambda k: slice(nx * (N + 1) + k * nu, nx * (N + 1) + (k + 1) * nu)  # noqa: E731
+
+    def xs(k: int) -> slice:  # state k in the stacked z = [X_0..X_N, U_0..U_{N-1}]
+        return slice(k * nx, (k + 1) * nx)
+
+    def us(k: int) -> slice:
+        return slice(nx * (N + 1) + k * nu, nx * (N + 1) + (k + 1) * nu)
+
+    def X(v: Any, k: int) -> Any:
+        return v[xs(k)]
+
+    def U(v: Any, k: int) -> Any:
+        return v[us(k)]
+
     lbz, ubz = ca.DM(prob.lbz), ca.DM(prob.ubz)
     lb_d, ub_d = lbz - z, ubz - z  # bounds on the step
 

@@ -73,6 +73,36 @@ def test_same_seed_gives_the_same_report():
     assert da == db
 
 
+def test_compiled_c_and_the_casadi_vm_give_the_same_report():
+    from gym_litmus.jit import compiler
+
+    if compiler() is None:
+        pytest.skip("no C compiler")
+
+    def run(jit):
+        env = gym.make("gym_litmus/CartPole-v0", scenario="velocity-noise")
+        task = env.unwrapped.approx_model.task.replace(n_steps=30, horizon=10)
+        kw = dict(SMALL, n_trajectories=2, max_batches=2, batch_size=2, tol=1.0)
+        return gym_litmus.check(env, task=task, seed=5, jit=jit, **kw)
+
+    vm, c = run(False), run(True)
+    assert (vm.jit, c.jit) == (False, True) and LitmusReport.from_json(c.to_json()).jit
+    assert c.kappa == pytest.approx(vm.kappa, abs=1e-12) and c.rho == pytest.approx(vm.rho, abs=1e-12)
+    assert c.W == vm.W and c.verdict == vm.verdict
+
+
+def test_its_own_process_pool_leaves_no_worker_running():
+    import multiprocessing
+
+    env = gym.make("gym_litmus/CartPole-v0", scenario="state-noise")
+    task = env.unwrapped.approx_model.task.replace(n_steps=200, horizon=10)
+    # stepwise loops: the speculative third batch takes ~1 s, so it is still running at the end
+    kw = dict(SMALL, n_trajectories=2, batch_size=8, min_batches=2, max_batches=6, tol=1.0, n_workers=2)
+    report = gym_litmus.check(env, task=task, seed=1, loop="stepwise", **kw)  # converges after 2 batches
+    assert report.knowledge.converged and report.n_scenarios == 16
+    assert multiprocessing.active_children() == []  # ... and was stopped
+
+
 def test_check_uses_the_episodes_a_wrapper_recorded(cartpole_model):
     env = LitmusWrapper(gym.make("gym_litmus/CartPole-v0", scenario="velocity-noise"), cartpole_model)
     mpc = gym_litmus.MPC(cartpole_model)
