@@ -32,8 +32,9 @@ args = parse_args(Args)
 Path(args.out).mkdir(parents=True, exist_ok=True)
 env = gym.make("gym_litmus/CSTR-v0")
 model = env.unwrapped.approx_model
-# Our compiled SQP takes full steps (no line search) and its QPs fail on this economic
-# cost; the flags would catch that and re-run every scenario stepwise, so go stepwise at once.
+# Our compiled SQP takes full steps (no line search) and some of its QPs fail on this
+# economic cost; a flagged episode stops early and is re-run stepwise, so going stepwise
+# at once is about 20 % faster here (and gives the same kappa).
 options = {"seed": args.seed, "n_trajectories": args.n_trajectories, "loop": "stepwise"}
 if args.quick:
     options.update(quick_check_options(model.task))

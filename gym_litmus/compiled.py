@@ -45,27 +45,32 @@ def sqp_step_function(
     tol: float = 1e-8,
     step_tol: float = 1e-4,
     *,
+    cold_iterations: int = 20,
     fast_qp: bool = True,
     jit: bool = False,
 ) -> ca.Function:
-    """One warm-started MPC solve: ``(x, z, lam_g, lam_x, w_window) -> (u, z+, lam_g+, lam_x+, ok, n_qp)``.
+    """One MPC solve: ``(x, z, lam_g, lam_x, w_window, cold) -> (u, z+, lam_g+, lam_x+, ok, n_qp)``.
 
     ``z``, ``lam_g`` and ``lam_x`` are the previous (scaled) plan and multipliers, already
     shifted; the outputs are this solve's, shifted for the next step. ``ok`` is 1 unless
     the step is flagged (see the module docstring); ``n_qp`` counts the QPs that needed
-    the general solver.
+    the general solver. ``cold = 1`` marks a solve without a real warm start (the first
+    of an episode), which may take up to ``cold_iterations``.
 
     Args:
         prob: The NLP.
-        iterations: Most SQP iterations (1 = RTI).
+        iterations: Most SQP iterations of a warm-started solve (1 = RTI).
         tol: Tolerance on the scaled shooting defect and on each QP's own constraints.
         step_tol: Converged once the last SQP step is below this (scaled units): with
             Newton-type convergence the remaining error is about its square.
+        cold_iterations: Most SQP iterations of a cold solve (``cold = 1``); a cold start
+            from a constant plan needs more than the shifted previous plan does.
         fast_qp: Try the Riccati fast path before ``qrqp`` (no effect on the result).
         jit: Compile the QP data and fast path to C (:func:`gym_litmus.jit.compile_function`).
     """
-    if not (isinstance(iterations, int) and iterations >= 1):
-        raise InvalidArgumentError(f"iterations must be an int >= 1, got {iterations!r}")
+    for name, n in (("iterations", iterations), ("cold_iterations", cold_iterations)):
+        if not (isinstance(n, int) and n >= 1):
+            raise InvalidArgumentError(f"{name} must be an int >= 1, got {n!r}")
     for name, v in (("tol", tol), ("step_tol", step_tol)):
         if not (np.isfinite(v) and v > 0):
             raise InvalidArgumentError(f"{name} must be positive, got {v!r}")
@@ -104,29 +109,20 @@ def sqp_step_function(
     # that a QP solver that stopped early (its iterate merely feasible) is caught too.
     stationarity = ca.norm_inf(ca.mtimes(H, d) + grad + ca.mtimes(A.T, lam_a) + lam_x)
     qp_residual = ca.fmax(ca.norm_inf(g + ca.mtimes(A, d)), stationarity / (1 + ca.norm_inf(grad)))
+    last_step, last_defect = ca.MX.sym("last_step"), ca.MX.sym("last_defect")
     iterate = ca.Function(
         "iterate",
-        [zi, pi, lgi, lxi],
+        [zi, pi, lgi, lxi, last_step, last_defect],
         [z_new, lam_a, lam_x, ca.norm_inf(d), qp_residual, ca.norm_inf(defects(z_new, pi)), 1 - verified],
     )
-    skip = ca.Function("skip", [zi, pi, lgi, lxi], [zi, lgi, lxi, 0, 0, ca.norm_inf(defects(zi, pi)), 0])
+    # Skipping passes everything through, the last step's size included: after
+    # convergence it is small, after an exhausted budget it is not, and the step is flagged.
+    skip = ca.Function("skip", [zi, pi, lgi, lxi, last_step, last_defect], [zi, lgi, lxi, last_step, 0, last_defect, 0])
     maybe_iterate = ca.Function.conditional("maybe_iterate", [iterate], skip)
 
     x, z_prev, w_window = ca.MX.sym("x", nx), ca.MX.sym("z", nz), ca.MX.sym("w_window", nw * N)
-    lam_g_prev, lam_x_prev = ca.MX.sym("lam_g", ng), ca.MX.sym("lam_x", nz)
-    p = ca.vertcat(x, w_window)
-    z = ca.vertcat(x / ca.DM(prob.sx), z_prev[nx:])
-    z, lam_g, lam_x, step_norm, qp_res, defect, n_general = iterate(z, p, lam_g_prev, lam_x_prev)
-    for _ in range(iterations - 1):
-        converged = ca.logic_and(step_norm <= step_tol, defect <= tol)  # 1 selects skip
-        z, lam_g, lam_x, step_norm, qp_res_i, defect, general_i = maybe_iterate(converged, z, p, lam_g, lam_x)
-        qp_res = ca.fmax(qp_res, qp_res_i)
-        n_general = n_general + general_i
-    u = ca.DM(prob.su) * z[prob.u0_slice]
-    ok = qp_res <= tol  # NaN compares False: a non-finite QP is flagged too
-    if iterations > 1:
-        ok = ca.logic_and(ok, ca.logic_and(step_norm <= step_tol, defect <= tol))
-    ok = ca.logic_and(ok, ca.norm_inf(u) < np.inf)
+    lam_g_prev, lam_x_prev, cold = ca.MX.sym("lam_g", ng), ca.MX.sym("lam_x", nz), ca.MX.sym("cold")
+    ins = [x, z_prev, lam_g_prev, lam_x_prev, w_window]
 
     def shift(v: ca.MX, with_inputs: bool = True) -> ca.MX:
         states = ca.vertcat(v[nx : nx * (N + 1)], v[nx * N : nx * (N + 1)])
@@ -134,11 +130,34 @@ def sqp_step_function(
             return states
         return ca.vertcat(states, v[nx * (N + 1) + nu :], v[nz - nu :])
 
+    def solve(budget: int, name: str) -> ca.Function:
+        """The solve with at most ``budget`` SQP iterations, unrolled."""
+        p = ca.vertcat(x, w_window)
+        z = ca.vertcat(x / ca.DM(prob.sx), z_prev[nx:])
+        z, lam_g, lam_x, step_norm, qp_res, defect, n_general = iterate(z, p, lam_g_prev, lam_x_prev, np.inf, np.inf)
+        for _ in range(budget - 1):
+            converged = ca.logic_and(step_norm <= step_tol, defect <= tol)  # 1 selects skip
+            z, lam_g, lam_x, step_norm, qp_res_i, defect, general_i = maybe_iterate(
+                converged, z, p, lam_g, lam_x, step_norm, defect
+            )
+            qp_res = ca.fmax(qp_res, qp_res_i)
+            n_general = n_general + general_i
+        u = ca.DM(prob.su) * z[prob.u0_slice]
+        ok = qp_res <= tol  # NaN compares False: a non-finite QP is flagged too
+        if iterations > 1:
+            ok = ca.logic_and(ok, ca.logic_and(step_norm <= step_tol, defect <= tol))
+        ok = ca.logic_and(ok, ca.norm_inf(u) < np.inf)
+        return ca.Function(name, ins, [u, shift(z), shift(lam_g, False), shift(lam_x), ok, n_general])
+
+    # Separate unrolled solves, so a warm step does not pay for the cold budget's skips.
+    either = ca.Function.conditional(
+        "warm_or_cold", [solve(iterations, "warm_solve")], solve(cold_iterations, "cold_solve")
+    )
     return ca.Function(
         "sqp_step",
-        [x, z_prev, lam_g_prev, lam_x_prev, w_window],
-        [u, shift(z), shift(lam_g, False), shift(lam_x), ok, n_general],
-        ["x", "z", "lam_g", "lam_x", "w_window"],
+        [*ins, cold],
+        either(cold, *ins),
+        ["x", "z", "lam_g", "lam_x", "w_window", "cold"],
         ["u", "z_next", "lam_g_next", "lam_x_next", "ok", "n_general_qp"],
     )
 
@@ -151,8 +170,7 @@ def _repeat(step: ca.Function, n: int, n_accum: int) -> ca.Function:
     them, about ``sqrt(n)`` steps each, keeps about ``2 sqrt(n)`` steps' worth.
     """
     inner_n = max(1, int(round(np.sqrt(n))))
-    while n % inner_n:  # a divisor of n near its square root
-        inner_n -= 1
+    blocks, rest = divmod(n, inner_n)
 
     def last_only(f: ca.Function, name: str) -> ca.Function:
         ins = [ca.MX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
@@ -160,7 +178,16 @@ def _repeat(step: ca.Function, n: int, n_accum: int) -> ca.Function:
         return ca.Function(name, ins, [o[:, -1] for o in outs])
 
     inner = last_only(step.mapaccum(f"{step.name()}_x{inner_n}", inner_n, n_accum), f"block{inner_n}")
-    return last_only(inner.mapaccum(f"block_x{n // inner_n}", n // inner_n, n_accum), "repeat")
+    parts = [(last_only(inner.mapaccum(f"block_x{blocks}", blocks, n_accum), "blocks"), blocks * inner_n)]
+    if rest:
+        parts.append((last_only(step.mapaccum(f"{step.name()}_x{rest}", rest, n_accum), "rest"), rest))
+    ins = [ca.MX.sym(step.name_in(i), step.sparsity_in(i)) for i in range(n_accum)]
+    per_step = [ca.MX.sym(step.name_in(i), step.size1_in(i), n) for i in range(n_accum, step.n_in())]
+    acc, col = list(ins), 0
+    for f, m in parts:
+        acc = f(*acc, *(v[:, col : col + m] for v in per_step))
+        col += m
+    return ca.Function("repeat", ins + per_step, acc)
 
 
 class CompiledClosedLoop:
@@ -172,6 +199,7 @@ class CompiledClosedLoop:
         iterations: Most SQP iterations per control step (1 = RTI).
         tol: See :func:`sqp_step_function`.
         step_tol: See :func:`sqp_step_function`.
+        cold_iterations: Most SQP iterations of each episode's first (cold) step.
         jit: See :func:`sqp_step_function`.
     """
 
@@ -183,23 +211,24 @@ class CompiledClosedLoop:
         iterations: int = 4,
         tol: float = 1e-8,
         step_tol: float = 1e-4,
+        cold_iterations: int = 20,
         jit: bool = False,
     ) -> None:
         self.fns = fns = ModelFunctions(model)
         self.task = task
         self.problem = prob = MPCProblem.build(fns, task)
         self.iterations = iterations
-        sqp_step = sqp_step_function(prob, iterations, tol, step_tol, jit=jit)
+        sqp_step = sqp_step_function(prob, iterations, tol, step_tol, cold_iterations=cold_iterations, jit=jit)
         nx, nu, nw, N, nz, ng = fns.nx, fns.nu, fns.nw, prob.horizon, prob.nz, prob.ng
         xs, us = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
         stage = ca.Function("l", [xs, us], [task.stage_cost(xs, us)])
 
         x, z, lam_g, lam_x = ca.MX.sym("x", nx), ca.MX.sym("z", nz), ca.MX.sym("lam_g", ng), ca.MX.sym("lam_x", nz)
         cost, flags, min_stage, general = ca.MX.sym("J"), ca.MX.sym("flags"), ca.MX.sym("min_l"), ca.MX.sym("n_qp")
-        w_window, w_now = ca.MX.sym("w_window", nw * N), ca.MX.sym("w", nw)
-        u, z_next, lam_g_next, lam_x_next, ok, n_general = sqp_step(x, z, lam_g, lam_x, w_window)
+        w_window, w_now, cold = ca.MX.sym("w_window", nw * N), ca.MX.sym("w", nw), ca.MX.sym("cold")
+        u, z_next, lam_g_next, lam_x_next, ok, n_general = sqp_step(x, z, lam_g, lam_x, w_window, cold)
         ell = stage(x, u)
-        step_ins = [x, z, lam_g, lam_x, cost, flags, min_stage, general, w_window, w_now]
+        step_ins = [x, z, lam_g, lam_x, cost, flags, min_stage, general, w_window, w_now, cold]
         active = ca.Function(
             "closed_loop_step",
             step_ins,
@@ -223,7 +252,8 @@ class CompiledClosedLoop:
         W_window = ca.MX.sym("W_window", nw * N, task.n_steps)
         W_now = ca.MX.sym("W_now", nw, task.n_steps)
         z0 = ca.vertcat(ca.repmat(x0 / ca.DM(prob.sx), N + 1), ca.DM(prob.initial_guess(np.zeros(nx))[nx * (N + 1) :]))
-        out = loop(x0, z0, ca.DM.zeros(ng), ca.DM.zeros(nz), 0, 0, np.inf, 0, W_window, W_now)
+        first = ca.DM(np.eye(1, task.n_steps))  # the first step starts cold
+        out = loop(x0, z0, ca.DM.zeros(ng), ca.DM.zeros(nz), 0, 0, np.inf, 0, W_window, W_now, first)
         self._episode = ca.Function(
             "episode",
             [x0, W_window, W_now],

@@ -70,12 +70,19 @@ def compile_function(fn: ca.Function) -> ca.Function:
     folder = cache_dir()
     target = folder / f"{name}_{key}.so"
     if not target.exists():
-        folder.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=folder) as tmp:
-            src, lib = Path(tmp) / f"{name}.c", Path(tmp) / f"{name}.so"
-            src.write_text(code)
-            run = subprocess.run([cc, *FLAGS, str(src), "-o", str(lib), "-lm"], capture_output=True, text=True)
-            if run.returncode != 0:
-                raise CompilationError(f"{cc} failed on the code of {name!r} ({run.returncode}): {run.stderr[-2000:]}")
-            os.replace(lib, target)  # atomic: a concurrent worker sees the whole file or none
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryDirectory(dir=folder, prefix="build-") as tmp:
+                src, lib = Path(tmp) / f"{name}.c", Path(tmp) / f"{name}.so"
+                src.write_text(code)
+                run = subprocess.run([cc, *FLAGS, str(src), "-o", str(lib), "-lm"], capture_output=True, text=True)
+                if run.returncode != 0:
+                    raise CompilationError(
+                        f"{cc} failed on the code of {name!r} ({run.returncode}): {run.stderr[-2000:]}"
+                    )
+                os.replace(lib, target)  # atomic: a concurrent worker sees the whole file or none
+        except OSError as exc:
+            raise CompilationError(
+                f"cannot build in the compile cache {str(folder)!r} ({exc}); set GYM_LITMUS_CACHE or pass jit=False"
+            ) from exc
     return ca.external(name, str(target))

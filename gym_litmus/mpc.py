@@ -196,7 +196,8 @@ class MPC:
         t0 = time.perf_counter()
         if self._compiled is not None:
             nu, nz, ng = self.fns.nu, self._nz, self._ng
-            self._packed_in[:] = np.concatenate([x, z0, lam_g0, lam_x0, w_flat])
+            cold = 1.0 if warm is None else 0.0  # a first solve may take more SQP iterations
+            self._packed_in[:] = np.concatenate([x, z0, lam_g0, lam_x0, w_flat, [cold]])
             self._evaluate()
             out = self._packed_out.copy()
             self._n_general += int(out[-1])  # QPs off the Riccati path

@@ -173,3 +173,30 @@ def test_most_qps_take_the_riccati_path(scenarios):
     _, _, _, general = CompiledClosedLoop(model, task).run(x0s, ws, False)
     # cold starts and steps where the saturation changes need qrqp; the rest do not
     assert np.all(general < 0.1 * 2 * task.n_steps)
+
+
+def test_an_unwritable_cache_is_a_clear_error(tmp_path, monkeypatch):
+    import casadi as ca
+
+    from gym_litmus import CompilationError
+    from gym_litmus.jit import compile_function, compiler
+
+    if compiler() is None:
+        pytest.skip("no C compiler")
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    monkeypatch.setenv("GYM_LITMUS_CACHE", str(blocker / "cache"))  # a folder under a file
+    x = ca.SX.sym("x")
+    with pytest.raises(CompilationError, match="GYM_LITMUS_CACHE"):
+        compile_function(ca.Function("f", [x], [2 * x]))
+
+
+def test_the_cold_first_step_gets_its_own_iteration_budget(scenarios):
+    model, task, _, x0s, ws = scenarios
+    # two iterations are enough once warm, not from the cold start of an episode
+    _, flags, *_ = CompiledClosedLoop(model, task, iterations=2, cold_iterations=2).run(x0s, ws, False)
+    assert np.all(flags == 1)
+    J, flags, *_ = CompiledClosedLoop(model, task, iterations=2, cold_iterations=20).run(x0s, ws, False)
+    assert np.all(flags == 0)
+    exact, *_ = CompiledClosedLoop(model, task).run(x0s, ws, False)
+    np.testing.assert_allclose(J, exact, rtol=1e-9)
