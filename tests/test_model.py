@@ -106,3 +106,32 @@ def test_casadi_symbols_and_numbers_give_the_same_cost():
     f = ca.Function("c", [x, u], [cost(x, u)])
     assert float(f([2.0, 1.0], [2.0])) == pytest.approx(1 + 2 + 2)
     assert float(cost(ca.DM([2.0, 1.0]))) == pytest.approx(3.0)
+
+
+def test_numpy_call_matches_the_function_and_survives_pickling():
+    import copy
+    import pickle
+
+    import casadi as ca
+    import gymnasium as gym
+
+    from gym_litmus import InvalidArgumentError
+    from gym_litmus.fastcall import NumpyCall
+
+    x, u = ca.SX.sym("x", 3), ca.SX.sym("u")
+    f = ca.Function("f", [x, u], [ca.vertcat(ca.sin(x[0]) * u, x[1] + x[2]), ca.dot(x, x)])
+    call = NumpyCall(f)
+    xv, uv = np.array([0.3, -1.0, 2.0]), 0.7
+    ref = [np.asarray(o).ravel() for o in f(xv, uv)]
+    for c in (call, pickle.loads(pickle.dumps(call))):
+        out = c(xv, uv)
+        for a, b in zip(out, ref, strict=True):
+            np.testing.assert_array_equal(a, b)
+    out[0][0] = 99.0  # results are copies, not views of the buffers
+    np.testing.assert_array_equal(call(xv, uv)[0], ref[0])
+    with pytest.raises(InvalidArgumentError, match="dense"):
+        NumpyCall(ca.Function("g", [x], [ca.SX(ca.Sparsity.diag(3), x)]))
+    env = gym.make("gym_litmus/CartPole-v0")
+    env.reset(seed=0)
+    clone = copy.deepcopy(env.unwrapped)  # an env holding NumpyCalls still copies
+    assert clone.step(np.array([1.0], dtype=np.float32))[1] == env.unwrapped.step(np.array([1.0], dtype=np.float32))[1]
