@@ -33,7 +33,7 @@ from gym_litmus.errors import InvalidArgumentError
 from gym_litmus.jit import compile_function
 from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.nlp import MPCProblem
-from gym_litmus.riccati import riccati_qp
+from gym_litmus.riccati import finite, riccati_qp
 from gym_litmus.type_aliases import Array
 
 __all__ = ["CompiledClosedLoop", "sqp_step_function"]
@@ -81,8 +81,15 @@ def sqp_step_function(
     grad_sx, jac_sx = ca.gradient(prob.f, prob.z), ca.jacobian(prob.g, prob.z)
     fast = riccati_qp(prob, prob.z, lam_x_sx, hess, grad_sx, prob.g, jac_sx) if fast_qp else None
     fast_out = list(fast) if fast is not None else [ca.SX.zeros(nz), ca.SX.zeros(ng), ca.SX.zeros(nz), ca.SX(0)]
+    # A non-finite QP (the plant diverged, or the model is NaN there) must not reach qrqp,
+    # which raises on NaN bounds: it takes the fast path's (non-finite) result and is flagged.
+    sane = ca.logic_and(ca.logic_and(finite(prob.z), finite(hess)), ca.logic_and(finite(grad_sx), finite(prob.g)))
+    use_fast = ca.logic_or(fast_out[3], ca.logic_not(sane))
     qp_data = ca.Function(  # cse: the Riccati sweep repeats products (13 % fewer instructions, faster compile)
-        "qp_data", [prob.z, prob.p, lam_g_sx, lam_x_sx], [hess, grad_sx, prob.g, jac_sx, *fast_out], {"cse": True}
+        "qp_data",
+        [prob.z, prob.p, lam_g_sx, lam_x_sx],
+        [hess, grad_sx, prob.g, jac_sx, *fast_out[:3], use_fast, fast_out[3]],
+        {"cse": True},
     )
     if jit:
         qp_data = compile_function(qp_data)
@@ -104,8 +111,8 @@ def sqp_step_function(
     zi, pi = ca.MX.sym("z", nz), ca.MX.sym("p", prob.p.numel())
     lgi, lxi = ca.MX.sym("lam_g", ng), ca.MX.sym("lam_x", nz)
     lbz, ubz = ca.DM(prob.lbz), ca.DM(prob.ubz)
-    H, grad, g, A, d_fast, lam_a_fast, lam_x_fast, verified = qp_data(zi, pi, lgi, lxi)
-    d, lam_a, lam_x = solve_qp(verified, H, grad, A, g, lbz - zi, ubz - zi, lxi, lgi, d_fast, lam_a_fast, lam_x_fast)
+    H, grad, g, A, d_fast, lam_a_fast, lam_x_fast, use_fast, verified = qp_data(zi, pi, lgi, lxi)
+    d, lam_a, lam_x = solve_qp(use_fast, H, grad, A, g, lbz - zi, ubz - zi, lxi, lgi, d_fast, lam_a_fast, lam_x_fast)
     z_new = zi + d
     # The QP's own KKT conditions: primal (linearised constraints) and stationarity, so
     # that a QP solver that stopped early (its iterate merely feasible) is caught too.
@@ -145,10 +152,10 @@ def sqp_step_function(
             qp_res = ca.fmax(qp_res, qp_res_i)
             n_general = n_general + general_i
         u = ca.DM(prob.su) * z[prob.u0_slice]
-        ok = qp_res <= tol  # NaN compares False: a non-finite QP is flagged too
+        ok = qp_res <= tol  # norm_inf skips NaN (fmax), hence the separate finiteness test below
         if iterations > 1:
             ok = ca.logic_and(ok, ca.logic_and(step_norm <= step_tol, defect <= tol))
-        ok = ca.logic_and(ok, ca.norm_inf(u) < np.inf)
+        ok = ca.logic_and(ok, finite(z))  # NaN multipliers make the next QP non-finite: flagged there
         return ca.Function(name, ins, [u, shift(z), shift(lam_g, False), shift(lam_x), ok, n_general])
 
     # Separate unrolled solves, so a warm step does not pay for the cold budget's skips.

@@ -24,7 +24,7 @@ import numpy as np
 
 from gym_litmus.nlp import MPCProblem
 
-__all__ = ["riccati_qp"]
+__all__ = ["finite", "riccati_qp"]
 
 
 def _ldl_solve(M: ca.SX, rhs: ca.SX) -> tuple[ca.SX, list[ca.SX]]:
@@ -48,6 +48,14 @@ def _ldl_solve(M: ca.SX, rhs: ca.SX) -> tuple[ca.SX, list[ca.SX]]:
             x[i] = y[i] / D[i] - sum((L[k][i] * x[k] for k in range(i + 1, n)), ca.SX(0.0))
         cols.append(ca.vertcat(*x))
     return ca.horzcat(*cols), D
+
+
+def finite(v: ca.SX | ca.MX) -> ca.SX | ca.MX:
+    """1 if every element of ``v`` is finite (a NaN or inf makes the sum non-finite).
+
+    Not ``norm_inf(v) < inf``: CasADi reduces with fmax, which skips NaN.
+    """
+    return ca.fabs(ca.sum1(ca.vec(v))) < np.inf
 
 
 def _blocks_ok(prob: MPCProblem, H: ca.SX, J: ca.SX) -> bool:
@@ -169,8 +177,9 @@ def riccati_qp(
     # Free inputs carry no bound multiplier (their mu is round-off); states none by the guess.
     lam_x = ca.vertcat(ca.SX.zeros(nx * (N + 1)), *[(1 - free[k]) * mu_u[k] for k in range(N)])
 
-    # Verification: convexity, primal feasibility, dual signs.
-    checks = [piv > 0 for piv in pivots]
+    # Verification: convexity, primal feasibility, dual signs, and nothing NaN or inf
+    # (each check is a comparison, false for NaN, and-chained below: no fmin/fmax).
+    checks = [piv > 0 for piv in pivots] + [finite(d), finite(lam_g), finite(lam_x)]
     slack = 1e-12
     for k in range(N):
         checks.append(ca.logic_and(du[k] >= U(lb_d, k) - slack, du[k] <= U(ub_d, k) + slack))

@@ -200,3 +200,24 @@ def test_the_cold_first_step_gets_its_own_iteration_budget(scenarios):
     assert np.all(flags == 0)
     exact, *_ = CompiledClosedLoop(model, task).run(x0s, ws, False)
     np.testing.assert_allclose(J, exact, rtol=1e-9)
+
+
+def test_a_non_finite_step_is_flagged_not_raised():
+    import casadi as ca
+
+    from gym_litmus.compiled import sqp_step_function
+    from gym_litmus.model import ModelFunctions
+    from gym_litmus.nlp import MPCProblem
+    from gym_litmus.riccati import finite
+    from gym_litmus_envs.cartpole import CartPoleModel, cartpole_task
+
+    v = ca.MX.sym("v", 3)
+    check = ca.Function("check", [v], [finite(v), ca.norm_inf(v) < np.inf])
+    assert [float(o) for o in check(ca.DM([np.nan, 0, 0]))] == [0.0, 1.0]  # norm_inf skips NaN
+    assert float(check(ca.DM([np.inf, 0, 0]))[0]) == 0.0 and float(check(ca.DM([1, 2, 3]))[0]) == 1.0
+    model = CartPoleModel()
+    prob = MPCProblem.build(ModelFunctions(model), cartpole_task(model, horizon=10))
+    step = sqp_step_function(prob)
+    z0, zeros = prob.initial_guess(np.zeros(4)), (np.zeros(prob.ng), np.zeros(prob.nz), np.zeros(40))
+    assert float(step(np.array([0.1, 0, 0.1, 0]), z0, *zeros, 1)[4]) == 1.0
+    assert float(step(np.array([np.nan, 0, 0.1, 0]), z0, *zeros, 1)[4]) == 0.0  # qrqp would raise on it
