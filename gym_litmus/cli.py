@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 import time
 from pathlib import Path
@@ -44,6 +45,8 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    logging.basicConfig(format="  %(message)s")  # say so when the one-time C compile runs
+    logging.getLogger("gym_litmus").setLevel(logging.INFO)
     scenarios = args.scenario or DEFAULT_SCENARIOS.get(args.env, (None,))
     options: dict[str, object] = {
         "seed": args.seed,

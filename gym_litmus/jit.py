@@ -14,6 +14,7 @@ Whether code was compiled is the caller's choice (``jit=True/False``) or, with
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import shutil
 import subprocess
@@ -25,6 +26,8 @@ import casadi as ca
 from gym_litmus.errors import CompilationError, InvalidArgumentError
 
 __all__ = ["cache_dir", "compile_function", "compiler", "resolve_jit"]
+
+_log = logging.getLogger(__name__)
 
 #: Optimisation flags: -O1 compiles in a few seconds and runs within ~10 % of -O2 on this code.
 FLAGS = ("-O1", "-shared", "-fPIC")
@@ -70,6 +73,7 @@ def compile_function(fn: ca.Function) -> ca.Function:
     folder = cache_dir()
     target = folder / f"{name}_{key}.so"
     if not target.exists():
+        _log.info("compiling %s to C (%d instructions), once: cached in %s", name, fn.n_instructions(), folder)
         try:
             folder.mkdir(parents=True, exist_ok=True)
             with tempfile.TemporaryDirectory(dir=folder, prefix="build-") as tmp:

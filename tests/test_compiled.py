@@ -221,3 +221,24 @@ def test_a_non_finite_step_is_flagged_not_raised():
     z0, zeros = prob.initial_guess(np.zeros(4)), (np.zeros(prob.ng), np.zeros(prob.nz), np.zeros(40))
     assert float(step(np.array([0.1, 0, 0.1, 0]), z0, *zeros, 1)[4]) == 1.0
     assert float(step(np.array([np.nan, 0, 0.1, 0]), z0, *zeros, 1)[4]) == 0.0  # qrqp would raise on it
+
+
+def test_the_fast_path_does_not_change_the_step():
+    from gym_litmus.compiled import sqp_step_function
+    from gym_litmus.model import ModelFunctions
+    from gym_litmus.nlp import MPCProblem
+    from gym_litmus_envs.cartpole import CartPoleModel, cartpole_task
+
+    model = CartPoleModel()
+    prob = MPCProblem.build(ModelFunctions(model), cartpole_task(model, horizon=10))
+    steps = [sqp_step_function(prob, fast_qp=fast) for fast in (True, False)]
+    x, w = np.array([0.0, 0.0, 0.5, 0.0]), np.zeros(40)  # saturates the force at first
+    state = [(prob.initial_guess(x), np.zeros(prob.ng), np.zeros(prob.nz))] * 2
+    for k in range(30):
+        outs = [step(x, *s, w, float(k == 0)) for step, s in zip(steps, state, strict=True)]
+        (u_fast, *rest_fast), (u_qp, *rest_qp) = outs
+        assert float(rest_fast[3]) == 1.0 and float(rest_qp[3]) == 1.0
+        np.testing.assert_allclose(np.asarray(u_fast), np.asarray(u_qp), atol=1e-9)
+        state = [tuple(np.asarray(v).ravel() for v in o[1:4]) for o in outs]
+        x = model.f(x, np.asarray(u_fast).ravel(), np.zeros(4)).full().ravel()
+    assert float(outs[1][4]) > 0  # without the fast path every QP goes to qrqp
