@@ -242,3 +242,22 @@ def test_the_fast_path_does_not_change_the_step():
         state = [tuple(np.asarray(v).ravel() for v in o[1:4]) for o in outs]
         x = model.f(x, np.asarray(u_fast).ravel(), np.zeros(4)).full().ravel()
     assert float(outs[1][4]) > 0  # without the fast path every QP goes to qrqp
+
+
+def test_two_compiled_problems_in_one_process_keep_their_own_code(scenarios, double_integrator, tmp_path, monkeypatch):
+    from gym_litmus.jit import compiler
+
+    if compiler() is None:
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("GYM_LITMUS_CACHE", str(tmp_path))
+    model, task, _, x0s, ws = scenarios
+    di, di_task = double_integrator, double_integrator.task
+    rng = np.random.default_rng(0)
+    di_x0 = rng.uniform(-0.5, 0.5, size=(3, 2))
+    di_w = rng.uniform(-0.01, 0.01, size=(3, di_task.n_steps + di_task.horizon - 1, 2))
+    c_cart, c_di = CompiledClosedLoop(model, task, jit=True), CompiledClosedLoop(di, di_task, jit=True)
+    assert len(list(tmp_path.glob("*.so"))) == 2  # both named qp_data inside
+    np.testing.assert_allclose(
+        c_di.run(di_x0, di_w, True)[0], CompiledClosedLoop(di, di_task).run(di_x0, di_w, True)[0]
+    )
+    np.testing.assert_allclose(c_cart.run(x0s, ws, True)[0], CompiledClosedLoop(model, task).run(x0s, ws, True)[0])
