@@ -6,19 +6,21 @@ the Lagrangian, linearised constraints), warm-started from the previous plan and
 multipliers shifted by one step. Each QP is solved by the verified Riccati fast path of
 :mod:`gym_litmus.riccati`, or by ``qrqp`` where that path cannot verify its active set
 (a CasADi conditional runs only the branch taken). Once converged, the remaining
-iterations are skipped at run time, so a warm-started step usually costs two. With
+iterations are skipped at run time, so a warm-started step usually costs two; a cold
+solve (the first of an episode) has its own, larger budget in a separate branch. With
 ``jit=True`` the QP data and the fast path are compiled to C (:mod:`gym_litmus.jit`).
 
 :class:`CompiledClosedLoop` puts that step, the stage cost and the plant (the model
-with the scenario's ``w``) into a ``mapaccum`` over the control steps, and maps the
-episode over a batch of scenarios: a batch of closed loops costs one call from Python.
+with the scenario's ``w``) into a nested ``mapaccum`` over the control steps, and maps
+the episode over a batch of scenarios: a batch of closed loops costs one call from Python.
 
-Failures are detected inside the graph: a step is *flagged* when its result is not
-finite, when a QP did not satisfy its own KKT conditions (linearised constraints and
-stationarity, relative to the gradient), or (with more than
-one iteration) when the plan has not converged (scaled shooting defect above ``tol``
-or last SQP step above ``step_tol``). Callers re-run flagged work with the stepwise
-solver (sqpmethod with an IPOPT retry) and count it, so flags cost time, not accuracy.
+Failures are detected inside the graph: a step is *flagged* when its QP data or result
+is not finite (tested by sums: CasADi's ``norm_inf`` skips NaN), when a QP did not
+satisfy its own KKT conditions (linearised constraints and stationarity, relative to
+the gradient), or (with more than one iteration) when the plan has not converged
+(scaled shooting defect above ``tol`` or last SQP step above ``step_tol``). An episode
+skips its steps after the first flag; callers re-run flagged scenarios with the stepwise
+solver (sqpmethod with an IPOPT retry) and count them, so flags cost time, not accuracy.
 
 With ``iterations=1`` this is the real-time iteration (RTI): the fastest, converged
 only along the trajectory, which can bias J slightly. It is flagged only for failure.

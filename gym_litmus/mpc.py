@@ -39,7 +39,8 @@ class SolverStats:
         n_retried: Solves where the first solver failed and a fallback was tried (the
             compiled step falls back to sqpmethod, sqpmethod to IPOPT).
         n_failed: Solves where every solver failed; the shifted previous plan was applied.
-        n_flagged: Compiled steps flagged as failed or not converged.
+        n_flagged: Compiled closed-loop episodes stopped at a step flagged as failed or
+            not converged (an episode skips its remaining steps after its first flag).
         n_rerun: Scenarios re-run with the stepwise MPC because a compiled step was flagged.
         n_general_qp: Compiled-loop QPs the Riccati fast path could not verify, solved by
             the general QP solver instead (slower, same result).
