@@ -60,7 +60,8 @@ def compile_function(fn: ca.Function) -> ca.Function:
     """``fn`` compiled to C and loaded back (from the cache when the same code was compiled before).
 
     Raises:
-        CompilationError: No C compiler was found, or it failed (its output is included).
+        CompilationError: No C compiler was found, it failed (its output is included), the
+            cache cannot be written, or the compiled library cannot be loaded.
     """
     cc = compiler()
     if cc is None:
@@ -89,4 +90,10 @@ def compile_function(fn: ca.Function) -> ca.Function:
             raise CompilationError(
                 f"cannot build in the compile cache {str(folder)!r} ({exc}); set GYM_LITMUS_CACHE or pass jit=False"
             ) from exc
-    return ca.external(name, str(target))
+    try:
+        return ca.external(name, str(target))
+    except RuntimeError as exc:  # e.g. a cache on a noexec mount, or a damaged file
+        raise CompilationError(
+            f"cannot load the compiled {name!r} from {str(target)!r} ({str(exc).splitlines()[-1]}); "
+            "delete the file, set GYM_LITMUS_CACHE elsewhere, or pass jit=False"
+        ) from exc

@@ -261,3 +261,21 @@ def test_two_compiled_problems_in_one_process_keep_their_own_code(scenarios, dou
         c_di.run(di_x0, di_w, True)[0], CompiledClosedLoop(di, di_task).run(di_x0, di_w, True)[0]
     )
     np.testing.assert_allclose(c_cart.run(x0s, ws, True)[0], CompiledClosedLoop(model, task).run(x0s, ws, True)[0])
+
+
+def test_a_damaged_cached_library_is_a_clear_error(tmp_path, monkeypatch):
+    import casadi as ca
+
+    from gym_litmus import CompilationError
+    from gym_litmus.jit import compile_function, compiler
+
+    if compiler() is None:
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("GYM_LITMUS_CACHE", str(tmp_path))
+    x = ca.SX.sym("x")
+    f = ca.Function("f", [x], [3 * x])
+    assert float(compile_function(f)(2.0)) == 6.0
+    (lib,) = tmp_path.glob("*.so")
+    lib.write_bytes(b"not a shared library")
+    with pytest.raises(CompilationError, match="delete the file"):
+        compile_function(f)
