@@ -90,7 +90,7 @@ def sqp_step_function(
     qp_data = ca.Function(  # cse: the Riccati sweep repeats products (13 % fewer instructions, faster compile)
         "qp_data",
         [prob.z, prob.p, lam_g_sx, lam_x_sx],
-        [hess, grad_sx, prob.g, jac_sx, *fast_out[:3], use_fast, fast_out[3]],
+        [hess, grad_sx, prob.g, jac_sx, *fast_out[:3], use_fast],
         {"cse": True},
     )
     if jit:
@@ -113,7 +113,7 @@ def sqp_step_function(
     zi, pi = ca.MX.sym("z", nz), ca.MX.sym("p", prob.p.numel())
     lgi, lxi = ca.MX.sym("lam_g", ng), ca.MX.sym("lam_x", nz)
     lbz, ubz = ca.DM(prob.lbz), ca.DM(prob.ubz)
-    H, grad, g, A, d_fast, lam_a_fast, lam_x_fast, use_fast, verified = qp_data(zi, pi, lgi, lxi)
+    H, grad, g, A, d_fast, lam_a_fast, lam_x_fast, use_fast = qp_data(zi, pi, lgi, lxi)
     d, lam_a, lam_x = solve_qp(use_fast, H, grad, A, g, lbz - zi, ubz - zi, lxi, lgi, d_fast, lam_a_fast, lam_x_fast)
     z_new = zi + d
     # The QP's own KKT conditions: primal (linearised constraints) and stationarity, so
@@ -124,7 +124,7 @@ def sqp_step_function(
     iterate = ca.Function(
         "iterate",
         [zi, pi, lgi, lxi, last_step, last_defect],
-        [z_new, lam_a, lam_x, ca.norm_inf(d), qp_residual, ca.norm_inf(defects(z_new, pi)), 1 - verified],
+        [z_new, lam_a, lam_x, ca.norm_inf(d), qp_residual, ca.norm_inf(defects(z_new, pi)), 1 - use_fast],
     )
     # Skipping passes everything through, the last step's size included: after
     # convergence it is small, after an exhausted budget it is not, and the step is flagged.

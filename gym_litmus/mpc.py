@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import casadi as ca
 import numpy as np
 
 from gym_litmus.compiled import sqp_step_function
 from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, NonFiniteDataError
+from gym_litmus.fastcall import NumpyCall
 from gym_litmus.jit import resolve_jit
 from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.nlp import MPCProblem
@@ -42,8 +43,8 @@ class SolverStats:
         n_flagged: Compiled closed-loop episodes stopped at a step flagged as failed or
             not converged (an episode skips its remaining steps after its first flag).
         n_rerun: Scenarios re-run with the stepwise MPC because a compiled step was flagged.
-        n_general_qp: Compiled-loop QPs the Riccati fast path could not verify, solved by
-            the general QP solver instead (slower, same result).
+        n_general_qp: QPs of the compiled SQP step that the Riccati fast path could not
+            verify, solved by the general QP solver instead (slower, same result).
         median_solve_ms: Median wall time of one solve, milliseconds (a timing, so it
             is left out of equality: the same seed gives equal stats).
     """
@@ -137,13 +138,9 @@ class MPC:
             # One packed input and output: each numpy <-> CasADi conversion costs more than the arithmetic.
             step = sqp_step_function(prob, jit=self.jit)
             ins = [ca.MX.sym(step.name_in(i), step.size_in(i)) for i in range(step.n_in())]
-            self._compiled = ca.Function("sqp_step_packed", [ca.vertcat(*ins)], [ca.vertcat(*step(*ins))])
-            # CasADi's buffer interface reads and writes these arrays in place: no conversion per call.
-            self._packed_in = np.zeros(self._compiled.nnz_in(0))
-            self._packed_out = np.zeros(self._compiled.nnz_out(0))
-            self._buffer, self._evaluate = self._compiled.buffer()
-            self._buffer.set_arg(0, memoryview(self._packed_in))
-            self._buffer.set_res(0, memoryview(self._packed_out))
+            self._compiled = NumpyCall(
+                ca.Function("sqp_step_packed", [ca.vertcat(*ins)], [ca.densify(ca.vertcat(*step(*ins)))])
+            )
         self._lbz, self._ubz, self._sx, self._su = prob.lbz, prob.ubz, prob.sx, prob.su
         self._ng, self._nz = prob.ng, prob.nz
 
@@ -198,9 +195,7 @@ class MPC:
         if self._compiled is not None:
             nu, nz, ng = self.fns.nu, self._nz, self._ng
             cold = 1.0 if warm is None else 0.0  # a first solve may take more SQP iterations
-            self._packed_in[:] = np.concatenate([x, z0, lam_g0, lam_x0, w_flat, [cold]])
-            self._evaluate()
-            out = self._packed_out.copy()
+            out = cast(Array, self._compiled(np.concatenate([x, z0, lam_g0, lam_x0, w_flat, [cold]])))
             self._n_general += int(out[-1])  # QPs off the Riccati path
             if out[-2] == 1.0:  # the step's ok flag
                 self._warm[slot] = {
