@@ -32,3 +32,17 @@ def quick_check_options(task, n_steps: int = 60) -> dict:
         "max_batches": 2,
         "n_workers": 1,
     }
+
+
+def gate_check_options(seed: int, quick: bool) -> dict:
+    """``check()`` options for the SB3-gate examples on the cart pole; tiny ones for ``--quick``."""
+    options: dict = {"seed": seed}
+    if quick:
+        import warnings
+
+        import gymnasium as gym
+
+        task = gym.make("gym_litmus/CartPole-v0").unwrapped.approx_model.task.replace(n_steps=100, horizon=15)
+        options.update(quick_check_options(task, n_steps=100), n_trajectories=4, batch_size=4)
+        warnings.simplefilter("ignore", RuntimeWarning)  # two kappa batches do not converge
+    return options

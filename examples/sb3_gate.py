@@ -7,13 +7,11 @@ python examples/sb3_gate.py --quick    # tiny settings, seconds
 from __future__ import annotations
 
 import json
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
-import gymnasium as gym
 import torch
-from _args import parse_args
+from _args import gate_check_options, parse_args
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
 
@@ -34,12 +32,9 @@ class Args:
 
 args = parse_args(Args)
 torch.set_num_threads(1)
-check_options: dict = {"seed": args.seed}
+check_options = gate_check_options(args.seed, args.quick)
 if args.quick:
     args.total_timesteps = 256
-    task = gym.make("gym_litmus/CartPole-v0").unwrapped.approx_model.task.replace(n_steps=100, horizon=15)
-    check_options.update(task=task, n_trajectories=4, batch_size=4, min_batches=2, max_batches=2, n_workers=1)
-    warnings.simplefilter("ignore", RuntimeWarning)  # two kappa batches do not converge
 
 rows = []
 for scenario in ("velocity-noise", "state-noise", "constant-bias"):

@@ -21,12 +21,13 @@ from gym_litmus.errors import (
     InvalidArgumentError,
     InvalidModelError,
     LitmusError,
+    LitmusWarning,
     NegativeCostError,
     NoDataError,
     NonFiniteDataError,
     TrainingAborted,
 )
-from gym_litmus.identify import DisturbanceSet, Identification, identify_disturbance_set
+from gym_litmus.identify import BoxConcentration, DisturbanceSet, Identification, identify_disturbance_set
 from gym_litmus.knowledge import KnowledgeAdvantage, knowledge_advantage
 from gym_litmus.learnability import Learnability, learnability
 from gym_litmus.model import (
@@ -40,8 +41,11 @@ from gym_litmus.model import (
     lqr_terminal_cost,
 )
 from gym_litmus.mpc import MPC, SolverStats
+from gym_litmus.preflight import ModelCheck, check_model
 from gym_litmus.rdc import rdc, rdc_permutation_null
 from gym_litmus.report import VERDICTS, LitmusReport
+from gym_litmus.reset import InitialStateSetter, ResetFn
+from gym_litmus.sanity import Sanity
 from gym_litmus.validate import ValidationResult, validate
 from gym_litmus.wrapper import LitmusWrapper
 
@@ -49,6 +53,13 @@ __version__ = "0.1.0"
 
 __all__ = [
     "check",
+    "check_model",
+    "ModelCheck",
+    "Sanity",
+    "InitialStateSetter",
+    "ResetFn",
+    "BoxConcentration",
+    "LitmusWarning",
     "validate",
     "ValidationResult",
     "LitmusWrapper",

@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import os
 import time
+import warnings
 from concurrent.futures import Executor, ProcessPoolExecutor
 from importlib import metadata
 from typing import Any
@@ -19,14 +20,17 @@ import numpy as np
 from gym_litmus.closed_loop import LOOPS, Loop
 from gym_litmus.collect import Behaviour, collect_trajectories
 from gym_litmus.data import Transitions
-from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, NegativeCostError
+from gym_litmus.errors import InvalidArgumentError, InvalidModelError, LitmusWarning
 from gym_litmus.identify import identify_disturbance_set
 from gym_litmus.jit import resolve_jit
 from gym_litmus.knowledge import knowledge_advantage
-from gym_litmus.learnability import learnability
+from gym_litmus.learnability import RESIDUALS, Residuals, learnability
 from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.mpc import SolverName, SolverStats
+from gym_litmus.preflight import check_model, resolve_task
 from gym_litmus.report import LitmusReport
+from gym_litmus.reset import ResetFn
+from gym_litmus.sanity import assess_sanity
 from gym_litmus.type_aliases import StateFn, WCenter
 from gym_litmus.wrapper import LitmusWrapper
 
@@ -43,29 +47,6 @@ def _versions() -> dict[str, str]:
         except metadata.PackageNotFoundError:
             out[name] = "not installed"
     return out
-
-
-def _check_stage_cost(fns: ModelFunctions, task: ControlTask, rng: np.random.Generator) -> None:
-    """Evaluate the stage cost on random points of X0 x U: reject a negative cost early."""
-    import casadi as ca
-
-    x, u = ca.SX.sym("x", fns.nx), ca.SX.sym("u", fns.nu)
-    try:
-        cost = ca.Function("l", [x, u], [task.stage_cost(x, u)])
-    except Exception as exc:
-        raise InvalidArgumentError(
-            f"task.stage_cost must accept CasADi symbols x ({fns.nx}), u ({fns.nu}): {exc!r}"
-        ) from exc
-    if cost.size_out(0) != (1, 1):
-        raise DimensionMismatchError(f"task.stage_cost must return a scalar, got shape {cost.size_out(0)}")
-    X = rng.uniform(task.array("x0_lb"), task.array("x0_ub"), size=(64, fns.nx))
-    U = rng.uniform(task.array("u_lb"), task.array("u_ub"), size=(64, fns.nu))
-    values = np.asarray(cost.map(64)(X.T, U.T)).ravel()
-    if np.any(values < 0):
-        i = int(np.argmin(values))
-        raise NegativeCostError(
-            f"task.stage_cost must be >= 0, got {values[i]!r} at x={X[i].tolist()}, u={U[i].tolist()}"
-        )
 
 
 def _stop_pool(pool: ProcessPoolExecutor) -> None:
@@ -95,7 +76,10 @@ def check(
     behaviour: Behaviour = "mpc",
     exploration_noise: float = 0.1,
     state_fn: StateFn | None = None,
+    reset_fn: ResetFn | None = None,
+    residuals: Residuals = "state",
     w_center: WCenter = "identified",
+    w_quantile: float = 0.0,
     batch_size: int = 10,
     tol: float = 1e-3,
     min_batches: int = 3,
@@ -126,11 +110,24 @@ def check(
         behaviour: Policy for collection: ``"mpc"`` (nominal MPC + noise), ``"random"``
             or ``policy(state, rng) -> action``.
         exploration_noise: Collection noise std, as a fraction of the half input range.
-        state_fn: Observation -> model state, for a bare env (a wrapper has its own).
+        state_fn: Observation -> model state ``x``, for a bare env whose observation is
+            not the state (a wrapper has its own). Identification and learnability
+            work on these states.
+        reset_fn: ``reset_fn(env, x0) -> observation``, for a bare env that ignores
+            ``reset(options={"initial_state": x0})`` and follows none of the known
+            conventions (:mod:`gym_litmus.reset`); a wrapper has its own.
+        residuals: What the learnability test looks at: ``"state"`` (default),
+            ``x_{k+1} - f(x_k, u_k, 0)``, so that the verdict does not depend on how the
+            env encodes its state; ``"output"``, the paper's ``y - g(f(x, u, 0))`` on the
+            flattened observation, for which ``g`` must reproduce the observation.
         w_center: ``"identified"`` (default): W is the smallest box around the measured
             disturbances. ``"zero"``: the smallest box centred at 0. They differ for a
             constant disturbance, which the first keeps as a constant and the second
             turns into symmetric noise.
+        w_quantile: 0 (default): W contains every measured disturbance (the paper).
+            ``q > 0``: a robust W from the ``q`` and ``1 - q`` quantiles of each
+            component, so that a few outlier transitions do not set it; the fraction of
+            transitions it contains is reported (``report.w_conformance``).
         batch_size: kappa scenarios per batch (paper: 10).
         tol: kappa convergence threshold per batch (paper: 0.001).
         min_batches: kappa batches always run.
@@ -166,21 +163,26 @@ def check(
     """
     t_start = time.perf_counter()
     if not isinstance(env, gym.Env):
-        raise TypeError(f"env must be a gymnasium.Env, got {type(env).__name__}")
+        raise InvalidModelError(f"env must be a gymnasium.Env, got {type(env).__name__}")
     if isinstance(env, LitmusWrapper):
         wrapper = env
         if model is not None and model is not wrapper.model:
             raise InvalidArgumentError("model differs from the LitmusWrapper's model; pass one or the other")
+        for name, value in (("state_fn", state_fn), ("reset_fn", reset_fn)):
+            if value is not None:
+                raise InvalidArgumentError(f"{name} is set on the LitmusWrapper; do not pass it to check() as well")
         model = wrapper.model
     else:
         if model is None:
             model = getattr(env.unwrapped, "approx_model", None)
             if model is None:
-                raise TypeError("model is required for an env without an approx_model attribute")
-        wrapper = LitmusWrapper(env, model, state_fn=state_fn)
-    task = getattr(model, "task", None) if task is None else task
-    if not isinstance(task, ControlTask):
-        raise TypeError(f"task must be a ControlTask (or model.task must be set), got {type(task).__name__}")
+                raise InvalidModelError("model is required for an env without an approx_model attribute")
+        wrapper = LitmusWrapper(env, model, state_fn=state_fn, reset_fn=reset_fn)
+    task = resolve_task(model, task)
+    if residuals not in RESIDUALS:
+        raise InvalidArgumentError(f"residuals must be one of {RESIDUALS}, got {residuals!r}")
+    if not (isinstance(w_quantile, (int, float)) and 0 <= w_quantile < 0.5):
+        raise InvalidArgumentError(f"w_quantile must be a number in [0, 0.5), got {w_quantile!r}")
     if loop not in LOOPS:
         raise InvalidArgumentError(f"loop must be one of {LOOPS}, got {loop!r}")
     if w_center not in ("identified", "zero"):
@@ -200,8 +202,22 @@ def check(
     jit = resolve_jit(jit)
     fns = ModelFunctions(model)
     ss_collect, ss_check, ss_kappa, ss_rho = np.random.SeedSequence(seed).spawn(4)
-    _check_stage_cost(fns, task, np.random.default_rng(ss_check))
     timings: dict[str, float] = {}
+
+    t0 = time.perf_counter()
+    wrapper._finish_episode(terminated=False, truncated=False)  # the pre-flight steps must not join an episode
+    model_check = check_model(
+        wrapper,
+        model,
+        task=task,
+        residuals=residuals,
+        require_pickle=executor is not None or n_workers > 1,
+        seed=ss_check,
+        warn=False,
+    )
+    for msg in model_check.warnings:  # before the long phases, pointing at the caller
+        warnings.warn(msg, LitmusWarning, stacklevel=2)
+    timings["check_model"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     missing = max(0, n_trajectories - len(wrapper.trajectories))
@@ -221,7 +237,7 @@ def check(
     t0 = time.perf_counter()
     trajectories = wrapper.trajectories[-n_trajectories:] if n_trajectories else []
     data = Transitions.from_trajectories(trajectories)
-    ident = identify_disturbance_set(fns, data, center=w_center)
+    ident = identify_disturbance_set(fns, data, center=w_center, quantile=w_quantile)
     timings["identify"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -257,8 +273,15 @@ def check(
         n_permutations=n_permutations,
         k=rdc_features,
         s=rdc_scale,
+        residuals=residuals,
     )
     timings["rho"] = time.perf_counter() - t0
+    collected = wrapper.trajectories[len(wrapper.trajectories) - summary.n_collected :] if behaviour == "mpc" else []
+    sanity = assess_sanity(
+        trajectories, collected, task, ident, knowledge.nominal_cost, summary, wrapper.env, exploration_noise
+    )
+    for msg in sanity.warnings:
+        warnings.warn(msg, LitmusWarning, stacklevel=2)
     timings["total"] = time.perf_counter() - t_start
 
     spec = getattr(env, "spec", None)
@@ -278,6 +301,12 @@ def check(
         versions=_versions(),
         env_id=None if spec is None else spec.id,
         jit=jit,
+        model_check=model_check,
+        sanity=sanity,
+        reset_method=summary.reset_method or model_check.reset_method,
+        w_quantile=float(w_quantile),
+        w_conformance=ident.conformance,
+        w_concentration=ident.concentration,
     )
     wrapper.report = report
     return report

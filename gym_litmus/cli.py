@@ -34,6 +34,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
     p.add_argument("--n-trajectories", type=int, default=50, help="measured trajectories (default 50)")
     p.add_argument("--w-center", choices=("identified", "zero"), default="identified", help="centre of W")
+    p.add_argument(
+        "--w-quantile", type=float, default=0.0, help="robust W: trim this fraction from each tail (default 0)"
+    )
     p.add_argument("--workers", type=int, default=None, help="processes for the kappa loops (default: all cores)")
     p.add_argument("--loop", choices=("compiled", "rti", "stepwise"), default="compiled", help="kappa closed loops")
     p.add_argument("--no-jit", action="store_true", help="do not compile the MPC to C (slower, same result)")
@@ -52,6 +55,7 @@ def main(argv: list[str] | None = None) -> int:
         "seed": args.seed,
         "n_trajectories": args.n_trajectories,
         "w_center": args.w_center,
+        "w_quantile": args.w_quantile,
         "n_workers": args.workers,
         "loop": args.loop,
         "jit": False if args.no_jit else None,

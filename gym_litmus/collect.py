@@ -34,13 +34,18 @@ class CollectionSummary:
 
     Attributes:
         n_collected: Episodes recorded by this call.
-        initial_states_from_x0: Whether the env accepted the X0 initial states.
+        initial_states_from_x0: Whether every episode started from its X0 draw.
         solver: MPC solver stats of the behaviour policy (zeros for other policies).
+        reset_method: How the initial states were set (:data:`~gym_litmus.reset.RESET_METHODS`;
+            ``None`` when nothing was collected).
+        n_from_x0: Episodes that started from their X0 draw.
     """
 
     n_collected: int
     initial_states_from_x0: bool
     solver: SolverStats
+    reset_method: str | None = None
+    n_from_x0: int = 0
 
 
 def collect_trajectories(
@@ -86,14 +91,13 @@ def collect_trajectories(
     env_seed = int(env_seed_seq.generate_state(1)[0])
     x0_rng, noise_rng = np.random.default_rng(x0_seq), np.random.default_rng(noise_seq)
     mpc = MPC(env.model, task, solver=solver, jit=jit) if behaviour == "mpc" else None
-    from_x0 = True
+    n_from_x0 = 0
     bar = progress_bar(n_episodes, "collecting", progress)
     for episode in range(n_episodes):
         x0 = x0_rng.uniform(task.array("x0_lb"), task.array("x0_ub"))
-        obs, _ = env.reset(seed=env_seed if episode == 0 else None, options={"initial_state": x0})
+        obs, _, ok = env.reset_to(x0, seed=env_seed if episode == 0 else None)
+        n_from_x0 += int(ok)
         state = env._to_state(obs)
-        if not np.allclose(state, x0, rtol=1e-9, atol=1e-12):
-            from_x0 = False
         if mpc is not None:
             mpc.reset()
         for _ in range(max_steps):
@@ -112,4 +116,10 @@ def collect_trajectories(
             env._finish_episode(terminated=False, truncated=True)
         bar.update(1)
     bar.close()
-    return CollectionSummary(n_episodes, from_x0, mpc.stats() if mpc is not None else SolverStats())
+    return CollectionSummary(
+        n_episodes,
+        n_from_x0 == n_episodes,
+        mpc.stats() if mpc is not None else SolverStats(),
+        reset_method=env.initial_state_setter.method if n_episodes else None,
+        n_from_x0=n_from_x0,
+    )

@@ -19,6 +19,7 @@ __all__ = [
     "InvalidArgumentError",
     "InvalidModelError",
     "TrainingAborted",
+    "LitmusWarning",
 ]
 
 
@@ -60,6 +61,14 @@ class IdentificationError(LitmusError, RuntimeError):
 
 class CompilationError(LitmusError, RuntimeError):
     """Compiling generated C code failed (``jit=True`` without a working C compiler)."""
+
+
+class LitmusWarning(UserWarning):
+    """A doubt about a result that is not an error: data outside X0, an outlier-set W, ...
+
+    Every such warning is also kept in the report (``report.warnings``), so a gate that
+    runs unattended still records it.
+    """
 
 
 class TrainingAborted(LitmusError, RuntimeError):

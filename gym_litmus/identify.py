@@ -21,7 +21,13 @@ from gym_litmus.errors import ConformanceError, IdentificationError, InvalidArgu
 from gym_litmus.model import ModelFunctions
 from gym_litmus.type_aliases import Array, WCenter
 
-__all__ = ["DisturbanceSet", "Identification", "identify_disturbance_set", "disturbances_from_transitions"]
+__all__ = [
+    "DisturbanceSet",
+    "BoxConcentration",
+    "Identification",
+    "identify_disturbance_set",
+    "disturbances_from_transitions",
+]
 
 #: Containment is verified with this margin, relative to max(1, max |w|).
 CONTAINMENT_MARGIN = 1e-9
@@ -81,6 +87,11 @@ class Identification:
         max_violation: Largest distance by which some ``w_k`` lies outside W (0 when all
             are inside); verified to be within the containment margin.
         max_reconstruction_error: ``max |f(x_k, u_k, w_k) - x_{k+1}|`` over all k.
+        concentration: How few transitions decide W (:class:`BoxConcentration`).
+        quantile: Fraction trimmed from each tail of every component (0: the smallest
+            box containing every sample, the paper's W).
+        conformance: Fraction of transitions whose ``w_k`` lies in W (1 for
+            ``quantile=0``).
     """
 
     W: DisturbanceSet
@@ -88,13 +99,55 @@ class Identification:
     n_transitions: int
     max_violation: float
     max_reconstruction_error: float
+    concentration: BoxConcentration | None = None
+    quantile: float = 0.0
+    conformance: float = 1.0
+
+
+#: Tail fraction of the reference box that :class:`BoxConcentration` compares W with.
+TAIL_FRACTION = 0.001
+
+
+@dataclass(frozen=True)
+class BoxConcentration:
+    """How much of the box around the identified disturbances a few transitions decide.
+
+    Attributes:
+        n_at_lower: Per component, transitions within 1 % of the box's width of the
+            smallest box's lower bound.
+        n_at_upper: The same at the upper bound.
+        tail_widening: Per component, the smallest box's width over the width of the
+            box between the 0.1 % and 99.9 % quantiles: 1 for a uniform disturbance,
+            about 1.3 for a Gaussian one on 10,000 samples, large where a few outliers
+            (a wall hit, a saturation) set the box.
+    """
+
+    n_at_lower: tuple[int, ...]
+    n_at_upper: tuple[int, ...]
+    tail_widening: tuple[float, ...]
+
+    @classmethod
+    def of(cls, w: Array) -> BoxConcentration:
+        lo, hi = w.min(axis=0), w.max(axis=0)
+        band = 0.01 * (hi - lo)
+        q_lo, q_hi = np.quantile(w, [TAIL_FRACTION, 1 - TAIL_FRACTION], axis=0)
+        inner = q_hi - q_lo
+        # a box no wider than round-off (a constant disturbance) is not "set by outliers"
+        negligible = (hi - lo) <= 1e-9 * np.maximum(1.0, np.max(np.abs(w), axis=0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            widening = np.where(negligible, 1.0, np.where(inner > 0, (hi - lo) / inner, np.inf))
+        return cls(
+            tuple(int(v) for v in np.sum(w <= lo + band, axis=0)),
+            tuple(int(v) for v in np.sum(w >= hi - band, axis=0)),
+            tuple(float(v) for v in widening),
+        )
 
 
 def disturbances_from_transitions(fns: ModelFunctions, data: Transitions, gn_iters: int = 20) -> tuple[Array, float]:
     """The disturbance ``w_k`` that explains each transition, and the worst reconstruction error."""
     n = len(data)
     zeros = np.zeros((n, fns.nw))
-    residual = data.x_next - fns.f_batch(data.x, data.u, zeros)
+    residual = fns.difference(data.x_next, fns.f_batch(data.x, data.u, zeros))
     if fns.disturbance_matrix is not None:
         w = residual @ np.linalg.pinv(fns.disturbance_matrix).T
     else:
@@ -102,13 +155,13 @@ def disturbances_from_transitions(fns: ModelFunctions, data: Transitions, gn_ite
         w = zeros.copy()
         jac = fns.jac_f_w.map(n)
         for _ in range(gn_iters):
-            r = fns.f_batch(data.x, data.u, w) - data.x_next
+            r = fns.difference(fns.f_batch(data.x, data.u, w), data.x_next)
             J = np.asarray(jac(data.x.T, data.u.T, w.T)).reshape(fns.nx, n, fns.nw).transpose(1, 0, 2)
             step = np.stack([np.linalg.lstsq(J[i], r[i], rcond=None)[0] for i in range(n)])
             w = w - step
             if np.max(np.abs(step)) <= 1e-14 * max(1.0, float(np.max(np.abs(w)))):
                 break
-    err = np.abs(fns.f_batch(data.x, data.u, w) - data.x_next)
+    err = np.abs(fns.difference(fns.f_batch(data.x, data.u, w), data.x_next))
     return w, float(err.max())
 
 
@@ -156,6 +209,7 @@ def identify_disturbance_set(
     *,
     center: WCenter = "identified",
     conformance_tol: float = 1e-8,
+    quantile: float = 0.0,
 ) -> Identification:
     """Identify the smallest interval W that makes the model reachset-conformant.
 
@@ -168,6 +222,12 @@ def identify_disturbance_set(
         conformance_tol: Largest acceptable reconstruction error, relative to
             ``max(1, max |x_next|)``; above it the model cannot reproduce the data with
             any disturbance, and :class:`ConformanceError` is raised.
+        quantile: The robust option. 0 (default, the paper's W): the smallest box that
+            contains every ``w_k``. ``q > 0``: each component's box runs from its
+            ``q`` to its ``1 - q`` quantile (``"identified"``), or to the ``1 - 2q``
+            quantile of ``|w|`` either side of 0 (``"zero"``), so that a few outlier
+            transitions do not set W; the fraction of transitions inside is reported as
+            ``conformance``.
 
     Raises:
         ConformanceError: Some transition cannot be explained by any ``w``.
@@ -182,8 +242,21 @@ def identify_disturbance_set(
             f"the model cannot reproduce the data: max |f(x, u, w) - x_next| = {rec_err:.3g} with the best w "
             f"(tolerance {conformance_tol * scale:.3g}); the disturbance does not reach every state it needs to"
         )
+    if not (isinstance(quantile, (int, float)) and 0 <= quantile < 0.5):
+        raise InvalidArgumentError(f"quantile must be a number in [0, 0.5), got {quantile!r}")
     if fns.nw == 0:
         return Identification(DisturbanceSet((), ()), center, len(data), 0.0, rec_err)
+    concentration = BoxConcentration.of(w)
+    if quantile > 0:
+        if center == "identified":
+            lo, hi = np.quantile(w, [quantile, 1 - quantile], axis=0)
+        else:
+            hi = np.quantile(np.abs(w), 1 - 2 * quantile, axis=0)
+            lo = -hi
+        W = DisturbanceSet(tuple(lo), tuple(np.maximum(hi, lo)))
+        inside = float(np.mean(W.contains(w)))
+        viol = float(np.max(np.maximum(np.asarray(W.lower) - w, w - np.asarray(W.upper)).clip(min=0.0)))
+        return Identification(W, center, len(data), viol, rec_err, concentration, float(quantile), inside)
     lo, hi = _smallest_box(w, center)
     hi = np.maximum(hi, lo)
     W = DisturbanceSet(tuple(lo), tuple(hi))
@@ -191,4 +264,4 @@ def identify_disturbance_set(
     margin = CONTAINMENT_MARGIN * max(1.0, float(np.max(np.abs(w))))
     if viol > margin:
         raise IdentificationError(f"identified W misses a disturbance sample by {viol:.3g} > margin {margin:.3g}")
-    return Identification(W, center, len(data), viol, rec_err)
+    return Identification(W, center, len(data), viol, rec_err, concentration)

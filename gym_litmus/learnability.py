@@ -1,8 +1,15 @@
 """Part 2 of the litmus test: is the model's uncertainty learnable?
 
-The residuals ``r_k = y_{k+1} - g(f(x_k, u_k, 0), u_k, 0)`` are tested for dependence
-on ``z_k = [x_k, u_k]`` with the RDC (paper Sec. III-B). Three measured pitfalls are
-handled before the RDC is trusted:
+The one-step residuals are tested for dependence on ``z_k = [x_k, u_k]`` with the RDC
+(paper Sec. III-B). They are taken in the model's state coordinates by default,
+``r_k = x_{k+1} - f(x_k, u_k, 0)`` (``residuals="state"``), where ``x`` is the model
+state of each observation (the wrapper's ``state_fn``): the answer must not depend on
+how an env encodes its state. An angle observed as ``(cos, sin)`` turns i.i.d. torque
+noise into residuals whose direction is a function of the angle, a dependence that is
+an artefact of the encoding. ``residuals="output"`` uses the paper's output residuals
+``y_{k+1} - g(f(x_k, u_k, 0), u_k, 0)`` against the (flattened) observation ``y``; the
+model's ``g`` must then reproduce the observation. Three measured pitfalls are handled
+before the RDC is trusted:
 
 (a) Finite-sample bias: RDC of independent data is well above 0 on finite samples, so
     rho is reported next to a permutation null ``rho_null``, and dependence counts only
@@ -18,19 +25,30 @@ handled before the RDC is trusted:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 
 from gym_litmus.data import Transitions
-from gym_litmus.errors import InvalidArgumentError
+from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError
 from gym_litmus.model import ModelFunctions
 from gym_litmus.rdc import rdc, rdc_permutation_null
 from gym_litmus.type_aliases import Array
 
-__all__ = ["ResidualColumn", "Learnability", "output_residuals", "learnability"]
+__all__ = [
+    "RESIDUALS",
+    "Residuals",
+    "ResidualColumn",
+    "Learnability",
+    "state_residuals",
+    "output_residuals",
+    "learnability",
+]
 
 ColumnKind = Literal["zero", "constant", "random"]
+#: Which residuals the learnability test looks at.
+Residuals = Literal["state", "output"]
+RESIDUALS: tuple[str, ...] = get_args(Residuals)
 
 
 @dataclass(frozen=True)
@@ -71,6 +89,8 @@ class Learnability:
         bias_z: t-statistic above which a mean residual counts as a bias.
         columns: Classification of each residual component.
         n_samples: Transitions used.
+        residuals: ``"state"`` (``x_{k+1} - f(x_k, u_k, 0)``, the default) or
+            ``"output"`` (``y_{k+1} - g(f(x_k, u_k, 0), u_k, 0)``).
     """
 
     rho: float
@@ -82,6 +102,7 @@ class Learnability:
     bias_z: float
     columns: tuple[ResidualColumn, ...]
     n_samples: int
+    residuals: str = "state"
 
     @property
     def dependent(self) -> bool:
@@ -98,8 +119,22 @@ class Learnability:
         return self.dependent or self.bias_detected
 
 
+def state_residuals(fns: ModelFunctions, data: Transitions) -> Array:
+    """One-step state residuals ``x_{k+1} - f(x_k, u_k, 0)``, shape ``(n, nx)`` (angles modulo 2 pi)."""
+    return fns.difference(data.x_next, fns.f_batch(data.x, data.u, np.zeros((len(data), fns.nw))))
+
+
 def output_residuals(fns: ModelFunctions, data: Transitions) -> Array:
-    """One-step output residuals ``y_{k+1} - g(f(x_k, u_k, 0), u_k, 0)``, shape ``(n, ny)``."""
+    """One-step output residuals ``y_{k+1} - g(f(x_k, u_k, 0), u_k, 0)``, shape ``(n, ny)``.
+
+    Raises:
+        DimensionMismatchError: ``g``'s output and the recorded observations differ in size.
+    """
+    if data.y_next.shape[1] != fns.ny:
+        raise DimensionMismatchError(
+            f"residuals='output' needs model.g to reproduce the observation: g returns {fns.ny} values, the "
+            f"(flattened) observation has {data.y_next.shape[1]}; write g accordingly or use residuals='state'"
+        )
     zeros = np.zeros((len(data), fns.nw))
     x_pred = fns.f_batch(data.x, data.u, zeros)
     return data.y_next - fns.g_batch(x_pred, data.u, zeros)
@@ -131,6 +166,7 @@ def learnability(
     n_permutations: int = 20,
     k: int = 20,
     s: float = 1 / 6,
+    residuals: Residuals = "state",
 ) -> Learnability:
     """Run the learnability test on measured transitions.
 
@@ -148,14 +184,20 @@ def learnability(
         n_permutations: Shuffles for the null.
         k: RDC random features.
         s: RDC projection scale.
+        residuals: ``"state"`` (default) or ``"output"``; see the module docstring.
     """
     for name, v in (("rho_threshold", rho_threshold), ("bias_z", bias_z), ("deterministic_tol", deterministic_tol)):
         if not (np.isfinite(v) and v >= 0):
             raise InvalidArgumentError(f"{name} must be a finite number >= 0, got {v!r}")
+    if residuals not in RESIDUALS:
+        raise InvalidArgumentError(f"residuals must be one of {RESIDUALS}, got {residuals!r}")
     ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
-    r = output_residuals(fns, data)
+    if residuals == "state":
+        r, measured = state_residuals(fns, data), data.x_next
+    else:
+        r, measured = output_residuals(fns, data), data.y_next
     z = np.hstack([data.x, data.u])
-    scale = np.maximum(np.max(np.abs(data.y_next), axis=0), np.max(np.abs(r), axis=0))
+    scale = np.maximum(np.max(np.abs(measured), axis=0), np.max(np.abs(r), axis=0))
     cols = _classify(r, scale, deterministic_tol, bias_z)
     naive_seed, null_seed = ss.spawn(2)
     naive = rdc(r, z, k=k, s=s, seed=naive_seed)
@@ -165,4 +207,6 @@ def learnability(
         rho, rho_null, q95, p = null.rho, null.null_mean, null.null_q95, null.p_value
     else:
         rho, rho_null, q95, p = 0.0, 0.0, 0.0, 1.0
-    return Learnability(rho, rho_null, q95, p, naive, float(rho_threshold), float(bias_z), tuple(cols), len(data))
+    return Learnability(
+        rho, rho_null, q95, p, naive, float(rho_threshold), float(bias_z), tuple(cols), len(data), residuals
+    )

@@ -29,6 +29,7 @@ __all__ = [
     "ModelFunctions",
     "QuadraticCost",
     "discretize",
+    "DiscreteUpdate",
     "lqr_terminal_cost",
     "validate_model",
 ]
@@ -67,6 +68,11 @@ class Model:
     enters additively, ``f(x, u, w) = f(x, u, 0) + E w``, should set
     ``disturbance_matrix = E``; identification then maps residuals onto ``w`` with the
     pseudo-inverse of ``E`` instead of a per-sample least-squares fit.
+
+    ``angle_states`` lists the state components that are angles: measured and predicted
+    values of those are compared modulo 2 pi, so that an angle the env reports wrapped
+    (through ``atan2``, say) while the model lets it run on past pi is not a 2 pi
+    "disturbance".
     """
 
     nx: int
@@ -74,6 +80,7 @@ class Model:
     nw: int
     dt: float
     disturbance_matrix: Array | None = None
+    angle_states: tuple[int, ...] = ()
     #: Optional control task, used by :func:`gym_litmus.check` when none is passed.
     task: ControlTask | None = None
 
@@ -111,11 +118,27 @@ def discretize(
         raise InvalidArgumentError(f"method must be 'rk4' or 'euler', got {method!r}")
     if not (isinstance(substeps, int) and substeps >= 1):
         raise InvalidArgumentError(f"substeps must be an int >= 1, got {substeps!r}")
-    h = float(dt) / substeps
+    return DiscreteUpdate(ode, float(dt), method, substeps)
 
-    def step(x: Symbolic, u: Symbolic, w: Symbolic) -> Symbolic:
-        for _ in range(substeps):
-            if method == "euler":
+
+@dataclass(frozen=True)
+class DiscreteUpdate:
+    """``f(x, u, w)``: one sample of an ODE, integrated with zero-order hold.
+
+    A dataclass rather than a closure so that a model built from it pickles into
+    process-pool and Dask workers (as long as ``ode`` itself pickles: a module-level
+    function or a picklable callable object, not a lambda).
+    """
+
+    ode: Callable[[Symbolic, Symbolic, Symbolic], Symbolic]
+    dt: float
+    method: Literal["rk4", "euler"] = "rk4"
+    substeps: int = 1
+
+    def __call__(self, x: Symbolic, u: Symbolic, w: Symbolic) -> Symbolic:
+        h, ode = self.dt / self.substeps, self.ode
+        for _ in range(self.substeps):
+            if self.method == "euler":
                 x = x + h * ode(x, u, w)
             else:
                 k1 = ode(x, u, w)
@@ -124,8 +147,6 @@ def discretize(
                 k4 = ode(x + h * k3, u, w)
                 x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         return x
-
-    return step
 
 
 class ODEModel(Model):
@@ -142,6 +163,7 @@ class ODEModel(Model):
         output: Optional output map ``g(x, u, w)``; identity when omitted.
         disturbance_matrix: ``E`` when the *discrete* update is ``f(x,u,0) + E w``.
         task: Optional :class:`ControlTask`.
+        angle_states: State components that are angles (compared modulo 2 pi).
     """
 
     def __init__(
@@ -157,8 +179,10 @@ class ODEModel(Model):
         output: Callable[[Symbolic, Symbolic, Symbolic], Symbolic] | None = None,
         disturbance_matrix: Array | None = None,
         task: ControlTask | None = None,
+        angle_states: tuple[int, ...] = (),
     ) -> None:
         self.nx, self.nu, self.nw, self.dt = nx, nu, nw, float(dt)
+        self.angle_states = tuple(angle_states)
         self._step = discretize(ode, dt, method, substeps)
         self._output = output
         self.disturbance_matrix = None if disturbance_matrix is None else np.asarray(disturbance_matrix, float)
@@ -328,6 +352,21 @@ class ModelFunctions:
         self.jac_f_w = ca.Function("jac_f_w", [x, u, w], [ca.jacobian(x_next, w)])
         self._step = NumpyCall(ca.Function("f_dense", [x, u, w], [ca.densify(x_next)]))
         self.disturbance_matrix = self._additive_matrix(model, x_next, x, u, w)
+        angles = getattr(model, "angle_states", ()) or ()
+        try:
+            self.angle_states = tuple(int(i) for i in angles)
+        except (TypeError, ValueError) as exc:
+            raise InvalidModelError(f"model.angle_states must be a tuple of state indices, got {angles!r}") from exc
+        if any(not 0 <= i < nx for i in self.angle_states):
+            raise InvalidModelError(f"model.angle_states must index states 0..{nx - 1}, got {angles!r}")
+
+    def difference(self, a: Array, b: Array) -> Array:
+        """``a - b`` for rows of states, angle components wrapped into ``[-pi, pi)``."""
+        d = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
+        if self.angle_states:
+            idx = list(self.angle_states)
+            d[..., idx] = (d[..., idx] + np.pi) % (2 * np.pi) - np.pi
+        return d
 
     def _additive_matrix(self, model: ApproxModel, x_next: ca.SX, x: ca.SX, u: ca.SX, w: ca.SX) -> Array | None:
         E = getattr(model, "disturbance_matrix", None)
@@ -343,6 +382,11 @@ class ModelFunctions:
         if ca.depends_on(J, ca.vertcat(x, u, w)):
             raise InvalidModelError("model.disturbance_matrix is set but f depends on w nonlinearly")
         J_num = np.array(ca.Function("J", [], [J])()["o0"]) if J.is_constant() else None
+        if J_num is not None and not np.isfinite(J_num).all():
+            raise InvalidModelError(
+                f"model.f's derivative in w is not finite ({J_num.tolist()}): a math or numpy function applied to "
+                "a CasADi symbol gives NaN; write f with CasADi operations (casadi.sin, not math.sin)"
+            )
         if J_num is not None and not np.allclose(J_num, E, atol=1e-12):
             raise InvalidModelError(f"model.disturbance_matrix {E.tolist()} differs from df/dw = {J_num.tolist()}")
         return E

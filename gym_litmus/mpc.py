@@ -244,6 +244,24 @@ class MPC:
         )
 
     # --- SB3 PolicyPredictor ------------------------------------------------------
+    def _states_of(self, observation: np.ndarray | dict[str, np.ndarray]) -> Array:
+        """Model states of one observation (shape ``(nx,)``) or a batch (``(n, nx)``)."""
+        nx = self.fns.nx
+        if isinstance(observation, dict):
+            if self.state_fn is None:
+                raise InvalidArgumentError("a Dict observation needs state_fn to map it to the model state")
+            one = np.asarray(self.state_fn(observation), dtype=float).ravel()
+            if one.shape == (nx,):
+                return one
+            n = len(next(iter(observation.values())))  # a VecEnv's dict of batched arrays
+            return np.stack(
+                [np.asarray(self.state_fn({k: v[i] for k, v in observation.items()}), float).ravel() for i in range(n)]
+            )
+        obs = np.asarray(observation, dtype=float)
+        if obs.ndim <= 1:
+            return np.asarray(self.state_fn(obs) if self.state_fn is not None else obs, float).ravel()
+        return np.stack([np.asarray(self.state_fn(o) if self.state_fn is not None else o, float).ravel() for o in obs])
+
     def predict(
         self,
         observation: np.ndarray | dict[str, np.ndarray],
@@ -253,16 +271,17 @@ class MPC:
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
         """SB3 ``PolicyPredictor.predict``: the nominal MPC action for each observation.
 
-        Accepts one observation or a batch ``(n_envs, obs_dim)``; keeps one warm start
-        per env index and drops it where ``episode_start`` is True.
+        Accepts one observation or a batch ``(n_envs, obs_dim)``, and Dict observations
+        (one dict, or a dict of batched arrays as SB3's VecEnvs give) when ``state_fn``
+        maps them; keeps one warm start per env index and drops it where
+        ``episode_start`` is True.
         """
-        obs = np.asarray(observation, dtype=float)
-        single = obs.ndim <= 1
-        batch = obs.reshape(1, -1) if single else obs
+        states = self._states_of(observation)
+        single = states.ndim == 1
+        batch = states.reshape(1, -1) if single else states
         actions = np.empty((batch.shape[0], self.fns.nu))
-        for i, o in enumerate(batch):
+        for i, x in enumerate(batch):
             if episode_start is not None and bool(np.asarray(episode_start).reshape(-1)[i]):
                 self.reset(i)
-            x = self.state_fn(o) if self.state_fn is not None else o
             actions[i] = self.solve(x, slot=i)
         return (actions[0] if single else actions).astype(np.float32), state

@@ -10,15 +10,22 @@ from typing import Any
 import pandas as pd
 
 from gym_litmus.errors import InvalidArgumentError
-from gym_litmus.identify import DisturbanceSet
+from gym_litmus.identify import BoxConcentration, DisturbanceSet
 from gym_litmus.knowledge import KnowledgeAdvantage
 from gym_litmus.learnability import Learnability, ResidualColumn
 from gym_litmus.mpc import SolverStats
+from gym_litmus.preflight import ModelCheck
+from gym_litmus.sanity import Sanity
 from gym_litmus.type_aliases import Verdict
 
 __all__ = ["LitmusReport", "VERDICTS"]
 
 VERDICTS: tuple[Verdict, ...] = ("model-based-sufficient", "rl-unlikely-to-help", "rl-recommended")
+
+
+def _tuples(d: dict[str, Any]) -> dict[str, Any]:
+    """JSON lists back to the tuples the frozen dataclasses hold."""
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
 
 
 @dataclass(frozen=True)
@@ -42,6 +49,14 @@ class LitmusReport:
         versions: Package versions.
         env_id: The env's registered id, if any.
         jit: Whether the MPC's QP data ran as compiled C (:mod:`gym_litmus.jit`).
+        model_check: The pre-flight :class:`~gym_litmus.preflight.ModelCheck`.
+        sanity: Sanity figures of the data, W and the kappa loops
+            (:class:`~gym_litmus.sanity.Sanity`).
+        reset_method: How episodes were started in X0 (:data:`~gym_litmus.reset.RESET_METHODS`).
+        w_quantile: Tail fraction trimmed from W (0: the paper's smallest box).
+        w_conformance: Fraction of the measured transitions whose disturbance lies in W.
+        w_concentration: How few transitions set each bound of the box
+            (:class:`~gym_litmus.identify.BoxConcentration`).
     """
 
     knowledge: KnowledgeAdvantage
@@ -59,6 +74,12 @@ class LitmusReport:
     versions: dict[str, str]
     env_id: str | None = None
     jit: bool = False
+    model_check: ModelCheck | None = None
+    sanity: Sanity | None = None
+    reset_method: str | None = None
+    w_quantile: float = 0.0
+    w_conformance: float = 1.0
+    w_concentration: BoxConcentration | None = None
 
     # --- headline numbers ---------------------------------------------------------
     @property
@@ -80,6 +101,16 @@ class LitmusReport:
     @property
     def bias_detected(self) -> bool:
         return self.learnability.bias_detected
+
+    @property
+    def warnings(self) -> tuple[str, ...]:
+        """Every doubt the pre-flight and the sanity checks raised, in words."""
+        out: tuple[str, ...] = ()
+        if self.model_check is not None:
+            out += self.model_check.warnings
+        if self.sanity is not None:
+            out += self.sanity.warnings
+        return out
 
     @property
     def n_scenarios(self) -> int:
@@ -111,6 +142,7 @@ class LitmusReport:
             "rho": self.rho,
             "rho_null": self.rho_null,
             "bias_detected": self.bias_detected,
+            "warnings": list(self.warnings),
         }
         return d
 
@@ -131,7 +163,11 @@ class LitmusReport:
             lr = dict(d.pop("learnability"))
             lr["columns"] = tuple(ResidualColumn(**c) for c in lr["columns"])
             W = d.pop("W")
+            mc, sanity, conc = d.pop("model_check", None), d.pop("sanity", None), d.pop("w_concentration", None)
             return cls(
+                model_check=None if mc is None else ModelCheck(**_tuples(mc)),
+                sanity=None if sanity is None else Sanity(**_tuples(sanity)),
+                w_concentration=None if conc is None else BoxConcentration(**_tuples(conc)),
                 knowledge=KnowledgeAdvantage(**k),
                 learnability=Learnability(**lr),
                 W=DisturbanceSet(tuple(W["lower"]), tuple(W["upper"])),
@@ -173,6 +209,11 @@ class LitmusReport:
                     "solver_failures": k.solver.n_failed,
                     "median_solve_ms": k.solver.median_solve_ms,
                     "jit": self.jit,
+                    "residuals": lr.residuals,
+                    "reset_method": self.reset_method,
+                    "w_quantile": self.w_quantile,
+                    "w_conformance": self.w_conformance,
+                    "n_warnings": len(self.warnings),
                     "seconds": self.timings["total"],
                     "seed": self.seed,
                 }
@@ -195,16 +236,18 @@ class LitmusReport:
             f"mean J nominal {k.nominal_cost:.4g} / oracle {k.oracle_cost:.4g}, delta<0 in {k.n_negative}",
             f"  rho             {lr.rho:.4f}  null {lr.rho_null:.4f} (q95 {lr.rho_null_q95:.4f}, p={lr.p_value:.3g}), "
             f"excess threshold {lr.rho_threshold}; naive rho {lr.naive_rho:.4f}",
-            f"  residuals       {kinds}",
+            f"  residuals       ({lr.residuals}) {kinds}",
             f"  bias            {bias_txt}",
             f"  learnable       {lr.learnable}",
-            f"  W ({self.w_center})  {w}",
+            f"  W ({self.w_center}{f', quantile {self.w_quantile:g}' if self.w_quantile else ''})  {w}"
+            + (f"  (contains {self.w_conformance:.1%} of the transitions)" if self.w_quantile else ""),
             f"  data            {self.n_trajectories} trajectories, {self.n_samples} transitions, "
-            f"X0 starts={self.initial_states_from_x0}",
+            f"X0 starts={self.initial_states_from_x0} (reset method {self.reset_method})",
             f"  MPC solves      {k.solver.n_solves} (median {k.solver.median_solve_ms:.3f} ms, "
             f"{k.solver.n_retried} retried by a fallback solver, {k.solver.n_failed} failed; "
             f"{k.solver.n_general_qp} QPs off the Riccati path; compiled C={self.jit})",
             "  time            " + ", ".join(f"{name} {sec:.1f}s" for name, sec in t.items()),
             f"  seed            {self.seed}",
         ]
+        lines[2:2] = [f"  WARNING         {msg}" for msg in self.warnings]
         return "\n".join(lines)

@@ -12,7 +12,6 @@ Example:
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from typing import Any, Literal
 
@@ -20,6 +19,7 @@ import gymnasium as gym
 from stable_baselines3.common.callbacks import BaseCallback
 
 from gym_litmus.check import check
+from gym_litmus.envspec import remake_env
 from gym_litmus.errors import InvalidArgumentError, TrainingAborted
 from gym_litmus.model import ApproxModel
 from gym_litmus.report import LitmusReport
@@ -38,9 +38,10 @@ class LitmusCallback(BaseCallback):
     ``learn()`` instead, before any env step.
 
     The test runs on a fresh copy of the training env, made from its spec (reached
-    through ``VecEnv.get_attr``, so it works with ``DummyVecEnv`` and ``SubprocVecEnv``),
-    or from ``env_fn``; the training env itself is not stepped, so SB3's first
-    observation stays valid.
+    through ``VecEnv.get_attr``, so it works with ``DummyVecEnv`` and ``SubprocVecEnv``)
+    with the wrappers the training env has (:func:`gym_litmus.envspec.remake_env`; a
+    wrapper that cannot be rebuilt is an error naming ``env_fn``), or from ``env_fn``;
+    the training env itself is not stepped, so SB3's first observation stays valid.
 
     Args:
         approx_model: The approximate model; ``None`` takes the training env's
@@ -91,13 +92,8 @@ class LitmusCallback(BaseCallback):
     def _test_env(self) -> gym.Env[Any, Any]:
         if self.env_fn is not None:
             return self.env_fn()
-        spec = self.training_env.get_attr("spec", indices=[0])[0]
-        if spec is None:
-            raise InvalidArgumentError(
-                "the training env has no spec (it was not made with gymnasium.make); pass env_fn to LitmusCallback"
-            )
-        # The env as registered, without the training wrappers (Monitor, ...).
-        return gym.make(dataclasses.replace(spec, additional_wrappers=()))
+        # The env as trained: its spec with every wrapper that changes the dynamics.
+        return remake_env(self.training_env.get_attr("spec", indices=[0])[0], instead="env_fn= to LitmusCallback")
 
     def _model_for(self, env: gym.Env[Any, Any]) -> ApproxModel:
         if self.approx_model is not None:

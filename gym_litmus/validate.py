@@ -20,9 +20,11 @@ import gymnasium as gym
 import numpy as np
 import pandas as pd
 
+from gym_litmus.envspec import remake_env
 from gym_litmus.errors import InvalidArgumentError
 from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.mpc import MPC
+from gym_litmus.reset import InitialStateSetter, ResetFn, make_to_state
 from gym_litmus.type_aliases import Array, StateFn
 
 __all__ = ["CostReward", "ValidationResult", "validate"]
@@ -142,14 +144,14 @@ def _episode_cost(
     env_seed: int,
     task: ControlTask,
     cost: ca.Function,
-    state_fn: StateFn | None,
+    setter: InitialStateSetter,
 ) -> float:
-    obs, _ = env.reset(seed=env_seed, options={"initial_state": x0})
+    obs, _, _ = setter.reset(env, x0, seed=env_seed)
     lb, ub = task.array("u_lb"), task.array("u_ub")
     X, U = [], []
     for _ in range(task.n_steps):
         u = np.clip(np.asarray(act(obs), dtype=float).ravel(), lb, ub)
-        X.append(np.asarray(state_fn(obs) if state_fn else obs, dtype=float).ravel())
+        X.append(setter.to_state(obs))
         U.append(u)
         obs, _, terminated, truncated, _ = env.step(u.astype(env.action_space.dtype))
         if terminated or truncated:
@@ -170,6 +172,7 @@ def validate(
     algo_kwargs: dict[str, Any] | None = None,
     curve_points: int = 5,
     eval_env: gym.Env[Any, Any] | None = None,
+    reset_fn: ResetFn | None = None,
 ) -> ValidationResult:
     """Train an SB3 agent on ``env`` for a bounded budget and compare it with the nominal MPC.
 
@@ -185,7 +188,11 @@ def validate(
         algo_kwargs: Extra keyword arguments of the algorithm (``policy_kwargs``, ...).
         curve_points: The budget is trained in this many chunks, each followed by an
             evaluation of the agent, giving the learning curve.
-        eval_env: Env to evaluate on; by default a fresh copy made from ``env.spec``.
+        eval_env: Env to evaluate on; by default a fresh copy made from ``env.spec``,
+            with the env's wrappers (:func:`gym_litmus.envspec.remake_env`).
+        reset_fn: ``reset_fn(env, x0) -> observation`` for an env that ignores
+            ``reset(options={"initial_state": x0})`` (see :mod:`gym_litmus.reset`);
+            evaluation episodes start from the same X0 draws for RL and MPC.
     """
     if model is None:
         model = getattr(env.unwrapped, "approx_model", None)
@@ -198,9 +205,7 @@ def validate(
         if not (isinstance(v, (int, np.integer)) and v >= 1):
             raise InvalidArgumentError(f"{name} must be an int >= 1, got {v!r}")
     if eval_env is None:
-        if env.spec is None:
-            raise InvalidArgumentError("env has no spec to copy for evaluation; pass eval_env")
-        eval_env = gym.make(dataclasses.replace(env.spec, additional_wrappers=()))
+        eval_env = remake_env(env.spec, instead="eval_env=")
     fns = ModelFunctions(model)
     x, u = ca.SX.sym("x", fns.nx), ca.SX.sym("u", fns.nu)
     cost = ca.Function("l", [x, u], [task.stage_cost(x, u)])
@@ -209,11 +214,13 @@ def validate(
     x0s = np.random.default_rng(ss_x0).uniform(task.array("x0_lb"), task.array("x0_ub"), size=(n_eval, fns.nx))
     env_seeds = [int(s) for s in ss_env.generate_state(n_eval)]
 
+    setter = InitialStateSetter(make_to_state(state_fn), reset_fn)
+
     def score(act: Callable[[Any], Array], reset: Callable[[], None] = lambda: None) -> list[float]:
         out = []
         for x0, s in zip(x0s, env_seeds, strict=True):
             reset()
-            out.append(_episode_cost(eval_env, act, x0, s, task, cost, state_fn))
+            out.append(_episode_cost(eval_env, act, x0, s, task, cost, setter))
         return out
 
     mpc = MPC(model, task, state_fn=state_fn)
@@ -221,7 +228,8 @@ def validate(
 
     cls = _algo_class(algo)
     kwargs = {"verbose": 0, "device": "cpu", **(algo_kwargs or {})}
-    agent = cls("MlpPolicy", CostReward(env, task, fns.nx, state_fn), seed=int(ss_agent.generate_state(1)[0]), **kwargs)
+    policy = "MultiInputPolicy" if isinstance(env.observation_space, gym.spaces.Dict) else "MlpPolicy"
+    agent = cls(policy, CostReward(env, task, fns.nx, state_fn), seed=int(ss_agent.generate_state(1)[0]), **kwargs)
     curve: list[tuple[int, float]] = []
     chunk = max(1, total_timesteps // curve_points)
     train_seconds = 0.0

@@ -11,7 +11,8 @@ import pandas as pd
 from gym_litmus.data import Trajectory, Transitions, trajectories_to_frame
 from gym_litmus.errors import DimensionMismatchError, NonFiniteDataError
 from gym_litmus.model import ApproxModel, validate_model
-from gym_litmus.type_aliases import StateFn
+from gym_litmus.reset import InitialStateSetter, ResetFn
+from gym_litmus.type_aliases import Array, StateFn
 
 if TYPE_CHECKING:
     from gym_litmus.report import LitmusReport
@@ -25,7 +26,9 @@ class LitmusWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructor
     Each episode (from ``reset`` to ``terminated``/``truncated``, or to the next
     ``reset``) is kept as a :class:`~gym_litmus.data.Trajectory` of observations,
     model states, actions and rewards. Observations, rewards and infos pass through
-    untouched.
+    untouched. Observations are stored flattened (``gymnasium.spaces.flatten``, so a
+    Dict observation is one float64 vector); model states come from the raw
+    observation through ``state_fn``.
 
     Example:
         >>> env = LitmusWrapper(gym.make("gym_litmus/CartPole-v0"), model)
@@ -38,10 +41,16 @@ class LitmusWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructor
         env: The env to record.
         model: The approximate model of the env (its dimensions are checked against the
             spaces).
-        state_fn: Maps an observation to the model state, for envs whose observation
-            is not the state. Identity by default.
+        state_fn: Maps an observation (as the env returns it, a dict for a Dict
+            space) to the model state ``x``, for envs whose observation is not the
+            state. Identity by default. Learnability is judged on these states.
         max_episodes: Keep at most this many finished episodes (oldest dropped);
             ``None`` keeps all.
+        reset_fn: ``reset_fn(env, x0) -> observation`` puts the freshly reset env into
+            the model state ``x0``, for envs that ignore
+            ``reset(options={"initial_state": x0})``; used by :meth:`reset_to`. Without
+            it gymnasium's classic-control and MuJoCo conventions are tried
+            (:mod:`gym_litmus.reset`).
     """
 
     def __init__(
@@ -50,8 +59,11 @@ class LitmusWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructor
         model: ApproxModel,
         state_fn: StateFn | None = None,
         max_episodes: int | None = None,
+        reset_fn: ResetFn | None = None,
     ) -> None:
-        gym.utils.RecordConstructorArgs.__init__(self, model=model, state_fn=state_fn, max_episodes=max_episodes)
+        gym.utils.RecordConstructorArgs.__init__(
+            self, model=model, state_fn=state_fn, max_episodes=max_episodes, reset_fn=reset_fn
+        )
         gym.Wrapper.__init__(self, env)
         if not isinstance(env, gym.Env):
             raise TypeError(f"env must be a gymnasium.Env, got {type(env).__name__}")
@@ -63,6 +75,8 @@ class LitmusWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructor
         self.model = model
         self.state_fn = state_fn
         self.max_episodes = max_episodes
+        self.reset_fn = reset_fn
+        self.initial_state_setter = InitialStateSetter(self._to_state, reset_fn)
         self._check_spaces()
         self.trajectories: list[Trajectory] = []
         self.report: LitmusReport | None = None
@@ -89,22 +103,46 @@ class LitmusWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructor
                 f"({self.model.nx},); observation_space is {obs}" + ("" if self.state_fn else "; pass state_fn")
             )
 
+    def _flat_obs(self, obs: Any) -> Array:
+        if isinstance(self.env.observation_space, gym.spaces.Box):
+            return np.array(obs, dtype=np.float64, copy=True).ravel()
+        return np.asarray(gym.spaces.flatten(self.env.observation_space, obs), dtype=np.float64).ravel()
+
     def _to_state(self, obs: Any, check_finite: bool = True) -> np.ndarray:
         state = np.asarray(self.state_fn(obs) if self.state_fn is not None else obs, dtype=np.float64).ravel()
         if check_finite and not np.isfinite(state).all():
             raise NonFiniteDataError(
                 f"observation has a non-finite value at step {len(self._actions)} of episode "
-                f"{len(self.trajectories)}: {np.asarray(obs).tolist()}"
+                f"{len(self.trajectories)}: {obs!r}"
             )
         return state
 
     # --- gymnasium API ------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(seed=seed, options=options)
-        self._finish_episode(terminated=False, truncated=False)
-        self._obs = [np.array(obs, dtype=np.float64, copy=True).ravel()]
-        self._states = [self._to_state(obs)]
+        self._start_episode(obs)
         return obs, info
+
+    def reset_to(self, x0: Array, *, seed: int | None = None) -> tuple[Any, dict[str, Any], bool]:
+        """Reset and start the episode in model state ``x0``, where the env allows it.
+
+        Tries ``reset(options={"initial_state": x0})``, then ``reset_fn`` or the known
+        conventions (:class:`~gym_litmus.reset.InitialStateSetter`); the first way that
+        works is kept for later calls. The episode is recorded from the observation the
+        env is really in.
+
+        Returns:
+            ``(observation, info, started_from_x0)``.
+        """
+        self._finish_episode(terminated=False, truncated=False)
+        obs, info, ok = self.initial_state_setter.reset(self.env, x0, seed=seed)
+        self._start_episode(obs)
+        return obs, info, ok
+
+    def _start_episode(self, obs: Any) -> None:
+        self._finish_episode(terminated=False, truncated=False)
+        self._obs = [self._flat_obs(obs)]
+        self._states = [self._to_state(obs)]
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
@@ -114,7 +152,7 @@ class LitmusWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructor
                 raise NonFiniteDataError(f"action has a non-finite value: {a.tolist()}")
             self._actions.append(a)
             self._rewards.append(float(reward))
-            self._obs.append(np.array(obs, dtype=np.float64, copy=True).ravel())
+            self._obs.append(self._flat_obs(obs))
             self._states.append(self._to_state(obs))
             if terminated or truncated:
                 self._finish_episode(bool(terminated), bool(truncated))

@@ -70,6 +70,7 @@ def test_same_seed_gives_the_same_report():
         d.pop("timings")
         d["knowledge"]["solver"].pop("median_solve_ms")
         d["collection_solver"].pop("median_solve_ms")
+        d["model_check"].pop("seconds")
     assert da == db
 
 

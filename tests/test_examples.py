@@ -54,3 +54,12 @@ def test_benchmark_examples_print_reports_and_save_json(name, n_reports, tmp_pat
     assert len(reports) == n_reports
     for path in reports:
         gym_litmus.LitmusReport.from_json(path.read_text())
+
+
+@pytest.mark.filterwarnings("ignore")
+def test_own_wrapper_gate_example_tests_the_wrapped_env(tmp_path):
+    out = run_example("own_wrapper_gate.py", tmp_path / "gate.json")
+    rows = {r["env"]: r for r in json.loads((tmp_path / "gate.json").read_text())}
+    plain, pushed = rows["registered env"], next(r for k, r in rows.items() if k.startswith("with ConstantPush"))
+    assert plain["kappa"] < 1e-6 < pushed["kappa"]  # the gate saw the push the model does not know
+    assert "'ConstantPush'" in out and "bias: x1" in out

@@ -90,14 +90,23 @@ def test_collection_with_random_and_custom_behaviours(cartpole_model):
     assert [len(t) for t in env.trajectories] == [20, 20, 20]
 
 
-def test_an_env_that_ignores_initial_states_is_detected(cartpole_model):
+def test_an_env_that_ignores_initial_states_is_detected_and_set_by_its_state_attribute(cartpole_model):
     class IgnoresOptions(gym.Wrapper):
         def reset(self, *, seed=None, options=None):
             return self.env.reset(seed=seed)
 
     env = gym_litmus.LitmusWrapper(IgnoresOptions(gym.make("gym_litmus/CartPole-v0")), cartpole_model)
+    s = collect_trajectories(env, cartpole_model.task.replace(n_steps=5), 2, seed=np.random.SeedSequence(0))
+    assert s.reset_method == "state-attribute" and s.initial_states_from_x0 and s.n_from_x0 == 2
+
+    class HidesItsState(IgnoresOptions):
+        @property
+        def unwrapped(self):
+            return self  # no state attribute to set
+
+    env = gym_litmus.LitmusWrapper(HidesItsState(gym.make("gym_litmus/CartPole-v0")), cartpole_model)
     s = collect_trajectories(env, cartpole_model.task.replace(n_steps=5), 1, seed=np.random.SeedSequence(0))
-    assert not s.initial_states_from_x0
+    assert s.reset_method == "none" and not s.initial_states_from_x0
 
 
 def test_casadi_symbols_and_numbers_give_the_same_cost():
