@@ -35,7 +35,16 @@ model = env.unwrapped.approx_model
 # Our compiled SQP takes full steps (no line search) and some of its QPs fail on this
 # economic cost; a flagged episode stops early and is re-run stepwise, so going stepwise
 # at once is about 20 % faster here (and gives the same kappa).
-options = {"seed": args.seed, "n_trajectories": args.n_trajectories, "loop": "stepwise"}
+# The MPC on the CSTR's economic cost is slow (nonconvex QPs fall back to IPOPT), and the
+# learnt-correction loops and the plant check would run it ~100 000 more times: this
+# example keeps to the paper's test (README, "Verdicts that hold").
+options = {
+    "seed": args.seed,
+    "n_trajectories": args.n_trajectories,
+    "loop": "stepwise",
+    "realisable": False,
+    "plant_check": False,
+}
 if args.quick:
     options.update(quick_check_options(model.task))
     warnings.simplefilter("ignore", RuntimeWarning)  # two kappa batches do not converge

@@ -10,6 +10,7 @@ import contextlib
 import os
 import time
 import warnings
+from collections.abc import Iterator
 from concurrent.futures import Executor, ProcessPoolExecutor
 from importlib import metadata
 from typing import Any
@@ -19,22 +20,28 @@ import numpy as np
 
 from gym_litmus.closed_loop import LOOPS, Loop
 from gym_litmus.collect import Behaviour, collect_trajectories
+from gym_litmus.correction import CorrectedModel, fit_residual_model
 from gym_litmus.data import Transitions
-from gym_litmus.errors import InvalidArgumentError, InvalidModelError, LitmusWarning
-from gym_litmus.identify import identify_disturbance_set
+from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, InvalidModelError, LitmusWarning
+from gym_litmus.identify import DisturbanceSet, identify_disturbance_set
 from gym_litmus.jit import resolve_jit
-from gym_litmus.knowledge import knowledge_advantage
-from gym_litmus.learnability import RESIDUALS, Residuals, learnability
-from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
+from gym_litmus.knowledge import KnowledgeAdvantage, executor_workers, knowledge_advantage
+from gym_litmus.learnability import RESIDUALS, Residuals, learnability, state_residuals
+from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions, validate_model
 from gym_litmus.mpc import SolverName, SolverStats
 from gym_litmus.preflight import check_model, resolve_task
+from gym_litmus.realisable import learnable_gain, plant_gain
 from gym_litmus.report import LitmusReport
 from gym_litmus.reset import ResetFn
+from gym_litmus.sampling import W_SAMPLINGS, WSampling, disturbance_sampler
 from gym_litmus.sanity import assess_sanity
 from gym_litmus.type_aliases import StateFn, WCenter
 from gym_litmus.wrapper import LitmusWrapper
 
 __all__ = ["check"]
+
+#: Cap on the stepwise closed-loop scenarios of kappa_learnable (as many as kappa ran, up to this).
+MAX_LEARNABLE_SCENARIOS = 40
 
 _VERSIONED = ("gym-litmus", "gymnasium", "casadi", "numpy", "scipy", "pandas")
 
@@ -66,6 +73,33 @@ def _stop_pool(pool: ProcessPoolExecutor) -> None:
         process.join()
 
 
+@contextlib.contextmanager
+def _workers(executor: Executor | None, n_workers: int) -> Iterator[Executor | None]:
+    """The given executor, or a process pool of our own for one phase (stopped after it)."""
+    if executor is not None or n_workers <= 1:
+        yield executor
+        return
+    pool = ProcessPoolExecutor(n_workers)
+    try:
+        yield pool
+    finally:
+        _stop_pool(pool)
+
+
+def _kappa(
+    model: ApproxModel,
+    W: DisturbanceSet,
+    task: ControlTask,
+    *,
+    executor: Executor | None,
+    n_workers: int,
+    **options: Any,
+) -> KnowledgeAdvantage:
+    """:func:`knowledge_advantage`, in a process pool of our own when no executor is given."""
+    with _workers(executor, n_workers) as pool:
+        return knowledge_advantage(model, W, task, executor=pool, **options)
+
+
 def check(
     env: gym.Env[Any, Any],
     model: ApproxModel | None = None,
@@ -80,6 +114,12 @@ def check(
     residuals: Residuals = "state",
     w_center: WCenter = "identified",
     w_quantile: float = 0.0,
+    w_sampling: WSampling = "uniform",
+    irreducible_sampling: WSampling = "empirical",
+    realisable: bool = True,
+    plant_check: bool = True,
+    n_plant_episodes: int = 20,
+    true_model: ApproxModel | None = None,
     batch_size: int = 10,
     tol: float = 1e-3,
     min_batches: int = 3,
@@ -128,6 +168,28 @@ def check(
             ``q > 0``: a robust W from the ``q`` and ``1 - q`` quantiles of each
             component, so that a few outlier transitions do not set it; the fraction of
             transitions it contains is reported (``report.w_conformance``).
+        w_sampling: How the kappa loops draw w from W: ``"uniform"`` (default, the
+            paper), ``"empirical"`` (i.i.d. resampling of the identified disturbances)
+            or ``"block"`` (a block bootstrap of 20 steps within episodes, keeping their
+            autocorrelation); :mod:`gym_litmus.sampling`.
+        irreducible_sampling: The same for kappa_irreducible, which the verdict uses.
+            Default ``"empirical"``: on the 14 cases of ``benchmarks/validity.py`` the
+            paper's kappa came within 0.05 of the true-model gain on the plant in 10
+            cases drawn this way (block bootstrap 9, uniform 5).
+        realisable: Split what a learner could take from the data from what it could
+            not (:mod:`gym_litmus.correction`, :mod:`gym_litmus.realisable`): fit
+            ``m_hat(x, u)`` to the residuals, then ``kappa_learnable`` (the learnt
+            correction's gain on the model) and ``kappa_irreducible`` (the paper's kappa
+            on what the fit leaves). The verdict is based on them; ``False`` gives the
+            paper's verdict.
+        plant_check: With ``realisable``: run the nominal MPC and the MPC with the
+            learnt correction on the real env (``n_plant_episodes`` each, same initial
+            states and env seeds) and report the gain there; the verdict then uses it.
+            A documented default for cheap simulators; turn it off for slow ones.
+        n_plant_episodes: Episodes per controller of the plant check.
+        true_model: The plant's true model, where you have one (a benchmark, a
+            simulator's own equations): the plant check also runs its MPC and reports
+            ``report.plant.true_gain``, the ground truth of what model knowledge is worth.
         batch_size: kappa scenarios per batch (paper: 10).
         tol: kappa convergence threshold per batch (paper: 0.001).
         min_batches: kappa batches always run.
@@ -181,8 +243,19 @@ def check(
     task = resolve_task(model, task)
     if residuals not in RESIDUALS:
         raise InvalidArgumentError(f"residuals must be one of {RESIDUALS}, got {residuals!r}")
+    if true_model is not None:
+        validate_model(true_model, "true_model")
+        if (int(true_model.nx), int(true_model.nu)) != (int(model.nx), int(model.nu)):
+            raise DimensionMismatchError(
+                f"true_model has nx={true_model.nx}, nu={true_model.nu}; the model has nx={model.nx}, nu={model.nu}"
+            )
+    if not (isinstance(n_plant_episodes, (int, np.integer)) and n_plant_episodes >= 1):
+        raise InvalidArgumentError(f"n_plant_episodes must be an int >= 1, got {n_plant_episodes!r}")
     if not (isinstance(w_quantile, (int, float)) and 0 <= w_quantile < 0.5):
         raise InvalidArgumentError(f"w_quantile must be a number in [0, 0.5), got {w_quantile!r}")
+    for name, kind in (("w_sampling", w_sampling), ("irreducible_sampling", irreducible_sampling)):
+        if kind not in W_SAMPLINGS:
+            raise InvalidArgumentError(f"{name} must be one of {W_SAMPLINGS}, got {kind!r}")
     if loop not in LOOPS:
         raise InvalidArgumentError(f"loop must be one of {LOOPS}, got {loop!r}")
     if w_center not in ("identified", "zero"):
@@ -201,7 +274,10 @@ def check(
         raise TypeError(f"executor must be a concurrent.futures.Executor, got {type(executor).__name__}")
     jit = resolve_jit(jit)
     fns = ModelFunctions(model)
-    ss_collect, ss_check, ss_kappa, ss_rho = np.random.SeedSequence(seed).spawn(4)
+    # the first four children are the paper's phases (unchanged by what was added after)
+    ss_collect, ss_check, ss_kappa, ss_rho, ss_fit, ss_irreducible, ss_learnable, ss_plant = np.random.SeedSequence(
+        seed
+    ).spawn(8)
     timings: dict[str, float] = {}
 
     t0 = time.perf_counter()
@@ -241,25 +317,19 @@ def check(
     timings["identify"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    with contextlib.ExitStack() as stack:
-        if executor is None and n_workers > 1:
-            executor = ProcessPoolExecutor(n_workers)
-            stack.callback(_stop_pool, executor)
-        knowledge = knowledge_advantage(
-            model,
-            ident.W,
-            task,
-            seed=ss_kappa,
-            batch_size=batch_size,
-            tol=tol,
-            min_batches=min_batches,
-            max_batches=max_batches,
-            solver=solver,
-            loop=loop,
-            jit=jit,
-            executor=executor,
-            progress=progress,
-        )
+    kappa_options = dict(
+        batch_size=batch_size,
+        tol=tol,
+        min_batches=min_batches,
+        max_batches=max_batches,
+        solver=solver,
+        loop=loop,
+        executor=executor,
+        n_workers=n_workers,
+        progress=progress,
+    )
+    draws = disturbance_sampler(ident.W, ident.samples, data.episode, w_sampling)
+    knowledge = _kappa(model, draws, task, seed=ss_kappa, jit=jit, **kappa_options)
     timings["kappa"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -276,9 +346,62 @@ def check(
         residuals=residuals,
     )
     timings["rho"] = time.perf_counter() - t0
+
+    correction = learnable = irreducible = plant = None
+    if realisable:
+        t0 = time.perf_counter()
+        correction = fit_residual_model(fns, data, seed=ss_fit)
+        leftovers = state_residuals(fns, data) - correction.predict(data.x, data.u)
+        corrected = CorrectedModel(model, correction, task)
+        ident_e = identify_disturbance_set(ModelFunctions(corrected), data, center=w_center, quantile=w_quantile)
+        W_e = disturbance_sampler(ident_e.W, ident_e.samples, data.episode, irreducible_sampling)
+        E = fns.disturbance_matrix
+        same = correction.null and irreducible_sampling == w_sampling
+        if same and E is not None and E.shape[0] == E.shape[1] and np.array_equal(E, np.eye(len(E))):
+            irreducible = knowledge  # nothing learnt, w = the state residual: the same problem as kappa's
+        else:
+            irreducible = _kappa(corrected, W_e, task, seed=ss_irreducible, jit=False, **kappa_options)
+        n_learnable = min(knowledge.n_scenarios, MAX_LEARNABLE_SCENARIOS)
+        with _workers(executor, n_workers) as pool:
+            learnable = learnable_gain(
+                model,
+                correction,
+                leftovers,
+                task,
+                n_scenarios=n_learnable,
+                seed=ss_learnable,
+                solver=solver,
+                executor=pool,
+                n_chunks=executor_workers(pool),
+            )
+        timings["realisable"] = time.perf_counter() - t0
+        if plant_check:
+            t0 = time.perf_counter()
+            plant = plant_gain(
+                wrapper.env,
+                wrapper.initial_state_setter,
+                model,
+                correction,
+                task,
+                n_episodes=n_plant_episodes,
+                seed=ss_plant,
+                solver=solver,
+                jit=jit,
+                true_model=true_model,
+            )
+            timings["plant"] = time.perf_counter() - t0
     collected = wrapper.trajectories[len(wrapper.trajectories) - summary.n_collected :] if behaviour == "mpc" else []
     sanity = assess_sanity(
-        trajectories, collected, task, ident, knowledge.nominal_cost, summary, wrapper.env, exploration_noise
+        trajectories,
+        collected,
+        task,
+        ident,
+        knowledge.nominal_cost,
+        summary,
+        wrapper.env,
+        exploration_noise,
+        plant_cost_per_step=None if plant is None else plant.nominal_cost_per_step,
+        n_terminated=0 if plant is None else plant.n_terminated,
     )
     for msg in sanity.warnings:
         warnings.warn(msg, LitmusWarning, stacklevel=2)
@@ -307,6 +430,12 @@ def check(
         w_quantile=float(w_quantile),
         w_conformance=ident.conformance,
         w_concentration=ident.concentration,
+        w_sampling=w_sampling,
+        irreducible_sampling=irreducible_sampling,
+        correction=correction,
+        learnable=learnable,
+        irreducible=irreducible,
+        plant=plant,
     )
     wrapper.report = report
     return report

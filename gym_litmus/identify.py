@@ -10,7 +10,7 @@ closed form, the componentwise min and max, is what the tests check it against.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.optimize
@@ -31,6 +31,8 @@ __all__ = [
 
 #: Containment is verified with this margin, relative to max(1, max |w|).
 CONTAINMENT_MARGIN = 1e-9
+#: Largest acceptable reconstruction error, relative to max(1, max |x_next|).
+CONFORMANCE_TOL = 1e-8
 
 
 @dataclass(frozen=True)
@@ -92,6 +94,8 @@ class Identification:
             box containing every sample, the paper's W).
         conformance: Fraction of transitions whose ``w_k`` lies in W (1 for
             ``quantile=0``).
+        samples: The identified ``w_k`` themselves, ``(n, nw)`` (for resampling them,
+            :mod:`gym_litmus.sampling`).
     """
 
     W: DisturbanceSet
@@ -102,6 +106,7 @@ class Identification:
     concentration: BoxConcentration | None = None
     quantile: float = 0.0
     conformance: float = 1.0
+    samples: Array | None = field(default=None, repr=False, compare=False)
 
 
 #: Tail fraction of the reference box that :class:`BoxConcentration` compares W with.
@@ -120,11 +125,13 @@ class BoxConcentration:
             box between the 0.1 % and 99.9 % quantiles: 1 for a uniform disturbance,
             about 1.3 for a Gaussian one on 10,000 samples, large where a few outliers
             (a wall hit, a saturation) set the box.
+        std: Per component, the standard deviation of the identified ``w_k``.
     """
 
     n_at_lower: tuple[int, ...]
     n_at_upper: tuple[int, ...]
     tail_widening: tuple[float, ...]
+    std: tuple[float, ...] = ()
 
     @classmethod
     def of(cls, w: Array) -> BoxConcentration:
@@ -140,6 +147,7 @@ class BoxConcentration:
             tuple(int(v) for v in np.sum(w <= lo + band, axis=0)),
             tuple(int(v) for v in np.sum(w >= hi - band, axis=0)),
             tuple(float(v) for v in widening),
+            tuple(float(v) for v in w.std(axis=0)),
         )
 
 
@@ -208,7 +216,7 @@ def identify_disturbance_set(
     data: Transitions,
     *,
     center: WCenter = "identified",
-    conformance_tol: float = 1e-8,
+    conformance_tol: float = CONFORMANCE_TOL,
     quantile: float = 0.0,
 ) -> Identification:
     """Identify the smallest interval W that makes the model reachset-conformant.
@@ -240,7 +248,8 @@ def identify_disturbance_set(
     if rec_err > conformance_tol * scale:
         raise ConformanceError(
             f"the model cannot reproduce the data: max |f(x, u, w) - x_next| = {rec_err:.3g} with the best w "
-            f"(tolerance {conformance_tol * scale:.3g}); the disturbance does not reach every state it needs to"
+            f"(tolerance {conformance_tol * scale:.3g}); the disturbance does not reach every state it needs to: "
+            "give w a component on every state (nw = nx, disturbance_matrix = numpy.eye(nx))"
         )
     if not (isinstance(quantile, (int, float)) and 0 <= quantile < 0.5):
         raise InvalidArgumentError(f"quantile must be a number in [0, 0.5), got {quantile!r}")
@@ -256,7 +265,7 @@ def identify_disturbance_set(
         W = DisturbanceSet(tuple(lo), tuple(np.maximum(hi, lo)))
         inside = float(np.mean(W.contains(w)))
         viol = float(np.max(np.maximum(np.asarray(W.lower) - w, w - np.asarray(W.upper)).clip(min=0.0)))
-        return Identification(W, center, len(data), viol, rec_err, concentration, float(quantile), inside)
+        return Identification(W, center, len(data), viol, rec_err, concentration, float(quantile), inside, w)
     lo, hi = _smallest_box(w, center)
     hi = np.maximum(hi, lo)
     W = DisturbanceSet(tuple(lo), tuple(hi))
@@ -264,4 +273,4 @@ def identify_disturbance_set(
     margin = CONTAINMENT_MARGIN * max(1.0, float(np.max(np.abs(w))))
     if viol > margin:
         raise IdentificationError(f"identified W misses a disturbance sample by {viol:.3g} > margin {margin:.3g}")
-    return Identification(W, center, len(data), viol, rec_err, concentration)
+    return Identification(W, center, len(data), viol, rec_err, concentration, samples=w)

@@ -61,8 +61,11 @@ class ResidualColumn:
             offset) or ``"random"`` (varies; goes into the RDC).
         mean: Mean residual.
         std: Standard deviation of the residual.
-        t_stat: ``mean / (std / sqrt(n))``; None for a deterministic column.
-        biased: Whether the mean is a detected bias.
+        t_stat: ``mean / SE`` with the batch-means standard error (episode means, which
+            autocorrelation along a trajectory cannot inflate); None for a
+            deterministic column.
+        biased: Whether the mean is a detected bias: significant (``|t| > bias_z``) and
+            at least ``bias_floor`` of the component's scale.
     """
 
     index: int
@@ -140,18 +143,41 @@ def output_residuals(fns: ModelFunctions, data: Transitions) -> Array:
     return data.y_next - fns.g_batch(x_pred, data.u, zeros)
 
 
-def _classify(r: Array, scale: Array, deterministic_tol: float, bias_z: float) -> list[ResidualColumn]:
+def _standard_error(r: Array, episode: np.ndarray) -> float:
+    """Standard error of the mean of ``r`` that survives autocorrelation along a trajectory.
+
+    Batch means: the means of whole episodes (at least 5), else of 10 contiguous blocks,
+    are close to independent even when the samples within one are not.
+    """
+    ids = np.unique(episode)
+    if len(ids) >= 5:
+        means = np.array([r[episode == i].mean() for i in ids])
+    else:
+        means = np.array([b.mean() for b in np.array_split(r, min(10, len(r))) if len(b)])
+    return float(means.std(ddof=1) / np.sqrt(len(means))) if len(means) > 1 else float("inf")
+
+
+def _classify(
+    r: Array,
+    scale: Array,
+    deterministic_tol: float,
+    bias_z: float,
+    episode: np.ndarray,
+    bias_floor: float,
+) -> list[ResidualColumn]:
     n = r.shape[0]
     cols = []
     for j in range(r.shape[1]):
         mean, std = float(r[:, j].mean()), float(r[:, j].std(ddof=1)) if n > 1 else 0.0
         tol = deterministic_tol * max(float(scale[j]), np.finfo(float).tiny)
+        matters = abs(mean) >= bias_floor * float(scale[j])  # an effect size, not only significance
         if std <= tol:
             kind: ColumnKind = "zero" if abs(mean) <= tol else "constant"
-            cols.append(ResidualColumn(j, kind, mean, std, None, kind == "constant"))
+            cols.append(ResidualColumn(j, kind, mean, std, None, kind == "constant" and matters))
         else:
-            t = mean / (std / np.sqrt(n))
-            cols.append(ResidualColumn(j, "random", mean, std, float(t), bool(abs(t) > bias_z)))
+            se = _standard_error(r[:, j], episode)
+            t = mean / se if se > 0 else float("inf")
+            cols.append(ResidualColumn(j, "random", mean, std, float(t), bool(abs(t) > bias_z and matters)))
     return cols
 
 
@@ -167,6 +193,7 @@ def learnability(
     k: int = 20,
     s: float = 1 / 6,
     residuals: Residuals = "state",
+    bias_floor: float = 1e-4,
 ) -> Learnability:
     """Run the learnability test on measured transitions.
 
@@ -185,8 +212,17 @@ def learnability(
         k: RDC random features.
         s: RDC projection scale.
         residuals: ``"state"`` (default) or ``"output"``; see the module docstring.
+        bias_floor: A mean residual counts as a bias only if it is also at least this
+            fraction of the component's scale (``max |x|`` on the data): with 10,000
+            autocorrelated samples a mean of 3e-6, a second-order round-off of ``cos``,
+            is "significant" but matters to nobody.
     """
-    for name, v in (("rho_threshold", rho_threshold), ("bias_z", bias_z), ("deterministic_tol", deterministic_tol)):
+    for name, v in (
+        ("rho_threshold", rho_threshold),
+        ("bias_z", bias_z),
+        ("deterministic_tol", deterministic_tol),
+        ("bias_floor", bias_floor),
+    ):
         if not (np.isfinite(v) and v >= 0):
             raise InvalidArgumentError(f"{name} must be a finite number >= 0, got {v!r}")
     if residuals not in RESIDUALS:
@@ -198,7 +234,7 @@ def learnability(
         r, measured = output_residuals(fns, data), data.y_next
     z = np.hstack([data.x, data.u])
     scale = np.maximum(np.max(np.abs(measured), axis=0), np.max(np.abs(r), axis=0))
-    cols = _classify(r, scale, deterministic_tol, bias_z)
+    cols = _classify(r, scale, deterministic_tol, bias_z, data.episode, bias_floor)
     naive_seed, null_seed = ss.spawn(2)
     naive = rdc(r, z, k=k, s=s, seed=naive_seed)
     random_cols = [c.index for c in cols if c.kind == "random"]

@@ -431,6 +431,18 @@ def lqr_terminal_cost(
     xn = fns.f(x, u, w)
     A = np.array(ca.Function("A", [x, u], [ca.jacobian(xn, x)])(xe, ue))
     B = np.array(ca.Function("B", [x, u], [ca.jacobian(xn, u)])(xe, ue))
-    P = scipy.linalg.solve_discrete_are(A, B, np.atleast_2d(Q), np.atleast_2d(R))
+    if not (np.isfinite(A).all() and np.isfinite(B).all()):
+        raise InvalidModelError(
+            f"the linearisation of model.f at x_eq={xe.tolist()}, u_eq={ue.tolist()} is not finite; write f with "
+            "CasADi operations and pick an equilibrium inside its domain"
+        )
+    try:
+        P = scipy.linalg.solve_discrete_are(A, B, np.atleast_2d(Q), np.atleast_2d(R))
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise InvalidModelError(
+            f"lqr_terminal_cost: no stabilising LQR solution for the linearisation at x_eq={xe.tolist()}, "
+            f"u_eq={ue.tolist()} ({exc}); the model may be uncontrollable there (u has no effect?), or Q/R are "
+            "degenerate; pass another terminal cost"
+        ) from exc
     P = (P + P.T) / 2
     return QuadraticCost.from_arrays(P, np.zeros((fns.nu, fns.nu)), x_ref=xe)

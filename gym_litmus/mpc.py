@@ -76,7 +76,12 @@ class MPC:
         solver: ``"sqp"`` (CasADi's sqpmethod + qrqp, IPOPT retry on failure),
             ``"compiled"`` (our SQP step as one CasADi Function, about 4x faster from
             Python; a flagged step is retried with sqpmethod, then IPOPT) or ``"ipopt"``.
-        state_fn: Maps an observation to the model state in :meth:`predict`.
+        state_fn: Maps one observation (as the env returns it: a dict for a Dict
+            space) to the model state in :meth:`predict`.
+        observation_space: The env's observation space, which tells :meth:`predict` a
+            single observation from a VecEnv batch exactly. Without it a Box
+            observation with more than one dimension, or a dict whose values all have
+            one more dimension than a flat observation, is taken as a batch.
         jit: For ``solver="compiled"``: compile the step's QP data to C
             (:mod:`gym_litmus.jit`); ``None`` (default) does so if a C compiler is found.
 
@@ -91,9 +96,11 @@ class MPC:
         *,
         solver: SolverName = "sqp",
         state_fn: StateFn | None = None,
+        observation_space: Any = None,
         jit: bool | None = None,
     ) -> None:
         self.fns = ModelFunctions(model)
+        self.observation_space = observation_space
         task = getattr(model, "task", None) if task is None else task
         if not isinstance(task, ControlTask):
             raise TypeError(f"task must be a ControlTask (or model.task must be set), got {type(task).__name__}")
@@ -244,23 +251,47 @@ class MPC:
         )
 
     # --- SB3 PolicyPredictor ------------------------------------------------------
-    def _states_of(self, observation: np.ndarray | dict[str, np.ndarray]) -> Array:
-        """Model states of one observation (shape ``(nx,)``) or a batch (``(n, nx)``)."""
-        nx = self.fns.nx
+    def _batched(self, observation: np.ndarray | dict[str, np.ndarray]) -> bool:
+        """Whether ``observation`` is a VecEnv batch (SB3's convention: a leading env axis)."""
+        space = self.observation_space
         if isinstance(observation, dict):
-            if self.state_fn is None:
+            shapes = {k: np.shape(v) for k, v in observation.items()}
+            sub = getattr(space, "spaces", None)
+            if sub is not None:
+                return any(len(shapes[k]) > len(sub[k].shape) for k in shapes if k in sub)
+            return all(len(s) >= 2 for s in shapes.values())  # flat sub-observations plus the env axis
+        shape = np.shape(observation)
+        if space is not None and getattr(space, "shape", None) is not None:
+            return len(shape) > len(space.shape)
+        return len(shape) >= 2
+
+    def _state_of_one(self, observation: Any) -> Array:
+        if self.state_fn is None:
+            if isinstance(observation, dict):
                 raise InvalidArgumentError("a Dict observation needs state_fn to map it to the model state")
-            one = np.asarray(self.state_fn(observation), dtype=float).ravel()
-            if one.shape == (nx,):
-                return one
-            n = len(next(iter(observation.values())))  # a VecEnv's dict of batched arrays
-            return np.stack(
-                [np.asarray(self.state_fn({k: v[i] for k, v in observation.items()}), float).ravel() for i in range(n)]
+            return np.asarray(observation, dtype=float).ravel()
+        try:
+            x = self.state_fn(observation)
+        except Exception as exc:
+            raise InvalidArgumentError(
+                f"state_fn raised on the observation {observation!r}: {exc!r}; it is called on one observation "
+                "(pass observation_space to MPC when a batch is mistaken for one)"
+            ) from exc
+        x = np.asarray(x, dtype=float).ravel()
+        if x.shape != (self.fns.nx,):
+            raise DimensionMismatchError(
+                f"state_fn returned {x.size} values for an observation, expected model.nx = {self.fns.nx}"
             )
-        obs = np.asarray(observation, dtype=float)
-        if obs.ndim <= 1:
-            return np.asarray(self.state_fn(obs) if self.state_fn is not None else obs, float).ravel()
-        return np.stack([np.asarray(self.state_fn(o) if self.state_fn is not None else o, float).ravel() for o in obs])
+        return x
+
+    def _states_of(self, observation: np.ndarray | dict[str, np.ndarray]) -> tuple[Array, bool]:
+        """Model states of one observation (``(nx,)``) or a batch (``(n, nx)``), and whether it was a batch."""
+        if not self._batched(observation):
+            return self._state_of_one(observation), False
+        if isinstance(observation, dict):
+            n = len(next(iter(observation.values())))
+            return np.stack([self._state_of_one({k: v[i] for k, v in observation.items()}) for i in range(n)]), True
+        return np.stack([self._state_of_one(o) for o in np.asarray(observation)]), True
 
     def predict(
         self,
@@ -276,8 +307,8 @@ class MPC:
         maps them; keeps one warm start per env index and drops it where
         ``episode_start`` is True.
         """
-        states = self._states_of(observation)
-        single = states.ndim == 1
+        states, batched = self._states_of(observation)
+        single = not batched
         batch = states.reshape(1, -1) if single else states
         actions = np.empty((batch.shape[0], self.fns.nu))
         for i, x in enumerate(batch):

@@ -21,6 +21,7 @@ import gymnasium as gym
 import numpy as np
 
 from gym_litmus.errors import (
+    ConformanceError,
     DimensionMismatchError,
     InvalidArgumentError,
     InvalidModelError,
@@ -36,6 +37,9 @@ __all__ = ["ModelCheck", "check_model", "resolve_task"]
 
 #: Random samples of X0 x U on which f, g and the costs must be finite.
 N_SAMPLES = 64
+#: A model whose one-step RMS error on a state exceeds this fraction of that state's RMS
+#: change per step gets less than 3/4 of the change right: a doubt worth a warning.
+PREDICTION_LIMIT = 0.5
 
 
 @dataclass(frozen=True)
@@ -176,6 +180,22 @@ def _env_dt(env: gym.Env[Any, Any]) -> float | None:
     return None
 
 
+def _check_conformance(fns: ModelFunctions, X: Array, U: Array, X_next: Array) -> None:
+    """Raise now, not after collection, if no ``w`` can explain a real transition."""
+    from gym_litmus.data import Transitions
+    from gym_litmus.identify import CONFORMANCE_TOL, disturbances_from_transitions
+
+    data = Transitions(x=X, u=U, x_next=X_next, y_next=X_next, episode=np.zeros(len(X), int))
+    _, err = disturbances_from_transitions(fns, data)
+    tol = CONFORMANCE_TOL * max(1.0, float(np.max(np.abs(X_next))))
+    if err > tol:
+        raise ConformanceError(
+            f"no disturbance w explains the env's transitions: max |f(x, u, w) - x_next| = {err:.3g} with the best w "
+            f"(tolerance {tol:.3g}) on {len(X)} real transitions; w must be able to reach every state, for instance "
+            "an additive w on all of them (nw = nx, disturbance_matrix = numpy.eye(nx))"
+        )
+
+
 def check_model(
     env: gym.Env[Any, Any],
     model: ApproxModel,
@@ -246,11 +266,18 @@ def check_model(
     doubts: list[str] = []
 
     picklable, why = _picklable(model, task)
+    advice = (
+        "define f (and any ODE, cost or output function) at module level instead of as a lambda or local "
+        "function, or pass n_workers=1 to run in this process"
+    )
     if not picklable and require_pickle:
         raise InvalidModelError(
             f"the model or its task does not pickle ({why}), so the kappa loops cannot run in worker processes; "
-            "define f (and any ODE, cost or output function) at module level instead of as a lambda or local "
-            "function, or pass n_workers=1 to run in this process"
+            + advice
+        )
+    if not picklable:
+        doubts.append(
+            f"the model or its task does not pickle ({why}): check() with worker processes will fail; {advice}"
         )
 
     act = env.action_space
@@ -281,6 +308,8 @@ def check_model(
         if not isinstance(obs_space, gym.spaces.Box)
         else int(np.size(obs))
     )
+    if state_fn is not None and state_fn(obs) is None:
+        raise InvalidArgumentError("state_fn returned None; it must return the model state (nx numbers)")
     try:
         state = to_state(obs)
     except Exception as exc:
@@ -299,7 +328,8 @@ def check_model(
         doubts.append(
             "the env does not start in a requested initial state: it ignores reset(options={'initial_state': x0}) "
             "and no known convention (env.unwrapped.state, MuJoCo set_state) reproduced it, so data will start "
-            "wherever the env likes, possibly far outside X0; pass reset_fn(env, x0) -> observation"
+            "wherever the env likes, possibly far outside X0; pass reset_fn(env, x0) -> observation (or, if the env "
+            "did start there, state_fn does not return the model state in the model's order and units)"
         )
 
     X, U, X_next = [], [], []
@@ -323,11 +353,18 @@ def check_model(
     pred_rms = np.sqrt(np.mean(pred**2, axis=0))
     step_rms = np.sqrt(np.mean(fns.difference(Xn, Xa) ** 2, axis=0))
     scale = np.maximum(np.max(np.abs(Xn), axis=0), 1e-12)
-    for j in np.flatnonzero((pred_rms > step_rms) & (step_rms > 1e-6 * scale)):
+    for j in np.flatnonzero((pred_rms > PREDICTION_LIMIT * step_rms) & (step_rms > 1e-6 * scale)):
         doubts.append(
-            f"model.f predicts x{j} worse than 'no change' on {len(Xa)} real transitions under random inputs "
-            f"(RMS error {pred_rms[j]:.3g} against an RMS change of {step_rms[j]:.3g} per step): check dt, units, "
-            "signs and the order of the state"
+            f"model.f gets less than 3/4 of the change of x{j} right on {len(Xa)} real transitions under random "
+            f"inputs (RMS error {pred_rms[j]:.3g} against an RMS change of {step_rms[j]:.3g} per step): check dt, "
+            "units, the sign and effect of u, and the order of state_fn's output (or the env is that noisy)"
+        )
+    _check_conformance(fns, Xa, Ua, Xn)
+    limit = getattr(getattr(env, "spec", None), "max_episode_steps", None)
+    if isinstance(limit, int) and limit < task.n_steps:
+        doubts.append(
+            f"the env truncates episodes at {limit} steps, fewer than task.n_steps = {task.n_steps}: recorded "
+            "episodes will be shorter than the kappa loops' episodes"
         )
     if warn:
         for msg in doubts:

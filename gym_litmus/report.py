@@ -9,12 +9,14 @@ from typing import Any
 
 import pandas as pd
 
+from gym_litmus.correction import ResidualFit
 from gym_litmus.errors import InvalidArgumentError
 from gym_litmus.identify import BoxConcentration, DisturbanceSet
 from gym_litmus.knowledge import KnowledgeAdvantage
 from gym_litmus.learnability import Learnability, ResidualColumn
 from gym_litmus.mpc import SolverStats
 from gym_litmus.preflight import ModelCheck
+from gym_litmus.realisable import LearnableGain, PlantGain
 from gym_litmus.sanity import Sanity
 from gym_litmus.type_aliases import Verdict
 
@@ -26,6 +28,21 @@ VERDICTS: tuple[Verdict, ...] = ("model-based-sufficient", "rl-unlikely-to-help"
 def _tuples(d: dict[str, Any]) -> dict[str, Any]:
     """JSON lists back to the tuples the frozen dataclasses hold."""
     return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+
+
+def _with_solver(d: dict[str, Any]) -> dict[str, Any]:
+    return {**d, "solver": SolverStats(**d["solver"])}
+
+
+def _knowledge(d: dict[str, Any]) -> KnowledgeAdvantage:
+    return KnowledgeAdvantage(**{**_with_solver(d), "history": tuple(d["history"])})
+
+
+def _residual_fit(d: dict[str, Any]) -> ResidualFit:
+    out = _tuples(d)
+    out["centres"] = tuple(tuple(c) for c in d["centres"])
+    out["coef"] = tuple(tuple(c) for c in d["coef"])
+    return ResidualFit(**out)
 
 
 @dataclass(frozen=True)
@@ -57,6 +74,12 @@ class LitmusReport:
         w_conformance: Fraction of the measured transitions whose disturbance lies in W.
         w_concentration: How few transitions set each bound of the box
             (:class:`~gym_litmus.identify.BoxConcentration`).
+        w_sampling: How the kappa loops drew w (:mod:`gym_litmus.sampling`).
+        irreducible_sampling: How the kappa_irreducible loops drew what the fit leaves.
+        correction: The residual fit ``m_hat(x, u)`` (:mod:`gym_litmus.correction`).
+        learnable: ``kappa_learnable``: the learnt correction's gain on the model.
+        irreducible: ``kappa_irreducible``: the paper's kappa on what the fit leaves.
+        plant: The learnt correction's gain on the real env (the plant check).
     """
 
     knowledge: KnowledgeAdvantage
@@ -80,6 +103,12 @@ class LitmusReport:
     w_quantile: float = 0.0
     w_conformance: float = 1.0
     w_concentration: BoxConcentration | None = None
+    w_sampling: str = "uniform"
+    irreducible_sampling: str = "empirical"
+    correction: ResidualFit | None = None
+    learnable: LearnableGain | None = None
+    irreducible: KnowledgeAdvantage | None = None
+    plant: PlantGain | None = None
 
     # --- headline numbers ---------------------------------------------------------
     @property
@@ -117,12 +146,72 @@ class LitmusReport:
         return self.knowledge.n_scenarios
 
     @property
-    def verdict(self) -> Verdict:
-        """``"model-based-sufficient"`` when kappa < kappa_threshold; otherwise
-        ``"rl-recommended"`` if the uncertainty is learnable, else ``"rl-unlikely-to-help"``."""
+    def paper_verdict(self) -> Verdict:
+        """The paper's verdict: ``"model-based-sufficient"`` when kappa < kappa_threshold;
+        otherwise ``"rl-recommended"`` if the uncertainty is learnable (rho or a bias),
+        else ``"rl-unlikely-to-help"``."""
         if self.kappa < self.kappa_threshold:
             return "model-based-sufficient"
         return "rl-recommended" if self.learnability.learnable else "rl-unlikely-to-help"
+
+    @property
+    def kappa_learnable(self) -> float | None:
+        """What a correction learnt from the data gains, on the model (None without the split)."""
+        return None if self.learnable is None else self.learnable.kappa
+
+    @property
+    def kappa_irreducible(self) -> float | None:
+        """The paper's kappa on what the learnt correction leaves (None without the split)."""
+        return None if self.irreducible is None else self.irreducible.kappa
+
+    @property
+    def plant_gain(self) -> float | None:
+        """The learnt correction's gain measured on the real env (None without the plant check)."""
+        return None if self.plant is None else self.plant.gain
+
+    @property
+    def realisable_gain(self) -> float | None:
+        """What learning could realise: the plant gain where measured, else ``kappa_learnable``."""
+        return self.plant_gain if self.plant is not None else self.kappa_learnable
+
+    @property
+    def verdict(self) -> Verdict:
+        """What to do, from what a learner could realise (the paper's verdict without the split).
+
+        ``"rl-recommended"`` when the realisable gain (the plant gain, else
+        ``kappa_learnable``) reaches ``kappa_threshold``: learning from (x, u) pays.
+        Otherwise ``"rl-unlikely-to-help"`` when ``kappa_irreducible`` does: knowing
+        the future would pay, but what is left after learning cannot be learnt. Otherwise
+        ``"model-based-sufficient"``.
+        """
+        realisable = self.realisable_gain
+        if realisable is None or self.irreducible is None:
+            return self.paper_verdict
+        if realisable >= self.kappa_threshold:
+            return "rl-recommended"
+        if self.irreducible.kappa >= self.kappa_threshold:
+            return "rl-unlikely-to-help"
+        return "model-based-sufficient"
+
+    @property
+    def explanation(self) -> str:
+        """One plain sentence on which figure the verdict follows, and why."""
+        if self.realisable_gain is None:
+            return (
+                f"An MPC that knew every future disturbance would cut the cost by {self.kappa:.1%} (the paper's "
+                "kappa); the verdict is the paper's."
+            )
+        where = "on the real env" if self.plant is not None else "on the model"
+        learnt = f"a correction learnt from the recorded data cuts the cost by {self.realisable_gain:.1%} {where}" + (
+            f" (95 % CI {self.plant.ci_low:.1%} to {self.plant.ci_high:.1%})" if self.plant is not None else ""
+        )
+        paper = f"the paper's kappa, which prices perfect knowledge of i.i.d. draws from W, is {self.kappa:.1%}"
+        if self.paper_verdict != self.verdict:
+            return (
+                f"The verdict follows what learning can realise: {learnt}, while {paper}; believe the measured "
+                "figure, because W's draws need not resemble the plant's own uncertainty."
+            )
+        return f"The paper's kappa and what learning can realise agree: {learnt}, and {paper}."
 
     @property
     def passed(self) -> bool:
@@ -142,6 +231,11 @@ class LitmusReport:
             "rho": self.rho,
             "rho_null": self.rho_null,
             "bias_detected": self.bias_detected,
+            "paper_verdict": self.paper_verdict,
+            "kappa_learnable": self.kappa_learnable,
+            "kappa_irreducible": self.kappa_irreducible,
+            "plant_gain": self.plant_gain,
+            "explanation": self.explanation,
             "warnings": list(self.warnings),
         }
         return d
@@ -157,18 +251,21 @@ class LitmusReport:
         try:
             d = dict(d)
             d.pop("summary", None)
-            k = dict(d.pop("knowledge"))
-            k["history"] = tuple(k["history"])
-            k["solver"] = SolverStats(**k["solver"])
+            k = d.pop("knowledge")
             lr = dict(d.pop("learnability"))
             lr["columns"] = tuple(ResidualColumn(**c) for c in lr["columns"])
             W = d.pop("W")
             mc, sanity, conc = d.pop("model_check", None), d.pop("sanity", None), d.pop("w_concentration", None)
+            fit, learnable, irr, plant = (d.pop(k, None) for k in ("correction", "learnable", "irreducible", "plant"))
             return cls(
+                correction=None if fit is None else _residual_fit(fit),
+                learnable=None if learnable is None else LearnableGain(**_with_solver(learnable)),
+                irreducible=None if irr is None else _knowledge(irr),
+                plant=None if plant is None else PlantGain(**_with_solver(plant)),
                 model_check=None if mc is None else ModelCheck(**_tuples(mc)),
                 sanity=None if sanity is None else Sanity(**_tuples(sanity)),
                 w_concentration=None if conc is None else BoxConcentration(**_tuples(conc)),
-                knowledge=KnowledgeAdvantage(**k),
+                knowledge=_knowledge(k),
                 learnability=Learnability(**lr),
                 W=DisturbanceSet(tuple(W["lower"]), tuple(W["upper"])),
                 collection_solver=SolverStats(**d.pop("collection_solver")),
@@ -191,7 +288,11 @@ class LitmusReport:
                     "env_id": self.env_id,
                     "verdict": self.verdict,
                     "passed": self.passed,
+                    "paper_verdict": self.paper_verdict,
                     "kappa": k.kappa,
+                    "kappa_learnable": self.kappa_learnable,
+                    "kappa_irreducible": self.kappa_irreducible,
+                    "plant_gain": self.plant_gain,
                     "kappa_ci_low": k.ci_low,
                     "kappa_ci_high": k.ci_high,
                     "kappa_converged": k.converged,
@@ -220,21 +321,58 @@ class LitmusReport:
             ]
         )
 
+    def _realisable_lines(self) -> list[str]:
+        out = []
+        if self.learnable is not None and self.correction is not None:
+            r2 = ", ".join(f"x{j} {v:.2f}" for j, v in enumerate(self.correction.cv_r2))
+            out.append(
+                f"  learnable       kappa_learnable {self.learnable.kappa:.4f} [{self.learnable.ci_low:.4f}, "
+                f"{self.learnable.ci_high:.4f}] ({self.learnable.n_scenarios} scenarios); residual fit CV R^2 {r2}"
+            )
+        if self.irreducible is not None:
+            irr = self.irreducible
+            out.append(
+                f"  irreducible     kappa_irreducible {irr.kappa:.4f} [{irr.ci_low:.4f}, {irr.ci_high:.4f}] "
+                f"({irr.n_scenarios} scenarios, {self.irreducible_sampling} draws): the paper's kappa on what "
+                "the fit leaves"
+            )
+        if self.plant is not None:
+            p = self.plant
+            out.append(
+                f"  plant check     gain {p.gain:.4f} [{p.ci_low:.4f}, {p.ci_high:.4f}] on the real env, "
+                f"J nominal {p.nominal_cost:.4g} / learnt {p.learnt_cost:.4g} over {p.n_episodes} episodes each"
+                + (
+                    ""
+                    if p.true_gain is None
+                    else f"; the true model's MPC gains {p.true_gain:.4f} [{p.true_ci_low:.4f}, {p.true_ci_high:.4f}]"
+                )
+            )
+        return out
+
     def __str__(self) -> str:
         k, lr = self.knowledge, self.learnability
         bias = [c for c in lr.columns if c.biased]
-        bias_txt = ", ".join(f"r[{c.index}] mean {c.mean:.3g} ({c.kind})" for c in bias) or "none"
+        bias_txt = (
+            ", ".join(
+                f"r[{c.index}] mean {c.mean:.3g} "
+                + ("(deterministic)" if c.t_stat is None else f"(varies; t = {c.t_stat:.3g})")
+                for c in bias
+            )
+            or "none"
+        )
         kinds = " ".join(f"r[{c.index}]:{c.kind}" for c in lr.columns)
         w = ", ".join(f"[{lo:.4g}, {hi:.4g}]" for lo, hi in zip(self.W.lower, self.W.upper, strict=True))
         t = self.timings
         lines = [
             f"LitmusReport{f' for {self.env_id}' if self.env_id else ''}",
-            f"  verdict         {self.verdict}  (passed={self.passed})",
-            f"  kappa           {k.kappa:.4f}  95% CI [{k.ci_low:.4f}, {k.ci_high:.4f}]  "
+            f"  verdict         {self.verdict}  (passed={self.passed}; the paper's verdict: {self.paper_verdict})",
+            f"  why             {self.explanation}",
+            *self._realisable_lines(),
+            f"  kappa (paper)   {k.kappa:.4f}  95% CI [{k.ci_low:.4f}, {k.ci_high:.4f}]  "
             f"threshold {self.kappa_threshold}",
             f"                  {k.n_scenarios} scenarios, converged={k.converged}, "
             f"mean J nominal {k.nominal_cost:.4g} / oracle {k.oracle_cost:.4g}, delta<0 in {k.n_negative}",
-            f"  rho             {lr.rho:.4f}  null {lr.rho_null:.4f} (q95 {lr.rho_null_q95:.4f}, p={lr.p_value:.3g}), "
+            f"  rho (paper)     {lr.rho:.4f}  null {lr.rho_null:.4f} (q95 {lr.rho_null_q95:.4f}, p={lr.p_value:.3g}), "
             f"excess threshold {lr.rho_threshold}; naive rho {lr.naive_rho:.4f}",
             f"  residuals       ({lr.residuals}) {kinds}",
             f"  bias            {bias_txt}",
@@ -249,5 +387,5 @@ class LitmusReport:
             "  time            " + ", ".join(f"{name} {sec:.1f}s" for name, sec in t.items()),
             f"  seed            {self.seed}",
         ]
-        lines[2:2] = [f"  WARNING         {msg}" for msg in self.warnings]
+        lines[3:3] = [f"  WARNING         {msg}" for msg in self.warnings]
         return "\n".join(lines)

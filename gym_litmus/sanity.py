@@ -30,6 +30,8 @@ WIDENING_LIMIT = 2.0
 #: loops are reported as not representing the plant. Below 1/limit is reported only for
 #: noise-free collection: exploration noise raises the plant's cost, not the loops'.
 COST_RATIO_LIMIT = 10.0
+#: Against the plant check's noise-free nominal cost the loops must agree within this factor.
+PLANT_RATIO_LIMIT = 2.0
 
 
 @dataclass(frozen=True)
@@ -45,6 +47,8 @@ class Sanity:
         model_cost_per_step: Mean stage cost per step of the kappa loops' nominal MPC
             on the model with disturbances drawn from W.
         warnings: Every doubt, in words.
+        checked_cost_per_step: Mean stage cost per step of the nominal MPC on the real
+            env in the plant check (no exploration noise), ``None`` without one.
     """
 
     n_initial_outside_x0: int
@@ -52,6 +56,7 @@ class Sanity:
     plant_cost_per_step: float | None
     model_cost_per_step: float
     warnings: tuple[str, ...]
+    checked_cost_per_step: float | None = None
 
     @property
     def cost_ratio(self) -> float | None:
@@ -92,6 +97,9 @@ def assess_sanity(
     summary: CollectionSummary,
     env: gym.Env[Any, Any],
     exploration_noise: float = 0.0,
+    *,
+    plant_cost_per_step: float | None = None,
+    n_terminated: int = 0,
 ) -> Sanity:
     """Compute the sanity figures and their warnings.
 
@@ -105,6 +113,9 @@ def assess_sanity(
         env: The env (inside the wrapper), for the precision of its observations.
         exploration_noise: The collection's noise; with noise the plant's cost is an
             upper figure, so only loops far costlier than the plant are reported.
+        plant_cost_per_step: The plant check's noise-free nominal cost per step; the
+            kappa loops must match it within :data:`PLANT_RATIO_LIMIT`.
+        n_terminated: Plant-check episodes the env ended early.
     """
     doubts: list[str] = []
     n_out, dist = _outside_x0(used, task, observation_dtype(env))
@@ -139,4 +150,28 @@ def assess_sanity(
                 f"{plant:.4g} per step on the real env ({ratio:.3g}x): the sampled disturbances do not represent the "
                 "plant, so kappa may not either (an outlier-set W, or uncertainty that is not i.i.d. noise)"
             )
-    return Sanity(n_out, dist, plant, model, tuple(doubts))
+    if plant_cost_per_step is not None and plant_cost_per_step > 0 and model > 0:
+        ratio = model / plant_cost_per_step
+        if not (1 / PLANT_RATIO_LIMIT <= ratio <= PLANT_RATIO_LIMIT):
+            culprit = ""
+            if conc is not None and conc.std and ratio > 1:
+                spread = [
+                    (hi - lo) / s if s > 0 else 0.0
+                    for lo, hi, s in zip(ident.W.lower, ident.W.upper, conc.std, strict=True)
+                ]
+                j = int(np.argmax(spread))
+                culprit = (
+                    f"; the widest part of W against the data is w{j}, a box {spread[j]:.3g} standard deviations "
+                    "of its measured values wide, drawn uniformly at every step"
+                )
+            doubts.append(
+                f"the kappa loops' nominal MPC costs {model:.4g} per step on the model, {ratio:.3g}x the "
+                f"{plant_cost_per_step:.4g} it costs on the real env from the same X0 (plant check){culprit}: "
+                "the paper's kappa prices disturbances the plant does not have (or lacks ones it has)"
+            )
+    if n_terminated:
+        doubts.append(
+            f"{n_terminated} plant-check episodes ended early (terminated): their J sums fewer steps, so the "
+            "plant gain compares controllers that did not run equally long"
+        )
+    return Sanity(n_out, dist, plant, model, tuple(doubts), plant_cost_per_step)

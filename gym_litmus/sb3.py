@@ -120,13 +120,18 @@ class LitmusCallback(BaseCallback):
         self.logger.record("litmus/rho_null", r.rho_null)
         self.logger.record("litmus/bias_detected", int(r.bias_detected))
         self.logger.record("litmus/verdict", r.verdict)
+        for key in ("kappa_learnable", "kappa_irreducible", "plant_gain"):
+            value = getattr(r, key)
+            if value is not None:
+                self.logger.record(f"litmus/{key}", value)
         self.logger.record("litmus/passed", int(r.passed))
         self.logger.dump(step=self.num_timesteps)
         if not r.passed:
             self.aborted = True
             self.abort_reason = (
                 f"litmus verdict {r.verdict!r} (kappa={r.kappa:.4f}, rho={r.rho:.4f} vs null {r.rho_null:.4f}, "
-                f"bias={'yes' if r.bias_detected else 'no'}): training an RL agent is not expected to pay off"
+                f"bias={'yes' if r.bias_detected else 'no'}): training an RL agent is not expected to pay off. "
+                + r.explanation
             )
             if self.on_fail == "raise":
                 raise TrainingAborted(self.abort_reason, r)

@@ -223,7 +223,7 @@ def validate(
             out.append(_episode_cost(eval_env, act, x0, s, task, cost, setter))
         return out
 
-    mpc = MPC(model, task, state_fn=state_fn)
+    mpc = MPC(model, task, state_fn=state_fn, observation_space=eval_env.observation_space)
     mpc_costs = score(lambda obs: mpc.predict(obs)[0], mpc.reset)
 
     cls = _algo_class(algo)

@@ -254,7 +254,10 @@ def test_rare_kicks_make_the_kappa_loops_unlike_the_plant_and_say_so():
     robust = small_check(
         RareKicks(cartpole("none")), CartPoleModel(), task=short_cartpole_task(), n_trajectories=10, w_quantile=0.005
     )
-    assert robust.W.upper[1] < 1e-6 and 0.99 < robust.w_conformance < 1.0 and robust.warnings == ()
+    assert robust.W.upper[1] < 1e-6 and 0.99 < robust.w_conformance < 1.0
+    assert not any("set by a few transitions" in w for w in robust.warnings)
+    # trimmed, W lacks the kicks the plant has: the plant check says the loops now cost too little
+    assert robust.sanity.model_cost_per_step < robust.sanity.checked_cost_per_step / 2
 
 
 # --- 8. the pre-flight -------------------------------------------------------------------------
@@ -333,9 +336,61 @@ def test_check_model_warns_about_a_wrong_time_step_a_bad_model_and_wide_inputs()
         def __reduce__(self):
             return (SignFlipped, ())
 
-    with pytest.warns(LitmusWarning, match="worse than 'no change'"):
+    with pytest.warns(LitmusWarning, match="less than 3/4 of the change"):
         gym_litmus.check_model(gym.make("Pendulum-v1"), SignFlipped(), state_fn=pendulum_angle)
     wide = PendulumModel()
     wide.task = wide.task.replace(u_lb=(-5.0,), u_ub=(5.0,))  # Pendulum-v1 clips at +-2
     with pytest.warns(LitmusWarning, match="exceed the env's action space"):
         gym_litmus.check_model(gym.make("Pendulum-v1"), wide, state_fn=pendulum_angle)
+
+
+def test_evaluate_policy_scores_the_mpc_on_a_dict_observation_vecenv():
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    task = short_cartpole_task().replace(n_steps=20)
+    for n_envs in (1, 2):
+        venv = make_vec_env(lambda: DictObservation(cartpole("none")), n_envs=n_envs)
+        mpc = gym_litmus.MPC(CartPoleModel(), task, state_fn=dict_to_state, jit=False)
+        actions, _ = mpc.predict(venv.reset())
+        assert actions.shape == (n_envs, 1)  # SB3's convention: a batch in, a batch out
+        mean, _ = evaluate_policy(mpc, venv, n_eval_episodes=2)
+        assert np.isfinite(mean)
+
+
+def test_check_model_flags_a_model_on_which_the_input_has_no_effect():
+    class InputIgnored(CartPoleModel):
+        def __init__(self):
+            self.task = CartPoleModel().task  # its own LQR terminal cost: uncontrollable (tested below)
+
+        def f(self, x, u, w):
+            return super().f(x, 0 * u, w)
+
+    with pytest.raises(InvalidModelError, match="uncontrollable"):
+        gym_litmus.lqr_terminal_cost(InputIgnored(), np.eye(4), np.eye(1))
+    with pytest.warns(LitmusWarning) as record:
+        gym_litmus.check_model(cartpole("none"), InputIgnored())
+    assert any("less than 3/4 of the change of x1" in str(r.message) for r in record)
+
+
+def test_a_disturbance_that_cannot_reach_every_state_fails_in_the_pre_flight():
+    import casadi as ca
+
+    class TorqueOnly(PendulumModel):
+        """w as a torque: it cannot explain a change of theta that RK4-like position updates make."""
+
+        nw, disturbance_matrix = 1, None
+
+        def f(self, x, u, w):
+            thdot = x[1] + (15.0 * ca.sin(x[0]) + 3.0 * (u[0] + w[0])) * self.dt
+            return ca.vertcat(x[0] + thdot * self.dt + 1e-3 * x[1] ** 2, thdot)
+
+    env = LitmusWrapper(gym.make("Pendulum-v1"), TorqueOnly(), state_fn=pendulum_angle)
+    with pytest.raises(gym_litmus.ConformanceError, match="nw = nx"):
+        small_check(env, n_trajectories=2)
+    assert env.trajectories == []
+
+
+def test_a_state_fn_returning_none_is_named():
+    with pytest.raises(gym_litmus.InvalidArgumentError, match="state_fn returned None"):
+        gym_litmus.check_model(gym.make("Pendulum-v1"), PendulumModel(), state_fn=lambda obs: None)

@@ -26,9 +26,9 @@ def reports():
     return out
 
 
-def test_constant_bias_is_recommended_for_rl(reports):
-    r = reports["constant-bias"]
-    assert r.verdict == "rl-recommended" and r.passed
+def test_constant_bias_is_recommended_for_rl_by_the_papers_test(reports):
+    r = reports["constant-bias"]  # 100-step episodes: what learning realises is tested in test_realisable
+    assert r.paper_verdict == "rl-recommended"
     assert r.bias_detected and r.rho == 0.0 and r.learnability.naive_rho > 0.3
     assert r.kappa > 0.1
     np.testing.assert_allclose(r.W.lower, [0, 0, 0, 0.005], atol=1e-12)
@@ -65,13 +65,13 @@ def test_same_seed_gives_the_same_report():
     a, b, c = run(3), run(3), run(4)
     assert a == b  # equality leaves out timings only
     assert a.to_json() != c.to_json() and a != c
-    da, db = a.to_dict(), b.to_dict()
-    for d in (da, db):
-        d.pop("timings")
-        d["knowledge"]["solver"].pop("median_solve_ms")
-        d["collection_solver"].pop("median_solve_ms")
-        d["model_check"].pop("seconds")
-    assert da == db
+
+    def without_times(d):
+        if isinstance(d, dict):
+            return {k: without_times(v) for k, v in d.items() if k not in ("timings", "median_solve_ms", "seconds")}
+        return d
+
+    assert without_times(a.to_dict()) == without_times(b.to_dict())
 
 
 def test_compiled_c_and_the_casadi_vm_give_the_same_report():

@@ -19,7 +19,8 @@ from gym_litmus.sb3 import LitmusCallback
 torch.set_num_threads(1)
 TINY = {"net_arch": [8]}  # copied per model: SB3 adds keys to policy_kwargs in place
 # small but real check settings: short episodes, few trajectories and scenarios
-CHECK = dict(n_trajectories=4, batch_size=4, min_batches=2, max_batches=2, n_workers=1, seed=0)
+# realisable=False: the paper's verdict, so that these tests of the gate's mechanics stay small
+CHECK = dict(n_trajectories=4, batch_size=4, min_batches=2, max_batches=2, n_workers=1, seed=0, realisable=False)
 
 
 def short_task(scenario):

@@ -1,0 +1,374 @@
+"""Do the verdicts hold? Each case's verdict against the ground truth measured on the real env.
+
+For every case the expected answer was written down from the physics before the verdict
+was looked at (``expected`` and ``why`` below). The ground truth is measured on the real
+env: the nominal MPC against an MPC that plans with the plant's true model, from the same
+initial states and env seeds (``report.plant.true_gain``). Training RL is worth it when
+knowing the plant exactly would cut the cost by at least the threshold (0.1); a case
+agrees when the verdict's decision (``report.passed``, i.e. "train RL") matches that.
+The paper's verdict is printed beside ours.
+
+    python benchmarks/validity.py            # every case, check() defaults (a few minutes)
+    python benchmarks/validity.py --quick    # small settings, a smoke test, not a result
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import gymnasium as gym
+import numpy as np
+
+import gym_litmus
+from gym_litmus_envs.cartpole import TAU, CartPoleModel
+from gym_litmus_envs.quadrotor2d import (
+    ARM,
+    C_GE,
+    DT,
+    GRAVITY,
+    H_MIN,
+    I_YY,
+    MASS,
+    R_PROP,
+    Quadrotor2DModel,
+)
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+# --- plants: wrappers that change the registered cart pole ---------------------------------
+class ConstantPush(gym.ActionWrapper):
+    """A constant extra force (N) on the cart."""
+
+    def __init__(self, env: gym.Env, force: float = 2.0) -> None:
+        super().__init__(env)
+        self.force = force
+
+    def action(self, action):
+        return np.asarray(action, np.float32) + np.float32(self.force)
+
+
+class WeakActuator(gym.ActionWrapper):
+    """The motor delivers 70 % of the commanded force."""
+
+    def action(self, action):
+        return 0.7 * np.asarray(action, np.float32)
+
+
+class StateTransform(gym.Wrapper):
+    """Changes the plant's state after each step with ``fn(state, rng) -> state``."""
+
+    def __init__(self, env: gym.Env, fn: Callable[[np.ndarray, np.random.Generator], np.ndarray]) -> None:
+        super().__init__(env)
+        self.fn = fn
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        base = self.env.unwrapped
+        base.state = self.fn(base.state, base.np_random)
+        return base.state.copy(), reward, terminated, truncated, info
+
+
+class SensorNoise(gym.ObservationWrapper):
+    """Gaussian noise on every observation; the plant itself is noise-free."""
+
+    def __init__(self, env: gym.Env, std: float = 0.002) -> None:
+        super().__init__(env)
+        self.std = std
+
+    def observation(self, obs):
+        return obs + self.env.unwrapped.np_random.normal(0.0, self.std, size=np.shape(obs))
+
+
+FRICTION = 0.5  # 1/s, viscous, on the cart and the pole
+
+
+def friction(x, rng):
+    return x * np.array([1.0, 1 - FRICTION * TAU, 1.0, 1 - FRICTION * TAU])
+
+
+def gaussian_velocity_noise(x, rng):
+    return x + np.array([0.0, rng.normal(0.0, 0.005), 0.0, 0.0])
+
+
+# --- models ------------------------------------------------------------------------------------
+class CartPoleVariant(CartPoleModel):
+    """The cart pole with a force gain, a force offset, friction or a bias on omega."""
+
+    def __init__(self, gain=1.0, offset=0.0, damping=0.0, bias=0.0):
+        self.params = (gain, offset, damping, bias)
+        super().__init__()  # the task's LQR terminal cost traces f, which reads the parameters
+
+    def f(self, x, u, w):
+        gain, offset, damping, bias = self.params
+        x_next = CartPoleModel.f(self, x, gain * u + offset, ca.DM.zeros(4))
+        return x_next * ca.DM([1.0, 1 - damping * TAU, 1.0, 1 - damping * TAU]) + ca.DM([0, 0, 0, bias]) + w
+
+    def __reduce__(self):
+        return (CartPoleVariant, self.params)
+
+
+class LinearCartPole(CartPoleModel):
+    """The cart pole linearised at the upright, ``A x + B u + w``."""
+
+    def __init__(self):
+        x, u = ca.SX.sym("x", 4), ca.SX.sym("u", 1)
+        xn = CartPoleModel.f(self, x, u, ca.DM.zeros(4))
+        self.A = np.array(ca.Function("A", [x, u], [ca.jacobian(xn, x)])(np.zeros(4), 0))
+        self.B = np.array(ca.Function("B", [x, u], [ca.jacobian(xn, u)])(np.zeros(4), 0))
+        super().__init__()  # the task's LQR terminal cost needs f, hence A and B
+
+    def f(self, x, u, w):
+        return ca.mtimes(ca.DM(self.A), x) + ca.mtimes(ca.DM(self.B), u) + w
+
+    def __reduce__(self):
+        return (LinearCartPole, ())
+
+
+class QuadrotorTrue(Quadrotor2DModel):
+    """The quadrotor plant's own equations, ground effect included, in CasADi."""
+
+    def f(self, x, u, w):
+        def gain(h):
+            return 1.0 + C_GE * (R_PROP / (4.0 * ca.fmax(h, H_MIN))) ** 2
+
+        def ode(x, u):
+            offset = ARM / np.sqrt(2.0) * ca.sin(x[4])
+            t1, t2 = u[0] * gain(x[2] - offset), u[1] * gain(x[2] + offset)
+            thrust = t1 + t2
+            return ca.vertcat(
+                x[1],
+                ca.sin(x[4]) * thrust / MASS,
+                x[3],
+                ca.cos(x[4]) * thrust / MASS - GRAVITY,
+                x[5],
+                ARM * (t2 - t1) / (I_YY * np.sqrt(2.0)),
+            )
+
+        k1 = ode(x, u)
+        k2 = ode(x + DT / 2 * k1, u)
+        k3 = ode(x + DT / 2 * k2, u)
+        k4 = ode(x + DT * k3, u)
+        return x + DT / 6 * (k1 + 2 * k2 + 2 * k3 + k4) + w
+
+    def __reduce__(self):
+        return (QuadrotorTrue, (self.scenario,))
+
+
+# --- the cases -----------------------------------------------------------------------------------
+@dataclass
+class Case:
+    name: str
+    make: Callable[[], tuple[gym.Env, Any, Any, dict]]  # env, model, true model, check options
+    expected: bool  # train RL? decided from the physics before the verdict was seen
+    why: str
+
+
+def cartpole(scenario="none", *wrappers):
+    env = gym.make("gym_litmus/CartPole-v0", scenario=scenario)
+    for wrap in wrappers:
+        env = wrap(env)
+    return env
+
+
+def example(name):
+    sys.path.insert(0, str(EXAMPLES))
+    return __import__(name)
+
+
+def inverted_pendulum():
+    ipm = example("inverted_pendulum")
+    env = gym.make("InvertedPendulum-v5")
+    return env, ipm.user_model(env), ipm.correct_model(env), {}
+
+
+class PointMazeTrue(gym_litmus.Model):
+    """PointMaze's ball exactly: v+ = a v + b u, p+ = p + dt v+ (MuJoCo's semi-implicit Euler)."""
+
+    nx, nu, nw, dt = 4, 2, 4, 0.01
+    disturbance_matrix = np.eye(4)
+
+    def __init__(self):
+        self.task = example("pointmaze").PointMassModel().task
+
+    def f(self, x, u, w):
+        v = 0.99761836 * x[2:4] + 0.23816384 * u
+        return ca.vertcat(x[0:2] + self.dt * v, v) + w
+
+    def __reduce__(self):
+        return (PointMazeTrue, ())
+
+
+def pointmaze():
+    pm = example("pointmaze")
+    import gymnasium_robotics
+
+    gym.register_envs(gymnasium_robotics)
+    return (
+        gym.make("PointMaze_UMaze-v3"),
+        pm.PointMassModel(),
+        PointMazeTrue(),
+        {"state_fn": pm.state_fn, "reset_fn": pm.reset_fn},
+    )
+
+
+def linear_away():
+    model = LinearCartPole()
+    model.task = model.task.replace(x0_lb=(-0.5, -0.3, -0.45, -0.3), x0_ub=(0.5, 0.3, 0.45, 0.3))
+    return cartpole(), model, CartPoleModel(), {}
+
+
+CASES = [
+    Case(
+        "cart pole, velocity noise",
+        lambda: (cartpole("velocity-noise"), CartPoleModel(), CartPoleModel(), {}),
+        False,
+        "i.i.d. noise: nothing about the future is predictable from (x, u)",
+    ),
+    Case(
+        "cart pole, state noise",
+        lambda: (cartpole("state-noise"), CartPoleModel(), CartPoleModel(), {}),
+        False,
+        "i.i.d. noise on every state: unpredictable",
+    ),
+    Case(
+        "cart pole, constant bias on omega",
+        lambda: (cartpole("constant-bias"), CartPoleModel(), CartPoleVariant(bias=0.005), {}),
+        True,
+        "a persistent push on the pole the nominal MPC fights for 200 steps; knowing it removes the offset",
+    ),
+    Case(
+        "quadrotor, hover at 1 m",
+        lambda: (gym.make("gym_litmus/Quadrotor2D-v0"), Quadrotor2DModel(), QuadrotorTrue(), {}),
+        False,
+        "the ground effect is 0.04 % of the thrust at 1 m",
+    ),
+    Case(
+        "quadrotor, hover at 0.075 m",
+        lambda: (
+            gym.make("gym_litmus/Quadrotor2D-v0", scenario="near-ground"),
+            Quadrotor2DModel("near-ground"),
+            QuadrotorTrue("near-ground"),
+            {},
+        ),
+        False,
+        "a smooth, deterministic thrust gain of 4-15 %: feedback corrects it every step",
+    ),
+    Case(
+        "deterministic parameter error (force gain 30 % high)",
+        lambda: (cartpole(), CartPoleVariant(gain=1 / 0.7), CartPoleModel(), {}),
+        False,
+        "a wrong gain only rescales the input the MPC applies; feedback absorbs it",
+    ),
+    Case(
+        "unmodelled viscous friction",
+        lambda: (
+            cartpole("none", lambda e: StateTransform(e, friction)),
+            CartPoleModel(),
+            CartPoleVariant(damping=FRICTION),
+            {},
+        ),
+        False,
+        "friction of 0.5 /s slows the velocities by 1 % per step, a smooth deterministic effect",
+    ),
+    Case(
+        "i.i.d. Gaussian noise on the cart velocity",
+        lambda: (
+            cartpole("none", lambda e: StateTransform(e, gaussian_velocity_noise)),
+            CartPoleModel(),
+            CartPoleModel(),
+            {},
+        ),
+        False,
+        "unpredictable noise, Gaussian instead of uniform",
+    ),
+    Case(
+        "constant force on the input (2 N)",
+        lambda: (cartpole("none", ConstantPush), CartPoleModel(), CartPoleVariant(offset=2.0), {}),
+        True,
+        "20 % of the force range pushes the cart all episode; without knowing it the MPC holds an offset",
+    ),
+    Case(
+        "sensor noise (observations only)",
+        lambda: (cartpole("none", SensorNoise), CartPoleModel(), CartPoleModel(), {}),
+        False,
+        "the plant is exact; measurement noise is not predictable",
+    ),
+    Case(
+        "actuator 30 % weaker than modelled",
+        lambda: (cartpole("none", WeakActuator), CartPoleModel(), CartPoleVariant(gain=0.7), {}),
+        False,
+        "as the gain error: a rescaled input, corrected by feedback",
+    ),
+    Case(
+        "linearised model, X0 twice as wide",
+        linear_away,
+        False,
+        "sin(0.45) is 3 % below 0.45: a small smooth error, corrected by feedback",
+    ),
+    Case(
+        "MuJoCo InvertedPendulum-v5, rod inertia, no damping",
+        inverted_pendulum,
+        False,
+        "inertia 6 % low and damping forgotten: smooth and deterministic",
+    ),
+    Case(
+        "gymnasium-robotics PointMaze, guessed gain and damping",
+        pointmaze,
+        False,
+        "gain 16 % low, damping 4x high, at 100 Hz feedback",
+    ),
+]
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="small settings: a smoke test, not a result")
+    parser.add_argument("--only", type=int, nargs="*", help="case numbers to run (default: all)")
+    args = parser.parse_args()
+    warnings.simplefilter("ignore", RuntimeWarning)
+    rows = []
+    for i, case in enumerate(CASES):
+        if args.only and i not in args.only:
+            continue
+        env, model, true_model, options = case.make()
+        if args.quick:
+            options.update(n_trajectories=4, batch_size=4, min_batches=2, max_batches=2, n_plant_episodes=4)
+        t0 = time.perf_counter()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", gym_litmus.LitmusWarning)
+            report = gym_litmus.check(env, model, true_model=true_model, seed=0, progress=False, **options)
+        truth = report.plant.true_gain
+        rows.append((i, case, report, truth, time.perf_counter() - t0, len(caught)))
+        agree = report.passed == (truth >= report.kappa_threshold)
+        print(
+            f"[{i:2d}] {case.name}\n"
+            f"     kappa (paper) {report.kappa:.3f} -> {report.paper_verdict}; kappa_learnable "
+            f"{report.kappa_learnable:.3f}, kappa_irreducible {report.kappa_irreducible:.3f}, plant gain "
+            f"{report.plant_gain:.3f} -> {report.verdict}\n"
+            f"     truth: the true model's MPC gains {truth:.3f} [{report.plant.true_ci_low:.3f}, "
+            f"{report.plant.true_ci_high:.3f}] on the plant; expected {'train' if case.expected else 'do not train'}"
+            f" ({case.why}); {'AGREES' if agree else 'DISAGREES'}; {len(caught)} warnings; "
+            f"{time.perf_counter() - t0:.0f} s",
+            flush=True,
+        )
+    n_agree = sum(r.passed == (t >= r.kappa_threshold) for _, _, r, t, _, _ in rows)
+    n_paper = sum((r.paper_verdict == "rl-recommended") == (t >= r.kappa_threshold) for _, _, r, t, _, _ in rows)
+    n_expected = sum(c.expected == (t >= r.kappa_threshold) for _, c, r, t, _, _ in rows)
+    print(
+        f"\nverdict agrees with the plant's truth in {n_agree} of {len(rows)} cases (the paper's verdict: {n_paper}); "
+        f"the physics-based expectation matched the truth in {n_expected}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
