@@ -20,7 +20,7 @@ import numpy as np
 
 from gym_litmus.closed_loop import LOOPS, Loop
 from gym_litmus.collect import Behaviour, collect_trajectories
-from gym_litmus.correction import CorrectedModel, fit_residual_model
+from gym_litmus.correction import CorrectedModel, fit_residual_model, process_share
 from gym_litmus.data import Transitions
 from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, InvalidModelError, LitmusWarning
 from gym_litmus.identify import DisturbanceSet, identify_disturbance_set
@@ -351,12 +351,15 @@ def check(
     if realisable:
         t0 = time.perf_counter()
         correction = fit_residual_model(fns, data, seed=ss_fit)
-        leftovers = state_residuals(fns, data) - correction.predict(data.x, data.u)
+        # measurement noise is kept out of the plant: only the process part of e is drawn
+        share = process_share(correction)
+        leftovers = (state_residuals(fns, data) - correction.predict(data.x, data.u)) * share
         corrected = CorrectedModel(model, correction, task)
         ident_e = identify_disturbance_set(ModelFunctions(corrected), data, center=w_center, quantile=w_quantile)
-        W_e = disturbance_sampler(ident_e.W, ident_e.samples, data.episode, irreducible_sampling)
+        box_e = DisturbanceSet(tuple(np.asarray(ident_e.W.lower) * share), tuple(np.asarray(ident_e.W.upper) * share))
+        W_e = disturbance_sampler(box_e, ident_e.samples * share, data.episode, irreducible_sampling)
         E = fns.disturbance_matrix
-        same = correction.null and irreducible_sampling == w_sampling
+        same = correction.null and irreducible_sampling == w_sampling and not any(correction.measurement_noise)
         if same and E is not None and E.shape[0] == E.shape[1] and np.array_equal(E, np.eye(len(E))):
             irreducible = knowledge  # nothing learnt, w = the state residual: the same problem as kappa's
         else:
@@ -402,6 +405,7 @@ def check(
         exploration_noise,
         plant_cost_per_step=None if plant is None else plant.nominal_cost_per_step,
         n_terminated=0 if plant is None else plant.n_terminated,
+        lag1=() if correction is None else correction.lag1,
     )
     for msg in sanity.warnings:
         warnings.warn(msg, LitmusWarning, stacklevel=2)

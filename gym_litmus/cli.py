@@ -90,6 +90,8 @@ def main(argv: list[str] | None = None) -> int:
     cols = [
         "scenario",
         "verdict",
+        "paper_verdict",
+        "plant_gain",
         "kappa",
         "kappa_ci_low",
         "kappa_ci_high",

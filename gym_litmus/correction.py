@@ -31,8 +31,19 @@ from gym_litmus.learnability import state_residuals
 from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.type_aliases import Array, Symbolic
 
-__all__ = ["ResidualFit", "fit_residual_model", "CorrectedModel", "RIDGE_GRID"]
+__all__ = [
+    "ResidualFit",
+    "fit_residual_model",
+    "CorrectedModel",
+    "RIDGE_GRID",
+    "MEASUREMENT_NOISE_LAG1",
+    "lag1_autocorrelation",
+    "process_share",
+]
 
+#: Lag-1 autocorrelation of the leftovers at or below which a state counts as measured with
+#: noise (pure measurement noise: -1/2; process noise: 0; equal parts of both: -1/3).
+MEASUREMENT_NOISE_LAG1 = -0.3
 #: Ridge weights tried, relative to the number of samples.
 RIDGE_GRID = tuple(float(v) for v in np.logspace(-8, 2, 11))
 
@@ -54,6 +65,8 @@ class ResidualFit:
         n_folds: Folds of the cross-validation.
         residual_std: Standard deviation of the residual per state.
         leftover_std: Standard deviation of what the fit leaves, per state.
+        lag1: Lag-1 autocorrelation of what the fit leaves, per state (within episodes):
+            about -1/2 for measurement noise, 0 for process noise.
     """
 
     nx: int
@@ -68,6 +81,12 @@ class ResidualFit:
     n_folds: int
     residual_std: tuple[float, ...]
     leftover_std: tuple[float, ...]
+    lag1: tuple[float, ...] = ()
+
+    @property
+    def measurement_noise(self) -> tuple[bool, ...]:
+        """Per state: whether its residual has the signature of measurement noise."""
+        return tuple(v <= MEASUREMENT_NOISE_LAG1 for v in self.lag1)
 
     @property
     def null(self) -> bool:
@@ -200,6 +219,13 @@ def fit_residual_model(
     negligible = np.all(effect <= 1e-6 * np.maximum(r_std, 1e-300), axis=1)
     negligible[0] = False
     coef[negligible] = 0.0
+    # Measurement noise n on the observed state makes the residual n_{k+1} - A n_k: its
+    # lag-1 autocorrelation is about -1/2, where process noise gives 0 and an unlearnt
+    # smooth error a positive value. A fit to it learns the noise of x_k (errors in
+    # variables), which would make control worse: such a state gets no correction.
+    lag1 = lag1_autocorrelation(R - Phi @ coef, data.episode)
+    measured = lag1 <= MEASUREMENT_NOISE_LAG1
+    coef[:, measured] = 0.0
     leftover = R - Phi @ coef
     return ResidualFit(
         nx=fns.nx,
@@ -214,7 +240,28 @@ def fit_residual_model(
         n_folds=len(folds),
         residual_std=tuple(float(v) for v in r_std),
         leftover_std=tuple(float(v) for v in leftover.std(axis=0)),
+        lag1=tuple(float(v) for v in lag1),
     )
+
+
+def lag1_autocorrelation(e: Array, episode: np.ndarray) -> Array:
+    """Per column, the correlation of ``e_k`` with ``e_{k+1}`` within episodes (0 for a constant column)."""
+    same = episode[1:] == episode[:-1]
+    a, b = e[:-1][same], e[1:][same]
+    a, b = a - a.mean(axis=0), b - b.mean(axis=0)
+    den = np.sqrt((a * a).sum(axis=0) * (b * b).sum(axis=0))
+    return np.where(den > 0, (a * b).sum(axis=0) / np.where(den > 0, den, 1.0), 0.0)
+
+
+def process_share(fit: ResidualFit) -> Array:
+    """Per state, the factor that leaves the process-noise part of what the fit leaves.
+
+    For ``e = w + n_{k+1} - n_k`` the lag-1 covariance is ``-var(n)``, so the process part
+    has variance ``var(e) + 2 cov``; states without the measurement-noise signature keep 1.
+    """
+    rho = np.asarray(fit.lag1)
+    share = np.sqrt(np.clip(1.0 + 2.0 * np.minimum(rho, 0.0), 0.0, 1.0))
+    return np.where(rho <= MEASUREMENT_NOISE_LAG1, share, 1.0)
 
 
 class CorrectedModel:

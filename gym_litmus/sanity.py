@@ -16,6 +16,7 @@ import gymnasium as gym
 import numpy as np
 
 from gym_litmus.collect import CollectionSummary
+from gym_litmus.correction import MEASUREMENT_NOISE_LAG1
 from gym_litmus.data import Trajectory
 from gym_litmus.identify import Identification
 from gym_litmus.model import ControlTask
@@ -100,6 +101,7 @@ def assess_sanity(
     *,
     plant_cost_per_step: float | None = None,
     n_terminated: int = 0,
+    lag1: Sequence[float] = (),
 ) -> Sanity:
     """Compute the sanity figures and their warnings.
 
@@ -116,6 +118,8 @@ def assess_sanity(
         plant_cost_per_step: The plant check's noise-free nominal cost per step; the
             kappa loops must match it within :data:`PLANT_RATIO_LIMIT`.
         n_terminated: Plant-check episodes the env ended early.
+        lag1: Per state, the lag-1 autocorrelation of what the residual fit leaves
+            (:func:`gym_litmus.correction.lag1_autocorrelation`).
     """
     doubts: list[str] = []
     n_out, dist = _outside_x0(used, task, observation_dtype(env))
@@ -169,6 +173,15 @@ def assess_sanity(
                 f"{plant_cost_per_step:.4g} it costs on the real env from the same X0 (plant check){culprit}: "
                 "the paper's kappa prices disturbances the plant does not have (or lacks ones it has)"
             )
+    noisy = [j for j, v in enumerate(lag1) if v <= MEASUREMENT_NOISE_LAG1]
+    if noisy:
+        doubts.append(
+            "the residuals of "
+            + ", ".join(f"x{j} (lag-1 autocorrelation {lag1[j]:.2f})" for j in noisy)
+            + " have the signature of measurement noise (-0.5; process noise gives 0): their learnt correction "
+            "is dropped and only their process part is drawn in the kappa_irreducible loops; the paper's kappa "
+            "still treats all of it as process noise"
+        )
     if n_terminated:
         doubts.append(
             f"{n_terminated} plant-check episodes ended early (terminated): their J sums fewer steps, so the "

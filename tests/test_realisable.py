@@ -128,3 +128,22 @@ def test_the_new_figures_survive_json_and_the_paper_verdict_stays_available():
     assert back.correction.casadi is not None and back.to_dict()["summary"]["plant_gain"] == report.plant_gain
     off = small_check(gym.make("gym_litmus/CartPole-v0", scenario="none"), WeakForceModel(), realisable=False)
     assert off.verdict == off.paper_verdict == "rl-recommended" and off.plant is None
+
+
+class SensorNoise(gym.ObservationWrapper):
+    """Gaussian noise on the observations; the plant itself is noise-free."""
+
+    def observation(self, obs):
+        return obs + self.env.unwrapped.np_random.normal(0.0, 0.002, size=np.shape(obs))
+
+
+def test_sensor_noise_is_recognised_and_kept_out_of_the_correction_and_the_plant():
+    env = SensorNoise(gym.make("gym_litmus/CartPole-v0", scenario="none"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", gym_litmus.LitmusWarning)  # noisy resets: X0 not honoured
+        report = small_check(env, CartPoleModel(), plant_check=False)
+    assert all(report.correction.measurement_noise) and all(v < -0.4 for v in report.correction.lag1)
+    assert report.correction.null and report.kappa_learnable == 0.0  # no errors-in-variables "learning"
+    assert report.kappa_irreducible < 0.05 < report.kappa  # the paper's kappa injects it as process noise
+    assert report.verdict == "model-based-sufficient"
+    assert any("measurement noise" in w for w in report.warnings)
