@@ -1,7 +1,9 @@
 """Do the verdicts hold? Each case's verdict against the ground truth measured on the real env.
 
-For every case the expected answer was written down from the physics before the verdict
-was looked at (``expected`` and ``why`` below). The ground truth is measured on the real
+For every case the expected answer was written down from the physics (``expected`` and
+``why`` below); for the cases that earlier runs had already shown (the cart-pole
+scenarios, the quadrotor, the gain error, the 2 N push, the MuJoCo pendulum, PointMaze)
+it was not blind. The ground truth is measured on the real
 env: the nominal MPC against an MPC that plans with the plant's true model, from the same
 initial states and env seeds (``report.plant.true_gain``). Training RL is worth it when
 knowing the plant exactly would cut the cost by at least the threshold (0.1); a case

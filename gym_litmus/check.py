@@ -11,7 +11,7 @@ import os
 import time
 import warnings
 from collections.abc import Iterator
-from concurrent.futures import Executor, ProcessPoolExecutor
+from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from importlib import metadata
 from typing import Any
 
@@ -287,7 +287,9 @@ def check(
         model,
         task=task,
         residuals=residuals,
-        require_pickle=executor is not None or n_workers > 1,
+        # threads share the model; processes and Dask workers need it pickled
+        require_pickle=(executor is not None and not isinstance(executor, ThreadPoolExecutor))
+        or (executor is None and n_workers > 1),
         seed=ss_check,
         warn=False,
     )

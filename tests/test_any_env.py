@@ -185,8 +185,22 @@ def test_a_model_that_does_not_pickle_is_a_clear_error_before_any_work_with_a_po
     with pytest.raises(InvalidModelError, match="n_workers=1"):
         gym_litmus.check(env, n_workers=2, n_trajectories=2, progress=False)
     assert env.trajectories == []
-    check = gym_litmus.check_model(StubbornEnv(), model)  # without a pool it is only noted
+    with pytest.warns(LitmusWarning, match="does not pickle"):
+        check = gym_litmus.check_model(StubbornEnv(), model)  # without a pool it is only noted
     assert not check.picklable
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(2) as threads:  # threads share the model: no pickling needed
+        report = gym_litmus.check(
+            # jit=False: two threads compiling the same C code at once is a separate, known race
+            LitmusWrapper(StubbornEnv(), model),
+            executor=threads,
+            n_trajectories=2,
+            progress=False,
+            realisable=False,
+            jit=False,
+        )
+    assert not report.model_check.picklable and report.n_trajectories == 2
 
 
 # --- 6. envs that ignore reset options ------------------------------------------------------
