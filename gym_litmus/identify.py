@@ -173,6 +173,11 @@ def disturbances_from_transitions(fns: ModelFunctions, data: Transitions, gn_ite
     return w, float(err.max())
 
 
+def _violation(W: DisturbanceSet, w: Array) -> float:
+    """Largest distance by which a row of ``w`` lies outside ``W`` (0 when all are inside)."""
+    return float(np.max(np.maximum(np.asarray(W.lower) - w, w - np.asarray(W.upper)).clip(min=0.0)))
+
+
 def _smallest_box(w: Array, center: WCenter) -> tuple[Array, Array]:
     """Smallest box containing every row of ``w``, by linear programming (HiGHS)."""
     n, nw = w.shape
@@ -264,12 +269,12 @@ def identify_disturbance_set(
             lo = -hi
         W = DisturbanceSet(tuple(lo), tuple(np.maximum(hi, lo)))
         inside = float(np.mean(W.contains(w)))
-        viol = float(np.max(np.maximum(np.asarray(W.lower) - w, w - np.asarray(W.upper)).clip(min=0.0)))
+        viol = _violation(W, w)
         return Identification(W, center, len(data), viol, rec_err, concentration, float(quantile), inside, w)
     lo, hi = _smallest_box(w, center)
     hi = np.maximum(hi, lo)
     W = DisturbanceSet(tuple(lo), tuple(hi))
-    viol = float(np.max(np.maximum(np.asarray(W.lower) - w, w - np.asarray(W.upper)).clip(min=0.0)))
+    viol = _violation(W, w)
     margin = CONTAINMENT_MARGIN * max(1.0, float(np.max(np.abs(w))))
     if viol > margin:
         raise IdentificationError(f"identified W misses a disturbance sample by {viol:.3g} > margin {margin:.3g}")

@@ -301,6 +301,25 @@ class ControlTask:
         """The named bound as a numpy array (``None`` when unset)."""
         return self._arrays.get(name)
 
+    def check_dimensions(self, nx: int, nu: int) -> None:
+        """Raise :class:`DimensionMismatchError` if a bound's length is not the model's ``nx``/``nu``."""
+        for name, size, what in (
+            ("u_lb", nu, "nu"),
+            ("u_ub", nu, "nu"),
+            ("x0_lb", nx, "nx"),
+            ("x0_ub", nx, "nx"),
+            ("x_lb", nx, "nx"),
+            ("x_ub", nx, "nx"),
+        ):
+            arr = self.array(name)
+            if arr is not None and arr.shape != (size,):
+                raise DimensionMismatchError(f"task.{name} has {arr.size} entries, expected model.{what} = {size}")
+
+    def stage_cost_function(self, nx: int, nu: int) -> ca.Function:
+        """The stage cost as a CasADi Function ``l(x, u)`` (map it for batches)."""
+        x, u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
+        return ca.Function("l", [x, u], [self.stage_cost(x, u)])
+
     def replace(self, **changes: object) -> ControlTask:
         """A copy with some fields changed (like :func:`dataclasses.replace`)."""
         import dataclasses

@@ -108,11 +108,7 @@ class MPC:
             raise InvalidArgumentError(f"solver must be one of {SOLVERS}, got {solver!r}")
         if state_fn is not None and not callable(state_fn):
             raise TypeError(f"state_fn must be callable or None, got {type(state_fn).__name__}")
-        nx, nu = self.fns.nx, self.fns.nu
-        for name, dim in (("u_lb", nu), ("u_ub", nu), ("x0_lb", nx), ("x0_ub", nx), ("x_lb", nx), ("x_ub", nx)):
-            arr = task.array(name)
-            if arr is not None and arr.shape != (dim,):
-                raise DimensionMismatchError(f"task.{name} has shape {arr.shape}, expected ({dim},) from the model")
+        task.check_dimensions(self.fns.nx, self.fns.nu)
         self.model, self.task, self.solver_name, self.state_fn = model, task, solver, state_fn
         self.jit = resolve_jit(jit) and solver == "compiled"
         self.horizon = int(task.horizon)

@@ -105,20 +105,6 @@ def resolve_task(model: ApproxModel, task: ControlTask | None) -> ControlTask:
     return task
 
 
-def _check_task_dimensions(task: ControlTask, nx: int, nu: int) -> None:
-    for name, size, what in (
-        ("u_lb", nu, "nu"),
-        ("u_ub", nu, "nu"),
-        ("x0_lb", nx, "nx"),
-        ("x0_ub", nx, "nx"),
-        ("x_lb", nx, "nx"),
-        ("x_ub", nx, "nx"),
-    ):
-        arr = task.array(name)
-        if arr is not None and arr.shape != (size,):
-            raise DimensionMismatchError(f"task.{name} has {arr.size} entries, expected model.{what} = {size}")
-
-
 def _function(name: str, fn: Any, args: list[ca.SX]) -> ca.Function:
     try:
         out = ca.Function(name.replace(".", "_"), args, [fn(*args)])
@@ -259,7 +245,7 @@ def check_model(
     validate_model(model)
     task = resolve_task(model, task)
     fns = ModelFunctions(model)
-    _check_task_dimensions(task, fns.nx, fns.nu)
+    task.check_dimensions(fns.nx, fns.nu)
     ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
     ss_fns, ss_env = ss.spawn(2)
     _check_functions(fns, task, np.random.default_rng(ss_fns))

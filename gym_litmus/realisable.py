@@ -103,11 +103,6 @@ class PlantGain:
     true_ci_high: float | None = None
 
 
-def _cost_function(task: ControlTask, nx: int, nu: int) -> ca.Function:
-    x, u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
-    return ca.Function("l", [x, u], [task.stage_cost(x, u)])
-
-
 def _normal_ci(deltas: Array) -> tuple[float, float]:
     if len(deltas) < 2:
         return (-np.inf, np.inf)
@@ -129,7 +124,7 @@ def _learnable_chunk(
     plant = ModelFunctions(corrected)
     nominal = MPC(model, task, solver=solver, jit=False)
     learnt = MPC(corrected, task, solver=solver, jit=False)
-    cost = _cost_function(task, plant.nx, plant.nu).map(task.n_steps)
+    cost = task.stage_cost_function(plant.nx, plant.nu).map(task.n_steps)
     out = []
     for i in indices:
         rng = np.random.default_rng(scenario_seed(seed, i))
@@ -275,7 +270,7 @@ def plant_gain(
     nominal = MPC(model, task, solver=solver, jit=jit)
     learnt = nominal if fit.null else MPC(CorrectedModel(model, fit, task), task, solver=solver, jit=False)
     controllers = [nominal, learnt] + ([] if true_model is None else [MPC(true_model, task, solver=solver, jit=jit)])
-    cost = _cost_function(task, int(model.nx), int(model.nu))
+    cost = task.stage_cost_function(int(model.nx), int(model.nu))
     J = np.empty((int(n_episodes), len(controllers)))
     steps, n_term, from_x0 = 0, 0, 0
     for i, (x0, s) in enumerate(zip(x0s, env_seeds, strict=True)):

@@ -11,7 +11,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import casadi as ca
 import gymnasium as gym
 import numpy as np
 
@@ -84,8 +83,7 @@ def _plant_cost_per_step(trajectories: Sequence[Trajectory], task: ControlTask) 
         return None
     X = np.concatenate([t.states[:-1] for t in steps])
     U = np.concatenate([t.actions for t in steps])
-    x, u = ca.SX.sym("x", X.shape[1]), ca.SX.sym("u", U.shape[1])
-    cost = ca.Function("l", [x, u], [task.stage_cost(x, u)]).map(len(X))
+    cost = task.stage_cost_function(X.shape[1], U.shape[1]).map(len(X))
     return float(np.mean(np.asarray(cost(X.T, U.T))))
 
 

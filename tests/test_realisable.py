@@ -125,7 +125,10 @@ def test_the_new_figures_survive_json_and_the_paper_verdict_stays_available():
     report = small_check(gym.make("gym_litmus/CartPole-v0", scenario="none"), WeakForceModel())
     back = gym_litmus.LitmusReport.from_json(report.to_json())
     assert back == report and back.verdict == report.verdict and back.paper_verdict == report.paper_verdict
-    assert back.correction.casadi is not None and back.to_dict()["summary"]["plant_gain"] == report.plant_gain
+    # the fit loaded back from JSON is the same function of (x, u)
+    x, u = np.array([[0.05, -0.1, 0.02, 0.1]]), np.array([[1.5]])
+    np.testing.assert_array_equal(back.correction.predict(x, u), report.correction.predict(x, u))
+    assert back.to_dict()["summary"]["plant_gain"] == report.plant_gain
     off = small_check(gym.make("gym_litmus/CartPole-v0", scenario="none"), WeakForceModel(), realisable=False)
     assert off.verdict == off.paper_verdict == "rl-recommended" and off.plant is None
 
