@@ -15,6 +15,7 @@ import casadi as ca
 import gymnasium as gym
 import numpy as np
 
+from gym_litmus.errors import InvalidArgumentError, InvalidModelError
 from gym_litmus.fastcall import NumpyCall
 from gym_litmus.model import Model
 from gym_litmus.type_aliases import Array
@@ -30,14 +31,14 @@ class ModelEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def __init__(self, approx_model: Model, render_mode: str | None = None) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"render_mode must be one of {[None, *self.metadata['render_modes']]}, got {render_mode!r}"
             )
         self.render_mode = render_mode
         self.approx_model = approx_model
         task = approx_model.task
         if task is None:
-            raise TypeError(f"{type(approx_model).__name__} must carry its ControlTask as .task")
+            raise InvalidModelError(f"{type(approx_model).__name__} must carry its ControlTask as .task")
         self.task = task
         lb, ub = task.array("u_lb").astype(np.float32), task.array("u_ub").astype(np.float32)
         self.action_space = gym.spaces.Box(lb, ub, dtype=np.float32)
@@ -59,7 +60,9 @@ class ModelEnv(gym.Env[np.ndarray, np.ndarray]):
         else:
             x0 = np.asarray(x0, dtype=np.float64)
             if x0.shape != (self.approx_model.nx,) or not np.isfinite(x0).all():
-                raise ValueError(f"options['initial_state'] must be {self.approx_model.nx} finite floats, got {x0!r}")
+                raise InvalidArgumentError(
+                    f"options['initial_state'] must be {self.approx_model.nx} finite floats, got {x0!r}"
+                )
             self.state = x0.copy()
         return self.state.copy(), {}
 

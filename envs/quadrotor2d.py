@@ -25,6 +25,7 @@ from typing import Any, Literal
 import casadi as ca
 import numpy as np
 
+from gym_litmus.errors import InvalidArgumentError
 from gym_litmus.model import ControlTask, Model, QuadraticCost, discretize, lqr_terminal_cost
 from gym_litmus.type_aliases import Array, Symbolic
 from gym_litmus_envs._base import ModelEnv
@@ -121,7 +122,7 @@ class Quadrotor2DEnv(ModelEnv):
 
     def __init__(self, scenario: Scenario = "standard", render_mode: str | None = None) -> None:
         if scenario not in SCENARIOS:
-            raise ValueError(f"scenario must be one of {SCENARIOS}, got {scenario!r}")
+            raise InvalidArgumentError(f"scenario must be one of {SCENARIOS}, got {scenario!r}")
         super().__init__(Quadrotor2DModel(scenario), render_mode)
         self.scenario = scenario
         self._step = discretize(quadrotor_ode(True, np.sin, np.cos, lambda *c: np.array(c)), DT, "rk4")

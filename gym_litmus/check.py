@@ -7,7 +7,11 @@ record -> identify W -> nominal and oracle closed loops -> kappa; residuals -> r
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
+import signal
+import sys
+import threading
 import time
 import warnings
 from collections.abc import Iterator
@@ -18,22 +22,32 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from gym_litmus.closed_loop import LOOPS, Loop
-from gym_litmus.collect import Behaviour, collect_trajectories
+from gym_litmus.checkpoint import Checkpoint, call_fingerprint
+from gym_litmus.closed_loop import Loop
+from gym_litmus.collect import Behaviour, CollectionSummary, collect_trajectories
 from gym_litmus.correction import CorrectedModel, fit_residual_model, process_share
 from gym_litmus.data import Transitions
-from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, InvalidModelError, LitmusWarning
+from gym_litmus.errors import (
+    DimensionMismatchError,
+    InvalidArgumentError,
+    InvalidModelError,
+    InvalidTypeError,
+    LitmusWarning,
+    NoDataError,
+    Terminated,
+)
 from gym_litmus.identify import DisturbanceSet, identify_disturbance_set
 from gym_litmus.jit import resolve_jit
 from gym_litmus.knowledge import KnowledgeAdvantage, executor_workers, knowledge_advantage
-from gym_litmus.learnability import RESIDUALS, Residuals, learnability, state_residuals
+from gym_litmus.learnability import Residuals, learnability, state_residuals
 from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions, validate_model
-from gym_litmus.mpc import SolverName, SolverStats
+from gym_litmus.mpc import SolverName
+from gym_litmus.options import CheckOptions
 from gym_litmus.preflight import check_model, resolve_task
 from gym_litmus.realisable import learnable_gain, plant_gain
 from gym_litmus.report import LitmusReport
 from gym_litmus.reset import ResetFn
-from gym_litmus.sampling import W_SAMPLINGS, WSampling, disturbance_sampler
+from gym_litmus.sampling import WSampling, disturbance_sampler
 from gym_litmus.sanity import assess_sanity
 from gym_litmus.type_aliases import StateFn, WCenter
 from gym_litmus.wrapper import LitmusWrapper
@@ -54,6 +68,32 @@ def _versions() -> dict[str, str]:
         except metadata.PackageNotFoundError:
             out[name] = "not installed"
     return out
+
+
+def _die_with_parent(parent: int) -> None:
+    """Pool-worker initializer: end this worker when the process that made the pool dies.
+
+    A SIGKILL of the parent runs no cleanup, so the worker must notice by itself: on
+    Linux the kernel sends it SIGKILL (``PR_SET_PDEATHSIG``); elsewhere, and as a
+    backstop, a daemon thread sees the parent pid change within half a second.
+    """
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a forked worker inherits check()'s SIGTERM handler
+    # Ctrl-C reaches the whole process group: the parent handles it and stops the pool,
+    # instead of each worker dying on its own and the parent seeing a broken pool.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    if os.getppid() != parent:  # died before prctl took effect
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="gym-litmus-parent-watch", daemon=True).start()
 
 
 def _stop_pool(pool: ProcessPoolExecutor) -> None:
@@ -79,11 +119,34 @@ def _workers(executor: Executor | None, n_workers: int) -> Iterator[Executor | N
     if executor is not None or n_workers <= 1:
         yield executor
         return
-    pool = ProcessPoolExecutor(n_workers)
+    pool = ProcessPoolExecutor(n_workers, initializer=_die_with_parent, initargs=(os.getpid(),))
     try:
         yield pool
     finally:
         _stop_pool(pool)
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """While a check runs in the main thread, SIGTERM (a scheduler's stop) ends it as Ctrl-C does.
+
+    Only the default handler is replaced: a handler the caller installed is theirs.
+    """
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGTERM) not in (
+        signal.SIG_DFL,
+        None,
+    ):
+        yield
+        return
+
+    def handler(signum: int, frame: object) -> None:
+        raise Terminated(f"signal {signum} (SIGTERM)")
+
+    signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def _kappa(
@@ -137,6 +200,7 @@ def check(
     executor: Executor | None = None,
     n_workers: int | None = None,
     progress: bool | None = None,
+    checkpoint: str | os.PathLike[str] | None = None,
 ) -> LitmusReport:
     """Run the litmus test: should you train an RL agent for ``env``?
 
@@ -218,65 +282,141 @@ def check(
             (default) uses every core (``os.cpu_count()``).
         progress: Progress bars (collection, kappa batches); ``None`` (default) shows them
             only when attached to a terminal.
+        checkpoint: A directory where each finished collection episode and kappa batch
+            is written atomically (:mod:`gym_litmus.checkpoint`); after an interruption
+            (even SIGKILL) the same call on the same directory resumes and returns the
+            report an uninterrupted run gives (timings aside). A directory written with
+            other settings is refused.
+
+    Every argument is validated before any work (:mod:`gym_litmus.options`); an error
+    names the argument as spelled here. SIGTERM ends a check as Ctrl-C does.
 
     Returns:
         The :class:`LitmusReport`; also stored as ``wrapper.report`` when ``env`` is a
         :class:`LitmusWrapper`.
+
+    Raises:
+        LitmusError: Each failure the package detects has its subclass
+            (:mod:`gym_litmus.errors`): bad arguments, a model that does not fit the
+            env, non-finite values, too little data, an env that raised, a checkpoint
+            that cannot be written.
     """
-    t_start = time.perf_counter()
+    options = CheckOptions.from_keywords(
+        n_trajectories=n_trajectories,
+        behaviour=behaviour,
+        exploration_noise=exploration_noise,
+        w_center=w_center,
+        w_quantile=w_quantile,
+        w_sampling=w_sampling,
+        batch_size=batch_size,
+        tol=tol,
+        min_batches=min_batches,
+        max_batches=max_batches,
+        solver=solver,
+        loop=loop,
+        residuals=residuals,
+        rho_threshold=rho_threshold,
+        bias_z=bias_z,
+        deterministic_tol=deterministic_tol,
+        n_permutations=n_permutations,
+        rdc_features=rdc_features,
+        rdc_scale=rdc_scale,
+        realisable=realisable,
+        plant_check=plant_check,
+        n_plant_episodes=n_plant_episodes,
+        irreducible_sampling=irreducible_sampling,
+        kappa_threshold=kappa_threshold,
+        seed=seed,
+        jit=jit,
+        executor=executor,
+        n_workers=n_workers,
+        progress=progress,
+        checkpoint=checkpoint,
+    )
+    with _sigterm_as_interrupt(), contextlib.ExitStack() as cleanup:
+        return _run(env, model, task, true_model, state_fn, reset_fn, options, cleanup)
+
+
+def _resolve_wrapper(
+    env: gym.Env[Any, Any], model: ApproxModel | None, state_fn: StateFn | None, reset_fn: ResetFn | None
+) -> LitmusWrapper:
     if not isinstance(env, gym.Env):
-        raise InvalidModelError(f"env must be a gymnasium.Env, got {type(env).__name__}")
+        raise InvalidTypeError(f"env must be a gymnasium.Env, got {type(env).__name__}")
+    for name, value in (("state_fn", state_fn), ("reset_fn", reset_fn)):
+        if value is not None and not callable(value):
+            raise InvalidTypeError(f"{name} must be callable or None, got {type(value).__name__}")
     if isinstance(env, LitmusWrapper):
-        wrapper = env
-        if model is not None and model is not wrapper.model:
+        if model is not None and model is not env.model:
             raise InvalidArgumentError("model differs from the LitmusWrapper's model; pass one or the other")
         for name, value in (("state_fn", state_fn), ("reset_fn", reset_fn)):
             if value is not None:
                 raise InvalidArgumentError(f"{name} is set on the LitmusWrapper; do not pass it to check() as well")
-        model = wrapper.model
-    else:
+        return env
+    if model is None:
+        model = getattr(env.unwrapped, "approx_model", None)
         if model is None:
-            model = getattr(env.unwrapped, "approx_model", None)
-            if model is None:
-                raise InvalidModelError("model is required for an env without an approx_model attribute")
-        wrapper = LitmusWrapper(env, model, state_fn=state_fn, reset_fn=reset_fn)
+            raise InvalidModelError("model is required for an env without an approx_model attribute")
+    return LitmusWrapper(env, model, state_fn=state_fn, reset_fn=reset_fn)
+
+
+def _check_data_budget(wrapper: LitmusWrapper, task: ControlTask, options: CheckOptions) -> None:
+    """Refuse, before collection, a call that cannot give enough transitions or would evict its own data."""
+    n_traj = options.collection.n_trajectories
+    cap = wrapper.max_episodes
+    if cap is not None and n_traj > cap:
+        raise InvalidArgumentError(
+            f"n_trajectories={n_traj} is more than the LitmusWrapper keeps (max_episodes={cap}): collecting "
+            f"them would drop the oldest episodes, including any you recorded; raise max_episodes or lower "
+            "n_trajectories"
+        )
+    held = wrapper.trajectories[-n_traj:] if n_traj else []
+    possible = sum(len(t) for t in held) + max(0, n_traj - len(held)) * task.n_steps
+    need = options.learnability.min_transitions
+    if possible < need:
+        raise NoDataError(
+            f"n_trajectories={n_traj} episodes of at most task.n_steps={task.n_steps} steps give at most {possible} "
+            f"transitions; the learnability test needs at least {need} (2 (rdc_features + 1)); "
+            "raise n_trajectories or the episode length"
+        )
+
+
+def _run(
+    env: gym.Env[Any, Any],
+    model: ApproxModel | None,
+    task: ControlTask | None,
+    true_model: ApproxModel | None,
+    state_fn: StateFn | None,
+    reset_fn: ResetFn | None,
+    options: CheckOptions,
+    cleanup: contextlib.ExitStack,
+) -> LitmusReport:
+    t_start = time.perf_counter()
+    wrapper = _resolve_wrapper(env, model, state_fn, reset_fn)
+    model = wrapper.model
     task = resolve_task(model, task)
-    if residuals not in RESIDUALS:
-        raise InvalidArgumentError(f"residuals must be one of {RESIDUALS}, got {residuals!r}")
+    task.check_dimensions(int(model.nx), int(model.nu))
     if true_model is not None:
         validate_model(true_model, "true_model")
         if (int(true_model.nx), int(true_model.nu)) != (int(model.nx), int(model.nu)):
             raise DimensionMismatchError(
                 f"true_model has nx={true_model.nx}, nu={true_model.nu}; the model has nx={model.nx}, nu={model.nu}"
             )
-    if not (isinstance(n_plant_episodes, (int, np.integer)) and n_plant_episodes >= 1):
-        raise InvalidArgumentError(f"n_plant_episodes must be an int >= 1, got {n_plant_episodes!r}")
-    if not (isinstance(w_quantile, (int, float)) and 0 <= w_quantile < 0.5):
-        raise InvalidArgumentError(f"w_quantile must be a number in [0, 0.5), got {w_quantile!r}")
-    for name, kind in (("w_sampling", w_sampling), ("irreducible_sampling", irreducible_sampling)):
-        if kind not in W_SAMPLINGS:
-            raise InvalidArgumentError(f"{name} must be one of {W_SAMPLINGS}, got {kind!r}")
-    if loop not in LOOPS:
-        raise InvalidArgumentError(f"loop must be one of {LOOPS}, got {loop!r}")
-    if w_center not in ("identified", "zero"):
-        raise InvalidArgumentError(f"w_center must be 'identified' or 'zero', got {w_center!r}")
-    if not (isinstance(seed, (int, np.integer)) and seed >= 0):
-        raise InvalidArgumentError(f"seed must be a non-negative int, got {seed!r}")
-    if not (isinstance(n_trajectories, (int, np.integer)) and n_trajectories >= 0):
-        raise InvalidArgumentError(f"n_trajectories must be an int >= 0, got {n_trajectories!r}")
-    if not (np.isfinite(kappa_threshold) and 0 <= kappa_threshold <= 1):
-        raise InvalidArgumentError(f"kappa_threshold must be in [0, 1], got {kappa_threshold!r}")
-    if n_workers is None:
-        n_workers = os.cpu_count() or 1
-    if not (isinstance(n_workers, (int, np.integer)) and n_workers >= 1):
-        raise InvalidArgumentError(f"n_workers must be an int >= 1 or None, got {n_workers!r}")
-    if executor is not None and not isinstance(executor, Executor):
-        raise TypeError(f"executor must be a concurrent.futures.Executor, got {type(executor).__name__}")
-    jit = resolve_jit(jit)
+    co, io, ko, lo, ro, vo, eo = (
+        options.collection,
+        options.identification,
+        options.kappa,
+        options.learnability,
+        options.realisable,
+        options.verdict,
+        options.execution,
+    )
+    _check_data_budget(wrapper, task, options)
+    n_workers, executor, progress = eo.workers, eo.executor, eo.progress
+    jit = resolve_jit(eo.jit)
     fns = ModelFunctions(model)
     # the first four children are the paper's phases (unchanged by what was added after)
     ss_collect, ss_check, ss_kappa, ss_rho, ss_fit, ss_irreducible, ss_learnable, ss_plant = np.random.SeedSequence(
-        seed
+        eo.seed
     ).spawn(8)
     timings: dict[str, float] = {}
 
@@ -286,7 +426,7 @@ def check(
         wrapper,
         model,
         task=task,
-        residuals=residuals,
+        residuals=lo.residuals,
         # threads share the model; processes and Dask workers need it pickled
         require_pickle=(executor is not None and not isinstance(executor, ThreadPoolExecutor))
         or (executor is None and n_workers > 1),
@@ -294,44 +434,75 @@ def check(
         warn=False,
     )
     for msg in model_check.warnings:  # before the long phases, pointing at the caller
-        warnings.warn(msg, LitmusWarning, stacklevel=2)
+        warnings.warn(msg, LitmusWarning, stacklevel=3)
     timings["check_model"] = time.perf_counter() - t0
 
+    store = None
+    if eo.checkpoint_path is not None:
+        fingerprint = call_fingerprint(options.fingerprint(), model, task, wrapper.env, jit)
+        store = Checkpoint(eo.checkpoint_path, fingerprint, model, wrapper.env)
+        cleanup.callback(store.close)
+        restored = store.sync_episodes(list(wrapper.trajectories))
+        if len(restored) > len(wrapper.trajectories):
+            for t in restored[len(wrapper.trajectories) :]:
+                wrapper._keep(t)
+        indices = [t.info["collection_index"] for t in restored if t.info and "collection_index" in t.info]
+        wrapper.collection_index = max([wrapper.collection_index, *(i + 1 for i in indices)])
+
     t0 = time.perf_counter()
-    missing = max(0, n_trajectories - len(wrapper.trajectories))
-    summary = collect_trajectories(
-        wrapper,
-        task,
-        missing,
-        seed=ss_collect,
-        behaviour=behaviour,
-        exploration_noise=exploration_noise,
-        solver=solver,
-        jit=jit,
-        progress=progress,
-    )
+    n_traj = co.n_trajectories
+    missing = max(0, n_traj - len(wrapper.trajectories))
+    if missing:
+        collect_trajectories(
+            wrapper,
+            task,
+            missing,
+            seed=ss_collect,
+            behaviour=co.behaviour,  # type: ignore[arg-type]
+            exploration_noise=co.exploration_noise,
+            solver=ko.solver,  # type: ignore[arg-type]
+            jit=jit,
+            progress=progress,
+            on_episode=None
+            if store is None
+            else (lambda t: store.save_episode(len(wrapper.trajectories) - 1 + wrapper.n_dropped, t)),
+        )
     timings["collect"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    trajectories = wrapper.trajectories[-n_trajectories:] if n_trajectories else []
+    trajectories = wrapper.trajectories[-n_traj:] if n_traj else []
+    summary = CollectionSummary.of(trajectories)
     data = Transitions.from_trajectories(trajectories)
-    ident = identify_disturbance_set(fns, data, center=w_center, quantile=w_quantile)
+    if len(data) < lo.min_transitions:
+        raise NoDataError(
+            f"the {len(trajectories)} episodes hold {len(data)} transitions (episodes ended early); the learnability "
+            f"test needs at least {lo.min_transitions} (2 (rdc_features + 1)); raise n_trajectories"
+        )
+    ident = identify_disturbance_set(fns, data, center=io.w_center, quantile=io.w_quantile)  # type: ignore[arg-type]
     timings["identify"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     kappa_options = dict(
-        batch_size=batch_size,
-        tol=tol,
-        min_batches=min_batches,
-        max_batches=max_batches,
-        solver=solver,
-        loop=loop,
+        batch_size=ko.batch_size,
+        tol=ko.tol,
+        min_batches=ko.min_batches,
+        max_batches=ko.max_batches,
+        solver=ko.solver,
+        loop=ko.loop,
         executor=executor,
         n_workers=n_workers,
         progress=progress,
     )
-    draws = disturbance_sampler(ident.W, ident.samples, data.episode, w_sampling)
-    knowledge = _kappa(model, draws, task, seed=ss_kappa, jit=jit, **kappa_options)
+    draws = disturbance_sampler(ident.W, ident.samples, data.episode, ko.w_sampling)  # type: ignore[arg-type]
+    knowledge = _kappa(
+        model,
+        draws,
+        task,
+        seed=ss_kappa,
+        jit=jit,
+        store=None if store is None else store.batches("kappa"),
+        **kappa_options,
+    )
     timings["kappa"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -339,33 +510,46 @@ def check(
         fns,
         data,
         seed=ss_rho,
-        rho_threshold=rho_threshold,
-        bias_z=bias_z,
-        deterministic_tol=deterministic_tol,
-        n_permutations=n_permutations,
-        k=rdc_features,
-        s=rdc_scale,
-        residuals=residuals,
+        rho_threshold=lo.rho_threshold,
+        bias_z=lo.bias_z,
+        deterministic_tol=lo.deterministic_tol,
+        n_permutations=lo.n_permutations,
+        k=lo.rdc_features,
+        s=lo.rdc_scale,
+        residuals=lo.residuals,  # type: ignore[arg-type]
     )
     timings["rho"] = time.perf_counter() - t0
 
     correction = learnable = irreducible = plant = None
-    if realisable:
+    if ro.realisable:
         t0 = time.perf_counter()
         correction = fit_residual_model(fns, data, seed=ss_fit)
         # measurement noise is kept out of the plant: only the process part of e is drawn
         share = process_share(correction)
         leftovers = (state_residuals(fns, data) - correction.predict(data.x, data.u)) * share
         corrected = CorrectedModel(model, correction, task)
-        ident_e = identify_disturbance_set(ModelFunctions(corrected), data, center=w_center, quantile=w_quantile)
+        ident_e = identify_disturbance_set(
+            ModelFunctions(corrected),
+            data,
+            center=io.w_center,  # type: ignore[arg-type]
+            quantile=io.w_quantile,
+        )
         box_e = DisturbanceSet(tuple(np.asarray(ident_e.W.lower) * share), tuple(np.asarray(ident_e.W.upper) * share))
-        W_e = disturbance_sampler(box_e, ident_e.samples * share, data.episode, irreducible_sampling)
+        W_e = disturbance_sampler(box_e, ident_e.samples * share, data.episode, ro.irreducible_sampling)  # type: ignore[arg-type]
         E = fns.disturbance_matrix
-        same = correction.null and irreducible_sampling == w_sampling and not any(correction.measurement_noise)
+        same = correction.null and ro.irreducible_sampling == ko.w_sampling and not any(correction.measurement_noise)
         if same and E is not None and E.shape[0] == E.shape[1] and np.array_equal(E, np.eye(len(E))):
             irreducible = knowledge  # nothing learnt, w = the state residual: the same problem as kappa's
         else:
-            irreducible = _kappa(corrected, W_e, task, seed=ss_irreducible, jit=False, **kappa_options)
+            irreducible = _kappa(
+                corrected,
+                W_e,
+                task,
+                seed=ss_irreducible,
+                jit=False,
+                store=None if store is None else store.batches("irreducible"),
+                **kappa_options,
+            )
         n_learnable = min(knowledge.n_scenarios, MAX_LEARNABLE_SCENARIOS)
         with _workers(executor, n_workers) as pool:
             learnable = learnable_gain(
@@ -375,12 +559,12 @@ def check(
                 task,
                 n_scenarios=n_learnable,
                 seed=ss_learnable,
-                solver=solver,
+                solver=ko.solver,  # type: ignore[arg-type]
                 executor=pool,
                 n_chunks=executor_workers(pool),
             )
         timings["realisable"] = time.perf_counter() - t0
-        if plant_check:
+        if ro.plant_check:
             t0 = time.perf_counter()
             plant = plant_gain(
                 wrapper.env,
@@ -388,14 +572,14 @@ def check(
                 model,
                 correction,
                 task,
-                n_episodes=n_plant_episodes,
+                n_episodes=ro.n_plant_episodes,
                 seed=ss_plant,
-                solver=solver,
+                solver=ko.solver,  # type: ignore[arg-type]
                 jit=jit,
                 true_model=true_model,
             )
             timings["plant"] = time.perf_counter() - t0
-    collected = wrapper.trajectories[len(wrapper.trajectories) - summary.n_collected :] if behaviour == "mpc" else []
+    collected = [t for t in trajectories if t.info is not None and t.info.get("behaviour") == "mpc"]
     sanity = assess_sanity(
         trajectories,
         collected,
@@ -404,13 +588,13 @@ def check(
         knowledge.nominal_cost,
         summary,
         wrapper.env,
-        exploration_noise,
+        co.exploration_noise,
         plant_cost_per_step=None if plant is None else plant.nominal_cost_per_step,
         n_terminated=0 if plant is None else plant.n_terminated,
         lag1=() if correction is None else correction.lag1,
     )
     for msg in sanity.warnings:
-        warnings.warn(msg, LitmusWarning, stacklevel=2)
+        warnings.warn(msg, LitmusWarning, stacklevel=3)
     timings["total"] = time.perf_counter() - t_start
 
     spec = getattr(env, "spec", None)
@@ -418,26 +602,26 @@ def check(
         knowledge=knowledge,
         learnability=learn,
         W=ident.W,
-        w_center=w_center,
+        w_center=io.w_center,
         max_containment_violation=ident.max_violation,
         n_trajectories=len(trajectories),
         n_samples=len(data),
         initial_states_from_x0=summary.initial_states_from_x0,
-        collection_solver=summary.solver if missing else SolverStats(),
-        kappa_threshold=float(kappa_threshold),
+        collection_solver=summary.solver,
+        kappa_threshold=float(vo.kappa_threshold),
         timings=timings,
-        seed=int(seed),
+        seed=int(eo.seed),
         versions=_versions(),
         env_id=None if spec is None else spec.id,
         jit=jit,
         model_check=model_check,
         sanity=sanity,
         reset_method=summary.reset_method or model_check.reset_method,
-        w_quantile=float(w_quantile),
+        w_quantile=float(io.w_quantile),
         w_conformance=ident.conformance,
         w_concentration=ident.concentration,
-        w_sampling=w_sampling,
-        irreducible_sampling=irreducible_sampling,
+        w_sampling=ko.w_sampling,
+        irreducible_sampling=ro.irreducible_sampling,
         correction=correction,
         learnable=learnable,
         irreducible=irreducible,

@@ -2,21 +2,34 @@
 
 With no arguments it runs the main job: the cart-pole benchmark, all three disturbance
 scenarios of the paper, on the defaults of :func:`gym_litmus.check`.
+
+Bad input (an unknown env or scenario, a negative seed, an unwritable output directory,
+...) is an argparse error: exit status 2 and a usage message, before any check runs.
+During a run, an error of the package (:class:`~gym_litmus.errors.LitmusError`) prints
+``error: <message>`` and exits 1; Ctrl-C prints ``interrupted`` and exits 130, SIGTERM ``terminated``, 143.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
 import logging
+import math
+import os
+import re
 import sys
+import tempfile
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import pandas as pd
 
 import gym_litmus
+from gym_litmus.errors import LitmusError, Terminated
 
 __all__ = ["main"]
 
@@ -26,52 +39,302 @@ DEFAULT_SCENARIOS = {
     "gym_litmus/Quadrotor2D-v0": ("standard", "near-ground"),
 }
 
+#: What ``--quick`` sets where the user did not give a value.
+QUICK_N_TRAJECTORIES = 3
+QUICK_WORKERS = 1
+QUICK_LABEL = "smoke test (--quick): tiny settings, not a verdict"
+
+#: Exit status after Ctrl-C: 128 + SIGINT, what a shell reports for a process it interrupted.
+#: The columns of the summary table printed after the checks.
+SUMMARY_COLUMNS = (
+    "scenario",
+    "verdict",
+    "paper_verdict",
+    "plant_gain",
+    "kappa",
+    "kappa_ci_low",
+    "kappa_ci_high",
+    "rho",
+    "rho_null",
+    "bias_detected",
+    "n_scenarios",
+    "seconds",
+)
+EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 128 + 15  # SIGTERM, as a shell reports it
+
+
+def _version() -> str:
+    """The installed distribution's version, or the package's own when not installed."""
+    try:
+        return importlib.metadata.version("gym-litmus")
+    except importlib.metadata.PackageNotFoundError:  # run from a source tree without an install
+        return gym_litmus.__version__
+
+
+def _int_at_least(low: int) -> Callable[[str], int]:
+    """An argparse ``type`` that accepts an int ``>= low``.
+
+    Args:
+        low: The smallest value accepted.
+
+    Returns:
+        A function from the argument's text to its int; it raises
+        :class:`argparse.ArgumentTypeError`, which argparse turns into a usage error.
+    """
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an int >= {low}, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be an int >= {low}, got {text!r}")
+        return value
+
+    parse.__name__ = f"int >= {low}"  # argparse names the type in some messages
+    return parse
+
+
+def _quantile(text: str) -> float:
+    """Parse ``--w-quantile``: a fraction in [0, 0.5), what :func:`gym_litmus.check` accepts.
+
+    Args:
+        text: The argument's text.
+
+    Returns:
+        The fraction.
+
+    Raises:
+        argparse.ArgumentTypeError: If it is not a number in [0, 0.5) (NaN included).
+    """
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number in [0, 0.5), got {text!r}") from None
+    if not (math.isfinite(value) and 0 <= value < 0.5):
+        raise argparse.ArgumentTypeError(f"must be a number in [0, 0.5), got {text!r}")
+    return value
+
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gym-litmus", description=__doc__.splitlines()[0])
-    p.add_argument("--env", default=DEFAULT_ENV, help=f"registered env id (default {DEFAULT_ENV})")
+    p.add_argument("--version", action="version", version=f"gym-litmus {_version()}")
+    p.add_argument(
+        "--env", default=DEFAULT_ENV, help=f"registered env id, or module:Id for a plugin (default {DEFAULT_ENV})"
+    )
     p.add_argument("--scenario", action="append", help="env 'scenario' keyword; repeat for several (default: all)")
-    p.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
-    p.add_argument("--n-trajectories", type=int, default=50, help="measured trajectories (default 50)")
+    p.add_argument("--seed", type=_int_at_least(0), default=0, metavar="N", help="root seed, an int >= 0 (default 0)")
+    # The defaults of --n-trajectories and --workers are None so that --quick can tell a
+    # value the user gave (kept, and validated) from one it may replace.
+    p.add_argument(
+        "--n-trajectories",
+        type=_int_at_least(1),
+        default=None,
+        metavar="N",
+        help=f"measured trajectories (default 50; {QUICK_N_TRAJECTORIES} with --quick)",
+    )
     p.add_argument("--w-center", choices=("identified", "zero"), default="identified", help="centre of W")
     p.add_argument(
-        "--w-quantile", type=float, default=0.0, help="robust W: trim this fraction from each tail (default 0)"
+        "--w-quantile",
+        type=_quantile,
+        default=0.0,
+        metavar="Q",
+        help="robust W: trim this fraction, in [0, 0.5), from each tail (default 0)",
     )
-    p.add_argument("--workers", type=int, default=None, help="processes for the kappa loops (default: all cores)")
+    p.add_argument(
+        "--workers",
+        type=_int_at_least(1),
+        default=None,
+        metavar="N",
+        help=f"processes for the kappa loops (default: all cores; {QUICK_WORKERS} with --quick)",
+    )
     p.add_argument("--loop", choices=("compiled", "rti", "stepwise"), default="compiled", help="kappa closed loops")
     p.add_argument("--no-jit", action="store_true", help="do not compile the MPC to C (slower, same result)")
-    p.add_argument("--quick", action="store_true", help="tiny settings for a smoke test (not a real verdict)")
-    p.add_argument("--json", type=Path, default=None, help="directory to write one JSON report per run")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="tiny settings for a smoke test (not a real verdict); values given explicitly are kept",
+    )
+    p.add_argument("--json", type=Path, default=None, metavar="DIR", help="directory to write one JSON report per run")
+    p.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="directory of checkpoints, one per env and scenario; rerun the same command to resume",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 
 
+def _check_writable_dir(parser: argparse.ArgumentParser, option: str, path: Path) -> None:
+    """Create ``path`` if needed and prove it writable, or end with a usage error.
+
+    A probe file is written and deleted rather than trusting permission bits, which
+    say nothing about read-only mounts, ACLs or a full disk.
+
+    Args:
+        parser: The parser, to report the error through.
+        option: The option's name, for the message.
+        path: The directory.
+    """
+    if path.exists() and not path.is_dir():
+        parser.error(f"argument {option}: {path} exists and is not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=path, prefix=".gym-litmus-probe-")
+        try:
+            os.write(fd, b"probe")
+        finally:
+            os.close(fd)
+            os.unlink(probe)
+    except OSError as e:
+        parser.error(f"argument {option}: cannot write to {path}: {e.strerror or e}")
+
+
+def _make_env(parser: argparse.ArgumentParser, env_id: str, scenario: str | None) -> gym.Env[Any, Any]:
+    """Make one env of the run, or end with a usage error if the env id or scenario is bad.
+
+    Args:
+        parser: The parser, to report the error through.
+        env_id: The env id (``module:Id`` plugin ids included: gymnasium imports the module).
+        scenario: The ``scenario`` keyword, or None to pass none.
+
+    Returns:
+        The env.
+    """
+    try:
+        env = gym.make(env_id) if scenario is None else gym.make(env_id, scenario=scenario)
+    except (gym.error.Error, ImportError) as e:  # unknown id, namespace or version; or the module of module:Id
+        parser.error(f"argument --env: {e}")
+    except (ValueError, TypeError) as e:
+        # The env's constructor rejected its keywords: an unknown scenario (ValueError in
+        # the benchmark envs), or an env that takes no scenario keyword at all (TypeError).
+        option = "--env" if scenario is None else "--scenario"
+        parser.error(f"argument {option}: cannot make {env_id} with scenario={scenario!r}: {e}")
+    if getattr(env.unwrapped, "approx_model", None) is None:
+        env.close()
+        parser.error(
+            f"argument --env: {env_id} has no approx_model attribute; use gym_litmus.check(env, model) from Python"
+        )
+    return env
+
+
+def _file_stem(env_id: str, scenario: str | None) -> str:
+    """The file name (without suffix) of one env and scenario's JSON report and checkpoint.
+
+    Args:
+        env_id: The env id.
+        scenario: The scenario, or None.
+
+    Returns:
+        The id and scenario with every character unsafe in a file name (``/``, and the
+        ``:`` of a ``module:Id`` id) replaced by ``_``.
+    """
+    return re.sub(r"[^A-Za-z0-9._-]", "_", env_id + (f"_{scenario}" if scenario else ""))
+
+
+def _write(path: Path, text: str) -> bool:
+    """Write a JSON file of the run; on failure say so on stderr instead of raising.
+
+    The report was printed before this is called, so a failed write loses no result.
+
+    Args:
+        path: The file.
+        text: Its content.
+
+    Returns:
+        Whether it was written.
+    """
+    try:
+        path.write_text(text)
+    except OSError as e:
+        print(f"error: cannot write {path}: {e.strerror or e} (the report is printed above)", file=sys.stderr)
+        return False
+    return True
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    """Run the ``gym-litmus`` command.
+
+    Args:
+        argv: The arguments (default: ``sys.argv[1:]``).
+
+    Returns:
+        The exit status: 0 on success, 1 after an error of the package or a JSON file
+        that could not be written, 130 after Ctrl-C. Bad input raises ``SystemExit(2)``
+        (through argparse) before any check runs.
+    """
+    parser = _parser()
+    args = parser.parse_args(argv)
+    # A module:Id id names the same env as Id once the module is imported, so it gets its defaults.
+    scenarios = args.scenario or DEFAULT_SCENARIOS.get(args.env.rpartition(":")[2], (None,))
+    # Every env is made now, so that a bad id or scenario is a usage error before hours of
+    # checks on the scenarios before it.
+    envs: list[gym.Env[Any, Any]] = []
+    try:
+        for scenario in scenarios:
+            envs.append(_make_env(parser, args.env, scenario))
+        # After the envs, so that a command refused for a bad env leaves no directory behind.
+        for option, path in (("--json", args.json), ("--checkpoint", args.checkpoint)):
+            if path is not None:
+                _check_writable_dir(parser, option, path)
+        return _run(args, scenarios, envs)
+    except KeyboardInterrupt as interrupt:
+        print("terminated" if isinstance(interrupt, Terminated) else "interrupted", file=sys.stderr)
+        if args.checkpoint is not None:
+            print(f"rerun the same command to resume from {args.checkpoint}", file=sys.stderr)
+        return EXIT_TERMINATED if isinstance(interrupt, Terminated) else EXIT_INTERRUPTED
+    except LitmusError as e:  # expected failures get a message; any other exception keeps its traceback
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    finally:
+        for env in envs:
+            env.close()
+
+
+def _run(args: argparse.Namespace, scenarios: Sequence[str | None], envs: Sequence[gym.Env[Any, Any]]) -> int:
+    """Check each env, print the reports and a summary table, and write the JSON files.
+
+    Args:
+        args: The parsed, validated arguments.
+        scenarios: The scenario of each env.
+        envs: The envs, one per scenario.
+
+    Returns:
+        The exit status: 0, or 1 if a JSON file could not be written.
+    """
     logging.basicConfig(format="  %(message)s")  # say so when the one-time C compile runs
     logging.getLogger("gym_litmus").setLevel(logging.INFO)
-    scenarios = args.scenario or DEFAULT_SCENARIOS.get(args.env, (None,))
+    n_trajectories = args.n_trajectories
+    workers = args.workers
+    if n_trajectories is None:
+        n_trajectories = QUICK_N_TRAJECTORIES if args.quick else 50
+    if workers is None and args.quick:
+        workers = QUICK_WORKERS
     options: dict[str, object] = {
         "seed": args.seed,
-        "n_trajectories": args.n_trajectories,
+        "n_trajectories": n_trajectories,
         "w_center": args.w_center,
         "w_quantile": args.w_quantile,
-        "n_workers": args.workers,
+        "n_workers": workers,
         "loop": args.loop,
         "jit": False if args.no_jit else None,
         "progress": False if args.no_progress else None,
     }
     if args.quick:
-        options.update(n_trajectories=3, batch_size=4, min_batches=2, max_batches=2, n_workers=1)
+        # Not options of the command, so there is no user value to keep.
+        options.update(batch_size=4, min_batches=2, max_batches=2)
+        print(QUICK_LABEL, flush=True)
+    json_ok = True
     rows = []
-    for scenario in scenarios:
-        env = gym.make(args.env) if scenario is None else gym.make(args.env, scenario=scenario)
-        model = getattr(env.unwrapped, "approx_model", None)
-        if model is None:
-            print(f"error: {args.env} has no approx_model attribute; use gym_litmus.check(env, model)", file=sys.stderr)
-            return 2
+    for scenario, env in zip(scenarios, envs, strict=True):
+        model = env.unwrapped.approx_model
         if args.quick:
             options["task"] = model.task.replace(n_steps=40)
+        if args.checkpoint is not None:
+            options["checkpoint"] = args.checkpoint / _file_stem(args.env, scenario)
         label = args.env if scenario is None else f"{args.env} [{scenario}]"
         print(f"== {label}", flush=True)
         t0 = time.perf_counter()
@@ -81,30 +344,20 @@ def main(argv: list[str] | None = None) -> int:
         frame = report.to_frame()
         frame.insert(1, "scenario", scenario)
         rows.append(frame)
-        if args.json is not None:
-            args.json.mkdir(parents=True, exist_ok=True)
-            name = (args.env.replace("/", "_") + (f"_{scenario}" if scenario else "")) + ".json"
-            (args.json / name).write_text(report.to_json())
-        env.close()
+        # After one failed write the rest would fail the same way: stop trying, keep checking.
+        if args.json is not None and json_ok:
+            json_ok = _write(args.json / f"{_file_stem(args.env, scenario)}.json", report.to_json())
     table = pd.concat(rows, ignore_index=True)
-    cols = [
-        "scenario",
-        "verdict",
-        "paper_verdict",
-        "plant_gain",
-        "kappa",
-        "kappa_ci_low",
-        "kappa_ci_high",
-        "rho",
-        "rho_null",
-        "bias_detected",
-        "n_scenarios",
-        "seconds",
-    ]
+    if args.quick:
+        print(QUICK_LABEL)  # again above the table, the part of the output people read
     with pd.option_context("display.width", 160, "display.max_columns", 20, "display.precision", 4):
-        print(table[cols].to_string(index=False))
-    if args.json is not None:
-        (args.json / "summary.json").write_text(json.dumps(table.to_dict(orient="records"), indent=2, default=str))
+        print(table[list(SUMMARY_COLUMNS)].to_string(index=False))
+    if args.json is not None and json_ok:
+        summary = json.dumps(table.to_dict(orient="records"), indent=2, default=str)
+        json_ok = _write(args.json / "summary.json", summary)
+    if not json_ok:
+        print(f"error: the JSON reports in {args.json} are incomplete", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -25,7 +25,7 @@ import numpy as np
 from gym_litmus.compiled import CompiledClosedLoop
 from gym_litmus.errors import InvalidArgumentError, NegativeCostError, NonFiniteDataError
 from gym_litmus.identify import DisturbanceSet
-from gym_litmus.model import ApproxModel, ControlTask
+from gym_litmus.model import SYMBOLIC_LOCK, ApproxModel, ControlTask
 from gym_litmus.mpc import MPC, SolverName, SolverStats
 from gym_litmus.type_aliases import Array
 
@@ -114,12 +114,16 @@ class _Runners:
     @property
     def stepwise(self) -> ClosedLoopRunner:
         if self._stepwise is None:
-            self._stepwise = ClosedLoopRunner(self.model, self.task, self.solver, self.jit)
+            with SYMBOLIC_LOCK:
+                self._stepwise = ClosedLoopRunner(self.model, self.task, self.solver, self.jit)
         return self._stepwise
 
     def compiled(self, iterations: int) -> CompiledClosedLoop:
         if iterations not in self._compiled:
-            self._compiled[iterations] = CompiledClosedLoop(self.model, self.task, iterations=iterations, jit=self.jit)
+            with SYMBOLIC_LOCK:
+                self._compiled[iterations] = CompiledClosedLoop(
+                    self.model, self.task, iterations=iterations, jit=self.jit
+                )
         return self._compiled[iterations]
 
 
@@ -160,7 +164,8 @@ def _runners(problem: Problem | bytes) -> _Runners:
         key: object = problem
         if _LAST.entry and _LAST.entry[0][0] == key:
             return _LAST.entry[0][1]
-        model, task, solver, jit = pickle.loads(problem)
+        with SYMBOLIC_LOCK:  # unpickling a model runs its constructor, which may build expressions
+            model, task, solver, jit = pickle.loads(problem)
     else:
         model, task, solver, jit = problem
         packed = _pack(problem)

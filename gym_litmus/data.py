@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -25,6 +26,10 @@ class Trajectory:
         rewards: Shape ``(T,)``.
         terminated: Whether the episode ended with ``terminated=True``.
         truncated: Whether the episode ended with ``truncated=True``.
+        info: For an episode gym_litmus collected: its ``collection_index`` (which child
+            of the collection seed drove it), ``behaviour``, ``from_x0`` (whether it
+            started in its X0 draw), ``reset_method`` and the behaviour MPC's ``solver``
+            counts; ``None`` for an episode the caller recorded. JSON-ready.
     """
 
     observations: Array
@@ -33,6 +38,7 @@ class Trajectory:
     rewards: Array
     terminated: bool
     truncated: bool
+    info: dict[str, Any] | None = None
 
     def __len__(self) -> int:
         return int(self.actions.shape[0])

@@ -17,9 +17,17 @@ __all__ = [
     "IdentificationError",
     "CompilationError",
     "InvalidArgumentError",
+    "InvalidTypeError",
     "InvalidModelError",
+    "NonFiniteModelError",
+    "SolverError",
+    "EnvStepError",
+    "RecordingError",
+    "CheckpointError",
+    "ReportFormatError",
     "TrainingAborted",
     "LitmusWarning",
+    "Terminated",
 ]
 
 
@@ -29,6 +37,10 @@ class LitmusError(Exception):
 
 class InvalidArgumentError(LitmusError, ValueError):
     """An argument has a value outside what the function accepts."""
+
+
+class InvalidTypeError(LitmusError, TypeError):
+    """An argument has a type the function does not accept."""
 
 
 class InvalidModelError(LitmusError, TypeError):
@@ -41,6 +53,30 @@ class DimensionMismatchError(LitmusError, ValueError):
 
 class NonFiniteDataError(LitmusError, ValueError):
     """A NaN or infinity appeared in data (observations, actions, residuals)."""
+
+
+class SolverError(LitmusError, RuntimeError):
+    """The MPC found no plan and had none to fall back on (e.g. at the first solve of an episode)."""
+
+
+class EnvStepError(LitmusError, RuntimeError):
+    """The env raised inside ``reset`` or ``step`` while gym_litmus drove it; the cause is chained."""
+
+
+class RecordingError(LitmusError, ValueError):
+    """A saved recording or checkpoint does not fit: another model, env, format or settings."""
+
+
+class CheckpointError(LitmusError, OSError):
+    """A recording or checkpoint cannot be written or read (a read-only or full disk, ...)."""
+
+
+class ReportFormatError(LitmusError, ValueError):
+    """A serialised report is not valid: a missing field, a wrong type, a non-finite number."""
+
+
+class NonFiniteModelError(NonFiniteDataError):
+    """The model, its output or a cost evaluated to NaN or infinity, or so did a derivative the MPC needs."""
 
 
 class NegativeCostError(LitmusError, ValueError):
@@ -81,3 +117,12 @@ class TrainingAborted(LitmusError, RuntimeError):
     def __init__(self, message: str, report: object) -> None:
         super().__init__(message)
         self.report = report
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM arrived while :func:`gym_litmus.check` ran in the main thread.
+
+    Raised like Ctrl-C's ``KeyboardInterrupt`` (and caught by the same handlers), so
+    the same cleanup runs: pools stopped, checkpoint files whole. Not a
+    :class:`LitmusError`: like ``KeyboardInterrupt``, it is not an ``Exception``.
+    """

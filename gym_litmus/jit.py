@@ -7,19 +7,31 @@ C code, hash it, and compile it with the system's C compiler (``$CC``, else ``cc
 ``$GYM_LITMUS_CACHE`` (default ``~/.cache/gym_litmus``), so that pool workers and later
 runs load the shared library instead of compiling again.
 
+The cache is safe to share between processes. Each library ``<name>_<key>.so`` has a
+record ``<name>_<key>.json`` of its size and SHA-256, checked before every load: a
+damaged library (loading a truncated one kills the process with SIGBUS) is compiled
+again. Compiling holds the key's lock (``<name>_<key>.lock``, ``flock``; none on
+platforms without ``fcntl``), so concurrent first runs compile once and the others load.
+The build folder ``build-<name>_<key>`` is per key: one left by a killed compile (its
+lock is free) is removed by the next compile.
+
 Whether code was compiled is the caller's choice (``jit=True/False``) or, with
 ``jit=None``, whether a C compiler is on the ``PATH``; reports record which ran.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import json
 import logging
 import os
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
+from types import ModuleType
 
 import casadi as ca
 
@@ -28,6 +40,15 @@ from gym_litmus.errors import CompilationError, InvalidArgumentError
 __all__ = ["cache_dir", "compile_function", "compiler", "resolve_jit"]
 
 _log = logging.getLogger(__name__)
+
+fcntl: ModuleType | None
+try:
+    import fcntl
+except ImportError:  # Windows: no flock, so concurrent first runs may each compile (still correct)
+    fcntl = None
+
+#: Prefix of the per-key build folders in the cache.
+_BUILD = "build-"
 
 #: Optimisation flags: -O1 compiles in a few seconds and runs within ~10 % of -O2 on this code.
 FLAGS = ("-O1", "-shared", "-fPIC")
@@ -59,9 +80,18 @@ def cache_dir() -> Path:
 def compile_function(fn: ca.Function) -> ca.Function:
     """``fn`` compiled to C and loaded back (from the cache when the same code was compiled before).
 
+    A cached library is loaded only if it matches its record (size and SHA-256); one that
+    does not, or has none, is compiled again with a logged warning.
+
+    Args:
+        fn: The function; its name names the files in the cache.
+
+    Returns:
+        The compiled function, loaded with ``casadi.external``.
+
     Raises:
         CompilationError: No C compiler was found, it failed (its output is included), the
-            cache cannot be written, or the compiled library cannot be loaded.
+            cache cannot be read or written, or the compiled library cannot be loaded.
     """
     cc = compiler()
     if cc is None:
@@ -72,28 +102,195 @@ def compile_function(fn: ca.Function) -> ca.Function:
     code = gen.dump()
     key = hashlib.sha256("\0".join([code, cc, *FLAGS, ca.__version__]).encode()).hexdigest()[:20]
     folder = cache_dir()
-    target = folder / f"{name}_{key}.so"
-    if not target.exists():
-        _log.info("compiling %s to C (%d instructions), once: cached in %s", name, fn.n_instructions(), folder)
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-            with tempfile.TemporaryDirectory(dir=folder, prefix="build-") as tmp:
-                src, lib = Path(tmp) / f"{name}.c", Path(tmp) / f"{name}.so"
-                src.write_text(code)
-                run = subprocess.run([cc, *FLAGS, str(src), "-o", str(lib), "-lm"], capture_output=True, text=True)
-                if run.returncode != 0:
-                    raise CompilationError(
-                        f"{cc} failed on the code of {name!r} ({run.returncode}): {run.stderr[-2000:]}"
-                    )
-                os.replace(lib, target)  # atomic: a concurrent worker sees the whole file or none
-        except OSError as exc:
-            raise CompilationError(
-                f"cannot build in the compile cache {str(folder)!r} ({exc}); set GYM_LITMUS_CACHE or pass jit=False"
-            ) from exc
+    stem = f"{name}_{key}"
+    target = folder / f"{stem}.so"
+    if _problem(target) is not None:
+        _build(fn, code, cc, folder, stem)
     try:
         return ca.external(name, str(target))
-    except RuntimeError as exc:  # e.g. a cache on a noexec mount, or a damaged file
+    except RuntimeError as exc:  # e.g. a cache on a noexec mount
         raise CompilationError(
             f"cannot load the compiled {name!r} from {str(target)!r} ({str(exc).splitlines()[-1]}); "
             "delete the file, set GYM_LITMUS_CACHE elsewhere, or pass jit=False"
         ) from exc
+
+
+def _record(lib: Path) -> Path:
+    """The record (size and SHA-256) of the cached library ``lib``."""
+    return lib.with_suffix(".json")
+
+
+def _sha256(path: Path) -> str:
+    """SHA-256 of the file at ``path``, in hex."""
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _problem(lib: Path) -> str | None:
+    """Why the cached library ``lib`` must not be loaded, or ``None`` if it matches its record.
+
+    Raises:
+        CompilationError: The library or its record exists but cannot be read.
+    """
+    try:
+        size = lib.stat().st_size
+    except FileNotFoundError:
+        return "not compiled yet"
+    except OSError as exc:
+        raise CompilationError(
+            f"cannot read the compiled library {str(lib)!r} ({exc}); set GYM_LITMUS_CACHE elsewhere or pass jit=False"
+        ) from exc
+    record = _record(lib)
+    try:
+        saved = json.loads(record.read_text())
+        want_size, want_sha = int(saved["size"]), str(saved["sha256"])
+    except FileNotFoundError:
+        return f"no record {record.name} of its size and hash (written by an older gym_litmus, or a compile died)"
+    except (ValueError, TypeError, KeyError) as exc:  # JSONDecodeError is a ValueError
+        return f"its record {record.name} is unreadable ({exc!r})"
+    except OSError as exc:
+        raise CompilationError(
+            f"cannot read {str(record)!r} ({exc}); set GYM_LITMUS_CACHE elsewhere or pass jit=False"
+        ) from exc
+    if size != want_size:  # checked first: a truncated file is the usual damage, and it is free to see
+        return f"{size} bytes instead of {want_size} (truncated or overwritten)"
+    try:
+        sha = _sha256(lib)
+    except OSError as exc:
+        raise CompilationError(
+            f"cannot read the compiled library {str(lib)!r} ({exc}); set GYM_LITMUS_CACHE elsewhere or pass jit=False"
+        ) from exc
+    if sha != want_sha:
+        return "its SHA-256 does not match its record (the file was changed)"
+    return None
+
+
+@contextlib.contextmanager
+def _lock(path: Path, *, wait: bool) -> Iterator[bool]:
+    """Hold an exclusive ``flock`` on ``path`` (created if missing) for the ``with`` block.
+
+    Closing the file releases the lock, so a process that dies never leaves it held.
+
+    Args:
+        path: The lock file.
+        wait: Block until the lock is free; otherwise give up at once if it is held.
+
+    Yields:
+        Whether the lock is held: ``False`` without ``fcntl``, where the file system has no
+        locks, or (``wait=False``) where another process holds it.
+    """
+    if fcntl is None:
+        yield False
+        return
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        yield _flock(fcntl, fd, path, wait)  # the module passed: typed as present
+    finally:
+        os.close(fd)
+
+
+def _flock(locks: ModuleType, fd: int, path: Path, wait: bool) -> bool:
+    """Take the exclusive ``flock`` on ``fd`` (the open lock file ``path``) with ``locks`` (fcntl); if it was taken."""
+    try:
+        locks.flock(fd, locks.LOCK_EX | locks.LOCK_NB)
+        return True
+    except BlockingIOError:
+        if not wait:
+            return False
+    except OSError as exc:  # e.g. an NFS mount without locks: no worse than before locks existed
+        if wait:
+            _log.warning("cannot lock %s (%s): compiling without a lock", path, exc)
+        return False
+    _log.info("waiting for another process that is compiling the same code (lock %s)", path)
+    try:
+        locks.flock(fd, locks.LOCK_EX)
+    except OSError as exc:
+        _log.warning("cannot lock %s (%s): compiling without a lock", path, exc)
+        return False
+    return True
+
+
+def _build(fn: ca.Function, code: str, cc: str, folder: Path, stem: str) -> None:
+    """Compile ``code`` into ``folder/<stem>.so`` with its record, unless another process just did.
+
+    Raises:
+        CompilationError: The compiler failed or cannot run, or the cache cannot be written.
+    """
+    name, target = fn.name(), folder / f"{stem}.so"
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with _lock(folder / f"{stem}.lock", wait=True) as locked:
+            problem = _problem(target)  # again under the lock: the holder we waited for compiled it
+            if problem is None:
+                return
+            if target.exists():
+                _log.warning("the cached %s is not loaded (%s): compiling it again", target, problem)
+            _log.info("compiling %s to C (%d instructions), once: cached in %s", name, fn.n_instructions(), folder)
+            if locked:
+                _sweep(folder, stem)
+                build = folder / f"{_BUILD}{stem}"
+                shutil.rmtree(build, ignore_errors=True)  # we hold its lock, so its owner died mid-compile
+                build.mkdir()
+            else:  # no lock: a private folder, as another process may be compiling the same key
+                build = Path(tempfile.mkdtemp(dir=folder, prefix=f"{_BUILD}{stem}-"))
+            try:
+                _compile(code, cc, name, build, target)
+            finally:
+                shutil.rmtree(build, ignore_errors=True)
+    except OSError as exc:
+        raise CompilationError(
+            f"cannot build in the compile cache {str(folder)!r} ({exc}); set GYM_LITMUS_CACHE or pass jit=False"
+        ) from exc
+
+
+def _compile(code: str, cc: str, name: str, build: Path, target: Path) -> None:
+    """Compile ``code`` in the folder ``build``, then move the library and its record into place.
+
+    Raises:
+        CompilationError: The compiler failed or cannot run.
+        OSError: A file cannot be written.
+    """
+    src, lib, record = build / f"{name}.c", build / f"{name}.so", build / "record.json"
+    src.write_text(code)
+    try:
+        run = subprocess.run([cc, *FLAGS, str(src), "-o", str(lib), "-lm"], capture_output=True, text=True)
+    except OSError as exc:
+        raise CompilationError(
+            f"cannot run the C compiler {cc!r} ({exc}); set CC to a C compiler or pass jit=False"
+        ) from exc
+    if run.returncode != 0:
+        raise CompilationError(
+            f"{cc} failed on the code of {name!r} for {str(target)!r} ({run.returncode}): {run.stderr[-2000:]}; "
+            "set CC to another C compiler or pass jit=False"
+        )
+    record.write_text(json.dumps({"size": lib.stat().st_size, "sha256": _sha256(lib)}))
+    # Atomic replacements: a reader sees a whole file or none. Between the two it may see
+    # the new library with the old record; it then waits for our lock and checks again.
+    os.replace(lib, target)
+    os.replace(record, _record(target))
+
+
+def _sweep(folder: Path, own: str) -> None:
+    """Remove the build folders in ``folder`` left by dead compiles (their key's lock is free).
+
+    Best effort: a folder that cannot be removed now is left for a later compile.
+
+    Args:
+        folder: The cache.
+        own: The stem of the key being compiled, whose lock the caller holds.
+    """
+    try:
+        builds = [p for p in folder.iterdir() if p.name.startswith(_BUILD) and p.is_dir()]
+    except OSError:
+        return
+    for build in builds:
+        # A lockless compile's private folder is build-<stem>-<random>; names and keys have no "-".
+        stem = build.name[len(_BUILD) :].split("-")[0]
+        if stem == own:
+            continue
+        try:
+            with _lock(folder / f"{stem}.lock", wait=False) as free:
+                if free:
+                    _log.info("removing %s, left by a compile that did not finish", build)
+                    shutil.rmtree(build, ignore_errors=True)
+        except OSError as exc:
+            _log.debug("cannot check %s (%s)", build, exc)

@@ -12,16 +12,20 @@ from __future__ import annotations
 import warnings
 from concurrent.futures import Executor
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from gym_litmus.closed_loop import Loop, PendingScenarios, ScenarioResult
-from gym_litmus.errors import InvalidArgumentError
+from gym_litmus.errors import InvalidArgumentError, InvalidModelError
 from gym_litmus.identify import DisturbanceSet
 from gym_litmus.jit import resolve_jit
 from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.mpc import SolverName, SolverStats
 from gym_litmus.progress import progress_bar
+
+if TYPE_CHECKING:
+    from gym_litmus.checkpoint import BatchStore
 
 __all__ = ["KnowledgeAdvantage", "knowledge_advantage", "scenario_seed", "executor_workers"]
 
@@ -117,6 +121,7 @@ def knowledge_advantage(
     jit: bool | None = None,
     executor: Executor | None = None,
     progress: bool | None = None,
+    store: BatchStore | None = None,
 ) -> KnowledgeAdvantage:
     """Estimate the knowledge advantage of an oracle MPC over the nominal MPC.
 
@@ -140,10 +145,12 @@ def knowledge_advantage(
             ``Client.get_executor(pure=False)``, ...); each batch is split into one chunk
             per worker. ``None`` runs here.
         progress: Progress bar over batches; ``None`` shows it only on a terminal.
+        store: Where finished batches are kept (:class:`~gym_litmus.checkpoint.BatchStore`):
+            a batch found there is not run again, a batch run is written there.
     """
     task = getattr(model, "task", None) if task is None else task
     if not isinstance(task, ControlTask):
-        raise TypeError(f"task must be a ControlTask (or model.task must be set), got {type(task).__name__}")
+        raise InvalidModelError(f"task must be a ControlTask (or model.task must be set), got {type(task).__name__}")
     fns = ModelFunctions(model)
     if W.nw != fns.nw:
         raise InvalidArgumentError(f"W has dimension {W.nw} but model.nw is {fns.nw}")
@@ -177,10 +184,17 @@ def knowledge_advantage(
     # workers never wait on the convergence test; its results are used only if needed.
     pending: dict[int, PendingScenarios] = {}
     for b in range(max_batches):
-        current = pending.pop(b, None) or submit(b)
-        if executor is not None and b + 1 < max_batches:
-            pending[b + 1] = submit(b + 1)
-        batch, st = current.result()
+        saved = store.load(b) if store is not None else None
+        if saved is not None:
+            batch, st = saved
+        else:
+            current = pending.pop(b, None) or submit(b)
+            ahead = b + 1
+            if executor is not None and ahead < max_batches and not (store is not None and store.has(ahead)):
+                pending[ahead] = submit(ahead)
+            batch, st = current.result()
+            if store is not None:
+                store.save(b, batch, st)
         results.extend(batch)
         stats.append(st)
         history.append(float(np.mean([r.delta for r in results])))

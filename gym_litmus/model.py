@@ -9,6 +9,7 @@ compiled :class:`ModelFunctions`).
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal, Protocol, cast, runtime_checkable
@@ -17,7 +18,7 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
-from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, InvalidModelError
+from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, InvalidModelError, InvalidTypeError
 from gym_litmus.fastcall import NumpyCall
 from gym_litmus.type_aliases import Array, StageCost, Symbolic, TerminalCost
 
@@ -33,6 +34,12 @@ __all__ = [
     "lqr_terminal_cost",
     "validate_model",
 ]
+
+#: Held while CasADi expressions are built in a thread that may run beside others (a
+#: thread pool running kappa chunks): CasADi's symbolic core is not thread-safe, and two
+#: threads tracing models at once crashed the interpreter (SIGSEGV in ``jacobian``).
+#: Evaluating finished Functions needs no lock.
+SYMBOLIC_LOCK = threading.RLock()
 
 
 @runtime_checkable
@@ -111,7 +118,7 @@ def discretize(
         ``f(x, u, w) -> x_next``.
     """
     if not callable(ode):
-        raise TypeError(f"ode must be callable, got {type(ode).__name__}")
+        raise InvalidTypeError(f"ode must be callable, got {type(ode).__name__}")
     if not (isinstance(dt, (int, float)) and np.isfinite(dt) and dt > 0):
         raise InvalidArgumentError(f"dt must be a positive finite number, got {dt!r}")
     if method not in ("rk4", "euler"):
@@ -289,9 +296,9 @@ class ControlTask:
             ):
                 raise InvalidArgumentError(f"{name}/{name.replace('lb', 'ub')} must be finite")
         if not callable(self.stage_cost):
-            raise TypeError(f"stage_cost must be callable, got {type(self.stage_cost).__name__}")
+            raise InvalidTypeError(f"stage_cost must be callable, got {type(self.stage_cost).__name__}")
         if self.terminal_cost is not None and not callable(self.terminal_cost):
-            raise TypeError(f"terminal_cost must be callable or None, got {type(self.terminal_cost).__name__}")
+            raise InvalidTypeError(f"terminal_cost must be callable or None, got {type(self.terminal_cost).__name__}")
         for name in ("horizon", "n_steps"):
             v = getattr(self, name)
             if not (isinstance(v, (int, np.integer)) and v >= 1):

@@ -18,10 +18,20 @@ import casadi as ca
 import numpy as np
 
 from gym_litmus.compiled import sqp_step_function
-from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, NonFiniteDataError
+from gym_litmus.diagnose import HINT, first_nonfinite
+from gym_litmus.errors import (
+    DimensionMismatchError,
+    InvalidArgumentError,
+    InvalidModelError,
+    InvalidTypeError,
+    LitmusError,
+    NonFiniteDataError,
+    NonFiniteModelError,
+    SolverError,
+)
 from gym_litmus.fastcall import NumpyCall
 from gym_litmus.jit import resolve_jit
-from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
+from gym_litmus.model import SYMBOLIC_LOCK, ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.nlp import MPCProblem
 from gym_litmus.type_aliases import Array, StateFn
 
@@ -103,11 +113,13 @@ class MPC:
         self.observation_space = observation_space
         task = getattr(model, "task", None) if task is None else task
         if not isinstance(task, ControlTask):
-            raise TypeError(f"task must be a ControlTask (or model.task must be set), got {type(task).__name__}")
+            raise InvalidModelError(
+                f"task must be a ControlTask (or model.task must be set), got {type(task).__name__}"
+            )
         if solver not in SOLVERS:
             raise InvalidArgumentError(f"solver must be one of {SOLVERS}, got {solver!r}")
         if state_fn is not None and not callable(state_fn):
-            raise TypeError(f"state_fn must be callable or None, got {type(state_fn).__name__}")
+            raise InvalidTypeError(f"state_fn must be callable or None, got {type(state_fn).__name__}")
         task.check_dimensions(self.fns.nx, self.fns.nu)
         self.model, self.task, self.solver_name, self.state_fn = model, task, solver, state_fn
         self.jit = resolve_jit(jit) and solver == "compiled"
@@ -120,7 +132,8 @@ class MPC:
     # --- construction -------------------------------------------------------------
     def _build(self) -> None:
         self.problem = prob = MPCProblem.build(self.fns, self.task)
-        quiet = {"print_time": False, "error_on_fail": False}
+        # a NaN in an evaluation is a failed solve, counted and diagnosed, not a line per evaluation
+        quiet = {"print_time": False, "error_on_fail": False, "show_eval_warnings": False}
         ipopt_opts = {**quiet, "ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-10, "max_iter": 200}}
         sqp_opts = {
             **quiet,
@@ -219,7 +232,7 @@ class MPC:
         if not ok:
             self._n_failed += 1
             if warm is None:
-                raise RuntimeError(f"MPC failed at the first solve from x = {x.tolist()} with no plan to fall back on")
+                raise self._first_solve_error(x, w_flat)
             # Counted and reported: apply the previous plan shifted by one step.
             # (warm already holds the previous plan shifted by one step)
             self._warm[slot] = self._shift(warm["z"], warm["lam_x"], warm["lam_g"])
@@ -227,6 +240,32 @@ class MPC:
         z = np.asarray(sol["x"], dtype=float).ravel()
         self._warm[slot] = self._shift(z, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
         return z[self.problem.u0_slice] * self._su
+
+    def _first_solve_error(self, x: Array, w_flat: Array) -> LitmusError:
+        """Why the first solve of an episode failed: a non-finite model or cost, or no plan found."""
+        u_lb, u_ub = self.task.array("u_lb"), self.task.array("u_ub")
+        nx, nu, N = self.fns.nx, self.fns.nu, self.horizon
+        # where the cold start evaluates (x, inputs at 0 clipped), then a rollout at the bounds' midpoint
+        U = [np.clip(np.zeros(nu), u_lb, u_ub), u_lb, u_ub, (u_lb + u_ub) / 2]
+        X, xk = [x, x, x], x
+        for k in range(N):
+            xk = self.fns.step(xk, U[3], w_flat[k * self.fns.nw : (k + 1) * self.fns.nw])
+            if not np.isfinite(xk).all():
+                break
+            X.append(xk)
+        UU = np.array(U[:3] + [U[3]] * (len(X) - 3))
+        with SYMBOLIC_LOCK:  # builds derivative Functions; the MPC may run in a thread pool
+            found = first_nonfinite(self.fns, self.task, np.array(X), UU)
+        if found is not None:
+            return NonFiniteModelError(f"the MPC's first solve failed because {found}; {HINT}")
+        status = self._ipopt.stats().get("return_status", "?")
+        return SolverError(
+            f"the MPC found no plan from x = {x.tolist()} at the first solve of an episode (every solver failed; "
+            f"IPOPT: {status}), and has no earlier plan to fall back on. f, g and the costs are finite there, so "
+            f"the plan itself is the problem: check that the inputs can steer the model within the bounds "
+            f"{u_lb.tolist()}..{u_ub.tolist()}, try a shorter horizon (now {N}) or a smaller X0, "
+            f"or rescale states of very different sizes (nx = {nx})"
+        )
 
     @staticmethod
     def _call(solver: ca.Function, args: dict[str, Any]) -> tuple[dict[str, Any], bool]:
@@ -239,11 +278,21 @@ class MPC:
         return {"z": shift(z), "lam_x": shift(lam_x), "lam_g": shift(lam_g, with_inputs=False)}
 
     # --- bookkeeping --------------------------------------------------------------
-    def stats(self) -> SolverStats:
-        """Counts and median time of the solves so far."""
-        med = float(np.median(self._times) * 1e3) if self._times else 0.0
+    def mark(self) -> tuple[int, ...]:
+        """A position in the solve counts, for :meth:`stats` ``(since=...)``."""
+        return (self._n_solves, self._n_retried, self._n_failed, self._n_general, len(self._times))
+
+    def stats(self, since: tuple[int, ...] | None = None) -> SolverStats:
+        """Counts and median time of the solves so far (or since a :meth:`mark`)."""
+        s0, r0, f0, g0, t0 = since if since is not None else (0, 0, 0, 0, 0)
+        times = self._times[t0:]
+        med = float(np.median(times) * 1e3) if times else 0.0
         return SolverStats(
-            self._n_solves, self._n_retried, self._n_failed, n_general_qp=self._n_general, median_solve_ms=med
+            self._n_solves - s0,
+            self._n_retried - r0,
+            self._n_failed - f0,
+            n_general_qp=self._n_general - g0,
+            median_solve_ms=med,
         )
 
     # --- SB3 PolicyPredictor ------------------------------------------------------

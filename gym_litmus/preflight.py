@@ -20,6 +20,7 @@ import casadi as ca
 import gymnasium as gym
 import numpy as np
 
+from gym_litmus.diagnose import HINT, first_nonfinite
 from gym_litmus.errors import (
     ConformanceError,
     DimensionMismatchError,
@@ -28,6 +29,7 @@ from gym_litmus.errors import (
     LitmusWarning,
     NegativeCostError,
     NonFiniteDataError,
+    NonFiniteModelError,
 )
 from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions, validate_model
 from gym_litmus.reset import InitialStateSetter, ResetFn, make_to_state
@@ -120,9 +122,8 @@ def _require_finite(name: str, values: Array, X: Array, U: Array | None) -> None
     if bad.any():
         i = int(np.argmax(bad))
         at = f"x={X[i].tolist()}" + ("" if U is None else f", u={U[i].tolist()}")
-        raise NonFiniteDataError(
-            f"{name} is not finite at {at} (w = 0): {np.asarray(values[i]).ravel().tolist()}; "
-            "write it with CasADi operations (casadi.sin, not math.sin) and keep logs and roots in their domain"
+        raise NonFiniteModelError(
+            f"{name} is not finite at {at} (w = 0): {np.asarray(values[i]).ravel().tolist()}; {HINT}"
         )
 
 
@@ -144,6 +145,9 @@ def _check_functions(fns: ModelFunctions, task: ControlTask, rng: np.random.Gene
     if task.terminal_cost is not None:
         term = np.asarray(_function("task.terminal_cost", task.terminal_cost, [x]).map(N_SAMPLES)(X.T)).ravel()
         _require_finite("task.terminal_cost", term[:, None], X, None)
+    found = first_nonfinite(fns, task, X, U)  # the derivatives an SQP step needs
+    if found is not None:
+        raise NonFiniteModelError(f"{found}; the MPC cannot plan through it: {HINT}")
 
 
 def _picklable(model: ApproxModel, task: ControlTask) -> tuple[bool, str]:
@@ -243,6 +247,12 @@ def check_model(
     if not (isinstance(n_steps, (int, np.integer)) and n_steps >= 1):
         raise InvalidArgumentError(f"n_steps must be an int >= 1, got {n_steps!r}")
     validate_model(model)
+    if int(model.nw) == 0:
+        raise InvalidModelError(
+            "model.nw is 0: the litmus test identifies a disturbance set W for the model's disturbance input w, "
+            "and a model without one cannot reproduce measured data; give f a disturbance input, e.g. additive "
+            "process noise on every state, f(x, u, w) = f0(x, u) + w with nw = nx"
+        )
     task = resolve_task(model, task)
     fns = ModelFunctions(model)
     task.check_dimensions(fns.nx, fns.nu)

@@ -29,10 +29,10 @@ from typing import Any, TypeVar
 import numpy as np
 
 from gym_litmus.blas import blas_threads
-from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, NonFiniteDataError
+from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, NoDataError, NonFiniteDataError
 from gym_litmus.type_aliases import Array
 
-__all__ = ["rdc", "rdc_permutation_null", "RDCNull"]
+__all__ = ["rdc", "rdc_permutation_null", "RDCNull", "min_samples"]
 
 T_ = TypeVar("T_")
 
@@ -184,14 +184,22 @@ def _projections(x: Array, y: Array, rng: np.random.Generator, k: int, s: float)
     return px, py
 
 
+def min_samples(k: int) -> int:
+    """Fewest samples :func:`rdc` accepts with ``k`` features: twice the ``k + 1`` columns per side."""
+    return 2 * (int(k) + 1)
+
+
 def _check(x: Array, y: Array, k: int, s: float) -> tuple[Array, Array]:
     x, y = _as_2d("x", x), _as_2d("y", y)
     if x.shape[0] != y.shape[0]:
         raise DimensionMismatchError(f"x and y need the same number of rows, got {x.shape[0]} and {y.shape[0]}")
-    if x.shape[0] < 2:
-        raise InvalidArgumentError(f"RDC needs at least 2 samples, got {x.shape[0]}")
-    if not (isinstance(k, (int, np.integer)) and k >= 1):
+    if isinstance(k, bool) or not (isinstance(k, (int, np.integer)) and k >= 1):
         raise InvalidArgumentError(f"k must be an int >= 1, got {k!r}")
+    if x.shape[0] < min_samples(k):
+        # with fewer rows than features the canonical correlation is 1 by construction
+        raise NoDataError(
+            f"RDC with k = {k} random features needs at least {min_samples(k)} samples (2 (k + 1)), got {x.shape[0]}"
+        )
     if not (np.isfinite(s) and s > 0):
         raise InvalidArgumentError(f"s must be positive, got {s!r}")
     return x, y

@@ -31,7 +31,7 @@ import numpy as np
 from gym_litmus.correction import CorrectedModel, ResidualFit
 from gym_litmus.errors import InvalidArgumentError, NonFiniteDataError
 from gym_litmus.knowledge import scenario_seed
-from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
+from gym_litmus.model import SYMBOLIC_LOCK, ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.mpc import MPC, SolverName, SolverStats
 from gym_litmus.reset import InitialStateSetter
 from gym_litmus.type_aliases import Array
@@ -120,11 +120,12 @@ def _learnable_chunk(
     solver: SolverName,
 ) -> tuple[list[tuple[int, float, float]], SolverStats]:
     """Scenarios ``indices`` of :func:`learnable_gain`: ``(index, J_nominal, J_learnt)`` each."""
-    corrected = CorrectedModel(model, fit, task)
-    plant = ModelFunctions(corrected)
-    nominal = MPC(model, task, solver=solver, jit=False)
-    learnt = MPC(corrected, task, solver=solver, jit=False)
-    cost = task.stage_cost_function(plant.nx, plant.nu).map(task.n_steps)
+    with SYMBOLIC_LOCK:  # this may run in a thread pool
+        corrected = CorrectedModel(model, fit, task)
+        plant = ModelFunctions(corrected)
+        nominal = MPC(model, task, solver=solver, jit=False)
+        learnt = MPC(corrected, task, solver=solver, jit=False)
+        cost = task.stage_cost_function(plant.nx, plant.nu).map(task.n_steps)
     out = []
     for i in indices:
         rng = np.random.default_rng(scenario_seed(seed, i))

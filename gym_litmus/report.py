@@ -1,16 +1,37 @@
-"""``LitmusReport``: the result of the litmus test, and its verdict."""
+"""``LitmusReport``: the result of the litmus test, and its verdict.
+
+JSON format (:data:`SCHEMA_VERSION` ``"gym_litmus.report/1"``)
+    :meth:`LitmusReport.to_json` writes strict JSON (RFC 8259): an object with
+    ``"schema"``, one member per field of the report (nested dataclasses as objects,
+    tuples as arrays) and ``"summary"``, the derived headline figures (verdict, kappa,
+    rho, ...) for readers that do not load the report. JSON has no infinity or NaN, so a
+    non-finite float is written as one of the strings ``"Infinity"``, ``"-Infinity"``
+    and ``"NaN"``. No float field ever holds a string, so this is unambiguous, and the
+    infinities round-trip exactly (``null`` is not used for them: it already means
+    ``None`` in the optional fields). No field may be NaN, so a report holding one is
+    written (as ``"NaN"``, still JSON) but refused on load.
+
+    :meth:`LitmusReport.from_json` is strict too: it refuses the non-standard literals
+    ``NaN``/``Infinity`` and checks every field against the dataclasses' type hints
+    (see :meth:`LitmusReport.from_dict`), raising
+    :class:`~gym_litmus.errors.ReportFormatError` with the path of the offending field.
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
+import math
+import types
+import typing
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal, Union
 
 import pandas as pd
 
 from gym_litmus.correction import ResidualFit
-from gym_litmus.errors import InvalidArgumentError
+from gym_litmus.errors import ReportFormatError
 from gym_litmus.identify import BoxConcentration, DisturbanceSet
 from gym_litmus.knowledge import KnowledgeAdvantage
 from gym_litmus.learnability import Learnability, ResidualColumn
@@ -20,29 +41,235 @@ from gym_litmus.realisable import LearnableGain, PlantGain
 from gym_litmus.sanity import Sanity
 from gym_litmus.type_aliases import Verdict
 
-__all__ = ["LitmusReport", "VERDICTS"]
+__all__ = ["LitmusReport", "NON_FINITE_FIELDS", "SCHEMA_VERSION", "VERDICTS"]
 
 VERDICTS: tuple[Verdict, ...] = ("model-based-sufficient", "rl-unlikely-to-help", "rl-recommended")
 
+#: The format :meth:`LitmusReport.to_dict` writes and :meth:`LitmusReport.from_dict` reads.
+#: Bump it whenever a field is added, removed, renamed or changes meaning.
+SCHEMA_VERSION = "gym_litmus.report/1"
 
-def _tuples(d: dict[str, Any]) -> dict[str, Any]:
-    """JSON lists back to the tuples the frozen dataclasses hold."""
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+#: The fields that may hold an infinity, as ``(dataclass, field name)`` (for a tuple, each
+#: element); every other float of a report must be finite, and none may be NaN (nothing
+#: in the litmus test leaves one undefined). Standard errors and normal intervals are
+#: infinite from fewer than two scenarios or episodes; a t-statistic is infinite for a
+#: residual whose batch means do not vary; a tail widening is infinite where the inner
+#: quantile box has zero width.
+NON_FINITE_FIELDS: frozenset[tuple[type, str]] = frozenset(
+    {
+        (KnowledgeAdvantage, "stderr"),
+        (KnowledgeAdvantage, "ci_low"),
+        (KnowledgeAdvantage, "ci_high"),
+        (LearnableGain, "ci_low"),
+        (LearnableGain, "ci_high"),
+        (PlantGain, "ci_low"),
+        (PlantGain, "ci_high"),
+        (PlantGain, "true_ci_low"),
+        (PlantGain, "true_ci_high"),
+        (ResidualColumn, "t_stat"),
+        (BoxConcentration, "tail_widening"),
+    }
+)
+
+# JSON has no literal for these; strings are unambiguous because no float field holds one.
+_INFINITY, _NEG_INFINITY, _NAN = "Infinity", "-Infinity", "NaN"
+_FROM_STRING = {_INFINITY: math.inf, _NEG_INFINITY: -math.inf}
+# The members of the serialised report that are not dataclass fields.
+_SCHEMA_KEY, _SUMMARY_KEY = "schema", "summary"
 
 
-def _with_solver(d: dict[str, Any]) -> dict[str, Any]:
-    return {**d, "solver": SolverStats(**d["solver"])}
+def _to_json_value(value: Any) -> Any:
+    """``value`` with tuples as lists and non-finite floats as their strings, ready for strict JSON."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return _NAN if math.isnan(value) else (_INFINITY if value > 0 else _NEG_INFINITY)
+    if isinstance(value, dict):
+        return {k: _to_json_value(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_to_json_value(v) for v in value]
+    return value
 
 
-def _knowledge(d: dict[str, Any]) -> KnowledgeAdvantage:
-    return KnowledgeAdvantage(**{**_with_solver(d), "history": tuple(d["history"])})
+def _fail(path: str, message: str) -> ReportFormatError:
+    return ReportFormatError(f"{path or 'report'}: {message}")
 
 
-def _residual_fit(d: dict[str, Any]) -> ResidualFit:
-    out = _tuples(d)
-    out["centres"] = tuple(tuple(c) for c in d["centres"])
-    out["coef"] = tuple(tuple(c) for c in d["coef"])
-    return ResidualFit(**out)
+def _show(value: Any) -> str:
+    """``repr(value)``, cut short: an error message should not print a 10,000-element list."""
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def _join(path: str, name: str) -> str:
+    return f"{path}.{name}" if path else name
+
+
+@functools.cache
+def _field_types(cls: type) -> tuple[tuple[str, Any, bool], ...]:
+    """Per init field of dataclass ``cls``: its name, resolved type hint, and whether it may be infinite."""
+    # the modules use ``from __future__ import annotations``: the hints are strings until resolved
+    hints = typing.get_type_hints(cls)
+    return tuple((f.name, hints[f.name], (cls, f.name) in NON_FINITE_FIELDS) for f in dataclasses.fields(cls) if f.init)
+
+
+def _load_float(value: Any, path: str, infinite_ok: bool) -> float:
+    if isinstance(value, str) and infinite_ok and value in _FROM_STRING:
+        return _FROM_STRING[value]
+    # bool is an int in Python, but true is no number in a report
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        try:
+            out = float(value)
+        except OverflowError:  # an int beyond the float range would not round-trip
+            out = math.nan
+        if math.isfinite(out) or (infinite_ok and not math.isnan(out)):
+            return out
+    if infinite_ok:
+        raise _fail(path, f"expected a number, {_INFINITY!r} or {_NEG_INFINITY!r}, got {_show(value)}")
+    raise _fail(path, f"expected a finite number, got {_show(value)}")
+
+
+def _load(tp: Any, value: Any, path: str, infinite_ok: bool = False) -> Any:
+    """``value`` (parsed JSON) checked against type hint ``tp`` and turned into it.
+
+    Raises:
+        ReportFormatError: ``value`` does not fit ``tp``; the message starts with ``path``.
+    """
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if tp is Any:
+        return value
+    if dataclasses.is_dataclass(tp):
+        return _load_dataclass(typing.cast(type, tp), value, path)
+    if origin in (Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        options = [a for a in args if a is not type(None)]
+        if len(options) == 1:
+            return _load(options[0], value, path, infinite_ok)
+        for option in options:  # no field has such a union yet; the first that fits wins
+            try:
+                return _load(option, value, path, infinite_ok)
+            except ReportFormatError:
+                pass
+        raise _fail(path, f"expected {tp}, got {_show(value)}")
+    if origin is Literal:
+        if isinstance(value, str) and value in args:
+            return value
+        raise _fail(path, f"expected one of {', '.join(map(repr, args))}, got {_show(value)}")
+    if tp is float:
+        return _load_float(value, path, infinite_ok)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise _fail(path, f"expected true or false, got {_show(value)}")
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise _fail(path, f"expected an integer, got {_show(value)}")
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise _fail(path, f"expected a string, got {_show(value)}")
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise _fail(path, f"expected an array, got {_show(value)}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            kinds = (args[0],) * len(value)
+        elif len(args) != len(value):
+            raise _fail(path, f"expected an array of {len(args)} elements, got {len(value)}")
+        else:
+            kinds = args
+        return tuple(
+            _load(k, v, f"{path}[{i}]", infinite_ok) for i, (k, v) in enumerate(zip(kinds, value, strict=True))
+        )
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise _fail(path, f"expected an object, got {_show(value)}")
+        key_type, value_type = args
+        return {
+            _load(key_type, k, path, infinite_ok): _load(value_type, v, _join(path, str(k)), infinite_ok)
+            for k, v in value.items()
+        }
+    raise ReportFormatError(f"{path}: no loader for the type hint {tp!r}")  # a field of a type added without one
+
+
+def _load_dataclass(cls: type, value: Any, path: str, extra: frozenset[str] = frozenset()) -> Any:
+    """An instance of dataclass ``cls`` from a dict with exactly its init fields (plus ``extra``, ignored)."""
+    if not isinstance(value, dict):
+        raise _fail(path, f"expected an object ({cls.__name__}), got {_show(value)}")
+    fields = _field_types(cls)
+    names = [name for name, _, _ in fields]  # a list: the first missing one is reported in field order
+    unknown = [k for k in value if k not in names and k not in extra]
+    if unknown:
+        raise _fail(_join(path, str(unknown[0])), f"unknown field of {cls.__name__}")
+    missing = [name for name in names if name not in value]
+    if missing:
+        raise _fail(_join(path, missing[0]), f"missing field of {cls.__name__}")
+    kwargs = {name: _load(tp, value[name], _join(path, name), infinite_ok) for name, tp, infinite_ok in fields}
+    try:
+        return cls(**kwargs)
+    except (ValueError, TypeError) as exc:  # the dataclass's own checks (DisturbanceSet: lower <= upper)
+        raise _fail(path, str(exc)) from exc
+
+
+def _check_lengths(report: LitmusReport) -> None:
+    """Tuples that describe the same components have the lengths the report's dimensions imply."""
+    nw = len(report.W.lower)
+    need: list[tuple[str, int, tuple[int, ...]]] = []
+    if report.w_concentration is not None:
+        c = report.w_concentration
+        need += [
+            ("w_concentration.n_at_lower", len(c.n_at_lower), (nw,)),
+            ("w_concentration.n_at_upper", len(c.n_at_upper), (nw,)),
+            ("w_concentration.tail_widening", len(c.tail_widening), (nw,)),
+            ("w_concentration.std", len(c.std), (0, nw)),
+        ]
+    if report.model_check is not None:
+        m = report.model_check
+        need += [
+            ("model_check.nw", m.nw, (nw,)),
+            ("model_check.prediction_rms", len(m.prediction_rms), (m.nx,)),
+            ("model_check.step_rms", len(m.step_rms), (m.nx,)),
+        ]
+    if report.correction is not None:
+        fit = report.correction
+        nz = fit.nx + fit.nu
+        # the features of correction._features: 1, z, the products z_i z_j (i <= j), one bump per centre
+        n_features = 1 + nz + nz * (nz + 1) // 2 + len(fit.centres)
+        need += [
+            ("correction.z_mean", len(fit.z_mean), (nz,)),
+            ("correction.z_scale", len(fit.z_scale), (nz,)),
+            *((f"correction.centres[{i}]", len(c), (nz,)) for i, c in enumerate(fit.centres)),
+            ("correction.coef", len(fit.coef), (n_features,)),
+            *((f"correction.coef[{i}]", len(row), (fit.nx,)) for i, row in enumerate(fit.coef)),
+            ("correction.cv_r2", len(fit.cv_r2), (fit.nx,)),
+            ("correction.residual_std", len(fit.residual_std), (fit.nx,)),
+            ("correction.leftover_std", len(fit.leftover_std), (fit.nx,)),
+            ("correction.lag1", len(fit.lag1), (0, fit.nx)),
+        ]
+    need += [(f"learnability.columns[{i}].index", c.index, (i,)) for i, c in enumerate(report.learnability.columns)]
+    for path, got, allowed in need:
+        if got not in allowed:
+            raise _fail(path, f"expected {' or '.join(map(str, allowed))} (a length or index), got {got}")
+
+
+class _Constant:
+    """What ``from_json`` parses ``NaN``, ``Infinity`` and ``-Infinity`` to, so that the error names the field."""
+
+    __slots__ = ("literal",)
+
+    def __init__(self, literal: str) -> None:
+        self.literal = literal
+
+
+def _find_constant(value: Any, path: str) -> tuple[str, str] | None:
+    """The path and text of the first non-JSON literal in parsed ``value``, if any."""
+    if isinstance(value, _Constant):
+        return path, value.literal
+    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
+    for key, item in items:
+        found = _find_constant(item, _join(path, key) if isinstance(key, str) else f"{path}[{key}]")
+        if found is not None:
+            return found
+    return None
 
 
 @dataclass(frozen=True)
@@ -220,11 +447,14 @@ class LitmusReport:
 
     # --- serialisation ------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        """A JSON-ready dict (the verdict and headline numbers included)."""
-        d = dataclasses.asdict(self)
-        d["W"] = {"lower": list(self.W.lower), "upper": list(self.W.upper)}
-        d["knowledge"]["history"] = list(self.knowledge.history)
-        d["summary"] = {
+        """A dict ready for strict JSON: the format described in the module docstring.
+
+        ``"schema"`` is :data:`SCHEMA_VERSION`; then every field, nested dataclasses as
+        dicts, tuples as lists, and non-finite floats as the strings ``"Infinity"``,
+        ``"-Infinity"`` or ``"NaN"``; then ``"summary"``, the derived headline figures
+        (the verdict, kappa, rho, ...), which :meth:`from_dict` does not read.
+        """
+        summary = {
             "verdict": self.verdict,
             "passed": self.passed,
             "kappa": self.kappa,
@@ -238,46 +468,81 @@ class LitmusReport:
             "explanation": self.explanation,
             "warnings": list(self.warnings),
         }
-        return d
+        # asdict recurses into the nested dataclasses and copies, so nothing is shared with self
+        body = dataclasses.asdict(self)
+        return _to_json_value({_SCHEMA_KEY: SCHEMA_VERSION, **body, _SUMMARY_KEY: summary})
 
     def to_json(self, **kwargs: Any) -> str:
-        """JSON text; ``kwargs`` go to :func:`json.dumps` (``indent=2`` by default)."""
+        """Strict JSON text (no ``NaN``/``Infinity`` literals); ``kwargs`` go to :func:`json.dumps`.
+
+        ``indent=2`` is the default; ``allow_nan`` is always False (:meth:`to_dict` has
+        already written the non-finite floats as strings).
+        """
         kwargs.setdefault("indent", 2)
+        kwargs["allow_nan"] = False
         return json.dumps(self.to_dict(), **kwargs)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> LitmusReport:
-        """Inverse of :meth:`to_dict`."""
-        try:
-            d = dict(d)
-            d.pop("summary", None)
-            k = d.pop("knowledge")
-            lr = dict(d.pop("learnability"))
-            lr["columns"] = tuple(ResidualColumn(**c) for c in lr["columns"])
-            W = d.pop("W")
-            mc, sanity, conc = d.pop("model_check", None), d.pop("sanity", None), d.pop("w_concentration", None)
-            fit, learnable, irr, plant = (d.pop(k, None) for k in ("correction", "learnable", "irreducible", "plant"))
-            return cls(
-                correction=None if fit is None else _residual_fit(fit),
-                learnable=None if learnable is None else LearnableGain(**_with_solver(learnable)),
-                irreducible=None if irr is None else _knowledge(irr),
-                plant=None if plant is None else PlantGain(**_with_solver(plant)),
-                model_check=None if mc is None else ModelCheck(**_tuples(mc)),
-                sanity=None if sanity is None else Sanity(**_tuples(sanity)),
-                w_concentration=None if conc is None else BoxConcentration(**_tuples(conc)),
-                knowledge=_knowledge(k),
-                learnability=Learnability(**lr),
-                W=DisturbanceSet(tuple(W["lower"]), tuple(W["upper"])),
-                collection_solver=SolverStats(**d.pop("collection_solver")),
-                **d,
+        """Inverse of :meth:`to_dict`, checking every field.
+
+        ``d["schema"]`` must be :data:`SCHEMA_VERSION`. Reports written before the schema
+        existed carry none and are refused rather than guessed at: they may hold the
+        non-JSON literal ``Infinity`` and lack fields added since; run the check again.
+
+        Every field of the report and of its nested dataclasses must be present, and no
+        other (``"summary"`` aside: it is derived from the rest, so it is ignored rather
+        than trusted; the rules that derive it may change between versions of the same
+        schema). Each value must fit the field's type hint: a bool is not an int, an int
+        is a float; tuples are lists. Floats must be finite, except that the fields in
+        :data:`NON_FINITE_FIELDS` may be infinite (written ``"Infinity"`` or
+        ``"-Infinity"``, or given as a float); NaN is refused everywhere. ``W`` needs
+        ``lower <= upper`` of equal length, and the tuples that describe the same
+        components (of ``w``, of the state) need matching lengths.
+
+        Raises:
+            ReportFormatError: ``d`` is not such a report; the message starts with the
+                path of the field, e.g. ``knowledge.kappa: expected a finite number, got 'high'``.
+        """
+        if not isinstance(d, dict):
+            raise _fail("", f"expected an object, got {_show(d)}")
+        schema = d.get(_SCHEMA_KEY)
+        if schema is None:
+            raise _fail(
+                _SCHEMA_KEY,
+                f"missing; expected {SCHEMA_VERSION!r} (a report written before gym_litmus wrote a schema is not "
+                "read: run the check again)",
             )
-        except (KeyError, TypeError) as exc:
-            raise InvalidArgumentError(f"not a LitmusReport dict: {exc}") from exc
+        if schema != SCHEMA_VERSION:
+            raise _fail(_SCHEMA_KEY, f"expected {SCHEMA_VERSION!r}, got {_show(schema)}")
+        summary = d.get(_SUMMARY_KEY)
+        if summary is not None and not isinstance(summary, dict):
+            raise _fail(_SUMMARY_KEY, f"expected an object, got {_show(summary)}")
+        report = _load_dataclass(cls, d, "", extra=frozenset({_SCHEMA_KEY, _SUMMARY_KEY}))
+        _check_lengths(report)
+        return typing.cast(LitmusReport, report)
 
     @classmethod
-    def from_json(cls, text: str) -> LitmusReport:
-        """Inverse of :meth:`to_json`."""
-        return cls.from_dict(json.loads(text))
+    def from_json(cls, text: str | bytes) -> LitmusReport:
+        """Inverse of :meth:`to_json`: strict JSON, checked as :meth:`from_dict` does.
+
+        Raises:
+            ReportFormatError: ``text`` is not JSON, holds a ``NaN`` or ``Infinity``
+                literal (named by the path of its field), or is not a valid report.
+        """
+        try:
+            parsed = json.loads(text, parse_constant=_Constant)
+        except ValueError as exc:  # json.JSONDecodeError, UnicodeDecodeError
+            raise ReportFormatError(f"not JSON: {exc}") from exc
+        found = _find_constant(parsed, "")
+        if found is not None:
+            path, literal = found
+            raise _fail(
+                path,
+                f"{literal} is not JSON (strict parsers reject it); a report writes non-finite numbers as the "
+                f"strings {_INFINITY!r}, {_NEG_INFINITY!r} and {_NAN!r}",
+            )
+        return cls.from_dict(parsed)
 
     def to_frame(self) -> pd.DataFrame:
         """One row of headline figures; ``pd.concat`` several reports into a table."""

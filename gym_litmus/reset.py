@@ -29,6 +29,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from gym_litmus.errors import InvalidTypeError
 from gym_litmus.type_aliases import Array, StateFn
 
 __all__ = ["ResetFn", "RESET_METHODS", "InitialStateSetter", "state_tolerance"]
@@ -152,7 +153,7 @@ class InitialStateSetter:
 
     def __init__(self, to_state: Callable[[Any], Array], reset_fn: ResetFn | None = None) -> None:
         if reset_fn is not None and not callable(reset_fn):
-            raise TypeError(f"reset_fn must be callable or None, got {type(reset_fn).__name__}")
+            raise InvalidTypeError(f"reset_fn must be callable or None, got {type(reset_fn).__name__}")
         self.to_state = to_state
         self.reset_fn = reset_fn
         self.method: str | None = None

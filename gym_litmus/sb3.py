@@ -20,7 +20,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from gym_litmus.check import check
 from gym_litmus.envspec import remake_env
-from gym_litmus.errors import InvalidArgumentError, TrainingAborted
+from gym_litmus.errors import InvalidArgumentError, InvalidTypeError, TrainingAborted
 from gym_litmus.model import ApproxModel
 from gym_litmus.report import LitmusReport
 
@@ -71,9 +71,9 @@ class LitmusCallback(BaseCallback):
     ) -> None:
         super().__init__(verbose)
         if report is not None and not isinstance(report, LitmusReport):
-            raise TypeError(f"report must be a LitmusReport or None, got {type(report).__name__}")
+            raise InvalidTypeError(f"report must be a LitmusReport or None, got {type(report).__name__}")
         if env_fn is not None and not callable(env_fn):
-            raise TypeError(f"env_fn must be callable or None, got {type(env_fn).__name__}")
+            raise InvalidTypeError(f"env_fn must be callable or None, got {type(env_fn).__name__}")
         if on_fail not in ("stop", "raise"):
             raise InvalidArgumentError(f"on_fail must be 'stop' or 'raise', got {on_fail!r}")
         for reserved in ("env", "model"):

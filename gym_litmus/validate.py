@@ -21,7 +21,7 @@ import numpy as np
 import pandas as pd
 
 from gym_litmus.envspec import remake_env
-from gym_litmus.errors import InvalidArgumentError
+from gym_litmus.errors import InvalidArgumentError, InvalidModelError
 from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.mpc import MPC
 from gym_litmus.reset import InitialStateSetter, ResetFn, make_to_state
@@ -197,10 +197,10 @@ def validate(
     if model is None:
         model = getattr(env.unwrapped, "approx_model", None)
         if model is None:
-            raise TypeError("model is required for an env without an approx_model attribute")
+            raise InvalidModelError("model is required for an env without an approx_model attribute")
     task = getattr(model, "task", None) if task is None else task
     if not isinstance(task, ControlTask):
-        raise TypeError(f"task must be a ControlTask (or model.task must be set), got {type(task).__name__}")
+        raise InvalidModelError(f"task must be a ControlTask (or model.task must be set), got {type(task).__name__}")
     for name, v in (("total_timesteps", total_timesteps), ("n_eval", n_eval), ("curve_points", curve_points)):
         if not (isinstance(v, (int, np.integer)) and v >= 1):
             raise InvalidArgumentError(f"{name} must be an int >= 1, got {v!r}")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, SupportsFloat
 
 import gymnasium as gym
@@ -9,7 +11,7 @@ import numpy as np
 import pandas as pd
 
 from gym_litmus.data import Trajectory, Transitions, trajectories_to_frame
-from gym_litmus.errors import DimensionMismatchError, NonFiniteDataError
+from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, InvalidTypeError, NonFiniteDataError
 from gym_litmus.model import ApproxModel, validate_model
 from gym_litmus.reset import InitialStateSetter, ResetFn
 from gym_litmus.type_aliases import Array, StateFn
@@ -66,12 +68,14 @@ class LitmusWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructor
         )
         gym.Wrapper.__init__(self, env)
         if not isinstance(env, gym.Env):
-            raise TypeError(f"env must be a gymnasium.Env, got {type(env).__name__}")
+            raise InvalidTypeError(f"env must be a gymnasium.Env, got {type(env).__name__}")
         validate_model(model)
         if state_fn is not None and not callable(state_fn):
-            raise TypeError(f"state_fn must be callable or None, got {type(state_fn).__name__}")
-        if max_episodes is not None and (not isinstance(max_episodes, int) or max_episodes < 1):
-            raise ValueError(f"max_episodes must be a positive int or None, got {max_episodes!r}")
+            raise InvalidTypeError(f"state_fn must be callable or None, got {type(state_fn).__name__}")
+        if max_episodes is not None and (
+            isinstance(max_episodes, bool) or not isinstance(max_episodes, int) or max_episodes < 1
+        ):
+            raise InvalidArgumentError(f"max_episodes must be a positive int or None, got {max_episodes!r}")
         self.model = model
         self.state_fn = state_fn
         self.max_episodes = max_episodes
@@ -80,6 +84,13 @@ class LitmusWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructor
         self._check_spaces()
         self.trajectories: list[Trajectory] = []
         self.report: LitmusReport | None = None
+        #: Episodes dropped because of ``max_episodes`` (oldest first).
+        self.n_dropped = 0
+        #: Collection episodes started in this wrapper: the next one collected by
+        #: gym_litmus draws child ``collection_index`` of the collection seed, so a
+        #: second collection (or a retry) continues the sequence instead of repeating it.
+        self.collection_index = 0
+        self._episode_info: dict[str, Any] | None = None
         self._obs: list[np.ndarray] = []
         self._states: list[np.ndarray] = []
         self._actions: list[np.ndarray] = []
@@ -139,28 +150,42 @@ class LitmusWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructor
         self._start_episode(obs)
         return obs, info, ok
 
-    def _start_episode(self, obs: Any) -> None:
+    def _start_episode(self, obs: Any, info: dict[str, Any] | None = None) -> None:
         self._finish_episode(terminated=False, truncated=False)
-        self._obs = [self._flat_obs(obs)]
-        self._states = [self._to_state(obs)]
+        flat, state = self._flat_obs(obs), self._to_state(obs)
+        self._obs, self._states, self._episode_info = [flat], [state], info
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
         if self._states:  # stepping before reset is the env's business, not ours
+            # Everything is checked before anything is appended, so a bad step leaves the
+            # episode as it was (it still ends normally at the next reset).
             a = np.asarray(action, dtype=np.float64).ravel()
             if not np.isfinite(a).all():
                 raise NonFiniteDataError(f"action has a non-finite value: {a.tolist()}")
+            flat, state = self._flat_obs(obs), self._to_state(obs)
+            where = f"step {len(self._actions)} of episode {len(self.trajectories)}"
+            for name, new, first in (
+                ("observation", flat, self._obs[0]),
+                ("state", state, self._states[0]),
+                ("action", a, self._actions[0] if self._actions else a),
+            ):
+                if new.shape != first.shape:
+                    raise DimensionMismatchError(
+                        f"the {name} at {where} has {new.size} values, the episode started with {first.size}; "
+                        "the transition is not recorded"
+                    )
             self._actions.append(a)
             self._rewards.append(float(reward))
-            self._obs.append(self._flat_obs(obs))
-            self._states.append(self._to_state(obs))
+            self._obs.append(flat)
+            self._states.append(state)
             if terminated or truncated:
                 self._finish_episode(bool(terminated), bool(truncated))
         return obs, reward, terminated, truncated, info
 
     def _finish_episode(self, terminated: bool, truncated: bool) -> None:
         if self._actions:
-            self.trajectories.append(
+            self._keep(
                 Trajectory(
                     observations=np.stack(self._obs),
                     states=np.stack(self._states),
@@ -168,11 +193,21 @@ class LitmusWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructor
                     rewards=np.asarray(self._rewards, dtype=np.float64),
                     terminated=terminated,
                     truncated=truncated,
+                    info=self._episode_info,
                 )
             )
-            if self.max_episodes is not None and len(self.trajectories) > self.max_episodes:
-                del self.trajectories[0]
+        self._discard_episode()
+
+    def _discard_episode(self) -> None:
+        """Forget the episode in progress (kept episodes are untouched)."""
         self._obs, self._states, self._actions, self._rewards = [], [], [], []
+        self._episode_info = None
+
+    def _keep(self, trajectory: Trajectory) -> None:
+        self.trajectories.append(trajectory)
+        if self.max_episodes is not None and len(self.trajectories) > self.max_episodes:
+            del self.trajectories[0]
+            self.n_dropped += 1
 
     # --- data access --------------------------------------------------------------
     @property
@@ -188,6 +223,36 @@ class LitmusWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructor
         return trajectories_to_frame(self.trajectories)
 
     def clear(self) -> None:
-        """Drop every recorded episode."""
+        """Drop every recorded episode (the collection seed sequence goes on: no episode repeats)."""
         self.trajectories.clear()
-        self._obs, self._states, self._actions, self._rewards = [], [], [], []
+        self._discard_episode()
+
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write the finished episodes to ``path`` (a Parquet file, :mod:`gym_litmus.recording`)."""
+        from gym_litmus.recording import save_recording
+
+        return save_recording(self, path)
+
+    @classmethod
+    def load(
+        cls,
+        path: str | os.PathLike[str],
+        env: gym.Env[Any, Any],
+        model: ApproxModel,
+        *,
+        state_fn: StateFn | None = None,
+        max_episodes: int | None = None,
+        reset_fn: ResetFn | None = None,
+    ) -> LitmusWrapper:
+        """A wrapper of ``env`` holding the episodes saved at ``path`` by :meth:`save`.
+
+        Raises:
+            RecordingError: The file was recorded with another model or env (dimensions,
+                spaces, model fingerprint), or is not a gym_litmus recording.
+            CheckpointError: The file cannot be read.
+        """
+        from gym_litmus.recording import load_recording
+
+        wrapper = cls(env, model, state_fn=state_fn, max_episodes=max_episodes, reset_fn=reset_fn)
+        load_recording(wrapper, path)
+        return wrapper

@@ -264,6 +264,9 @@ def test_two_compiled_problems_in_one_process_keep_their_own_code(scenarios, dou
 
 
 def test_a_damaged_cached_library_is_a_clear_error(tmp_path, monkeypatch):
+    import hashlib
+    import json
+
     import casadi as ca
 
     from gym_litmus import CompilationError
@@ -276,6 +279,8 @@ def test_a_damaged_cached_library_is_a_clear_error(tmp_path, monkeypatch):
     f = ca.Function("f", [x], [3 * x])
     assert float(compile_function(f)(2.0)) == 6.0
     (lib,) = tmp_path.glob("*.so")
-    lib.write_bytes(b"not a shared library")
+    lib.write_bytes(b"not a shared library")  # with a matching record: verified, then fails to load
+    digest = hashlib.sha256(lib.read_bytes()).hexdigest()
+    lib.with_suffix(".json").write_text(json.dumps({"size": lib.stat().st_size, "sha256": digest}))
     with pytest.raises(CompilationError, match="delete the file"):
         compile_function(f)
