@@ -106,16 +106,16 @@ class CartPoleVariant(CartPoleModel):
     """The cart pole with a force gain, a force offset, friction or a bias on omega."""
 
     def __init__(self, gain=1.0, offset=0.0, damping=0.0, bias=0.0):
-        self.params = (gain, offset, damping, bias)
+        self.variant = (gain, offset, damping, bias)
         super().__init__()  # the task's LQR terminal cost traces f, which reads the parameters
 
     def f(self, x, u, w):
-        gain, offset, damping, bias = self.params
+        gain, offset, damping, bias = self.variant
         x_next = CartPoleModel.f(self, x, gain * u + offset, ca.DM.zeros(4))
         return x_next * ca.DM([1.0, 1 - damping * TAU, 1.0, 1 - damping * TAU]) + ca.DM([0, 0, 0, bias]) + w
 
     def __reduce__(self):
-        return (CartPoleVariant, self.params)
+        return (CartPoleVariant, self.variant)
 
 
 class LinearCartPole(CartPoleModel):

@@ -8,20 +8,31 @@ is the undisturbed physics with a full additive disturbance ``x_next = f(x, u) +
 
 The plant is written separately in numpy, as a real system would be: it agrees with
 the model to floating-point round-off, not bit for bit.
+
+The model declares its physical constants as grey-box parameters (``model.params``:
+``m_cart``, ``m_pole``, ``half_length``), read by ``f`` at call time, so that
+:func:`gym_litmus.calibrate` can fit them to data. The plant always has the nominal
+values (:data:`NOMINAL_PARAMS`, gymnasium's): a model built with others, e.g.
+``CartPoleModel(m_pole=0.13)``, is wrong by exactly that, and every scenario's plant is
+the model's equations at the nominal values plus the scenario's disturbance.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from types import MappingProxyType
 from typing import Literal
 
 import casadi as ca
 import numpy as np
 
+from gym_litmus.calibration import merge_params
+from gym_litmus.errors import InvalidArgumentError
 from gym_litmus.model import ControlTask, Model, QuadraticCost, lqr_terminal_cost
 from gym_litmus.type_aliases import Array, Symbolic
 from gym_litmus_envs._base import ModelEnv
 
-__all__ = ["CartPoleEnv", "CartPoleModel", "SCENARIOS", "cartpole_task"]
+__all__ = ["CartPoleEnv", "CartPoleModel", "NOMINAL_PARAMS", "SCENARIOS", "cartpole_task"]
 
 Scenario = Literal["velocity-noise", "state-noise", "constant-bias", "none"]
 SCENARIOS: tuple[str, ...] = ("velocity-noise", "state-noise", "constant-bias")
@@ -29,6 +40,10 @@ SCENARIOS: tuple[str, ...] = ("velocity-noise", "state-noise", "constant-bias")
 GRAVITY, MASS_CART, MASS_POLE, HALF_LENGTH, TAU, FORCE_MAX = 9.8, 1.0, 0.1, 0.5, 0.02, 10.0
 TOTAL_MASS = MASS_CART + MASS_POLE
 POLEMASS_LENGTH = MASS_POLE * HALF_LENGTH
+#: The model's grey-box parameters at their nominal values, which are also the plant's (read-only).
+NOMINAL_PARAMS: Mapping[str, float] = MappingProxyType(
+    {"m_cart": MASS_CART, "m_pole": MASS_POLE, "half_length": HALF_LENGTH}
+)
 X0_LB = (-0.3, -0.2, -0.2, -0.2)
 X0_UB = (0.3, 0.2, 0.2, 0.2)
 #: Stage-cost weights (ours; the paper does not publish its tuned MPC cost).
@@ -37,25 +52,49 @@ R_WEIGHT = 0.01
 
 
 class CartPoleModel(Model):
-    """Nominal cart-pole physics with an additive disturbance on all four states."""
+    """Cart-pole physics with an additive disturbance on all four states.
+
+    Args:
+        **params: Values of the grey-box parameters (``m_cart``, ``m_pole`` in kg,
+            ``half_length`` in m) other than the nominal ones; the task's LQR terminal
+            cost is computed with them.
+
+    Raises:
+        InvalidArgumentError: An unknown parameter name or a value that is not a finite number.
+    """
+
+    state_names = ("x", "v", "theta", "omega")
+    state_units = ("m", "m/s", "rad", "rad/s")
+    input_names = ("force",)
+    input_units = ("N",)
 
     nx, nu, nw, dt = 4, 1, 4, TAU
     disturbance_matrix = np.eye(4)
+    #: Read by ``f`` at call time. The class attribute is the nominal set, for subclasses
+    #: whose ``__init__`` does not call this one; an instance holds its own dict.
+    params: Mapping[str, float] = NOMINAL_PARAMS
 
-    def __init__(self) -> None:
+    def __init__(self, **params: float) -> None:
+        self.params = merge_params(NOMINAL_PARAMS, params, "CartPoleModel")
         self.task = cartpole_task(self)
 
     def f(self, x: Symbolic, u: Symbolic, w: Symbolic) -> Symbolic:
+        p = self.params
+        m_pole, half_length = p["m_pole"], p["half_length"]
+        # Python floats at the nominal values give the very constants (and graph) of the
+        # plant's module-level ones: 0.1 * 0.5 and 1.0 + 0.1 round the same way.
+        total_mass, polemass_length = p["m_cart"] + m_pole, m_pole * half_length
         s, v, th, om = x[0], x[1], x[2], x[3]
         force = u[0]
         sin, cos = ca.sin(th), ca.cos(th)
-        temp = (force + POLEMASS_LENGTH * om**2 * sin) / TOTAL_MASS
-        th_acc = (GRAVITY * sin - cos * temp) / (HALF_LENGTH * (4.0 / 3.0 - MASS_POLE * cos**2 / TOTAL_MASS))
-        x_acc = temp - POLEMASS_LENGTH * th_acc * cos / TOTAL_MASS
+        temp = (force + polemass_length * om**2 * sin) / total_mass
+        th_acc = (GRAVITY * sin - cos * temp) / (half_length * (4.0 / 3.0 - m_pole * cos**2 / total_mass))
+        x_acc = temp - polemass_length * th_acc * cos / total_mass
         return ca.vertcat(s + TAU * v, v + TAU * x_acc, th + TAU * om, om + TAU * th_acc) + w
 
-    def __reduce__(self) -> tuple[type, tuple[()]]:
-        return (CartPoleModel, ())
+    # No __reduce__: the default pickle carries params and the task as they are, so a
+    # copy from gym_litmus.with_params (which keeps the task it was given) survives a
+    # trip to a worker process, and unpickling solves no Riccati equation.
 
 
 def cartpole_task(model: Model | None = None, horizon: int = 20, n_steps: int = 200) -> ControlTask:
@@ -95,7 +134,7 @@ class CartPoleEnv(ModelEnv):
 
     def __init__(self, scenario: Scenario = "velocity-noise", render_mode: str | None = None) -> None:
         if scenario not in (*SCENARIOS, "none"):
-            raise ValueError(f"scenario must be one of {(*SCENARIOS, 'none')}, got {scenario!r}")
+            raise InvalidArgumentError(f"scenario must be one of {(*SCENARIOS, 'none')}, got {scenario!r}")
         super().__init__(CartPoleModel(), render_mode)
         self.scenario = scenario
 

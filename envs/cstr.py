@@ -17,21 +17,29 @@ tau = V/F, peaks at about 0.75 near 385 K.
 The approximate model overestimates k0_A by 10 % and underestimates k0_B by 5 %,
 with an additive disturbance on all three states. The task maximises c_B while
 spending little heat, as the nonnegative stage cost (c_A0 - c_B) + 1e-4 Q.
+
+The model declares its rate constants as grey-box parameters (``model.params``:
+``k0_a``, ``k0_b``, the model's values :data:`MODEL_PARAMS`), read by ``f`` at call
+time, so that :func:`gym_litmus.calibrate` can fit them to data; the plant's are
+:data:`TRUE_PARAMS` (k0_A = 2.9e6, k0_B = 1.56e9 /min). The plant is otherwise the
+model's equations (same RK4 step), without noise.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from types import MappingProxyType
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
+from gym_litmus.calibration import merge_params
 from gym_litmus.model import ControlTask, Model, discretize
 from gym_litmus.type_aliases import Array, Symbolic
 from gym_litmus_envs._base import ModelEnv
 
-__all__ = ["CSTREnv", "CSTRModel", "cstr_task", "steady_state"]
+__all__ = ["CSTREnv", "CSTRModel", "MODEL_PARAMS", "TRUE_PARAMS", "cstr_task", "steady_state"]
 
 V, F, C_A0, T0, RHO_CP = 100.0, 5.0, 1.0, 300.0, 4.18
 K0_A, E_A, K0_B, E_B, DH, R_GAS = 2.9e6, 50.0, 1.56e9, 75.0, -25.0, 8.314e-3  # kJ/mol, kJ/(mol K)
@@ -40,6 +48,10 @@ W_B, W_Q = 1.0, 1e-4
 X0_LB, X0_UB = (0.7, 0.0, 300.0), (1.0, 0.3, 340.0)
 #: The model's rate constants (mismatch of the paper: +10 % on k0_A, -5 % on k0_B).
 MODEL_K0_A, MODEL_K0_B = 1.10 * K0_A, 0.95 * K0_B
+#: The model's grey-box parameters (read-only): its mismatched rate constants.
+MODEL_PARAMS: Mapping[str, float] = MappingProxyType({"k0_a": MODEL_K0_A, "k0_b": MODEL_K0_B})
+#: The plant's values of the same parameters.
+TRUE_PARAMS: Mapping[str, float] = MappingProxyType({"k0_a": K0_A, "k0_b": K0_B})
 
 
 def cstr_ode(k0_a: float, k0_b: float, exp: Callable[[Any], Any], stack: Callable[..., Any]) -> Callable:
@@ -72,20 +84,37 @@ def steady_state(temp: float, k0_a: float = K0_A, k0_b: float = K0_B) -> tuple[f
 
 
 class CSTRModel(Model):
-    """The approximate reactor model: mismatched rate constants, additive w on all states."""
+    """The approximate reactor model: mismatched rate constants, additive w on all states.
+
+    Args:
+        **params: Rate constants (``k0_a``, ``k0_b`` in 1/min) other than the model's
+            mismatched ones, :data:`MODEL_PARAMS`; ``CSTRModel(**TRUE_PARAMS)`` is the plant.
+
+    Raises:
+        InvalidArgumentError: An unknown parameter name or a value that is not a finite number.
+    """
+
+    state_names = ("c_A", "c_B", "T")
+    state_units = ("mol/L", "mol/L", "K")
+    input_names = ("Q",)
+    input_units = ("kJ/min",)
 
     nx, nu, nw, dt = 3, 1, 3, DT
     disturbance_matrix = np.eye(3)
+    #: Read by ``f`` at call time; the class attribute is the default set, an instance holds its own dict.
+    params: Mapping[str, float] = MODEL_PARAMS
 
-    def __init__(self) -> None:
-        self._step = discretize(cstr_ode(MODEL_K0_A, MODEL_K0_B, ca.exp, ca.vertcat), DT, "rk4", SUBSTEPS)
+    def __init__(self, **params: float) -> None:
+        self.params = merge_params(MODEL_PARAMS, params, "CSTRModel")
         self.task = cstr_task()
 
     def f(self, x: Symbolic, u: Symbolic, w: Symbolic) -> Symbolic:
-        return self._step(x, u, 0) + w
+        # built at call time from the current params, so that calibrate() can trace them as symbols
+        step = discretize(cstr_ode(self.params["k0_a"], self.params["k0_b"], ca.exp, ca.vertcat), DT, "rk4", SUBSTEPS)
+        return step(x, u, 0) + w
 
-    def __reduce__(self) -> tuple[type, tuple[()]]:
-        return (CSTRModel, ())
+    # No __reduce__: the default pickle carries params and the task (the ODE closure is
+    # made in f, not kept), so a copy from gym_litmus.with_params survives a worker process.
 
 
 def _economic_cost(x: Symbolic, u: Symbolic) -> Symbolic:

@@ -74,6 +74,11 @@ def quadrotor_ode(ground_effect: bool, sin: Callable[[Any], Any], cos: Callable,
 class Quadrotor2DModel(Model):
     """The approximate quadrotor: no ground effect, additive w on all six states."""
 
+    state_names = ("x", "xdot", "z", "zdot", "theta", "thetadot")
+    state_units = ("m", "m/s", "m", "m/s", "rad", "rad/s")
+    input_names = ("T1", "T2")
+    input_units = ("N", "N")
+
     nx, nu, nw, dt = 6, 2, 6, DT
     disturbance_matrix = np.eye(6)
 

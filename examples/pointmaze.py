@@ -61,12 +61,17 @@ class Args:
 
 
 class PointMassModel(gym_litmus.Model):
-    """Per axis ``v+ = v + dt (GAIN u - DAMPING v)``, ``p+ = p + dt v``, plus ``w`` on every state."""
+    """Per axis ``v+ = v + dt (gain u - damping v)``, ``p+ = p + dt v``, plus ``w`` on every state.
+
+    ``gain`` and ``damping`` are grey-box parameters (``params``, read by ``f`` at call time),
+    so that ``gym_litmus.calibrate`` can fit them (``examples/calibrate.py``).
+    """
 
     nx, nu, nw, dt = 4, 2, 4, DT
     disturbance_matrix = np.eye(4)
 
-    def __init__(self) -> None:
+    def __init__(self, gain: float = GAIN, damping: float = DAMPING) -> None:
+        self.params = {"gain": float(gain), "damping": float(damping)}
         self.task = gym_litmus.ControlTask(
             u_lb=(-1.0, -1.0),
             u_ub=(1.0, 1.0),
@@ -81,10 +86,8 @@ class PointMassModel(gym_litmus.Model):
 
     def f(self, x, u, w):
         p, v = x[0:2], x[2:4]
-        return ca.vertcat(p + DT * v, v + DT * (GAIN * u - DAMPING * v)) + w
-
-    def __reduce__(self):
-        return (PointMassModel, ())
+        gain, damping = self.params["gain"], self.params["damping"]
+        return ca.vertcat(p + DT * v, v + DT * (gain * u - damping * v)) + w
 
 
 def state_fn(obs):

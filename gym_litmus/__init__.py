@@ -10,6 +10,8 @@ It does not import torch or stable-baselines3.
 from __future__ import annotations
 
 import gym_litmus_envs  # noqa: F401  (registers the benchmark envs)
+from gym_litmus import plots  # noqa: F401  (gym_litmus.plots.plot; matplotlib only when a figure is drawn)
+from gym_litmus.calibration import Calibration, calibrate, with_params
 from gym_litmus.check import check
 from gym_litmus.closed_loop import ScenarioResult, run_scenarios
 from gym_litmus.data import Trajectory, Transitions
@@ -22,6 +24,7 @@ from gym_litmus.errors import (
     InvalidModelError,
     LitmusError,
     LitmusWarning,
+    MissingDependencyError,
     NegativeCostError,
     NoDataError,
     NonFiniteDataError,
@@ -46,6 +49,7 @@ from gym_litmus.rdc import rdc, rdc_permutation_null
 from gym_litmus.report import VERDICTS, LitmusReport
 from gym_litmus.reset import InitialStateSetter, ResetFn
 from gym_litmus.sanity import Sanity
+from gym_litmus.sysid import IdentifiedModel, ModelFit, fit_model
 from gym_litmus.validate import ValidationResult, validate
 from gym_litmus.wrapper import LitmusWrapper
 
@@ -55,6 +59,12 @@ __all__ = [
     "check",
     "check_model",
     "ModelCheck",
+    "calibrate",
+    "Calibration",
+    "with_params",
+    "fit_model",
+    "IdentifiedModel",
+    "ModelFit",
     "Sanity",
     "InitialStateSetter",
     "ResetFn",
@@ -99,4 +109,5 @@ __all__ = [
     "CompilationError",
     "IdentificationError",
     "TrainingAborted",
+    "MissingDependencyError",
 ]

@@ -7,21 +7,20 @@ record -> identify W -> nominal and oracle closed loops -> kappa; residuals -> r
 from __future__ import annotations
 
 import contextlib
-import ctypes
+import dataclasses
 import os
-import signal
-import sys
-import threading
 import time
 import warnings
-from collections.abc import Iterator
-from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
+from collections.abc import Sequence
+from concurrent.futures import Executor, ThreadPoolExecutor
 from importlib import metadata
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
+from gym_litmus.calibration import calibrate as calibrate_model
+from gym_litmus.calibration import declared_params
 from gym_litmus.checkpoint import Checkpoint, call_fingerprint
 from gym_litmus.closed_loop import Loop
 from gym_litmus.collect import Behaviour, CollectionSummary, collect_trajectories
@@ -34,22 +33,24 @@ from gym_litmus.errors import (
     InvalidTypeError,
     LitmusWarning,
     NoDataError,
-    Terminated,
 )
+from gym_litmus.figure_data import build_figure_data
 from gym_litmus.identify import DisturbanceSet, identify_disturbance_set
 from gym_litmus.jit import resolve_jit
-from gym_litmus.knowledge import KnowledgeAdvantage, executor_workers, knowledge_advantage
+from gym_litmus.knowledge import KnowledgeAdvantage, executor_workers, knowledge_advantage, scenario_seed
 from gym_litmus.learnability import Residuals, learnability, state_residuals
 from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions, validate_model
 from gym_litmus.mpc import SolverName
 from gym_litmus.options import CheckOptions
-from gym_litmus.preflight import check_model, resolve_task
+from gym_litmus.preflight import check_model, env_dt, resolve_task
 from gym_litmus.realisable import learnable_gain, plant_gain
 from gym_litmus.report import LitmusReport
 from gym_litmus.reset import ResetFn
 from gym_litmus.sampling import WSampling, disturbance_sampler
 from gym_litmus.sanity import assess_sanity
+from gym_litmus.sysid import fit_model
 from gym_litmus.type_aliases import StateFn, WCenter
+from gym_litmus.workers import own_pool, sigterm_as_interrupt
 from gym_litmus.wrapper import LitmusWrapper
 
 __all__ = ["check"]
@@ -70,85 +71,6 @@ def _versions() -> dict[str, str]:
     return out
 
 
-def _die_with_parent(parent: int) -> None:
-    """Pool-worker initializer: end this worker when the process that made the pool dies.
-
-    A SIGKILL of the parent runs no cleanup, so the worker must notice by itself: on
-    Linux the kernel sends it SIGKILL (``PR_SET_PDEATHSIG``); elsewhere, and as a
-    backstop, a daemon thread sees the parent pid change within half a second.
-    """
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a forked worker inherits check()'s SIGTERM handler
-    # Ctrl-C reaches the whole process group: the parent handles it and stops the pool,
-    # instead of each worker dying on its own and the parent seeing a broken pool.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    if sys.platform.startswith("linux"):
-        with contextlib.suppress(OSError, AttributeError):
-            libc = ctypes.CDLL(None, use_errno=True)
-            libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG = 1
-    if os.getppid() != parent:  # died before prctl took effect
-        os._exit(1)
-
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(0.5)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="gym-litmus-parent-watch", daemon=True).start()
-
-
-def _stop_pool(pool: ProcessPoolExecutor) -> None:
-    """Close a pool we made, stopping the speculative batch still running after convergence.
-
-    Left to finish, it would compete for the cores with the rest of the check (the RDC
-    took 4 s instead of 0.2 s after the CSTR's stepwise loops) and with whatever runs next.
-    """
-    if hasattr(pool, "terminate_workers"):  # Python >= 3.14
-        pool.terminate_workers()
-        return
-    workers = list((getattr(pool, "_processes", None) or {}).values())  # no public handle before 3.14
-    pool.shutdown(wait=False, cancel_futures=True)
-    for process in workers:
-        process.terminate()
-    for process in workers:
-        process.join()
-
-
-@contextlib.contextmanager
-def _workers(executor: Executor | None, n_workers: int) -> Iterator[Executor | None]:
-    """The given executor, or a process pool of our own for one phase (stopped after it)."""
-    if executor is not None or n_workers <= 1:
-        yield executor
-        return
-    pool = ProcessPoolExecutor(n_workers, initializer=_die_with_parent, initargs=(os.getpid(),))
-    try:
-        yield pool
-    finally:
-        _stop_pool(pool)
-
-
-@contextlib.contextmanager
-def _sigterm_as_interrupt() -> Iterator[None]:
-    """While a check runs in the main thread, SIGTERM (a scheduler's stop) ends it as Ctrl-C does.
-
-    Only the default handler is replaced: a handler the caller installed is theirs.
-    """
-    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGTERM) not in (
-        signal.SIG_DFL,
-        None,
-    ):
-        yield
-        return
-
-    def handler(signum: int, frame: object) -> None:
-        raise Terminated(f"signal {signum} (SIGTERM)")
-
-    signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
-
-
 def _kappa(
     model: ApproxModel,
     W: DisturbanceSet,
@@ -159,7 +81,7 @@ def _kappa(
     **options: Any,
 ) -> KnowledgeAdvantage:
     """:func:`knowledge_advantage`, in a process pool of our own when no executor is given."""
-    with _workers(executor, n_workers) as pool:
+    with own_pool(executor, n_workers) as pool:
         return knowledge_advantage(model, W, task, executor=pool, **options)
 
 
@@ -201,6 +123,9 @@ def check(
     n_workers: int | None = None,
     progress: bool | None = None,
     checkpoint: str | os.PathLike[str] | None = None,
+    calibrate: bool = False,
+    calibrate_params: Sequence[str] | None = None,
+    identify: str = "linear",
 ) -> LitmusReport:
     """Run the litmus test: should you train an RL agent for ``env``?
 
@@ -287,6 +212,18 @@ def check(
             (even SIGKILL) the same call on the same directory resumes and returns the
             report an uninterrupted run gives (timings aside). A directory written with
             other settings is refused.
+        calibrate: Fit the model's declared parameters (``model.params``) to the
+            recorded data (:func:`gym_litmus.calibrate`) and run the whole test again on
+            the calibrated model, on the same data and seeds; ``report.calibration``
+            and ``report.calibrated`` hold the result, and the verdict follows it
+            (``"model-based-sufficient-after-calibration"`` when calibrating closes the
+            gap).
+        calibrate_params: The parameters to fit (default: every declared one).
+        identify: For an env without a model (``model=None`` and no
+            ``env.unwrapped.approx_model``): the model :func:`gym_litmus.fit_model`
+            identifies from ``n_trajectories`` episodes under random inputs,
+            ``"linear"`` (default) or ``"quadratic"``; ``task`` is required then.
+            ``report.model_source`` says so.
 
     Every argument is validated before any work (:mod:`gym_litmus.options`); an error
     names the argument as spelled here. SIGTERM ends a check as Ctrl-C does.
@@ -332,9 +269,126 @@ def check(
         n_workers=n_workers,
         progress=progress,
         checkpoint=checkpoint,
+        calibrate=calibrate,
+        calibrate_params=calibrate_params,
+        identify=identify,
     )
-    with _sigterm_as_interrupt(), contextlib.ExitStack() as cleanup:
-        return _run(env, model, task, true_model, state_fn, reset_fn, options, cleanup)
+    with sigterm_as_interrupt(), contextlib.ExitStack() as cleanup:
+        source = "given"
+        if not isinstance(env, gym.Env):
+            raise InvalidTypeError(f"env must be a gymnasium.Env, got {type(env).__name__}")
+        if (
+            model is None
+            and not isinstance(env, LitmusWrapper)
+            and getattr(env.unwrapped, "approx_model", None) is None
+        ):
+            env, source = _identified_wrapper(env, task, state_fn, reset_fn, options)
+            model = state_fn = reset_fn = None
+        report, wrapper = _run(env, model, task, true_model, state_fn, reset_fn, options, cleanup)
+        if source != "given":
+            report = dataclasses.replace(report, model_source=source)
+        if options.model.calibrate:
+            report = _with_calibration(report, wrapper, task, true_model, options, cleanup)
+        wrapper.report = report
+        return report
+
+
+class _Recorder:
+    """A stand-in model while the data a model will be identified from are recorded (never used to plan)."""
+
+    def __init__(self, nx: int, nu: int, dt: float) -> None:
+        self.nx, self.nu, self.nw, self.dt = nx, nu, nx, dt
+
+    def f(self, x: Any, u: Any, w: Any) -> Any:
+        return x + w
+
+    def g(self, x: Any, u: Any, w: Any) -> Any:
+        return x
+
+
+def _identified_wrapper(
+    env: gym.Env[Any, Any],
+    task: ControlTask | None,
+    state_fn: StateFn | None,
+    reset_fn: ResetFn | None,
+    options: CheckOptions,
+) -> tuple[LitmusWrapper, str]:
+    """No model: record episodes under random inputs and identify one (:func:`gym_litmus.fit_model`)."""
+    if not isinstance(env, gym.Env):
+        raise InvalidTypeError(f"env must be a gymnasium.Env, got {type(env).__name__}")
+    if not isinstance(task, ControlTask):
+        raise InvalidModelError(
+            "model is None and the env has no approx_model: pass model=..., or task=ControlTask(...) (the cost, "
+            "input bounds and X0) so that check() identifies a model from data (identify='linear')"
+        )
+    obs = env.observation_space
+    if state_fn is None and not isinstance(obs, gym.spaces.Box):
+        raise InvalidArgumentError(f"env.observation_space {obs} is not a Box; pass state_fn to map it to a state")
+    act = env.action_space
+    if not isinstance(act, gym.spaces.Box):
+        raise DimensionMismatchError(f"env.action_space must be a Box to identify a model, got {act}")
+    nx, nu = len(task.x0_lb), int(np.prod(act.shape))
+    dt = env_dt(env)
+    recorder = LitmusWrapper(env, _Recorder(nx, nu, dt or 1.0), state_fn=state_fn, reset_fn=reset_fn)
+    ss_identify = np.random.SeedSequence(options.execution.seed).spawn(10)[9]
+    collect_trajectories(
+        recorder,
+        task,
+        options.collection.n_trajectories,
+        seed=ss_identify,
+        behaviour="random",
+        progress=options.execution.progress,
+    )
+    identified = fit_model(recorder, options.model.identify, dt=dt or 1.0, task=task, seed=ss_identify)  # type: ignore[arg-type]
+    wrapper = LitmusWrapper(env, identified, state_fn=state_fn, reset_fn=reset_fn)
+    for trajectory in recorder.trajectories:
+        wrapper._keep(trajectory)
+    wrapper.collection_index = recorder.collection_index
+    fit = identified.fit
+    source = (
+        f"identified: {options.model.identify} least squares on {fit.n_transitions} transitions under random "
+        f"inputs (spectral radius {fit.spectral_radius:.3g}, {'stable' if fit.stable else 'NOT stable'})"
+    )
+    warnings.warn(
+        f"no model was given: the test runs on a model {source}; its verdict is about that model",
+        LitmusWarning,
+        stacklevel=3,
+    )
+    return wrapper, source
+
+
+def _with_calibration(
+    report: LitmusReport,
+    wrapper: LitmusWrapper,
+    task: ControlTask | None,
+    true_model: ApproxModel | None,
+    options: CheckOptions,
+    cleanup: contextlib.ExitStack,
+) -> LitmusReport:
+    """Calibrate the model's parameters on the data the test used, and run the test again on it."""
+    n = options.collection.n_trajectories
+    used = wrapper.trajectories[-n:]
+    ss_calibrate = np.random.SeedSequence(options.execution.seed).spawn(9)[8]
+    fitted = calibrate_model(wrapper.model, used, params=options.model.calibrate_params, seed=ss_calibrate)
+    if fitted.unidentified:
+        warnings.warn(
+            f"calibration: the recorded data cannot tell {', '.join(fitted.unidentified)} apart (only a combination "
+            "of them is fixed); the calibrated model predicts as well, but do not read each value as the plant's; "
+            "pass calibrate_params= a subset the data can separate",
+            LitmusWarning,
+            stacklevel=3,
+        )
+    again = LitmusWrapper(wrapper.env, fitted.model, state_fn=wrapper.state_fn, reset_fn=wrapper.reset_fn)
+    for trajectory in used:
+        again._keep(trajectory)  # the state does not depend on the model: the same data
+    path = options.execution.checkpoint_path
+    inner = dataclasses.replace(
+        options,
+        model=dataclasses.replace(options.model, calibrate=False, calibrate_params=None),
+        execution=dataclasses.replace(options.execution, checkpoint=None if path is None else path / "calibrated"),
+    )
+    calibrated, _ = _run(again, None, task, true_model, None, None, inner, cleanup)
+    return dataclasses.replace(report, calibration=fitted.summary, calibrated=calibrated)
 
 
 def _resolve_wrapper(
@@ -389,7 +443,7 @@ def _run(
     reset_fn: ResetFn | None,
     options: CheckOptions,
     cleanup: contextlib.ExitStack,
-) -> LitmusReport:
+) -> tuple[LitmusReport, LitmusWrapper]:
     t_start = time.perf_counter()
     wrapper = _resolve_wrapper(env, model, state_fn, reset_fn)
     model = wrapper.model
@@ -401,7 +455,8 @@ def _run(
             raise DimensionMismatchError(
                 f"true_model has nx={true_model.nx}, nu={true_model.nu}; the model has nx={model.nx}, nu={model.nu}"
             )
-    co, io, ko, lo, ro, vo, eo = (
+    mo, co, io, ko, lo, ro, vo, eo = (
+        options.model,
         options.collection,
         options.identification,
         options.kappa,
@@ -411,6 +466,13 @@ def _run(
         options.execution,
     )
     _check_data_budget(wrapper, task, options)
+    if mo.calibrate:  # before any work: a model without parameters cannot be calibrated
+        declared = declared_params(model)
+        unknown = sorted(set(mo.calibrate_params or ()) - set(declared))
+        if unknown:
+            raise InvalidArgumentError(
+                f"calibrate_params names {unknown}, which the model does not declare; it has {sorted(declared)}"
+            )
     n_workers, executor, progress = eo.workers, eo.executor, eo.progress
     jit = resolve_jit(eo.jit)
     fns = ModelFunctions(model)
@@ -551,7 +613,7 @@ def _run(
                 **kappa_options,
             )
         n_learnable = min(knowledge.n_scenarios, MAX_LEARNABLE_SCENARIOS)
-        with _workers(executor, n_workers) as pool:
+        with own_pool(executor, n_workers) as pool:
             learnable = learnable_gain(
                 model,
                 correction,
@@ -592,9 +654,26 @@ def _run(
         plant_cost_per_step=None if plant is None else plant.nominal_cost_per_step,
         n_terminated=0 if plant is None else plant.n_terminated,
         lag1=() if correction is None else correction.lag1,
+        measurement_noise=() if correction is None else correction.measurement_noise,
     )
     for msg in sanity.warnings:
         warnings.warn(msg, LitmusWarning, stacklevel=3)
+    t0 = time.perf_counter()
+    figures = build_figure_data(  # a sample of the data and 3 replayed kappa scenarios: 0.1-0.3 s
+        model,
+        task,
+        draws,
+        ident,
+        data,
+        knowledge,
+        learn,
+        correction,
+        kappa_seed=ss_kappa,
+        sample_seed=scenario_seed(np.random.SeedSequence(eo.seed), 8),  # the root's 9th child, unused before
+        solver=ko.solver,  # type: ignore[arg-type]
+        jit=jit,
+    )
+    timings["figures"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
 
     spec = getattr(env, "spec", None)
@@ -626,6 +705,7 @@ def _run(
         learnable=learnable,
         irreducible=irreducible,
         plant=plant,
+        figures=figures,
     )
     wrapper.report = report
-    return report
+    return report, wrapper

@@ -3,6 +3,16 @@
 With no arguments it runs the main job: the cart-pole benchmark, all three disturbance
 scenarios of the paper, on the defaults of :func:`gym_litmus.check`.
 
+Your own model on any registered env: ``gym-litmus --env Pendulum-v1 --model
+mypackage.models:pendulum``. The factory is called once, with no arguments (or with the
+first env, if it takes one), and returns the model, or a tuple ``(model, task,
+state_fn)`` (task and state_fn optional), or a dict with the keys ``"model"`` and
+optionally ``"task"``, ``"state_fn"`` and ``"reset_fn"``.
+
+``--plot DIR`` writes one PNG per figure (:data:`gym_litmus.plots.PLOT_KINDS`) per env
+and scenario; ``--html FILE`` writes one self-contained HTML page holding every env and
+scenario of the run (summary table first), after the last check.
+
 Bad input (an unknown env or scenario, a negative seed, an unwritable output directory,
 ...) is an argparse error: exit status 2 and a usage message, before any check runs.
 During a run, an error of the package (:class:`~gym_litmus.errors.LitmusError`) prints
@@ -12,7 +22,9 @@ During a run, an error of the package (:class:`~gym_litmus.errors.LitmusError`) 
 from __future__ import annotations
 
 import argparse
+import importlib
 import importlib.metadata
+import inspect
 import json
 import logging
 import math
@@ -30,6 +42,7 @@ import pandas as pd
 
 import gym_litmus
 from gym_litmus.errors import LitmusError, Terminated
+from gym_litmus.model import ControlTask, validate_model
 
 __all__ = ["main"]
 
@@ -164,6 +177,17 @@ def _parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="directory of checkpoints, one per env and scenario; rerun the same command to resume",
     )
+    p.add_argument(
+        "--model",
+        default=None,
+        metavar="MODULE:FACTORY",
+        help="your model: a function (importable as module:name) that returns the model, (model, task, state_fn) "
+        "or a dict with 'model', 'task', 'state_fn', 'reset_fn'; default: the env's approx_model",
+    )
+    p.add_argument("--plot", type=Path, default=None, metavar="DIR", help="directory to write each figure as PNG")
+    p.add_argument(
+        "--html", type=Path, default=None, metavar="FILE", help="one self-contained HTML report of the whole run"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 
@@ -193,13 +217,16 @@ def _check_writable_dir(parser: argparse.ArgumentParser, option: str, path: Path
         parser.error(f"argument {option}: cannot write to {path}: {e.strerror or e}")
 
 
-def _make_env(parser: argparse.ArgumentParser, env_id: str, scenario: str | None) -> gym.Env[Any, Any]:
+def _make_env(
+    parser: argparse.ArgumentParser, env_id: str, scenario: str | None, need_model: bool = True
+) -> gym.Env[Any, Any]:
     """Make one env of the run, or end with a usage error if the env id or scenario is bad.
 
     Args:
         parser: The parser, to report the error through.
         env_id: The env id (``module:Id`` plugin ids included: gymnasium imports the module).
         scenario: The ``scenario`` keyword, or None to pass none.
+        need_model: Whether the env must bring its model (``approx_model``): without ``--model``.
 
     Returns:
         The env.
@@ -213,12 +240,85 @@ def _make_env(parser: argparse.ArgumentParser, env_id: str, scenario: str | None
         # the benchmark envs), or an env that takes no scenario keyword at all (TypeError).
         option = "--env" if scenario is None else "--scenario"
         parser.error(f"argument {option}: cannot make {env_id} with scenario={scenario!r}: {e}")
-    if getattr(env.unwrapped, "approx_model", None) is None:
+    if need_model and getattr(env.unwrapped, "approx_model", None) is None:
         env.close()
         parser.error(
-            f"argument --env: {env_id} has no approx_model attribute; use gym_litmus.check(env, model) from Python"
+            f"argument --env: {env_id} has no approx_model attribute; pass your model with --model MODULE:FACTORY"
         )
     return env
+
+
+#: What a ``--model`` factory may return besides the model.
+_FACTORY_KEYS = ("model", "task", "state_fn", "reset_fn")
+
+
+def _load_model(parser: argparse.ArgumentParser, spec: str, env: gym.Env[Any, Any]) -> dict[str, Any]:
+    """Import and call the ``--model`` factory; its model, task, state_fn and reset_fn, or a usage error.
+
+    Args:
+        parser: The parser, to report the error through.
+        spec: ``module:name`` (``name`` may be dotted, ``module:Class.build``).
+        env: The first env of the run, passed to a factory that takes one argument.
+
+    Returns:
+        A dict with ``"model"`` and the optional entries the factory gave, checked: the
+        model follows :class:`~gym_litmus.ApproxModel`, a task is a
+        :class:`~gym_litmus.ControlTask`, and there is one (given or ``model.task``).
+    """
+    module_name, sep, attr = spec.partition(":")
+    if not (sep and module_name and attr):
+        parser.error(f"argument --model: expected MODULE:FACTORY, e.g. mypackage.models:pendulum, got {spec!r}")
+    try:
+        target: Any = importlib.import_module(module_name)
+    except ImportError as e:
+        parser.error(f"argument --model: cannot import {module_name!r}: {e}")
+    for part in attr.split("."):
+        if not hasattr(target, part):
+            parser.error(f"argument --model: {module_name!r} has no attribute {attr!r}")
+        target = getattr(target, part)
+    if not callable(target):
+        parser.error(f"argument --model: {spec} is not callable (a function that returns the model)")
+    try:
+        takes_env = any(
+            p.default is inspect.Parameter.empty and p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)
+            for p in inspect.signature(target).parameters.values()
+        )
+    except (TypeError, ValueError):  # a builtin without a signature: call it bare
+        takes_env = False
+    try:
+        made = target(env) if takes_env else target()
+    except LitmusError as e:
+        parser.error(f"argument --model: {spec} raised {type(e).__name__}: {e}")
+    if isinstance(made, dict):
+        unknown = sorted(set(made) - set(_FACTORY_KEYS))
+        if unknown or "model" not in made:
+            parser.error(
+                f"argument --model: {spec} returned a dict with keys {sorted(made)}; expected 'model' and optionally "
+                "'task', 'state_fn', 'reset_fn'"
+            )
+        out = dict(made)
+    elif isinstance(made, tuple):
+        if not 1 <= len(made) <= 3:
+            parser.error(f"argument --model: {spec} returned a tuple of {len(made)}; expected (model, task, state_fn)")
+        out = dict(zip(_FACTORY_KEYS[: len(made)], made, strict=True))
+    else:
+        out = {"model": made}
+    out = {k: v for k, v in out.items() if v is not None}
+    try:
+        validate_model(out.get("model"))
+    except LitmusError as e:
+        parser.error(f"argument --model: {spec} returned no valid model: {e}")
+    task = out.get("task", getattr(out["model"], "task", None))
+    if not isinstance(task, ControlTask):
+        parser.error(
+            f"argument --model: {spec} gave no ControlTask (got {type(task).__name__}); return (model, task) or "
+            "set model.task"
+        )
+    out["task"] = task
+    for name in ("state_fn", "reset_fn"):
+        if name in out and not callable(out[name]):
+            parser.error(f"argument --model: {spec} returned a {name} that is not callable")
+    return out
 
 
 def _file_stem(env_id: str, scenario: str | None) -> str:
@@ -275,12 +375,22 @@ def main(argv: list[str] | None = None) -> int:
     envs: list[gym.Env[Any, Any]] = []
     try:
         for scenario in scenarios:
-            envs.append(_make_env(parser, args.env, scenario))
+            envs.append(_make_env(parser, args.env, scenario, need_model=args.model is None))
+        own = None if args.model is None else _load_model(parser, args.model, envs[0])
+        if args.plot is not None or args.html is not None:
+            _check_matplotlib(parser, "--plot" if args.plot is not None else "--html")
+        if args.html is not None and args.html.is_dir():
+            parser.error(f"argument --html: {args.html} is a directory; give a file name")
         # After the envs, so that a command refused for a bad env leaves no directory behind.
-        for option, path in (("--json", args.json), ("--checkpoint", args.checkpoint)):
+        for option, path in (
+            ("--json", args.json),
+            ("--checkpoint", args.checkpoint),
+            ("--plot", args.plot),
+            ("--html", None if args.html is None else args.html.parent),
+        ):
             if path is not None:
                 _check_writable_dir(parser, option, path)
-        return _run(args, scenarios, envs)
+        return _run(args, scenarios, envs, own)
     except KeyboardInterrupt as interrupt:
         print("terminated" if isinstance(interrupt, Terminated) else "interrupted", file=sys.stderr)
         if args.checkpoint is not None:
@@ -294,16 +404,49 @@ def main(argv: list[str] | None = None) -> int:
             env.close()
 
 
-def _run(args: argparse.Namespace, scenarios: Sequence[str | None], envs: Sequence[gym.Env[Any, Any]]) -> int:
-    """Check each env, print the reports and a summary table, and write the JSON files.
+def _check_matplotlib(parser: argparse.ArgumentParser, option: str) -> None:
+    """End with a usage error, before any check, if the figures cannot be drawn."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        parser.error(f"argument {option}: the figures need matplotlib: pip install gym-litmus[plot]")
+
+
+def _write_figures(report: gym_litmus.LitmusReport, folder: Path, stem: str) -> bool:
+    """Write each figure of ``report`` as ``<stem>_<kind>.png``; on failure say so on stderr.
+
+    Returns:
+        Whether every figure was written.
+    """
+    from gym_litmus.plots import PLOT_KINDS, plot, png
+
+    for kind in PLOT_KINDS:
+        path = folder / f"{stem}_{kind}.png"
+        try:
+            path.write_bytes(png(plot(report, kind)))
+        except OSError as e:
+            print(f"error: cannot write {path}: {e.strerror or e} (the report is printed above)", file=sys.stderr)
+            return False
+    return True
+
+
+def _run(
+    args: argparse.Namespace,
+    scenarios: Sequence[str | None],
+    envs: Sequence[gym.Env[Any, Any]],
+    own: dict[str, Any] | None = None,
+) -> int:
+    """Check each env, print the reports and a summary table, and write the JSON, PNG and HTML files.
 
     Args:
         args: The parsed, validated arguments.
         scenarios: The scenario of each env.
         envs: The envs, one per scenario.
+        own: What the ``--model`` factory gave (model, task, state_fn, reset_fn), or None
+            for each env's ``approx_model``.
 
     Returns:
-        The exit status: 0, or 1 if a JSON file could not be written.
+        The exit status: 0, or 1 if a file could not be written.
     """
     logging.basicConfig(format="  %(message)s")  # say so when the one-time C compile runs
     logging.getLogger("gym_litmus").setLevel(logging.INFO)
@@ -327,26 +470,47 @@ def _run(args: argparse.Namespace, scenarios: Sequence[str | None], envs: Sequen
         # Not options of the command, so there is no user value to keep.
         options.update(batch_size=4, min_batches=2, max_batches=2)
         print(QUICK_LABEL, flush=True)
-    json_ok = True
+    if own is not None:
+        options.update({k: v for k, v in own.items() if k in ("task", "state_fn", "reset_fn")})
+    json_ok = plot_ok = True
     rows = []
+    reports, labels = [], []
     for scenario, env in zip(scenarios, envs, strict=True):
-        model = env.unwrapped.approx_model
+        model = env.unwrapped.approx_model if own is None else own["model"]
         if args.quick:
-            options["task"] = model.task.replace(n_steps=40)
+            task = model.task if own is None else own["task"]
+            options["task"] = task.replace(n_steps=40)
         if args.checkpoint is not None:
             options["checkpoint"] = args.checkpoint / _file_stem(args.env, scenario)
         label = args.env if scenario is None else f"{args.env} [{scenario}]"
         print(f"== {label}", flush=True)
         t0 = time.perf_counter()
         report = gym_litmus.check(env, model, **options)  # type: ignore[arg-type]
+        if args.quick:
+            print(QUICK_LABEL)  # before each report: what follows reads as a verdict, and is none
         print(report)
         print(f"  wall            {time.perf_counter() - t0:.1f}s\n", flush=True)
         frame = report.to_frame()
         frame.insert(1, "scenario", scenario)
         rows.append(frame)
+        reports.append(report)
+        labels.append(label)
         # After one failed write the rest would fail the same way: stop trying, keep checking.
         if args.json is not None and json_ok:
             json_ok = _write(args.json / f"{_file_stem(args.env, scenario)}.json", report.to_json())
+        if args.plot is not None and plot_ok:
+            plot_ok = _write_figures(report, args.plot, _file_stem(args.env, scenario))
+    html_ok = True
+    if args.html is not None:
+        from gym_litmus.html_report import write_html
+
+        try:
+            write_html(reports, args.html, labels=labels, note=QUICK_LABEL if args.quick else None)
+        except OSError as e:
+            print(
+                f"error: cannot write {args.html}: {e.strerror or e} (the reports are printed above)", file=sys.stderr
+            )
+            html_ok = False
     table = pd.concat(rows, ignore_index=True)
     if args.quick:
         print(QUICK_LABEL)  # again above the table, the part of the output people read
@@ -357,8 +521,9 @@ def _run(args: argparse.Namespace, scenarios: Sequence[str | None], envs: Sequen
         json_ok = _write(args.json / "summary.json", summary)
     if not json_ok:
         print(f"error: the JSON reports in {args.json} are incomplete", file=sys.stderr)
-        return 1
-    return 0
+    if not plot_ok:
+        print(f"error: the figures in {args.plot} are incomplete", file=sys.stderr)
+    return 0 if json_ok and plot_ok and html_ok else 1
 
 
 if __name__ == "__main__":

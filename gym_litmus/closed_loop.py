@@ -72,13 +72,34 @@ class ClosedLoopRunner:
 
     def episode_cost(self, x0: Array, w: Array, oracle: bool) -> float:
         """``J`` of one closed-loop episode from ``x0`` under the disturbance sequence ``w``."""
+        return self.trajectory(x0, w, oracle)[2]
+
+    def trajectory(self, x0: Array, w: Array, oracle: bool, mpc: MPC | None = None) -> tuple[Array, Array, float]:
+        """One closed-loop episode from ``x0`` under ``w``: its states, inputs and ``J``.
+
+        Args:
+            x0: The initial state.
+            w: The disturbance sequence, ``(n_steps + N - 1, nw)`` (:func:`sample_scenario`).
+            oracle: Plan with the true future ``w`` (else with ``w = 0``).
+            mpc: The controller, if not this runner's MPC (e.g. one that plans with a
+                learnt correction); the plant is always this runner's model with ``w``.
+
+        Returns:
+            ``(X, U, J)``: the state before each step ``(n_steps, nx)``, the input applied
+            ``(n_steps, nu)``, and the episode's cost.
+
+        Raises:
+            NonFiniteDataError: The closed loop diverged.
+            NegativeCostError: A stage cost was negative.
+        """
+        mpc = self.mpc if mpc is None else mpc
         n, N = self.task.n_steps, self.task.horizon
         X = np.empty((n, self.fns.nx))
         U = np.empty((n, self.fns.nu))
         x = x0
-        self.mpc.reset(0)
+        mpc.reset(0)
         for k in range(n):
-            u = self.mpc.solve(x, w[k : k + N] if oracle else None, slot=0)
+            u = mpc.solve(x, w[k : k + N] if oracle else None, slot=0)
             X[k], U[k] = x, u
             x = self.fns.step(x, u, w[k])
         if not np.isfinite(X).all():
@@ -89,7 +110,7 @@ class ClosedLoopRunner:
             raise NegativeCostError(
                 f"task.stage_cost must be >= 0, got {costs[k]!r} at x = {X[k].tolist()}, u = {U[k].tolist()}"
             )
-        return float(costs.sum())
+        return X, U, float(costs.sum())
 
     def run(self, index: int, seed: np.random.SeedSequence, W: DisturbanceSet) -> ScenarioResult:
         x0, w = sample_scenario(seed, self.task, W)

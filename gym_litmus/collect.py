@@ -26,7 +26,7 @@ from gym_litmus.errors import (
 from gym_litmus.knowledge import scenario_seed
 from gym_litmus.model import ControlTask
 from gym_litmus.mpc import MPC, SolverName, SolverStats
-from gym_litmus.progress import progress_bar
+from gym_litmus.progress import progress_bar, progress_scope
 from gym_litmus.type_aliases import Array
 from gym_litmus.wrapper import LitmusWrapper
 
@@ -142,7 +142,8 @@ def collect_trajectories(
     u_lb, u_ub = task.array("u_lb"), task.array("u_ub")
     half_range = (u_ub - u_lb) / 2
     nu = u_lb.shape[0]
-    mpc = MPC(env.model, task, solver=solver, jit=jit) if behaviour == "mpc" else None
+    with progress_scope(progress):  # a one-time C compile is announced where the bar would be
+        mpc = MPC(env.model, task, solver=solver, jit=jit) if behaviour == "mpc" else None
     kind = behaviour if isinstance(behaviour, str) else "policy"
     collected: list[Trajectory] = []
     bar = progress_bar(n_episodes, "collecting", progress)

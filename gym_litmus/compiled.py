@@ -28,11 +28,15 @@ only along the trajectory, which can bias J slightly. It is flagged only for fai
 
 from __future__ import annotations
 
+import hashlib
+import threading
+from collections import OrderedDict
+
 import casadi as ca
 import numpy as np
 
 from gym_litmus.errors import InvalidArgumentError
-from gym_litmus.jit import compile_function
+from gym_litmus.jit import cache_dir, compile_function, compiler
 from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.nlp import MPCProblem
 from gym_litmus.riccati import finite, riccati_qp
@@ -69,6 +73,9 @@ def sqp_step_function(
             from a constant plan needs more than the shifted previous plan does.
         fast_qp: Try the Riccati fast path before ``qrqp`` (no effect on the result).
         jit: Compile the QP data and fast path to C (:func:`gym_litmus.jit.compile_function`).
+
+    The step is built once per problem and options in a process, and shared after that
+    (see :func:`_step_key`).
     """
     for name, n in (("iterations", iterations), ("cold_iterations", cold_iterations)):
         if not (isinstance(n, int) and n >= 1):
@@ -76,6 +83,55 @@ def sqp_step_function(
     for name, v in (("tol", tol), ("step_tol", step_tol)):
         if not (np.isfinite(v) and v > 0):
             raise InvalidArgumentError(f"{name} must be positive, got {v!r}")
+    options = (iterations, tol, step_tol, cold_iterations, fast_qp, jit)
+    key = _step_key(prob, options)
+    with _STEPS_LOCK:
+        if key in _STEPS:
+            _STEPS.move_to_end(key)
+            return _STEPS[key]
+    step = _build_sqp_step(prob, iterations, tol, step_tol, cold_iterations=cold_iterations, fast_qp=fast_qp, jit=jit)
+    with _STEPS_LOCK:
+        _STEPS[key] = step
+        while len(_STEPS) > STEP_CACHE_SIZE:
+            _STEPS.popitem(last=False)
+    return step
+
+
+#: Built SQP steps kept per process (least recently used dropped first).
+STEP_CACHE_SIZE = 8
+_STEPS: OrderedDict[str, ca.Function] = OrderedDict()
+_STEPS_LOCK = threading.Lock()
+
+
+def _step_key(prob: MPCProblem, options: tuple[object, ...]) -> str:
+    """What :func:`sqp_step_function` builds from: the NLP's graph, its bounds, the options, and where C goes.
+
+    Building the step's graph (Hessian, Riccati sweep) takes 0.25 s for the cart pole,
+    serialising the NLP a few milliseconds, so every MPC of the same problem in one
+    process (collection, plant check, the report's figures) shares one step. A CasADi
+    Function is immutable, and each MPC calls it through buffers of its own. With
+    ``jit`` the cache folder and the compiler are part of the key, so a changed
+    ``$GYM_LITMUS_CACHE`` or ``$CC`` builds (and compiles) again.
+    """
+    h = hashlib.sha256(ca.Function("nlp", [prob.z, prob.p], [prob.f, prob.g]).serialize().encode())
+    for bounds in (prob.lbz, prob.ubz):
+        h.update(np.ascontiguousarray(bounds, dtype=float).tobytes())
+    where = (str(cache_dir()), compiler()) if options[-1] else None
+    h.update(repr((prob.fns.nx, prob.fns.nu, prob.fns.nw, prob.horizon, options, where)).encode())
+    return h.hexdigest()
+
+
+def _build_sqp_step(
+    prob: MPCProblem,
+    iterations: int,
+    tol: float,
+    step_tol: float,
+    *,
+    cold_iterations: int,
+    fast_qp: bool,
+    jit: bool,
+) -> ca.Function:
+    """:func:`sqp_step_function` without the cache (arguments validated there)."""
     fns = prob.fns
     nx, nu, nw, N, nz, ng = fns.nx, fns.nu, fns.nw, prob.horizon, prob.nz, prob.ng
     lam_g_sx, lam_x_sx = ca.SX.sym("lam_g", ng), ca.SX.sym("lam_x", nz)

@@ -37,6 +37,7 @@ __all__ = [
     "CorrectedModel",
     "RIDGE_GRID",
     "MEASUREMENT_NOISE_LAG1",
+    "MEASUREMENT_NOISE_MAX_R2",
     "lag1_autocorrelation",
     "process_share",
 ]
@@ -44,6 +45,12 @@ __all__ = [
 #: Lag-1 autocorrelation of the leftovers at or below which a state counts as measured with
 #: noise (pure measurement noise: -1/2; process noise: 0; equal parts of both: -1/3).
 MEASUREMENT_NOISE_LAG1 = -0.3
+#: Held-out R^2 above which a residual is not measurement noise, whatever its lag-1 value.
+#: White noise n on the measured state gives the residual n_{k+1} - A n_k; a regression on
+#: the measured x_k = x + n_k can at best predict the -A n_k half of it (A = I: R^2 = 1/2),
+#: never n_{k+1}. A fit that predicts more is learning a real effect (a parameter error
+#: driven by an exploration input can also have a negative lag-1 autocorrelation).
+MEASUREMENT_NOISE_MAX_R2 = 0.5
 #: Ridge weights tried, relative to the number of samples.
 RIDGE_GRID = tuple(float(v) for v in np.logspace(-8, 2, 11))
 
@@ -82,11 +89,18 @@ class ResidualFit:
     residual_std: tuple[float, ...]
     leftover_std: tuple[float, ...]
     lag1: tuple[float, ...] = ()
+    measured: tuple[bool, ...] = ()
 
     @property
     def measurement_noise(self) -> tuple[bool, ...]:
-        """Per state: whether its residual has the signature of measurement noise."""
-        return tuple(v <= MEASUREMENT_NOISE_LAG1 for v in self.lag1)
+        """Per state: whether its residual has the signature of measurement noise.
+
+        The lag-1 autocorrelation of what the fit leaves is at or below
+        :data:`MEASUREMENT_NOISE_LAG1`, the fit predicts at most
+        :data:`MEASUREMENT_NOISE_MAX_R2` of the residual on held-out episodes, and the
+        residual is more than round-off.
+        """
+        return self.measured or tuple(v <= MEASUREMENT_NOISE_LAG1 for v in self.lag1)
 
     @property
     def null(self) -> bool:
@@ -224,7 +238,8 @@ def fit_residual_model(
     # smooth error a positive value. A fit to it learns the noise of x_k (errors in
     # variables), which would make control worse: such a state gets no correction.
     lag1 = lag1_autocorrelation(R - Phi @ coef, data.episode)
-    measured = lag1 <= MEASUREMENT_NOISE_LAG1
+    tiny = r_std <= 1e-9 * np.maximum(np.abs(data.x_next).max(axis=0), 1.0)  # round-off is not noise
+    measured = (lag1 <= MEASUREMENT_NOISE_LAG1) & (r2 <= MEASUREMENT_NOISE_MAX_R2) & ~constant & ~tiny
     coef[:, measured] = 0.0
     leftover = R - Phi @ coef
     return ResidualFit(
@@ -241,6 +256,7 @@ def fit_residual_model(
         residual_std=tuple(float(v) for v in r_std),
         leftover_std=tuple(float(v) for v in leftover.std(axis=0)),
         lag1=tuple(float(v) for v in lag1),
+        measured=tuple(bool(v) for v in measured),
     )
 
 
@@ -261,7 +277,7 @@ def process_share(fit: ResidualFit) -> Array:
     """
     rho = np.asarray(fit.lag1)
     share = np.sqrt(np.clip(1.0 + 2.0 * np.minimum(rho, 0.0), 0.0, 1.0))
-    return np.where(rho <= MEASUREMENT_NOISE_LAG1, share, 1.0)
+    return np.where(np.asarray(fit.measurement_noise, dtype=bool), share, 1.0)
 
 
 class CorrectedModel:

@@ -25,6 +25,7 @@ __all__ = [
     "RecordingError",
     "CheckpointError",
     "ReportFormatError",
+    "MissingDependencyError",
     "TrainingAborted",
     "LitmusWarning",
     "Terminated",
@@ -73,6 +74,10 @@ class CheckpointError(LitmusError, OSError):
 
 class ReportFormatError(LitmusError, ValueError):
     """A serialised report is not valid: a missing field, a wrong type, a non-finite number."""
+
+
+class MissingDependencyError(LitmusError, ImportError):
+    """An optional package a feature needs is not installed; the message says how to install it."""
 
 
 class NonFiniteModelError(NonFiniteDataError):

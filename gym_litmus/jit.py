@@ -36,6 +36,7 @@ from types import ModuleType
 import casadi as ca
 
 from gym_litmus.errors import CompilationError, InvalidArgumentError
+from gym_litmus.progress import announce
 
 __all__ = ["cache_dir", "compile_function", "compiler", "resolve_jit"]
 
@@ -225,6 +226,8 @@ def _build(fn: ca.Function, code: str, cc: str, folder: Path, stem: str) -> None
             if target.exists():
                 _log.warning("the cached %s is not loaded (%s): compiling it again", target, problem)
             _log.info("compiling %s to C (%d instructions), once: cached in %s", name, fn.n_instructions(), folder)
+            # the log reaches only those who configured logging; a watcher of progress bars is told too
+            announce(f"gym_litmus: compiling {name} to C, once (a few seconds); cached in {folder}")
             if locked:
                 _sweep(folder, stem)
                 build = folder / f"{_BUILD}{stem}"

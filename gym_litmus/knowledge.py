@@ -22,7 +22,7 @@ from gym_litmus.identify import DisturbanceSet
 from gym_litmus.jit import resolve_jit
 from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.mpc import SolverName, SolverStats
-from gym_litmus.progress import progress_bar
+from gym_litmus.progress import progress_bar, progress_scope
 
 if TYPE_CHECKING:
     from gym_litmus.checkpoint import BatchStore
@@ -48,6 +48,8 @@ class KnowledgeAdvantage:
         nominal_cost: Mean ``J`` of the nominal MPC.
         oracle_cost: Mean ``J`` of the oracle MPC.
         solver: MPC solver counts over all closed loops.
+        deltas: Each scenario's delta, in scenario order (kappa is their mean; the
+            report's figures draw their histogram and the interval after each batch).
     """
 
     kappa: float
@@ -62,6 +64,7 @@ class KnowledgeAdvantage:
     nominal_cost: float
     oracle_cost: float
     solver: SolverStats
+    deltas: tuple[float, ...] = ()
 
     @classmethod
     def from_results(
@@ -83,7 +86,18 @@ class KnowledgeAdvantage:
             nominal_cost=float(np.mean([r.nominal_cost for r in results])),
             oracle_cost=float(np.mean([r.oracle_cost for r in results])),
             solver=solver,
+            deltas=tuple(float(d) for d in deltas),
         )
+
+
+def _kappa_postfix(results: list[ScenarioResult]) -> str:
+    """kappa so far with its 95 % interval, for the progress bar."""
+    deltas = np.array([r.delta for r in results])
+    kappa = float(deltas.mean())
+    if len(deltas) < 2:
+        return f"kappa {kappa:.3f}"
+    half = 1.96 * float(deltas.std(ddof=1)) / np.sqrt(len(deltas))
+    return f"kappa {kappa:.3f} (95% CI {kappa - half:.3f} to {kappa + half:.3f})"
 
 
 def scenario_seed(root: np.random.SeedSequence, index: int) -> np.random.SeedSequence:
@@ -144,7 +158,8 @@ def knowledge_advantage(
         executor: Any ``concurrent.futures.Executor`` (a process pool, Dask's
             ``Client.get_executor(pure=False)``, ...); each batch is split into one chunk
             per worker. ``None`` runs here.
-        progress: Progress bar over batches; ``None`` shows it only on a terminal.
+        progress: Progress bar (scenarios run, kappa and its interval); ``None`` shows it
+            only on a terminal.
         store: Where finished batches are kept (:class:`~gym_litmus.checkpoint.BatchStore`):
             a batch found there is not run again, a batch run is written there.
     """
@@ -172,7 +187,9 @@ def knowledge_advantage(
     stats: list[SolverStats] = []
     history: list[float] = []
     converged = False
-    bar = progress_bar(max_batches, "kappa batches", progress)
+    # No total: kappa usually converges long before max_batches, so a bar out of
+    # max_batches would never fill; it counts scenarios and shows kappa with its interval.
+    bar = progress_bar(None, "kappa", progress, unit="scenario")
 
     def submit(b: int) -> PendingScenarios:
         jobs = [(i, scenario_seed(root, i)) for i in range(b * batch_size, (b + 1) * batch_size)]
@@ -183,25 +200,27 @@ def knowledge_advantage(
     # With an executor the next batch is already running while this one is judged, so
     # workers never wait on the convergence test; its results are used only if needed.
     pending: dict[int, PendingScenarios] = {}
-    for b in range(max_batches):
-        saved = store.load(b) if store is not None else None
-        if saved is not None:
-            batch, st = saved
-        else:
-            current = pending.pop(b, None) or submit(b)
-            ahead = b + 1
-            if executor is not None and ahead < max_batches and not (store is not None and store.has(ahead)):
-                pending[ahead] = submit(ahead)
-            batch, st = current.result()
-            if store is not None:
-                store.save(b, batch, st)
-        results.extend(batch)
-        stats.append(st)
-        history.append(float(np.mean([r.delta for r in results])))
-        bar.update(1)
-        if b + 1 >= max(min_batches, 2) and abs(history[-1] - history[-2]) < tol:
-            converged = True
-            break
+    with progress_scope(progress):  # a one-time C compile in this process is announced beside the bar
+        for b in range(max_batches):
+            saved = store.load(b) if store is not None else None
+            if saved is not None:
+                batch, st = saved
+            else:
+                current = pending.pop(b, None) or submit(b)
+                ahead = b + 1
+                if executor is not None and ahead < max_batches and not (store is not None and store.has(ahead)):
+                    pending[ahead] = submit(ahead)
+                batch, st = current.result()
+                if store is not None:
+                    store.save(b, batch, st)
+            results.extend(batch)
+            stats.append(st)
+            history.append(float(np.mean([r.delta for r in results])))
+            bar.set_postfix_str(_kappa_postfix(results), refresh=False)  # drawn by the update
+            bar.update(len(batch))
+            if b + 1 >= max(min_batches, 2) and abs(history[-1] - history[-2]) < tol:
+                converged = True
+                break
     for rest in pending.values():
         rest.cancel()
     bar.close()

@@ -80,6 +80,10 @@ class Model:
     values of those are compared modulo 2 pi, so that an angle the env reports wrapped
     (through ``atan2``, say) while the model lets it run on past pi is not a 2 pi
     "disturbance".
+
+    Optional, for reports a person reads (:mod:`gym_litmus.names`): ``state_names`` and
+    ``input_names`` (one string per component) and ``state_units`` and ``input_units``
+    (``""`` for none); without them states are ``x0, x1, ...`` and inputs ``u0, ...``.
     """
 
     nx: int
@@ -274,7 +278,12 @@ class ControlTask:
             v = getattr(self, name)
             if v is None:
                 continue
-            arr = np.atleast_1d(np.asarray(v, dtype=float))
+            if isinstance(v, (str, bytes)) or any(isinstance(e, (str, bytes)) for e in np.ravel(np.asarray(v, object))):
+                raise InvalidTypeError(f"{name} must be numbers, got {v!r}")
+            try:
+                arr = np.atleast_1d(np.asarray(v, dtype=float))
+            except (TypeError, ValueError) as exc:
+                raise InvalidTypeError(f"{name} must be numbers, got {v!r}") from exc
             if arr.ndim != 1 or np.isnan(arr).any():
                 raise InvalidArgumentError(f"{name} must be a 1-D array without NaN, got {v!r}")
             object.__setattr__(self, name, tuple(arr.tolist()))

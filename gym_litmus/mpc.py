@@ -146,9 +146,10 @@ class MPC:
             "tol_pr": 1e-8,
             "tol_du": 1e-8,
         }
-        nlp = prob.nlp_dict()
-        self._ipopt = ca.nlpsol("mpc_ipopt", "ipopt", nlp, ipopt_opts)
-        self._primary = self._ipopt if self.solver_name == "ipopt" else ca.nlpsol("mpc_sqp", "sqpmethod", nlp, sqp_opts)
+        # Built on first use: the compiled step needs them only as fallbacks, and building
+        # both costs more than the rest of a cached MPC (35 of 60 ms for the cart pole).
+        self._nlpsol_options = {"ipopt": ipopt_opts, "sqpmethod": sqp_opts}
+        self._solvers: dict[str, ca.Function] = {}
         self._compiled = None
         if self.solver_name == "compiled":
             # One packed input and output: each numpy <-> CasADi conversion costs more than the arithmetic.
@@ -159,6 +160,24 @@ class MPC:
             )
         self._lbz, self._ubz, self._sx, self._su = prob.lbz, prob.ubz, prob.sx, prob.su
         self._ng, self._nz = prob.ng, prob.nz
+
+    def _nlpsol(self, plugin: str) -> ca.Function:
+        """CasADi's ``plugin`` (``"ipopt"`` or ``"sqpmethod"``) on this MPC's NLP, built on first use."""
+        if plugin not in self._solvers:
+            with SYMBOLIC_LOCK:  # may run in a thread pool's MPC
+                name = "mpc_ipopt" if plugin == "ipopt" else "mpc_sqp"
+                nlp = self.problem.nlp_dict()
+                self._solvers[plugin] = ca.nlpsol(name, plugin, nlp, self._nlpsol_options[plugin])
+        return self._solvers[plugin]
+
+    @property
+    def _ipopt(self) -> ca.Function:
+        return self._nlpsol("ipopt")
+
+    @property
+    def _primary(self) -> ca.Function:
+        """The solver of a stepwise solve, and of a compiled step that was flagged: IPOPT or sqpmethod."""
+        return self._nlpsol("ipopt" if self.solver_name == "ipopt" else "sqpmethod")
 
     # --- solving ------------------------------------------------------------------
     def reset(self, slot: int | None = None) -> None:
@@ -224,7 +243,7 @@ class MPC:
                 return out[:nu].copy()
             self._n_retried += 1  # flagged: solve the same NLP with sqpmethod (then IPOPT)
         sol, ok = self._call(self._primary, args)
-        if not ok and self._primary is not self._ipopt:
+        if not ok and self.solver_name != "ipopt":
             self._n_retried += 1
             sol, ok = self._call(self._ipopt, args)
         self._times.append(time.perf_counter() - t0)

@@ -25,6 +25,7 @@ from gym_litmus.mpc import SolverName
 from gym_litmus.sampling import W_SAMPLINGS
 
 __all__ = [
+    "ModelOptions",
     "CollectionOptions",
     "IdentificationOptions",
     "KappaOptions",
@@ -37,6 +38,7 @@ __all__ = [
 
 SOLVERS: tuple[str, ...] = get_args(SolverName)
 W_CENTERS: tuple[str, ...] = ("identified", "zero")
+IDENTIFY_KINDS: tuple[str, ...] = ("linear", "quadratic")
 
 
 def _int(name: str, value: object, low: int) -> None:
@@ -71,12 +73,35 @@ def _describe(value: object) -> object:
     """A JSON-ready stand-in for an option value (a callable by its qualified name)."""
     if value is None or isinstance(value, (bool, int, float, str)):
         return value
+    if isinstance(value, (tuple, list)):
+        return [_describe(v) for v in value]
     if isinstance(value, (numbers.Integral, numbers.Real)):
         return (
             float(value) if isinstance(value, numbers.Real) and not isinstance(value, numbers.Integral) else int(value)
         )
     name = getattr(value, "__qualname__", None) or type(value).__qualname__
     return f"<{getattr(value, '__module__', '?')}.{name}>"
+
+
+@dataclass(frozen=True)
+class ModelOptions:
+    """Where the model comes from: as given, calibrated (:func:`gym_litmus.calibrate`) or identified."""
+
+    calibrate: bool = False
+    calibrate_params: tuple[str, ...] | None = None
+    identify: str = "linear"
+
+    def __post_init__(self) -> None:
+        _flag("calibrate", self.calibrate)
+        if self.calibrate_params is not None:
+            if isinstance(self.calibrate_params, str) or not all(isinstance(p, str) for p in self.calibrate_params):
+                raise InvalidTypeError(
+                    f"calibrate_params must be a sequence of parameter names or None, got {self.calibrate_params!r}"
+                )
+            object.__setattr__(self, "calibrate_params", tuple(self.calibrate_params))
+            if not self.calibrate:
+                raise InvalidArgumentError("calibrate_params is given but calibrate is False; pass calibrate=True")
+        _choice("identify", self.identify, IDENTIFY_KINDS)
 
 
 @dataclass(frozen=True)
@@ -212,6 +237,9 @@ class ExecutionOptions:
             raise InvalidTypeError(
                 f"checkpoint must be a path (str or os.PathLike) or None, got {type(self.checkpoint).__name__}"
             )
+        if self.checkpoint is not None and not os.fspath(self.checkpoint).strip():
+            # "" would write the checkpoint's files into the working directory
+            raise InvalidArgumentError("checkpoint must name a directory, got an empty path")
 
     @property
     def workers(self) -> int:
@@ -227,6 +255,7 @@ class ExecutionOptions:
 class CheckOptions:
     """Every option of :func:`gym_litmus.check`, one group per stage."""
 
+    model: ModelOptions
     collection: CollectionOptions
     identification: IdentificationOptions
     kappa: KappaOptions
@@ -241,6 +270,7 @@ class CheckOptions:
         groups = {}
         for f in fields(cls):
             group_type = {
+                "model": ModelOptions,
                 "collection": CollectionOptions,
                 "identification": IdentificationOptions,
                 "kappa": KappaOptions,

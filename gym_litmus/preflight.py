@@ -32,6 +32,7 @@ from gym_litmus.errors import (
     NonFiniteModelError,
 )
 from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions, validate_model
+from gym_litmus.names import variable_names
 from gym_litmus.reset import InitialStateSetter, ResetFn, make_to_state
 from gym_litmus.type_aliases import Array, StateFn
 
@@ -158,7 +159,7 @@ def _picklable(model: ApproxModel, task: ControlTask) -> tuple[bool, str]:
     return True, ""
 
 
-def _env_dt(env: gym.Env[Any, Any]) -> float | None:
+def env_dt(env: gym.Env[Any, Any]) -> float | None:
     base = env.unwrapped
     for attr in ("dt", "tau"):
         try:
@@ -256,6 +257,7 @@ def check_model(
     task = resolve_task(model, task)
     fns = ModelFunctions(model)
     task.check_dimensions(fns.nx, fns.nu)
+    variable_names(model)  # state_names, input_names and units: one per component, before any work
     ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
     ss_fns, ss_env = ss.spawn(2)
     _check_functions(fns, task, np.random.default_rng(ss_fns))
@@ -287,9 +289,9 @@ def check_model(
             f"task input bounds [{u_lb.tolist()}, {u_ub.tolist()}] exceed the env's action space "
             f"[{env_lb.tolist()}, {env_ub.tolist()}]: the env will clip what the MPC plans"
         )
-    env_dt = _env_dt(env)
-    if env_dt is not None and abs(env_dt - float(model.dt)) > 0.01 * env_dt:
-        doubts.append(f"model.dt = {model.dt} but the env steps {env_dt} s per action")
+    step_dt = env_dt(env)
+    if step_dt is not None and abs(step_dt - float(model.dt)) > 0.01 * step_dt:
+        doubts.append(f"model.dt = {model.dt} but the env steps {step_dt} s per action")
 
     obs_space = env.observation_space
     if not isinstance(obs_space, gym.spaces.Box) and state_fn is None:
@@ -377,7 +379,7 @@ def check_model(
         n_transitions=len(Xa),
         prediction_rms=tuple(float(v) for v in pred_rms),
         step_rms=tuple(float(v) for v in step_rms),
-        env_dt=env_dt,
+        env_dt=step_dt,
         warnings=tuple(doubts),
         seconds=time.perf_counter() - t0,
     )

@@ -209,6 +209,32 @@ def check_identity(meta: dict[str, Any], model: ApproxModel, env: gym.Env[Any, A
             )
 
 
+def _check_states(wrapper: LitmusWrapper, trajectory: Trajectory, source: Path) -> None:
+    """Refuse a ``state_fn`` that maps the stored observations to other states than those stored.
+
+    New episodes would get their states from this ``state_fn`` and the stored ones keep
+    theirs: mixed, they would describe two different state vectors. A few rows per
+    episode suffice to tell.
+    """
+    space = wrapper.env.observation_space
+    rows = sorted({0, len(trajectory.observations) // 2, len(trajectory.observations) - 1})
+    for i in rows:
+        obs = (
+            gym.spaces.unflatten(space, trajectory.observations[i].astype(space.dtype or np.float64))
+            if not (isinstance(space, gym.spaces.Box))
+            else trajectory.observations[i].reshape(space.shape)
+        )
+        state = wrapper._to_state(obs, check_finite=False)
+        if state.shape != trajectory.states[i].shape or not np.allclose(
+            state, trajectory.states[i], rtol=1e-6, atol=1e-9
+        ):
+            raise RecordingError(
+                f"the state_fn of this wrapper maps the observations of {str(source)!r} to other states than the "
+                f"recorded ones (e.g. {state.tolist()} for {trajectory.states[i].tolist()}); load it with the "
+                "state_fn it was recorded with"
+            )
+
+
 def save_recording(wrapper: LitmusWrapper, path: str | os.PathLike[str]) -> Path:
     """Write the wrapper's finished episodes to ``path`` (Parquet); returns the path."""
     target = Path(path)
@@ -232,5 +258,7 @@ def load_recording(wrapper: LitmusWrapper, path: str | os.PathLike[str]) -> None
     for t in trajectories:
         if t.states.shape[1] != int(wrapper.model.nx) or t.actions.shape[1] != int(wrapper.model.nu):
             raise RecordingError(f"an episode of {str(source)!r} has states or actions of the wrong width")
+        _check_states(wrapper, t, source)
+    for t in trajectories:
         wrapper._keep(t)
     wrapper.collection_index = max(wrapper.collection_index, int(meta.get("collection_index", 0)))

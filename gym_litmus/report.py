@@ -23,6 +23,8 @@ import dataclasses
 import functools
 import json
 import math
+import os
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -30,12 +32,15 @@ from typing import Any, Literal, Union
 
 import pandas as pd
 
+from gym_litmus.calibration import CalibrationSummary
 from gym_litmus.correction import ResidualFit
 from gym_litmus.errors import ReportFormatError
+from gym_litmus.figure_data import FigureData
 from gym_litmus.identify import BoxConcentration, DisturbanceSet
 from gym_litmus.knowledge import KnowledgeAdvantage
 from gym_litmus.learnability import Learnability, ResidualColumn
 from gym_litmus.mpc import SolverStats
+from gym_litmus.names import VariableNames
 from gym_litmus.preflight import ModelCheck
 from gym_litmus.realisable import LearnableGain, PlantGain
 from gym_litmus.sanity import Sanity
@@ -43,7 +48,12 @@ from gym_litmus.type_aliases import Verdict
 
 __all__ = ["LitmusReport", "NON_FINITE_FIELDS", "SCHEMA_VERSION", "VERDICTS"]
 
-VERDICTS: tuple[Verdict, ...] = ("model-based-sufficient", "rl-unlikely-to-help", "rl-recommended")
+VERDICTS: tuple[Verdict, ...] = (
+    "model-based-sufficient",
+    "rl-unlikely-to-help",
+    "rl-recommended",
+    "model-based-sufficient-after-calibration",
+)
 
 #: The format :meth:`LitmusReport.to_dict` writes and :meth:`LitmusReport.from_dict` reads.
 #: Bump it whenever a field is added, removed, renamed or changes meaning.
@@ -68,6 +78,7 @@ NON_FINITE_FIELDS: frozenset[tuple[type, str]] = frozenset(
         (PlantGain, "true_ci_high"),
         (ResidualColumn, "t_stat"),
         (BoxConcentration, "tail_widening"),
+        (CalibrationSummary, "stderrs"),
     }
 )
 
@@ -87,6 +98,22 @@ def _to_json_value(value: Any) -> Any:
     if isinstance(value, (list, tuple)):
         return [_to_json_value(v) for v in value]
     return value
+
+
+# An indented JSON array holding only numbers (and null, true, false). The newline after
+# "[" is what indentation writes and what no JSON string holds, so no string is touched.
+_NUMBER_ARRAY = re.compile(r"\[\n[ \t\n\-+.,0-9eEnulltruefas]*\]")
+
+
+def _one_line(match: re.Match[str]) -> str:
+    return "[" + ", ".join(item.strip() for item in match.group(0)[1:-1].split(",")) + "]"
+
+
+def _pct(value: float) -> str:
+    """A fraction as a percentage, as the printed report writes it (``0 %``, never ``-0.0 %``)."""
+    from gym_litmus.describe import pct
+
+    return pct(value)
 
 
 def _fail(path: str, message: str) -> ReportFormatError:
@@ -307,6 +334,16 @@ class LitmusReport:
         learnable: ``kappa_learnable``: the learnt correction's gain on the model.
         irreducible: ``kappa_irreducible``: the paper's kappa on what the fit leaves.
         plant: The learnt correction's gain on the real env (the plant check).
+        figures: What the figures need beyond the numbers (a sample of the data, the
+            replayed closed loops, the names of states and inputs;
+            :class:`~gym_litmus.figure_data.FigureData`); left out of equality, so that
+            reports stay comparable.
+        calibration: The parameters ``check(..., calibrate=True)`` fitted
+            (:class:`~gym_litmus.calibration.CalibrationSummary`).
+        calibrated: The whole test again on the calibrated model, on the same data and
+            seeds; the verdict follows it.
+        model_source: ``"given"``, or how the model was identified when ``check()`` got
+            none (``"identified: linear least squares ..."``, :func:`gym_litmus.fit_model`).
     """
 
     knowledge: KnowledgeAdvantage
@@ -336,6 +373,10 @@ class LitmusReport:
     learnable: LearnableGain | None = None
     irreducible: KnowledgeAdvantage | None = None
     plant: PlantGain | None = None
+    figures: FigureData | None = field(default=None, compare=False)
+    calibration: CalibrationSummary | None = None
+    calibrated: LitmusReport | None = None
+    model_source: str = "given"
 
     # --- headline numbers ---------------------------------------------------------
     @property
@@ -410,7 +451,23 @@ class LitmusReport:
         Otherwise ``"rl-unlikely-to-help"`` when ``kappa_irreducible`` does: knowing
         the future would pay, but what is left after learning cannot be learnt. Otherwise
         ``"model-based-sufficient"``.
+
+        With a calibration (``check(..., calibrate=True)``) the test on the calibrated
+        model decides; when it says ``"model-based-sufficient"`` and the model as given
+        did not, the verdict is ``"model-based-sufficient-after-calibration"``: fit the
+        parameters (``report.calibration``) and use MPC. ``passed`` stays False then.
         """
+        if self.calibrated is not None:
+            # the calibrated model explains the same data better, so its test decides
+            after = self.calibrated.verdict
+            if after == "model-based-sufficient" and self.uncalibrated_verdict != "model-based-sufficient":
+                return "model-based-sufficient-after-calibration"
+            return after
+        return self.uncalibrated_verdict
+
+    @property
+    def uncalibrated_verdict(self) -> Verdict:
+        """The verdict on the model as given (without ``check(..., calibrate=True)``'s second test)."""
         realisable = self.realisable_gain
         if realisable is None or self.irreducible is None:
             return self.paper_verdict
@@ -423,16 +480,31 @@ class LitmusReport:
     @property
     def explanation(self) -> str:
         """One plain sentence on which figure the verdict follows, and why."""
+        if self.calibration is not None and self.calibrated is not None:
+            fitted = self.calibration.describe()
+            if self.verdict == "model-based-sufficient-after-calibration":
+                return (
+                    f"Model-based control is sufficient after calibration: fit {fitted} and use MPC. The model as "
+                    f"given left a gap ({self.uncalibrated_verdict}); with these parameters it does not. "
+                    + self.calibrated.explanation
+                )
+            moved = f"kappa went from {_pct(self.kappa)} to {_pct(self.calibrated.kappa)}"
+            before, after = self.realisable_gain, self.calibrated.realisable_gain
+            if before is not None and after is not None:
+                moved = f"what learning can realise went from {_pct(before)} to {_pct(after)}, " + moved
+            return (
+                f"The test was repeated with calibrated parameters ({fitted}): {moved}. " + self.calibrated.explanation
+            )
         if self.realisable_gain is None:
             return (
-                f"An MPC that knew every future disturbance would cut the cost by {self.kappa:.1%} (the paper's "
+                f"An MPC that knew every future disturbance would cut the cost by {_pct(self.kappa)} (the paper's "
                 "kappa); the verdict is the paper's."
             )
         where = "on the real env" if self.plant is not None else "on the model"
-        learnt = f"a correction learnt from the recorded data cuts the cost by {self.realisable_gain:.1%} {where}" + (
-            f" (95 % CI {self.plant.ci_low:.1%} to {self.plant.ci_high:.1%})" if self.plant is not None else ""
+        learnt = f"a correction learnt from the recorded data cuts the cost by {_pct(self.realisable_gain)} {where}" + (
+            f" (95 % CI {_pct(self.plant.ci_low)} to {_pct(self.plant.ci_high)})" if self.plant is not None else ""
         )
-        paper = f"the paper's kappa, which prices perfect knowledge of i.i.d. draws from W, is {self.kappa:.1%}"
+        paper = f"the paper's kappa, which prices perfect knowledge of i.i.d. draws from W, is {_pct(self.kappa)}"
         if self.paper_verdict != self.verdict:
             return (
                 f"The verdict follows what learning can realise: {learnt}, while {paper}; believe the measured "
@@ -475,12 +547,15 @@ class LitmusReport:
     def to_json(self, **kwargs: Any) -> str:
         """Strict JSON text (no ``NaN``/``Infinity`` literals); ``kwargs`` go to :func:`json.dumps`.
 
-        ``indent=2`` is the default; ``allow_nan`` is always False (:meth:`to_dict` has
-        already written the non-finite floats as strings).
+        ``indent=2`` is the default, with each array of numbers on one line;
+        ``allow_nan`` is always False (:meth:`to_dict` has already written the
+        non-finite floats as strings).
         """
         kwargs.setdefault("indent", 2)
         kwargs["allow_nan"] = False
-        return json.dumps(self.to_dict(), **kwargs)
+        text = json.dumps(self.to_dict(), **kwargs)
+        # an indented array of numbers takes a line per number: the figures' samples would fill 20,000 lines
+        return text if kwargs["indent"] is None else _NUMBER_ARRAY.sub(_one_line, text)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> LitmusReport:
@@ -586,71 +661,63 @@ class LitmusReport:
             ]
         )
 
-    def _realisable_lines(self) -> list[str]:
-        out = []
-        if self.learnable is not None and self.correction is not None:
-            r2 = ", ".join(f"x{j} {v:.2f}" for j, v in enumerate(self.correction.cv_r2))
-            out.append(
-                f"  learnable       kappa_learnable {self.learnable.kappa:.4f} [{self.learnable.ci_low:.4f}, "
-                f"{self.learnable.ci_high:.4f}] ({self.learnable.n_scenarios} scenarios); residual fit CV R^2 {r2}"
-            )
-        if self.irreducible is not None:
-            irr = self.irreducible
-            out.append(
-                f"  irreducible     kappa_irreducible {irr.kappa:.4f} [{irr.ci_low:.4f}, {irr.ci_high:.4f}] "
-                f"({irr.n_scenarios} scenarios, {self.irreducible_sampling} draws): the paper's kappa on what "
-                "the fit leaves"
-            )
-        if self.plant is not None:
-            p = self.plant
-            out.append(
-                f"  plant check     gain {p.gain:.4f} [{p.ci_low:.4f}, {p.ci_high:.4f}] on the real env, "
-                f"J nominal {p.nominal_cost:.4g} / learnt {p.learnt_cost:.4g} over {p.n_episodes} episodes each"
-                + (
-                    ""
-                    if p.true_gain is None
-                    else f"; the true model's MPC gains {p.true_gain:.4f} [{p.true_ci_low:.4f}, {p.true_ci_high:.4f}]"
-                )
-            )
-        return out
+    # --- in words, in figures, in HTML ----------------------------------------------
+    @property
+    def names(self) -> VariableNames:
+        """What to call the states and inputs, with their units (the model's, else ``x0, ...``, ``u0, ...``)."""
+        if self.figures is not None:
+            return self.figures.names
+        nx = self.model_check.nx if self.model_check is not None else len(self.learnability.columns)
+        nu = self.model_check.nu if self.model_check is not None else 0
+        return VariableNames.default(nx, nu)
+
+    @property
+    def headline(self) -> str:
+        """Two or three plain sentences: the verdict, what it means, and the number behind it."""
+        from gym_litmus.describe import opening
+
+        return opening(self)
+
+    def plot(self, kind: str, ax: Any = None) -> Any:
+        """One figure of the report, a matplotlib ``Figure`` (:func:`gym_litmus.plots.plot`).
+
+        Args:
+            kind: ``"closed_loops"``, ``"kappa"``, ``"disturbances"`` or ``"residuals"``
+                (:data:`gym_litmus.plots.PLOT_KINDS`).
+            ax: A matplotlib Axes whose place the figure's panels take; ``None`` for a
+                new figure.
+
+        Raises:
+            InvalidArgumentError: An unknown ``kind``, or a report without figure data.
+            MissingDependencyError: matplotlib is missing (``pip install gym-litmus[plot]``).
+        """
+        from gym_litmus.plots import plot
+
+        return plot(self, kind, ax)
+
+    def to_html(self, path: str | os.PathLike[str] | None = None) -> str:
+        """A self-contained HTML page of the report: words, figures (embedded PNG), settings, versions.
+
+        Args:
+            path: Where to write it (UTF-8); ``None`` only returns it.
+
+        Returns:
+            The HTML text.
+
+        Raises:
+            MissingDependencyError: matplotlib is missing (``pip install gym-litmus[plot]``).
+        """
+        from gym_litmus.html_report import write_html
+
+        return write_html([self], path)
+
+    def _repr_html_(self) -> str:
+        """What a Jupyter notebook shows: the HTML report (without figures where matplotlib is missing)."""
+        from gym_litmus.html_report import report_fragment
+
+        return report_fragment(self, figures="if-available")
 
     def __str__(self) -> str:
-        k, lr = self.knowledge, self.learnability
-        bias = [c for c in lr.columns if c.biased]
-        bias_txt = (
-            ", ".join(
-                f"r[{c.index}] mean {c.mean:.3g} "
-                + ("(deterministic)" if c.t_stat is None else f"(varies; t = {c.t_stat:.3g})")
-                for c in bias
-            )
-            or "none"
-        )
-        kinds = " ".join(f"r[{c.index}]:{c.kind}" for c in lr.columns)
-        w = ", ".join(f"[{lo:.4g}, {hi:.4g}]" for lo, hi in zip(self.W.lower, self.W.upper, strict=True))
-        t = self.timings
-        lines = [
-            f"LitmusReport{f' for {self.env_id}' if self.env_id else ''}",
-            f"  verdict         {self.verdict}  (passed={self.passed}; the paper's verdict: {self.paper_verdict})",
-            f"  why             {self.explanation}",
-            *self._realisable_lines(),
-            f"  kappa (paper)   {k.kappa:.4f}  95% CI [{k.ci_low:.4f}, {k.ci_high:.4f}]  "
-            f"threshold {self.kappa_threshold}",
-            f"                  {k.n_scenarios} scenarios, converged={k.converged}, "
-            f"mean J nominal {k.nominal_cost:.4g} / oracle {k.oracle_cost:.4g}, delta<0 in {k.n_negative}",
-            f"  rho (paper)     {lr.rho:.4f}  null {lr.rho_null:.4f} (q95 {lr.rho_null_q95:.4f}, p={lr.p_value:.3g}), "
-            f"excess threshold {lr.rho_threshold}; naive rho {lr.naive_rho:.4f}",
-            f"  residuals       ({lr.residuals}) {kinds}",
-            f"  bias            {bias_txt}",
-            f"  learnable       {lr.learnable}",
-            f"  W ({self.w_center}{f', quantile {self.w_quantile:g}' if self.w_quantile else ''})  {w}"
-            + (f"  (contains {self.w_conformance:.1%} of the transitions)" if self.w_quantile else ""),
-            f"  data            {self.n_trajectories} trajectories, {self.n_samples} transitions, "
-            f"X0 starts={self.initial_states_from_x0} (reset method {self.reset_method})",
-            f"  MPC solves      {k.solver.n_solves} (median {k.solver.median_solve_ms:.3f} ms, "
-            f"{k.solver.n_retried} retried by a fallback solver, {k.solver.n_failed} failed; "
-            f"{k.solver.n_general_qp} QPs off the Riccati path; compiled C={self.jit})",
-            "  time            " + ", ".join(f"{name} {sec:.1f}s" for name, sec in t.items()),
-            f"  seed            {self.seed}",
-        ]
-        lines[3:3] = [f"  WARNING         {msg}" for msg in self.warnings]
-        return "\n".join(lines)
+        from gym_litmus.describe import text
+
+        return text(self)

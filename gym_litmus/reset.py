@@ -29,7 +29,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from gym_litmus.errors import InvalidTypeError
+from gym_litmus.errors import InvalidArgumentError, InvalidTypeError
 from gym_litmus.type_aliases import Array, StateFn
 
 __all__ = ["ResetFn", "RESET_METHODS", "InitialStateSetter", "state_tolerance"]
@@ -188,7 +188,10 @@ class InitialStateSetter:
             if method == "options":
                 new_obs = obs
             elif method == "reset_fn":
-                new_obs = self.reset_fn(env, x0.copy())  # type: ignore[misc]
+                try:
+                    new_obs = self.reset_fn(env, x0.copy())  # type: ignore[misc]
+                except Exception as exc:  # the user's hook: say whose it is
+                    raise InvalidArgumentError(f"reset_fn raised {exc!r} for x0 = {x0.tolist()}") from exc
             else:
                 new_obs = _CONVENTIONS[method](env, x0, obs)
             if new_obs is not None and self._matches(new_obs, x0, dtype):

@@ -15,7 +15,6 @@ import gymnasium as gym
 import numpy as np
 
 from gym_litmus.collect import CollectionSummary
-from gym_litmus.correction import MEASUREMENT_NOISE_LAG1
 from gym_litmus.data import Trajectory
 from gym_litmus.identify import Identification
 from gym_litmus.model import ControlTask
@@ -100,6 +99,7 @@ def assess_sanity(
     plant_cost_per_step: float | None = None,
     n_terminated: int = 0,
     lag1: Sequence[float] = (),
+    measurement_noise: Sequence[bool] = (),
 ) -> Sanity:
     """Compute the sanity figures and their warnings.
 
@@ -118,6 +118,8 @@ def assess_sanity(
         n_terminated: Plant-check episodes the env ended early.
         lag1: Per state, the lag-1 autocorrelation of what the residual fit leaves
             (:func:`gym_litmus.correction.lag1_autocorrelation`).
+        measurement_noise: Per state, whether the fit judged it measured with noise
+            (:attr:`gym_litmus.correction.ResidualFit.measurement_noise`).
     """
     doubts: list[str] = []
     n_out, dist = _outside_x0(used, task, observation_dtype(env))
@@ -171,7 +173,7 @@ def assess_sanity(
                 f"{plant_cost_per_step:.4g} it costs on the real env from the same X0 (plant check){culprit}: "
                 "the paper's kappa prices disturbances the plant does not have (or lacks ones it has)"
             )
-    noisy = [j for j, v in enumerate(lag1) if v <= MEASUREMENT_NOISE_LAG1]
+    noisy = [j for j, flagged in enumerate(measurement_noise) if flagged]
     if noisy:
         doubts.append(
             "the residuals of "

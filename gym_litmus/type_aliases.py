@@ -20,7 +20,9 @@ StageCost = Callable[[Symbolic, Symbolic], Symbolic]
 TerminalCost = Callable[[Symbolic], Symbolic]
 #: Map from an env observation to the model state.
 StateFn = Callable[[np.ndarray], np.ndarray]
-#: The three verdicts of the litmus test.
-Verdict = Literal["model-based-sufficient", "rl-unlikely-to-help", "rl-recommended"]
+#: The verdicts of the litmus test; the fourth only with ``check(..., calibrate=True)``.
+Verdict = Literal[
+    "model-based-sufficient", "rl-unlikely-to-help", "rl-recommended", "model-based-sufficient-after-calibration"
+]
 #: How the centre of the identified disturbance box is chosen.
 WCenter = Literal["identified", "zero"]

@@ -9,9 +9,10 @@ when :func:`validate` is called.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any, SupportsFloat
 
@@ -24,6 +25,7 @@ from gym_litmus.envspec import remake_env
 from gym_litmus.errors import InvalidArgumentError, InvalidModelError
 from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.mpc import MPC
+from gym_litmus.progress import showing
 from gym_litmus.reset import InitialStateSetter, ResetFn, make_to_state
 from gym_litmus.type_aliases import Array, StateFn
 
@@ -173,6 +175,8 @@ def validate(
     curve_points: int = 5,
     eval_env: gym.Env[Any, Any] | None = None,
     reset_fn: ResetFn | None = None,
+    progress: bool | None = None,
+    torch_threads: int | None = 1,
 ) -> ValidationResult:
     """Train an SB3 agent on ``env`` for a bounded budget and compare it with the nominal MPC.
 
@@ -193,7 +197,23 @@ def validate(
         reset_fn: ``reset_fn(env, x0) -> observation`` for an env that ignores
             ``reset(options={"initial_state": x0})`` (see :mod:`gym_litmus.reset`);
             evaluation episodes start from the same X0 draws for RL and MPC.
+        progress: SB3's own progress bar over each training chunk (it needs ``tqdm`` and
+            ``rich``; without them there is none); ``None`` (default) shows it only on a
+            terminal, as gym_litmus's bars do.
+        torch_threads: Threads torch may use while this trains and evaluates (restored
+            afterwards): 1 by default, because small SB3 networks on a machine whose
+            cores are busy run several times slower with more; ``None`` leaves torch's
+            setting alone.
+
+    Raises:
+        InvalidArgumentError: A budget or count is not a positive int, ``algo`` names no
+            SB3 algorithm, or ``torch_threads`` is neither None nor a positive int.
+        InvalidModelError: No model, or no control task.
     """
+    if torch_threads is not None and (
+        isinstance(torch_threads, bool) or not isinstance(torch_threads, (int, np.integer)) or torch_threads < 1
+    ):
+        raise InvalidArgumentError(f"torch_threads must be None or an int >= 1, got {torch_threads!r}")
     if model is None:
         model = getattr(env.unwrapped, "approx_model", None)
         if model is None:
@@ -204,6 +224,68 @@ def validate(
     for name, v in (("total_timesteps", total_timesteps), ("n_eval", n_eval), ("curve_points", curve_points)):
         if not (isinstance(v, (int, np.integer)) and v >= 1):
             raise InvalidArgumentError(f"{name} must be an int >= 1, got {v!r}")
+    with _torch_threads(torch_threads):
+        return _validate(
+            env,
+            model,
+            task,
+            algo,
+            total_timesteps,
+            n_eval,
+            seed,
+            state_fn,
+            algo_kwargs,
+            curve_points,
+            eval_env,
+            reset_fn,
+            showing(progress),
+        )
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int | None) -> Iterator[None]:
+    """torch limited to ``n`` threads inside the block (the previous count restored after it); None: untouched."""
+    if n is None:
+        yield
+        return
+    import torch  # SB3 needs it anyway
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _sb3_progress_bar(wanted: bool) -> bool:
+    """Whether SB3's progress bar can be shown: wanted, and its tqdm and rich are importable."""
+    if not wanted:
+        return False
+    try:
+        import rich  # noqa: F401
+        import tqdm  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _validate(
+    env: gym.Env[Any, Any],
+    model: ApproxModel,
+    task: ControlTask,
+    algo: str | type,
+    total_timesteps: int,
+    n_eval: int,
+    seed: int,
+    state_fn: StateFn | None,
+    algo_kwargs: dict[str, Any] | None,
+    curve_points: int,
+    eval_env: gym.Env[Any, Any] | None,
+    reset_fn: ResetFn | None,
+    progress: bool,
+) -> ValidationResult:
+    """:func:`validate` after its argument checks, with torch's threads set."""
     if eval_env is None:
         eval_env = remake_env(env.spec, instead="eval_env=")
     fns = ModelFunctions(model)
@@ -233,9 +315,10 @@ def validate(
     curve: list[tuple[int, float]] = []
     chunk = max(1, total_timesteps // curve_points)
     train_seconds = 0.0
+    bar = _sb3_progress_bar(progress)
     while agent.num_timesteps < total_timesteps:
         t0 = time.perf_counter()
-        agent.learn(min(chunk, total_timesteps - agent.num_timesteps), reset_num_timesteps=False)
+        agent.learn(min(chunk, total_timesteps - agent.num_timesteps), reset_num_timesteps=False, progress_bar=bar)
         train_seconds += time.perf_counter() - t0
         costs = score(lambda obs: agent.predict(obs, deterministic=True)[0])
         curve.append((int(agent.num_timesteps), float(np.mean(costs))))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, SupportsFloat
 
@@ -11,7 +12,13 @@ import numpy as np
 import pandas as pd
 
 from gym_litmus.data import Trajectory, Transitions, trajectories_to_frame
-from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, InvalidTypeError, NonFiniteDataError
+from gym_litmus.errors import (
+    DimensionMismatchError,
+    InvalidArgumentError,
+    InvalidTypeError,
+    LitmusWarning,
+    NonFiniteDataError,
+)
 from gym_litmus.model import ApproxModel, validate_model
 from gym_litmus.reset import InitialStateSetter, ResetFn
 from gym_litmus.type_aliases import Array, StateFn
@@ -120,7 +127,12 @@ class LitmusWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructor
         return np.asarray(gym.spaces.flatten(self.env.observation_space, obs), dtype=np.float64).ravel()
 
     def _to_state(self, obs: Any, check_finite: bool = True) -> np.ndarray:
-        state = np.asarray(self.state_fn(obs) if self.state_fn is not None else obs, dtype=np.float64).ravel()
+        try:
+            raw = self.state_fn(obs) if self.state_fn is not None else obs
+            state = np.asarray(raw, dtype=np.float64).ravel()
+        except (TypeError, ValueError, IndexError, KeyError, ArithmeticError, AttributeError) as exc:
+            what = "state_fn raised" if self.state_fn is not None else "the observation is not numeric:"
+            raise InvalidArgumentError(f"{what} {exc!r} on the observation {obs!r}") from exc
         if check_finite and not np.isfinite(state).all():
             raise NonFiniteDataError(
                 f"observation has a non-finite value at step {len(self._actions)} of episode "
@@ -145,6 +157,9 @@ class LitmusWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructor
         Returns:
             ``(observation, info, started_from_x0)``.
         """
+        x0 = np.asarray(x0, dtype=np.float64).ravel()
+        if x0.shape != (int(self.model.nx),):
+            raise DimensionMismatchError(f"x0 has {x0.size} values, expected model.nx = {self.model.nx}")
         self._finish_episode(terminated=False, truncated=False)
         obs, info, ok = self.initial_state_setter.reset(self.env, x0, seed=seed)
         self._start_episode(obs)
@@ -227,10 +242,89 @@ class LitmusWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructor
         self.trajectories.clear()
         self._discard_episode()
 
+    def add_episode(
+        self,
+        observations: Any,
+        actions: Any,
+        rewards: Any = None,
+        *,
+        terminated: bool = False,
+        truncated: bool = False,
+    ) -> Trajectory:
+        """Add an episode recorded elsewhere (a Minari dataset's episode, a log file, ...).
+
+        Example (a Minari dataset of the same env)::
+
+            for ep in dataset.iterate_episodes():
+                wrapper.add_episode(ep.observations, ep.actions, ep.rewards,
+                                    terminated=bool(ep.terminations[-1]), truncated=bool(ep.truncations[-1]))
+
+        Args:
+            observations: ``T + 1`` observations as the env returns them, stacked: an
+                array with a leading time axis, or for a Dict space a dict of such arrays.
+            actions: ``T`` actions, shape ``(T, nu)``.
+            rewards: ``T`` rewards (zeros if ``None``).
+            terminated: Whether the episode ended with ``terminated=True``.
+            truncated: Whether it ended with ``truncated=True``.
+
+        Returns:
+            The :class:`~gym_litmus.data.Trajectory` added (its states come from ``state_fn``).
+
+        Raises:
+            DimensionMismatchError: The lengths or widths do not fit the model and the spaces.
+            NonFiniteDataError: A value is NaN or infinite.
+        """
+        if isinstance(observations, dict):
+            lengths = {len(v) for v in observations.values()}
+            if len(lengths) != 1:
+                raise DimensionMismatchError(f"the observation arrays have different lengths {sorted(lengths)}")
+            rows = [{k: np.asarray(v[i]) for k, v in observations.items()} for i in range(lengths.pop())]
+        else:
+            rows = list(np.asarray(observations))
+        a = np.asarray(actions, dtype=np.float64).reshape(len(actions), -1) if len(actions) else np.zeros((0, 1))
+        if len(rows) != len(a) + 1 or len(a) == 0:
+            raise DimensionMismatchError(
+                f"an episode needs T >= 1 actions and T + 1 observations, got {len(a)} and {len(rows)}"
+            )
+        if a.shape[1] != int(self.model.nu):
+            raise DimensionMismatchError(f"actions have width {a.shape[1]}, expected model.nu = {self.model.nu}")
+        for name, flag in (("terminated", terminated), ("truncated", truncated)):
+            if not isinstance(flag, (bool, np.bool_)):
+                raise InvalidTypeError(f"{name} must be a bool, got {type(flag).__name__} {flag!r}")
+        r = np.zeros(len(a)) if rewards is None else np.asarray(rewards, dtype=np.float64).ravel()
+        if r.shape != (len(a),):
+            raise DimensionMismatchError(f"rewards have shape {r.shape}, expected ({len(a)},)")
+        if not (np.isfinite(a).all() and np.isfinite(r).all()):
+            raise NonFiniteDataError("the episode's actions or rewards have a non-finite value")
+        states = np.stack([self._to_state(o) for o in rows])
+        if states.shape[1] != int(self.model.nx):
+            raise DimensionMismatchError(f"states have width {states.shape[1]}, expected model.nx = {self.model.nx}")
+        trajectory = Trajectory(
+            observations=np.stack([self._flat_obs(o) for o in rows]),
+            states=states,
+            actions=a,
+            rewards=r,
+            terminated=bool(terminated),
+            truncated=bool(truncated),
+        )
+        self._keep(trajectory)
+        return trajectory
+
     def save(self, path: str | os.PathLike[str]) -> Path:
-        """Write the finished episodes to ``path`` (a Parquet file, :mod:`gym_litmus.recording`)."""
+        """Write the finished episodes to ``path`` (a Parquet file, :mod:`gym_litmus.recording`).
+
+        An episode still in progress is not written (it ends at the next ``reset``, or when
+        ``check()`` starts): a warning says so, since ``check()`` on this wrapper would use it.
+        """
         from gym_litmus.recording import save_recording
 
+        if self._actions:
+            warnings.warn(
+                f"the episode in progress ({len(self._actions)} steps) is not saved: only finished episodes are; "
+                "reset the env first to end it (check() ends it and uses it)",
+                LitmusWarning,
+                stacklevel=2,
+            )
         return save_recording(self, path)
 
     @classmethod

@@ -197,3 +197,14 @@ def double_integrator_ode_model():
     from conftest import DoubleIntegrator
 
     return gym_litmus.ODEModel(double_integrator_ode, 2, 1, 2, 0.1, method="rk4", task=DoubleIntegrator().task)
+
+
+class LightPendulumModel(PendulumModel):
+    """Pendulum-v1 modelled with half its mass: the input acts twice as strongly as in the plant."""
+
+    def f(self, x, u, w):
+        thdot = x[1] + (3 * PENDULUM_G / 2 * ca.sin(x[0]) + 6.0 * u[0]) * self.dt
+        return ca.vertcat(x[0] + thdot * self.dt, thdot) + w
+
+    def __reduce__(self):
+        return (LightPendulumModel, ())

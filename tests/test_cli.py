@@ -11,27 +11,12 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import pandas as pd
 import pytest
+from _fakes import FakeReport
 
 import gym_litmus
 from gym_litmus import cli
 from gym_litmus.errors import InvalidArgumentError
-
-COLUMNS = [c for c in cli.SUMMARY_COLUMNS if c != "scenario"] + ["env_id"]
-
-
-class FakeReport:
-    """Just enough of a LitmusReport for the CLI to print and save it."""
-
-    def __str__(self) -> str:
-        return "FakeReport"
-
-    def to_frame(self) -> pd.DataFrame:
-        return pd.DataFrame([{c: 0 for c in COLUMNS}])
-
-    def to_json(self) -> str:
-        return json.dumps({"fake": True})
 
 
 @pytest.fixture

@@ -63,3 +63,20 @@ def test_own_wrapper_gate_example_tests_the_wrapped_env(tmp_path):
     plain, pushed = rows["registered env"], next(r for k, r in rows.items() if k.startswith("with ConstantPush"))
     assert plain["kappa"] < 1e-6 < pushed["kappa"]  # the gate saw the push the model does not know
     assert "'ConstantPush'" in out and "bias: x1" in out
+
+
+@pytest.mark.filterwarnings("ignore")
+def test_calibrate_example_fits_the_constants_and_checks_again(tmp_path):
+    out = run_example("calibrate.py", tmp_path)
+    assert out.count("LitmusReport") == 2  # before and after calibration
+    assert "before -> after" in out and "Calibration of 3 parameter(s)" in out
+    for name in ("cartpole_before.json", "cartpole_after.json"):
+        gym_litmus.LitmusReport.from_json((tmp_path / name).read_text())
+    both = gym_litmus.LitmusReport.from_json((tmp_path / "cartpole_calibrate_true.json").read_text())
+    assert both.calibration is not None and both.calibrated is not None  # check(..., calibrate=True) ran twice
+    res = json.loads((tmp_path / "calibration.json").read_text())
+    assert set(res["cartpole"]["calibration"]["params"]) == {"m_cart", "m_pole", "half_length"}
+    if "pointmaze" in res:  # gymnasium-robotics installed
+        got, exact = res["pointmaze"]["calibration"]["params"], res["pointmaze"]["mujoco_discrete"]
+        assert got["gain"] == pytest.approx(exact["gain"], rel=1e-6)
+        assert got["damping"] == pytest.approx(exact["damping"], rel=1e-6)

@@ -304,3 +304,84 @@ def test_every_deliberate_error_is_a_litmus_error():
         if bare.search(line)
     ]
     assert not found, found
+
+
+class EndsEarly(gym.Wrapper):
+    """Terminates every episode after a few steps, so the data budget is known only after collection."""
+
+    def __init__(self, env, after):
+        super().__init__(env)
+        self.after, self.k = after, 0
+
+    def reset(self, **kwargs):
+        self.k = 0
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        self.k += 1
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, terminated or self.k >= self.after, truncated, info
+
+
+def test_episodes_that_end_early_give_a_no_data_error_with_the_minimum(model):
+    env = EndsEarly(gym.make("gym_litmus/CartPole-v0", scenario="velocity-noise"), after=5)
+    wrapper = LitmusWrapper(env, model)
+    with pytest.raises(errors.NoDataError, match=r"hold 15 transitions.*at least 42"):
+        gym_litmus.check(wrapper, task=model.task.replace(n_steps=20), n_trajectories=3, **QUICK)
+    assert len(wrapper.trajectories) == 3  # the recorded episodes stay for a second call with more
+
+
+def test_user_hooks_that_raise_are_typed_errors_naming_the_hook(model):
+    env = gym.make("gym_litmus/CartPole-v0", scenario="velocity-noise")
+    with pytest.raises(errors.InvalidArgumentError, match="state_fn raised ZeroDivisionError"):
+        gym_litmus.check(env, model, task=model.task.replace(n_steps=20), state_fn=lambda o: 1 / 0, **QUICK)
+
+    def broken_reset(env, x0):
+        raise RuntimeError("cannot place the cart")
+
+    class IgnoresOptions(gym.Wrapper):
+        def reset(self, **kwargs):
+            kwargs.pop("options", None)
+            return self.env.reset(**kwargs)
+
+    wrapper = LitmusWrapper(IgnoresOptions(env), model, reset_fn=broken_reset)
+    wrapper.initial_state_setter.method = "reset_fn"  # as after a first success: the hook is the way
+    with pytest.raises(errors.InvalidArgumentError, match="reset_fn raised RuntimeError"):
+        wrapper.reset_to(np.zeros(4), seed=0)
+
+
+@pytest.mark.parametrize(
+    "call, error, text",
+    [
+        (lambda w: w.reset_to([0.1, 0.2, 0.3]), errors.DimensionMismatchError, "x0 has 3 values"),
+        (
+            lambda w: w.add_episode(np.zeros((3, 4)), np.zeros((2, 1)), terminated="no"),
+            errors.InvalidTypeError,
+            "terminated must be a bool",
+        ),
+    ],
+    ids=["reset_to-length", "add_episode-flag"],
+)
+def test_wrapper_calls_refuse_bad_input(model, call, error, text):
+    wrapper = LitmusWrapper(gym.make("gym_litmus/CartPole-v0", scenario="velocity-noise"), model)
+    with pytest.raises(error, match=text):
+        call(wrapper)
+    assert not wrapper.trajectories
+
+
+@pytest.mark.parametrize("bound", ["-2", ["a"], [["1"]]], ids=["string", "list-of-string", "nested-string"])
+def test_task_bounds_given_as_strings_are_refused(model, bound):
+    with pytest.raises(errors.InvalidTypeError, match="u_lb must be numbers"):
+        model.task.replace(u_lb=bound)
+
+
+def test_an_empty_checkpoint_path_is_refused(env, model):
+    with pytest.raises(errors.InvalidArgumentError, match="checkpoint must name a directory"):
+        gym_litmus.check(env, model, task=model.task.replace(n_steps=20), checkpoint="", **QUICK)
+    assert env.n_steps == 0
+
+
+@pytest.mark.parametrize("thing", ["CartPole-v1", None, 3], ids=["a-string", "none", "a-number"])
+def test_something_that_is_not_an_env_is_a_typed_error(thing, model):
+    with pytest.raises(errors.InvalidTypeError, match="env must be a gymnasium.Env"):
+        gym_litmus.check(thing, model, **QUICK)

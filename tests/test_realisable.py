@@ -10,7 +10,7 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
-from _third_party import PendulumModel, TorqueNoise, pendulum_angle
+from _third_party import LightPendulumModel, PendulumModel, TorqueNoise, pendulum_angle
 
 import gym_litmus
 from gym_litmus import ModelFunctions, Transitions
@@ -150,3 +150,28 @@ def test_sensor_noise_is_recognised_and_kept_out_of_the_correction_and_the_plant
     assert report.kappa_irreducible < 0.05 < report.kappa  # the paper's kappa injects it as process noise
     assert report.verdict == "model-based-sufficient"
     assert any("measurement noise" in w for w in report.warnings)
+
+
+def test_a_parameter_error_driven_by_exploration_is_learnt_not_taken_for_sensor_noise():
+    """A mass error makes the residual a function of u; the MPC's feedback on the i.i.d. exploration
+    noise gives it a negative lag-1 autocorrelation like sensor noise's, but the fit predicts it
+    (held-out R^2 ~ 1), which sensor noise never allows (R^2 <= 1/2): the correction stays."""
+    model = LightPendulumModel()
+    report = gym_litmus.check(
+        gym.make("Pendulum-v1"),
+        model,
+        task=model.task.replace(n_steps=40),
+        state_fn=pendulum_angle,
+        true_model=PendulumModel(),
+        n_trajectories=8,
+        batch_size=4,
+        min_batches=2,
+        max_batches=3,
+        n_plant_episodes=4,
+        n_workers=1,
+        progress=False,
+    )
+    fit = report.correction
+    assert min(fit.cv_r2) > 0.99 and not any(fit.measurement_noise)
+    assert report.plant.gain == pytest.approx(report.plant.true_gain, abs=0.01)  # the learnt model is the true one
+    assert not any("measurement noise" in w for w in report.warnings)

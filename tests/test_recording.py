@@ -184,3 +184,37 @@ def test_one_checkpoint_serves_one_check_at_a_time(model, task, tmp_path):
         Checkpoint(tmp_path / "ckpt", fingerprint, model, make_env())
     first.close()
     Checkpoint(tmp_path / "ckpt", fingerprint, model, make_env()).close()
+
+
+def test_episodes_recorded_elsewhere_are_added_and_checked_like_our_own(recorded, model, task):
+    """add_episode: the way in for data from Minari or a log file."""
+    wrapper, report = recorded
+    other = LitmusWrapper(make_env(), model)
+    for t in wrapper.trajectories:
+        other.add_episode(t.observations, t.actions, t.rewards, terminated=t.terminated, truncated=t.truncated)
+    again = gym_litmus.check(other, task=task, n_trajectories=4, **QUICK)
+    assert again.kappa == report.kappa and again.W == report.W  # the same data, the same test
+    with pytest.raises(errors.DimensionMismatchError, match="T \\+ 1 observations"):
+        other.add_episode(wrapper.trajectories[0].observations[:-2], wrapper.trajectories[0].actions)
+    with pytest.raises(errors.DimensionMismatchError, match="model.nu"):
+        other.add_episode(np.zeros((3, 4)), np.zeros((2, 2)))
+
+
+def test_loading_with_another_state_fn_is_refused(recorded, model, tmp_path):
+    wrapper, _ = recorded
+    path = wrapper.save(tmp_path / "episodes.parquet")
+    with pytest.raises(errors.RecordingError, match="state_fn"):
+        LitmusWrapper.load(path, make_env(), model, state_fn=lambda obs: np.asarray(obs)[[1, 0, 3, 2]])
+
+
+def test_saving_mid_episode_warns_that_the_episode_is_not_saved(recorded, model, tmp_path):
+    wrapper, _ = recorded
+    live = LitmusWrapper(make_env(), model)
+    for t in wrapper.trajectories:
+        live.add_episode(t.observations, t.actions, t.rewards, terminated=t.terminated, truncated=t.truncated)
+    live.reset(seed=1)
+    for _ in range(5):
+        live.step(np.zeros(1, np.float32))
+    with pytest.warns(gym_litmus.LitmusWarning, match=r"episode in progress \(5 steps\) is not saved"):
+        path = live.save(tmp_path / "episodes.parquet")
+    assert len(LitmusWrapper.load(path, make_env(), model).trajectories) == len(wrapper.trajectories)
