@@ -16,18 +16,26 @@ from gym_litmus.check import check
 from gym_litmus.closed_loop import ScenarioResult, run_scenarios
 from gym_litmus.data import Trajectory, Transitions
 from gym_litmus.errors import (
+    CheckpointError,
     CompilationError,
     ConformanceError,
     DimensionMismatchError,
+    EnvStepError,
     IdentificationError,
     InvalidArgumentError,
     InvalidModelError,
+    InvalidTypeError,
     LitmusError,
     LitmusWarning,
     MissingDependencyError,
     NegativeCostError,
     NoDataError,
     NonFiniteDataError,
+    NonFiniteModelError,
+    RecordingError,
+    ReportFormatError,
+    SolverError,
+    Terminated,
     TrainingAborted,
 )
 from gym_litmus.identify import BoxConcentration, DisturbanceSet, Identification, identify_disturbance_set
@@ -110,4 +118,12 @@ __all__ = [
     "IdentificationError",
     "TrainingAborted",
     "MissingDependencyError",
+    "CheckpointError",
+    "EnvStepError",
+    "InvalidTypeError",
+    "NonFiniteModelError",
+    "RecordingError",
+    "ReportFormatError",
+    "SolverError",
+    "Terminated",
 ]

@@ -219,11 +219,11 @@ def _check_states(wrapper: LitmusWrapper, trajectory: Trajectory, source: Path) 
     space = wrapper.env.observation_space
     rows = sorted({0, len(trajectory.observations) // 2, len(trajectory.observations) - 1})
     for i in rows:
-        obs = (
-            gym.spaces.unflatten(space, trajectory.observations[i].astype(space.dtype or np.float64))
-            if not (isinstance(space, gym.spaces.Box))
-            else trajectory.observations[i].reshape(space.shape)
-        )
+        flat = trajectory.observations[i]
+        if isinstance(space, gym.spaces.Box):  # as the env gave it: its shape and dtype
+            obs = flat.reshape(space.shape).astype(space.dtype)
+        else:
+            obs = gym.spaces.unflatten(space, flat)
         state = wrapper._to_state(obs, check_finite=False)
         if state.shape != trajectory.states[i].shape or not np.allclose(
             state, trajectory.states[i], rtol=1e-6, atol=1e-9

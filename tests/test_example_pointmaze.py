@@ -56,3 +56,24 @@ def test_pointmaze_example_runs_quick_and_saves_its_report(tmp_path):
     assert report.reset_method == "reset_fn"
     assert report.initial_states_from_x0 is True
     assert report.model_check is not None and report.model_check.honours_initial_state is True
+
+
+def test_a_dict_observation_recording_loads_back_through_state_fn(tmp_path):
+    """PointMaze's Dict observations are stored flattened and unflattened on load to check state_fn."""
+    import numpy as np
+
+    from gym_litmus.collect import collect_trajectories
+
+    guess = pointmaze.PointMassModel()
+
+    recorded = gym_litmus.LitmusWrapper(
+        gym.make("PointMaze_UMaze-v3"), guess, state_fn=pointmaze.state_fn, reset_fn=pointmaze.reset_fn
+    )
+    collect_trajectories(recorded, guess.task.replace(n_steps=20), 2, seed=np.random.SeedSequence(0), progress=False)
+    path = recorded.save(tmp_path / "maze.parquet")
+    loaded = gym_litmus.LitmusWrapper.load(
+        path, gym.make("PointMaze_UMaze-v3"), guess, state_fn=pointmaze.state_fn, reset_fn=pointmaze.reset_fn
+    )
+    for a, b in zip(recorded.trajectories, loaded.trajectories, strict=True):
+        np.testing.assert_array_equal(a.states, b.states)
+        np.testing.assert_array_equal(a.observations, b.observations)
