@@ -610,6 +610,7 @@ def _run(
                 seed=ss_irreducible,
                 jit=False,
                 store=None if store is None else store.batches("irreducible"),
+                name="kappa_irreducible",
                 **kappa_options,
             )
         n_learnable = min(knowledge.n_scenarios, MAX_LEARNABLE_SCENARIOS)

@@ -181,8 +181,13 @@ def _kappa_lines(report: LitmusReport) -> list[str]:
         columns = report.learnability.columns
         # a component the model predicts up to round-off has nothing to learn: its R^2 says nothing
         shown = [j for j in range(fit.nx) if not (len(columns) == fit.nx and columns[j].kind == "zero")]
-        r2 = ", ".join(f"{names[j]} {fixed(fit.cv_r2[j])}" for j in shown) or "no component has an error"
-        if fit.null:
+        r2 = ", ".join(f"{names[j]} {fixed(fit.cv_r2[j])}" for j in shown)
+        if fit.null and not shown:
+            lines.append(
+                "Learnt correction: none. The model predicts every component exactly (up to round-off), so there is "
+                "nothing to learn: the MPC with a learnt model is the nominal MPC and gains 0 %."
+            )
+        elif fit.null:
             lines.append(
                 f"Learnt correction: none. A regression of the one-step error on state and input predicts nothing on "
                 f"held-out episodes (R^2 {r2}), so the MPC with a learnt model is the nominal MPC: it gains 0 %."
@@ -191,7 +196,8 @@ def _kappa_lines(report: LitmusReport) -> list[str]:
             lines.append(
                 f"Learnt correction, on the model: {pct(lg.kappa)} ({_ci(lg.ci_low, lg.ci_high)}; "
                 f"{lg.n_scenarios} episodes). A regression of the one-step error on state and input predicts it on "
-                f"held-out episodes with R^2 {r2} (1 = all of it); an MPC that plans with it costs that much less "
+                f"held-out episodes with R^2 {r2 or '1 (a constant)'} (1 = all of it); an MPC that plans with it costs "
+                "that much less "
                 "than the nominal MPC."
             )
     if report.irreducible is not None:

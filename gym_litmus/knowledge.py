@@ -136,6 +136,7 @@ def knowledge_advantage(
     executor: Executor | None = None,
     progress: bool | None = None,
     store: BatchStore | None = None,
+    name: str = "kappa",
 ) -> KnowledgeAdvantage:
     """Estimate the knowledge advantage of an oracle MPC over the nominal MPC.
 
@@ -162,6 +163,8 @@ def knowledge_advantage(
             only on a terminal.
         store: Where finished batches are kept (:class:`~gym_litmus.checkpoint.BatchStore`):
             a batch found there is not run again, a batch run is written there.
+        name: What the progress bar and the convergence warning call this estimate
+            (``check()`` runs a second one, ``"kappa_irreducible"``).
     """
     task = getattr(model, "task", None) if task is None else task
     if not isinstance(task, ControlTask):
@@ -189,7 +192,7 @@ def knowledge_advantage(
     converged = False
     # No total: kappa usually converges long before max_batches, so a bar out of
     # max_batches would never fill; it counts scenarios and shows kappa with its interval.
-    bar = progress_bar(None, "kappa", progress, unit="scenario")
+    bar = progress_bar(None, name, progress, unit="scenario")
 
     def submit(b: int) -> PendingScenarios:
         jobs = [(i, scenario_seed(root, i)) for i in range(b * batch_size, (b + 1) * batch_size)]
@@ -226,7 +229,7 @@ def knowledge_advantage(
     bar.close()
     if not converged:
         warnings.warn(
-            f"kappa did not converge to tol={tol} within max_batches={max_batches} "
+            f"{name} did not converge to tol={tol} within max_batches={max_batches} "
             f"({len(results)} scenarios); the report says converged=False",
             RuntimeWarning,
             stacklevel=2,
