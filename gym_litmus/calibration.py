@@ -46,7 +46,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from gym_litmus.data import Trajectory, Transitions
+from gym_litmus.data import Trajectory, Transitions, episode_folds
 from gym_litmus.errors import (
     DimensionMismatchError,
     InvalidArgumentError,
@@ -230,24 +230,6 @@ def as_transitions(data: object, name: str = "data") -> Transitions:
     if len(out) == 0:
         raise NoDataError(f"{name} holds no transition")
     return out
-
-
-def episode_folds(episode: np.ndarray, n_folds: int, rng: np.random.Generator) -> list[np.ndarray]:
-    """Held-out masks of a cross-validation over whole episodes.
-
-    ``min(n_folds, n_episodes)`` folds (leave-one-episode-out when there are fewer
-    episodes than folds), the episodes dealt to them in an order drawn from ``rng``.
-    With a single episode, ``n_folds`` contiguous blocks of it.
-    """
-    episodes = np.unique(episode)
-    if len(episodes) >= 2:
-        k = min(n_folds, len(episodes))
-        order = rng.permutation(episodes)
-        return [np.isin(episode, order[i::k]) for i in range(k)]
-    n = len(episode)
-    edges = np.linspace(0, n, n_folds + 1).astype(int)
-    idx = np.arange(n)
-    return [(idx >= a) & (idx < b) for a, b in zip(edges[:-1], edges[1:], strict=True)]
 
 
 def _seed_sequence(seed: object) -> np.random.SeedSequence:

@@ -55,6 +55,28 @@ from gym_litmus.wrapper import LitmusWrapper
 
 __all__ = ["check"]
 
+#: The root seed's children, one per phase, in spawn order: the first four are the paper's
+#: phases, and later phases were appended so that no earlier draw changed.
+SEED_PHASES = (
+    "collect",
+    "check_model",
+    "kappa",
+    "rho",
+    "fit",
+    "irreducible",
+    "learnable",
+    "plant",
+    "figures",
+    "calibrate",
+    "identify",
+)
+
+
+def _phase_seed(seed: int, phase: str) -> np.random.SeedSequence:
+    """The seed of ``phase``: child ``SEED_PHASES.index(phase)`` of ``SeedSequence(seed)``."""
+    return scenario_seed(np.random.SeedSequence(seed), SEED_PHASES.index(phase))
+
+
 #: Cap on the stepwise closed-loop scenarios of kappa_learnable (as many as kappa ran, up to this).
 MAX_LEARNABLE_SCENARIOS = 40
 
@@ -314,8 +336,6 @@ def _identified_wrapper(
     options: CheckOptions,
 ) -> tuple[LitmusWrapper, str]:
     """No model: record episodes under random inputs and identify one (:func:`gym_litmus.fit_model`)."""
-    if not isinstance(env, gym.Env):
-        raise InvalidTypeError(f"env must be a gymnasium.Env, got {type(env).__name__}")
     if not isinstance(task, ControlTask):
         raise InvalidModelError(
             "model is None and the env has no approx_model: pass model=..., or task=ControlTask(...) (the cost, "
@@ -330,7 +350,7 @@ def _identified_wrapper(
     nx, nu = len(task.x0_lb), int(np.prod(act.shape))
     dt = env_dt(env)
     recorder = LitmusWrapper(env, _Recorder(nx, nu, dt or 1.0), state_fn=state_fn, reset_fn=reset_fn)
-    ss_identify = np.random.SeedSequence(options.execution.seed).spawn(10)[9]
+    ss_identify = _phase_seed(options.execution.seed, "identify")
     collect_trajectories(
         recorder,
         task,
@@ -368,7 +388,7 @@ def _with_calibration(
     """Calibrate the model's parameters on the data the test used, and run the test again on it."""
     n = options.collection.n_trajectories
     used = wrapper.trajectories[-n:]
-    ss_calibrate = np.random.SeedSequence(options.execution.seed).spawn(9)[8]
+    ss_calibrate = _phase_seed(options.execution.seed, "calibrate")  # not the figures' child
     fitted = calibrate_model(wrapper.model, used, params=options.model.calibrate_params, seed=ss_calibrate)
     if fitted.unidentified:
         warnings.warn(
@@ -394,8 +414,6 @@ def _with_calibration(
 def _resolve_wrapper(
     env: gym.Env[Any, Any], model: ApproxModel | None, state_fn: StateFn | None, reset_fn: ResetFn | None
 ) -> LitmusWrapper:
-    if not isinstance(env, gym.Env):
-        raise InvalidTypeError(f"env must be a gymnasium.Env, got {type(env).__name__}")
     for name, value in (("state_fn", state_fn), ("reset_fn", reset_fn)):
         if value is not None and not callable(value):
             raise InvalidTypeError(f"{name} must be callable or None, got {type(value).__name__}")
@@ -476,10 +494,9 @@ def _run(
     n_workers, executor, progress = eo.workers, eo.executor, eo.progress
     jit = resolve_jit(eo.jit)
     fns = ModelFunctions(model)
-    # the first four children are the paper's phases (unchanged by what was added after)
-    ss_collect, ss_check, ss_kappa, ss_rho, ss_fit, ss_irreducible, ss_learnable, ss_plant = np.random.SeedSequence(
-        eo.seed
-    ).spawn(8)
+    ss_collect, ss_check, ss_kappa, ss_rho, ss_fit, ss_irreducible, ss_learnable, ss_plant = (
+        _phase_seed(eo.seed, phase) for phase in SEED_PHASES[:8]
+    )
     timings: dict[str, float] = {}
 
     t0 = time.perf_counter()
@@ -670,7 +687,7 @@ def _run(
         learn,
         correction,
         kappa_seed=ss_kappa,
-        sample_seed=scenario_seed(np.random.SeedSequence(eo.seed), 8),  # the root's 9th child, unused before
+        sample_seed=_phase_seed(eo.seed, "figures"),
         solver=ko.solver,  # type: ignore[arg-type]
         jit=jit,
     )

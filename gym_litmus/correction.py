@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from gym_litmus.data import Transitions
+from gym_litmus.data import Transitions, episode_folds
 from gym_litmus.errors import InvalidArgumentError
 from gym_litmus.learnability import state_residuals
 from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
@@ -158,17 +158,6 @@ def _ridge(Phi: Array, R: Array, lam: float) -> Array:
     return np.linalg.lstsq(A, Phi.T @ R, rcond=None)[0]
 
 
-def _folds(episode: np.ndarray, n_folds: int) -> list[np.ndarray]:
-    """Held-out masks: whole episodes where there are enough, else contiguous blocks."""
-    episodes = np.unique(episode)
-    if len(episodes) >= 2:
-        k = min(n_folds, len(episodes))
-        return [np.isin(episode, episodes[i::k]) for i in range(k)]
-    n = len(episode)
-    edges = np.linspace(0, n, n_folds + 1).astype(int)
-    return [(np.arange(n) >= a) & (np.arange(n) < b) for a, b in zip(edges[:-1], edges[1:], strict=True)]
-
-
 def fit_residual_model(
     fns: ModelFunctions,
     data: Transitions,
@@ -205,7 +194,7 @@ def fit_residual_model(
     Phi = _features(Z, centres, width)
     r_std = R.std(axis=0)
     Rs = R / np.where(r_std > 0, r_std, 1.0)  # each state weighs the same in the choice of ridge
-    folds = _folds(data.episode, n_folds)
+    folds = episode_folds(data.episode, n_folds)
     best: tuple[float, float, Array] = (-np.inf, RIDGE_GRID[0], np.zeros(R.shape[1]))
     for lam in RIDGE_GRID:
         pred = np.empty_like(Rs)

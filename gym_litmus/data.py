@@ -12,7 +12,7 @@ import pandas as pd
 from gym_litmus.errors import NoDataError, NonFiniteDataError
 from gym_litmus.type_aliases import Array
 
-__all__ = ["Trajectory", "Transitions", "trajectories_to_frame"]
+__all__ = ["Trajectory", "Transitions", "episode_folds", "trajectories_to_frame"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -108,3 +108,21 @@ def trajectories_to_frame(trajectories: Sequence[Trajectory]) -> pd.DataFrame:
     if not frames:
         return pd.DataFrame(columns=["episode", "step", "reward", "terminated", "truncated"])
     return pd.concat(frames, ignore_index=True)
+
+
+def episode_folds(episode: np.ndarray, n_folds: int, rng: np.random.Generator | None = None) -> list[np.ndarray]:
+    """Held-out masks of a cross-validation over whole episodes.
+
+    ``min(n_folds, n_episodes)`` folds (leave-one-episode-out when there are fewer
+    episodes than folds), the episodes dealt to them in their order, or in an order drawn
+    from ``rng``. With a single episode, ``n_folds`` contiguous blocks of it.
+    """
+    episodes = np.unique(episode)
+    if len(episodes) >= 2:
+        k = min(n_folds, len(episodes))
+        order = episodes if rng is None else rng.permutation(episodes)
+        return [np.isin(episode, order[i::k]) for i in range(k)]
+    n = len(episode)
+    edges = np.linspace(0, n, n_folds + 1).astype(int)
+    idx = np.arange(n)
+    return [(idx >= a) & (idx < b) for a, b in zip(edges[:-1], edges[1:], strict=True)]

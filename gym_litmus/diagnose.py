@@ -25,28 +25,29 @@ HINT = (
 
 
 def _derivative_functions(fns: ModelFunctions, task: ControlTask) -> list[tuple[str, ca.Function]]:
+    # w stays a symbol, evaluated at 0 numerically: substituting a 0 constant would let
+    # CasADi simplify a NaN * w away (math.sin of a symbol is a NaN constant)
     x, u, w = ca.SX.sym("x", fns.nx), ca.SX.sym("u", fns.nu), ca.SX.sym("w", fns.nw)
     xu = ca.vertcat(x, u)
-    f = fns.f(x, u, ca.DM.zeros(fns.nw))
+    f = fns.f(x, u, w)
     out = [
-        ("model.f", ca.Function("f", [x, u], [f])),
-        ("the Jacobian of model.f", ca.Function("df", [x, u], [ca.vec(ca.jacobian(f, xu))])),
-        ("model.g", ca.Function("g", [x, u], [fns.g(x, u, ca.DM.zeros(fns.nw))])),
+        ("model.f", ca.Function("f", [x, u, w], [f])),
+        ("the Jacobian of model.f", ca.Function("df", [x, u, w], [ca.vec(ca.jacobian(f, xu))])),
+        ("model.g", ca.Function("g", [x, u, w], [fns.g(x, u, w)])),
     ]
     stage = ca.SX(task.stage_cost(x, u))
     out += [
-        ("task.stage_cost", ca.Function("l", [x, u], [stage])),
-        ("the gradient of task.stage_cost", ca.Function("dl", [x, u], [ca.gradient(stage, xu)])),
-        ("the Hessian of task.stage_cost", ca.Function("d2l", [x, u], [ca.vec(ca.hessian(stage, xu)[0])])),
+        ("task.stage_cost", ca.Function("l", [x, u, w], [stage])),
+        ("the gradient of task.stage_cost", ca.Function("dl", [x, u, w], [ca.gradient(stage, xu)])),
+        ("the Hessian of task.stage_cost", ca.Function("d2l", [x, u, w], [ca.vec(ca.hessian(stage, xu)[0])])),
     ]
     if task.terminal_cost is not None:
         term = ca.SX(task.terminal_cost(x))
         out += [
-            ("task.terminal_cost", ca.Function("V", [x, u], [term])),
-            ("the gradient of task.terminal_cost", ca.Function("dV", [x, u], [ca.gradient(term, x)])),
-            ("the Hessian of task.terminal_cost", ca.Function("d2V", [x, u], [ca.vec(ca.hessian(term, x)[0])])),
+            ("task.terminal_cost", ca.Function("V", [x, u, w], [term])),
+            ("the gradient of task.terminal_cost", ca.Function("dV", [x, u, w], [ca.gradient(term, x)])),
+            ("the Hessian of task.terminal_cost", ca.Function("d2V", [x, u, w], [ca.vec(ca.hessian(term, x)[0])])),
         ]
-    del w
     return out
 
 
@@ -58,7 +59,7 @@ def first_nonfinite(fns: ModelFunctions, task: ControlTask, X: Array, U: Array) 
     """
     X, U = np.atleast_2d(X), np.atleast_2d(U)
     for name, fn in _derivative_functions(fns, task):
-        values = np.asarray(fn.map(X.shape[0])(X.T, U.T))
+        values = np.asarray(fn.map(X.shape[0])(X.T, U.T, np.zeros((fns.nw, X.shape[0]))))
         bad = ~np.isfinite(values).all(axis=0)
         if bad.any():
             i = int(np.argmax(bad))

@@ -118,37 +118,26 @@ def _function(name: str, fn: Any, args: list[ca.SX]) -> ca.Function:
     return out
 
 
-def _require_finite(name: str, values: Array, X: Array, U: Array | None) -> None:
-    bad = ~np.isfinite(values).reshape(values.shape[0], -1).all(axis=1)
-    if bad.any():
-        i = int(np.argmax(bad))
-        at = f"x={X[i].tolist()}" + ("" if U is None else f", u={U[i].tolist()}")
-        raise NonFiniteModelError(
-            f"{name} is not finite at {at} (w = 0): {np.asarray(values[i]).ravel().tolist()}; {HINT}"
-        )
-
-
 def _check_functions(fns: ModelFunctions, task: ControlTask, rng: np.random.Generator) -> None:
-    """f, g, the stage and terminal cost trace and are finite (costs >= 0) on X0 x U."""
+    """f, g, the stage and terminal cost trace, are finite with the derivatives an SQP step needs, and costs >= 0.
+
+    Checked on samples of X0 x U (w = 0).
+    """
     X = rng.uniform(task.array("x0_lb"), task.array("x0_ub"), size=(N_SAMPLES, fns.nx))
     U = rng.uniform(task.array("u_lb"), task.array("u_ub"), size=(N_SAMPLES, fns.nu))
-    W = np.zeros((N_SAMPLES, fns.nw))
-    _require_finite("model.f", fns.f_batch(X, U, W), X, U)
-    _require_finite("model.g", fns.g_batch(X, U, W), X, U)
     x, u = ca.SX.sym("x", fns.nx), ca.SX.sym("u", fns.nu)
-    cost = np.asarray(_function("task.stage_cost", task.stage_cost, [x, u]).map(N_SAMPLES)(X.T, U.T)).ravel()
-    _require_finite("task.stage_cost", cost[:, None], X, U)
+    stage = _function("task.stage_cost", task.stage_cost, [x, u])  # a cost CasADi cannot trace is named here
+    if task.terminal_cost is not None:
+        _function("task.terminal_cost", task.terminal_cost, [x])
+    found = first_nonfinite(fns, task, X, U)  # values first, then the derivatives
+    if found is not None:
+        raise NonFiniteModelError(f"{found}; the MPC cannot plan through it: {HINT}")
+    cost = np.asarray(stage.map(N_SAMPLES)(X.T, U.T)).ravel()
     if np.any(cost < 0):
         i = int(np.argmin(cost))
         raise NegativeCostError(
             f"task.stage_cost must be >= 0, got {cost[i]!r} at x={X[i].tolist()}, u={U[i].tolist()}"
         )
-    if task.terminal_cost is not None:
-        term = np.asarray(_function("task.terminal_cost", task.terminal_cost, [x]).map(N_SAMPLES)(X.T)).ravel()
-        _require_finite("task.terminal_cost", term[:, None], X, None)
-    found = first_nonfinite(fns, task, X, U)  # the derivatives an SQP step needs
-    if found is not None:
-        raise NonFiniteModelError(f"{found}; the MPC cannot plan through it: {HINT}")
 
 
 def _picklable(model: ApproxModel, task: ControlTask) -> tuple[bool, str]:
