@@ -2,12 +2,18 @@
 
     pip install -c constraints.txt -e ".[benchmark]" && python benchmarks/bench.py
 
-Prints, for the cart pole (N = 20, 200-step episodes, nominal + oracle):
-  1. our kappa closed loops (compiled, RTI, stepwise) against a do-mpc MPC loop on the same
-     scenarios, as a ratio, with kappa from each;
-  2. the full cart-pole check() wall time per scenario, broken down by phase;
-  3. the 1- versus 2-worker speedup of the kappa loops;
-  4. RDC time at n = 1e4, 1e5, 1e6 (5 + 4 dims).
+Prints every figure of the speed targets beside its target (a summary table at the end):
+  1. kappa closed loops (cart pole, N = 20, 200 steps, nominal + oracle): ours (the whole
+     closed loop as generated C, and the same graph on CasADi's virtual machine; RTI;
+     stepwise) against a do-mpc loop on the same scenarios, as a ratio, with the kappa
+     difference, and the time per control step against one SQP iteration's arithmetic;
+  2. collection in lockstep: 50 x 200 cart-pole steps, sequential and lockstep;
+  3. the first-run compile: how long until the first results (the compile runs in the
+     background while CasADi's virtual machine runs), and until the C code is ready;
+  4. the CSTR and quadrotor examples, wall seconds;
+  5. the main job (``gym-litmus``, three cart-pole checks), wall seconds with a warm cache;
+  6. scale-out: kappa scenarios on a Dask LocalCluster against serial (benchmarks/scale_out.py);
+and, for reference, the cart-pole check() by phase, 1 versus 2 workers, and the RDC.
 It reports and never fails on a time.
 """
 
@@ -15,6 +21,8 @@ from __future__ import annotations
 
 import argparse
 import os
+import subprocess
+import sys
 import tempfile
 import time
 import warnings
@@ -27,9 +35,10 @@ import numpy as np
 import gym_litmus
 from gym_litmus import DisturbanceSet, knowledge_advantage, rdc_permutation_null
 from gym_litmus.closed_loop import run_scenarios, sample_scenario
-from gym_litmus.compiled import CompiledClosedLoop
+from gym_litmus.compiled import CompiledClosedLoop, sqp_step_function
 from gym_litmus.jit import compiler
 from gym_litmus.knowledge import scenario_seed
+from gym_litmus.mpc import MPC
 from gym_litmus_envs.cartpole import CartPoleModel
 
 W_STATE_NOISE = DisturbanceSet((-0.002,) * 4, (0.002,) * 4)
@@ -80,44 +89,170 @@ def do_mpc_costs(model: CartPoleModel, x0: np.ndarray, w: np.ndarray, oracle: bo
     return J
 
 
+#: (figure, measured, target, met) rows of the summary, filled by the sections.
+SUMMARY: list[tuple[str, str, str, str]] = []
+
+
+def target(figure: str, measured: str, goal: str, met: bool | None) -> None:
+    SUMMARY.append((figure, measured, goal, "-" if met is None else ("yes" if met else "NO")))
+
+
 def section(title: str) -> None:
     print(f"\n== {title}", flush=True)
+
+
+def arithmetic_floor(model: CartPoleModel) -> float | None:
+    """Seconds of one SQP iteration's arithmetic (QP data and Riccati sweep) as generated C, per call."""
+    from gym_litmus.jit import compile_function
+    from gym_litmus.model import ModelFunctions
+    from gym_litmus.nlp import MPCProblem
+
+    prob = MPCProblem.build(ModelFunctions(model), model.task)
+    try:
+        qp_data = sqp_step_function(prob).find_function("qp_data")
+    except RuntimeError:
+        return None
+    compiled = compile_function(qp_data)
+    # CasADi's buffer interface on the nonzeros: no conversion, no densified copies of H and A
+    args = [prob.initial_guess(np.zeros(model.nx))] + [np.zeros(compiled.nnz_in(i)) for i in (1, 2, 3)]
+    res = [np.zeros(compiled.nnz_out(i)) for i in range(compiled.n_out())]
+    buffer, evaluate = compiled.buffer()
+    for i, a in enumerate(args):
+        buffer.set_arg(i, memoryview(a))
+    for i, r in enumerate(res):
+        buffer.set_res(i, memoryview(r))
+    n = 20_000
+    t0 = time.perf_counter()
+    for _ in range(n):
+        evaluate()
+    return (time.perf_counter() - t0) / n
 
 
 def bench_closed_loops(model: CartPoleModel, n_dompc: int, n_ours: int) -> None:
     section(f"1. kappa closed loops, cart pole, N = 20, 200 steps, nominal + oracle (do-mpc on {n_dompc} scenarios)")
     task, root = model.task, np.random.SeedSequence(0)
     jobs = [(i, scenario_seed(root, i)) for i in range(n_ours)]
-    rows = []
+    scenarios = [sample_scenario(seed, task, W_STATE_NOISE) for _, seed in jobs]
+    x0s, ws = np.stack([x for x, _ in scenarios]), np.stack([w for _, w in scenarios])
     t0 = time.perf_counter()
-    ref = []
-    for _, seed in jobs[:n_dompc]:
-        x0, w = sample_scenario(seed, task, W_STATE_NOISE)
-        ref.append((do_mpc_costs(model, x0, w, False), do_mpc_costs(model, x0, w, True)))
+    ref = [(do_mpc_costs(model, x0, w, False), do_mpc_costs(model, x0, w, True)) for x0, w in scenarios[:n_dompc]]
     t_dompc = (time.perf_counter() - t0) / n_dompc
     k_dompc = float(np.mean([1 - o / n for n, o in ref]))
-    rows.append(("do-mpc loop (IPOPT)", t_dompc, k_dompc, None))
-    compilers = (False, True) if compiler() is not None else (False,)
+    rows: list[tuple[str, float, float]] = [("do-mpc loop (IPOPT)", t_dompc, k_dompc)]
+    has_cc = compiler() is not None
+    # the whole closed loop in C, and the same graph on the VM: one call per batch of scenarios
+    for name, iterations in (("compiled", 4), ("rti", 1)):
+        for jit in (True, False) if has_cc else (False,):
+            loop = CompiledClosedLoop(model, task, iterations=iterations, jit=jit, wait_for_compile=True)
+            loop.run(x0s[:1], ws[:1], False)  # built and compiled outside the timing
+            t0 = time.perf_counter()
+            J_nom = loop.run(x0s, ws, False)[0]
+            J_or = loop.run(x0s, ws, True)[0]
+            per = (time.perf_counter() - t0) / n_ours
+            kappa = float(np.mean(1 - J_or[:n_dompc] / J_nom[:n_dompc]))
+            rows.append((f"ours, {name}, {'C (whole loop)' if jit else 'CasADi VM'}", per, kappa))
+    run_scenarios(model, task, W_STATE_NOISE, jobs[:1], loop="stepwise", jit=has_cc)  # built outside the timing
+    if has_cc:  # and its step's C compile (shared by every MPC of the problem) finished
+        MPC(model, task, solver="compiled", jit=True)._compiled._future.result()
     t0 = time.perf_counter()
-    if True in compilers:
-        CompiledClosedLoop(model, task, jit=True)  # the one-time C compile (the cache is fresh)
+    res, _ = run_scenarios(model, task, W_STATE_NOISE, jobs[:n_dompc], loop="stepwise", jit=has_cc)
+    per = (time.perf_counter() - t0) / n_dompc
+    rows.append(("ours, stepwise (MPC from Python)", per, float(np.mean([r.delta for r in res]))))
+    head = f"{'configuration':34s} {'s/scenario':>11s} {'us/step':>8s} {'vs do-mpc':>10s}"
+    print(f"{head} {'kappa (same scenarios)':>23s} {'|dk|':>9s}")
+    for name, per, k in rows:
+        us = per / (2 * task.n_steps) * 1e6
+        print(f"{name:34s} {per:11.5f} {us:8.1f} {t_dompc / per:9.0f}x {k:23.12f} {abs(k - k_dompc):9.1e}")
+    _, best, kappa = rows[1]
+    target("kappa loops vs do-mpc (converged, C)", f"{t_dompc / best:.0f}x", ">= 1000x", t_dompc / best >= 1000)
+    target("kappa difference to do-mpc", f"{abs(kappa - k_dompc):.1e}", "<= 1e-10", abs(kappa - k_dompc) <= 1e-10)
+    if has_cc:
+        floor = arithmetic_floor(model)
+        if floor is not None:
+            us = best / (2 * task.n_steps) * 1e6
+            print(
+                f"one SQP iteration's arithmetic (QP data + Riccati sweep, generated C, timed alone through "
+                f"CasADi's buffer interface): {floor * 1e6:.1f} us; a converged warm step takes about two: "
+                f"floor ~{2 * floor * 1e6:.1f} us/step against {us:.1f} measured"
+            )
+            target("kappa loop time per control step", f"{us:.1f} us", f"floor ~{2 * floor * 1e6:.1f} us", None)
+
+
+def bench_collection() -> None:
+    section("2. collection: 50 x 200 cart-pole steps, sequential and lockstep (benchmarks/bench_collection.py)")
+    import bench_collection
+
+    rows = bench_collection.run()
+    for label, seconds, note in rows:
+        print(f"{label:40s} {seconds:8.3f} s  {note}")
+    lockstep = [s for label, s, _ in rows if label == "collection, lockstep"]
+    if lockstep:
+        target("collection 50 x 200 steps, lockstep", f"{min(lockstep):.2f} s", "<= 0.3 s", min(lockstep) <= 0.3)
+
+
+def bench_first_compile(model: CartPoleModel) -> None:
+    section("3. first-run compile of the cart-pole closed loop (a fresh cache)")
+    if compiler() is None:
+        print("no C compiler: skipped")
+        return
+    os.environ["GYM_LITMUS_CACHE"] = tempfile.mkdtemp(prefix="gym_litmus_bench_first_")
+    task, root = model.task, np.random.SeedSequence(1)
+    sc = [sample_scenario(scenario_seed(root, i), task, W_STATE_NOISE) for i in range(4)]
+    x0s, ws = np.stack([x for x, _ in sc]), np.stack([w for _, w in sc])
+    t0 = time.perf_counter()
+    loop = CompiledClosedLoop(model, task, jit=True, cold_iterations=21)  # not the cached step: built afresh
+    loop.run(x0s, ws, False)  # on the VM while the compiler runs
+    t_first = time.perf_counter() - t0
+    loop.wait_for_compile = True
+    loop.run(x0s[:1], ws[:1], False)
     t_compile = time.perf_counter() - t0
-    for loop, jit in [("stepwise", j) for j in compilers] + [(lp, j) for lp in ("compiled", "rti") for j in compilers]:
-        run_scenarios(model, task, W_STATE_NOISE, jobs[:1], loop=loop, jit=jit)  # build outside the timing
-        n = n_dompc if loop == "stepwise" else n_ours
+    print(
+        f"first batch of 4 episodes done after {t_first:.2f} s (VM, while compiling); C ready after {t_compile:.1f} s"
+    )
+    target(
+        "first-run compile hidden: first results after",
+        f"{t_first:.2f} s (C after {t_compile:.1f} s)",
+        "<= 1 s or hidden",
+        None,
+    )
+
+
+def bench_examples() -> None:
+    section("4. the CSTR and quadrotor examples (full settings), wall seconds")
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    for script, goal in (("cstr.py", 15.0), ("quadrotor2d.py", None)):
         t0 = time.perf_counter()
-        res, stats = run_scenarios(model, task, W_STATE_NOISE, jobs[:n], loop=loop, jit=jit)
-        per = (time.perf_counter() - t0) / n
-        k_same = float(np.mean([r.delta for r in res[:n_dompc]]))
-        rows.append((f"ours, {loop}, {'C' if jit else 'CasADi VM'}", per, k_same, stats))
-    print(f"{'configuration':28s} {'s/scenario':>11s} {'vs do-mpc':>10s} {'kappa (same scenarios)':>24s} {'|dk|':>9s}")
-    for name, per, k, stats in rows:
-        note = "" if stats is None else f"  flagged {stats.n_flagged}, rerun {stats.n_rerun}, qrqp {stats.n_general_qp}"
-        print(f"{name:28s} {per:11.4f} {t_dompc / per:9.1f}x {k:24.6f} {abs(k - k_dompc):9.1e}{note}")
-    if True in compilers:
-        print(f"one-time C compile of the QP data (then cached on disk): {t_compile:.1f}s")
-    else:
-        print("no C compiler found: compiled-C rows skipped")
+        done = subprocess.run(
+            [sys.executable, os.path.join(here, "examples", script)],
+            capture_output=True,
+            text=True,
+            cwd=tempfile.mkdtemp(),
+        )
+        wall = time.perf_counter() - t0
+        lines = [ln.strip() for ln in done.stdout.splitlines() if "ours vs paper" in ln or "needed a fallback" in ln]
+        print(f"examples/{script}: {wall:.1f} s (exit {done.returncode}) {' | '.join(lines[:3])}")
+        goal_text = f"<= {goal:.0f} s" if goal else "-"
+        target(f"examples/{script} wall", f"{wall:.1f} s", goal_text, None if goal is None else wall <= goal)
+
+
+def bench_main_job() -> None:
+    section("5. the main job: gym-litmus (three cart-pole checks), wall seconds from a shell, warm cache")
+    subprocess.run(["gym-litmus"], capture_output=True, cwd=tempfile.mkdtemp())  # warms the cache
+    t0 = time.perf_counter()
+    done = subprocess.run(["gym-litmus"], capture_output=True, text=True, cwd=tempfile.mkdtemp())
+    wall = time.perf_counter() - t0
+    print(f"gym-litmus: {wall:.1f} s (exit {done.returncode})")
+    target("main job gym-litmus, warm cache", f"{wall:.1f} s", "<= 3 s", wall <= 3.0)
+
+
+def bench_scale_out(n: int) -> None:
+    section(f"6. scale-out: {n} kappa scenarios on a Dask LocalCluster, 2 worker processes (benchmarks/scale_out.py)")
+    import scale_out
+
+    rows = scale_out.run(n_scenarios=n, n_workers=2)
+    for label, value, _ in rows:
+        if "identical" in label.lower():
+            target(f"{n} scenarios on Dask: {label}", f"{value}", "bit-identical", bool(value))
 
 
 def bench_check(n_workers: int) -> None:
@@ -175,20 +310,32 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--do-mpc-scenarios", type=int, default=3)
     p.add_argument("--scenarios", type=int, default=40)
-    p.add_argument("--skip", nargs="*", default=[], choices=["loops", "check", "workers", "rdc"])
+    p.add_argument("--scale-out-scenarios", type=int, default=10_000)
+    sections = ["loops", "collection", "compile", "examples", "main", "scale-out", "check", "workers", "rdc"]
+    p.add_argument("--skip", nargs="*", default=[], choices=sections)
     args = p.parse_args()
-    # A fresh cache, so the one-time compile is measured; later sections reuse it.
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the sibling benchmark modules
     os.environ["GYM_LITMUS_CACHE"] = tempfile.mkdtemp(prefix="gym_litmus_bench_")
     print(f"cores: {os.cpu_count()}, gym_litmus {gym_litmus.__version__}, casadi {ca.__version__}")
     model = CartPoleModel()
-    if "loops" not in args.skip:
-        bench_closed_loops(model, args.do_mpc_scenarios, args.scenarios)
-    if "check" not in args.skip:
-        bench_check(n_workers=os.cpu_count() or 1)
-    if "workers" not in args.skip:
-        bench_workers(model, args.scenarios)
-    if "rdc" not in args.skip:
-        bench_rdc()
+    runs = {
+        "loops": lambda: bench_closed_loops(model, args.do_mpc_scenarios, args.scenarios),
+        "collection": bench_collection,
+        "compile": lambda: bench_first_compile(model),
+        "examples": bench_examples,
+        "main": bench_main_job,
+        "scale-out": lambda: bench_scale_out(args.scale_out_scenarios),
+        "check": lambda: bench_check(n_workers=os.cpu_count() or 1),
+        "workers": lambda: bench_workers(model, args.scenarios),
+        "rdc": bench_rdc,
+    }
+    for name in sections:
+        if name not in args.skip:
+            runs[name]()
+    section("summary: every figure beside its target")
+    print(f"{'figure':52s} {'measured':>30s} {'target':>18s} {'met':>4s}")
+    for figure, measured, goal, met in SUMMARY:
+        print(f"{figure:52s} {measured:>30s} {goal:>18s} {met:>4s}")
 
 
 if __name__ == "__main__":

@@ -21,13 +21,14 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from types import MappingProxyType
-from typing import Literal
+from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
 
 from gym_litmus.calibration import merge_params
 from gym_litmus.errors import InvalidArgumentError
+from gym_litmus.fastcall import NumpyCall
 from gym_litmus.model import ControlTask, Model, QuadraticCost, lqr_terminal_cost
 from gym_litmus.type_aliases import Array, Symbolic
 from gym_litmus_envs._base import ModelEnv
@@ -46,6 +47,7 @@ NOMINAL_PARAMS: Mapping[str, float] = MappingProxyType(
 )
 X0_LB = (-0.3, -0.2, -0.2, -0.2)
 X0_UB = (0.3, 0.2, 0.2, 0.2)
+_V_LOW, _V_HIGH = -0.01, 0.01  # the velocity-noise scenario's disturbance on v
 #: Stage-cost weights (ours; the paper does not publish its tuned MPC cost).
 Q_WEIGHTS = (1.0, 0.1, 1.0, 0.1)
 R_WEIGHT = 0.01
@@ -140,12 +142,56 @@ class CartPoleEnv(ModelEnv):
 
     def _disturbance(self) -> Array:
         if self.scenario == "velocity-noise":
-            return np.array([0.0, self.np_random.uniform(-0.01, 0.01), 0.0, 0.0])
+            return np.array([0.0, self.np_random.uniform(_V_LOW, _V_HIGH), 0.0, 0.0])
         if self.scenario == "state-noise":
             return self.np_random.uniform(-0.002, 0.002, size=4)
         if self.scenario == "constant-bias":
             return np.array([0.0, 0.0, 0.0, 0.005])
         return np.zeros(4)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        """:meth:`ModelEnv.step <gym_litmus_envs._base.ModelEnv.step>`, bit for bit, on Python floats.
+
+        The same IEEE operations in the same order: the stage cost's own SX instructions
+        (:class:`_PythonCost`), ``np.sin``/``np.cos`` of the same float64, and the
+        disturbance from the same draw of the generator; without numpy's per-scalar
+        overhead it is about 3x faster, which a lockstep collection's step is made of.
+        """
+        cost = self._stage_cost
+        if type(action) is np.ndarray and action.shape == (1,) and action.dtype.kind in "fiu":
+            force = float(action[0])  # the value np.asarray(action, float64) holds
+        else:
+            a = np.asarray(action, dtype=np.float64).reshape(-1)
+            if a.shape != (1,):  # fails (or not) as the base class lets it
+                return super().step(action)
+            force = float(a[0])
+        if cost is None:
+            return super().step(action)
+        if force == force:  # np.clip's rule: NaN stays NaN, else max then min
+            force = min(max(force, float(self.action_space.low[0])), float(self.action_space.high[0]))
+        s, v, th, om = x = self.state.tolist()
+        reward = -cost(x, force)
+        sin, cos = float(np.sin(th)), float(np.cos(th))
+        temp = (force + POLEMASS_LENGTH * om**2 * sin) / TOTAL_MASS
+        th_acc = (GRAVITY * sin - cos * temp) / (HALF_LENGTH * (4.0 / 3.0 - MASS_POLE * cos**2 / TOTAL_MASS))
+        x_acc = temp - POLEMASS_LENGTH * th_acc * cos / TOTAL_MASS
+        nxt = (s + TAU * v, v + TAU * x_acc, th + TAU * om, om + TAU * th_acc)
+        if self.scenario == "velocity-noise":
+            # uniform(-0.01, 0.01) is -0.01 + (0.01 - -0.01) * random(): the same draw, 5x cheaper
+            rng = self._np_random if self._np_random is not None else self.np_random
+            d = _V_LOW + (_V_HIGH - _V_LOW) * rng.random()
+            self.state = np.array([nxt[0] + 0.0, nxt[1] + d, nxt[2] + 0.0, nxt[3] + 0.0])  # + [0, d, 0, 0]
+        else:
+            self.state = np.array(nxt) + self._disturbance()
+        return self.state.copy(), reward, False, False, {}
+
+    @property
+    def _stage_cost(self) -> _PythonCost | None:
+        """The env's stage cost ``l(x, u)`` on Python floats, found at the first step (``None``: it cannot be)."""
+        cost = self.__dict__.get("_python_cost", False)
+        if cost is False:
+            cost = self.__dict__["_python_cost"] = _PythonCost.cached(self._cost.fn)
+        return cost
 
     def plant_step(self, x: Array, u: Array) -> Array:
         s, v, th, om = x
@@ -170,3 +216,84 @@ class CartPoleEnv(ModelEnv):
         py = np.clip((140 - t * np.cos(self.state[2])).astype(int), 0, h - 1)
         img[py, px] = (200, 80, 40)
         return img
+
+
+#: CasADi SX operations :class:`_PythonCost` writes as Python, each one IEEE operation as in CasADi.
+_PY_OPS = {
+    ca.OP_ADD: "{0} + {1}",
+    ca.OP_SUB: "{0} - {1}",
+    ca.OP_MUL: "{0} * {1}",
+    ca.OP_DIV: "{0} / {1}",
+    ca.OP_NEG: "-{0}",
+    ca.OP_SQ: "{0} * {0}",
+    ca.OP_TWICE: "2.0 * {0}",
+    ca.OP_ASSIGN: "{0}",
+}
+
+
+#: :meth:`_PythonCost.cached`'s results, by the serialized Function.
+_PYTHON_COSTS: dict[str, _PythonCost | None] = {}
+
+
+class _PythonCost:
+    """A scalar SX Function ``l(x, u)`` as Python code that runs its instructions in order.
+
+    Python floats are IEEE doubles and each instruction is one rounding, as in CasADi's
+    virtual machine, so the result is bit for bit the Function's (:meth:`of` checks it on
+    a few hundred points). Immutable: a copy is the object itself; it pickles as its code.
+    """
+
+    def __init__(self, source: str) -> None:
+        namespace: dict[str, Any] = {}
+        exec(compile(source, "<stage cost as Python>", "exec"), namespace)
+        self.source, self._fn = source, namespace["stage_cost"]
+
+    def __call__(self, x: list[float], u: float) -> float:
+        return self._fn(x, (u,))  # type: ignore[no-any-return]
+
+    def __reduce__(self) -> tuple[type[_PythonCost], tuple[str]]:
+        return (_PythonCost, (self.source,))
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> _PythonCost:
+        return self
+
+    @classmethod
+    def cached(cls, fn: ca.Function) -> _PythonCost | None:
+        """:meth:`of`, once per Function's content in a process (every env of a task has its own Function)."""
+        key = fn.serialize()
+        if key not in _PYTHON_COSTS:
+            if len(_PYTHON_COSTS) >= 64:  # a few tasks in practice; never unbounded
+                _PYTHON_COSTS.pop(next(iter(_PYTHON_COSTS)))
+            _PYTHON_COSTS[key] = cls.of(fn)
+        return _PYTHON_COSTS[key]
+
+    @classmethod
+    def of(cls, fn: ca.Function) -> _PythonCost | None:
+        """``fn`` (dense SX, inputs ``x`` and ``u``, one output) as Python; ``None`` where it cannot be."""
+        try:
+            if not fn.is_a("SXFunction") or fn.n_in() != 2 or fn.n_out() != 1 or fn.nnz_out(0) != 1:
+                return None
+            lines = ["def stage_cost(x, u):"]
+            for i in range(fn.n_instructions()):
+                op, args, outs = fn.instruction_id(i), fn.instruction_input(i), fn.instruction_output(i)
+                if op == ca.OP_INPUT:
+                    lines.append(f"    w{outs[0]} = {'x' if args[0] == 0 else 'u'}[{args[1]}]")
+                elif op == ca.OP_OUTPUT:
+                    lines.append(f"    return w{args[0]}")
+                elif op == ca.OP_CONST:
+                    lines.append(f"    w{outs[0]} = {float(fn.instruction_constant(i))!r}")
+                elif op in _PY_OPS:
+                    lines.append(f"    w{outs[0]} = " + _PY_OPS[op].format(*(f"w{a}" for a in args)))
+                else:
+                    return None
+            cost = cls("\n".join(lines) + "\n")
+            call = NumpyCall(fn)
+            rng = np.random.default_rng(0)
+            for scale in (1e-3, 1.0, 1e3):
+                xs, us = rng.normal(0, scale, (100, fn.nnz_in(0))), rng.normal(0, scale, 100)
+                for x, u in zip(xs, us, strict=True):
+                    if cost(x.tolist(), float(u)).hex() != float(call(x, u)[0]).hex():  # type: ignore[index]
+                        return None
+        except Exception:  # anything unexpected: the env keeps the CasADi call
+            return None
+        return cost

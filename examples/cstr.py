@@ -32,16 +32,16 @@ args = parse_args(Args)
 Path(args.out).mkdir(parents=True, exist_ok=True)
 env = gym.make("gym_litmus/CSTR-v0")
 model = env.unwrapped.approx_model
-# Our compiled SQP takes full steps (no line search) and some of its QPs fail on this
-# economic cost; a flagged episode stops early and is re-run stepwise, so going stepwise
-# at once is about 20 % faster here (and gives the same kappa).
-# The MPC on the CSTR's economic cost is slow (nonconvex QPs fall back to IPOPT), and the
-# learnt-correction loops and the plant check would run it ~100 000 more times: this
-# example keeps to the paper's test (README, "Verdicts that hold").
+# The economic cost is linear in the states and the input, so the SQP's QPs are not convex
+# and the optimal plans are bang-bang: the compiled SQP certifies each QP's active set
+# with its Riccati fast path (qrqp only as a fallback) and globalises with a line search,
+# so the kappa loops run compiled, with the stepwise loops' kappa. The learnt-correction
+# loops and the plant check would run the MPC ~100 000 more times: this example keeps
+# to the paper's test (README, "Verdicts that hold").
 options = {
     "seed": args.seed,
     "n_trajectories": args.n_trajectories,
-    "loop": "stepwise",
+    "loop": "compiled",
     "realisable": False,
     "plant_check": False,
 }
@@ -50,6 +50,8 @@ if args.quick:
     warnings.simplefilter("ignore", RuntimeWarning)  # two kappa batches do not converge
 report = gym_litmus.check(env, model, **options)
 print(report)
+solver = report.knowledge.solver  # the kappa loops run compiled: nothing should need re-running
+print(f"  kappa loops: {solver.n_flagged} compiled steps flagged, {solver.n_rerun} scenarios re-run stepwise")
 print(
     f"  ours vs paper: kappa {report.kappa:.3f} vs {PAPER['kappa']:.3f}, verdict {report.verdict} vs {PAPER['verdict']}"
 )

@@ -43,6 +43,8 @@ for scenario, paper in PAPER.items():
         warnings.simplefilter("ignore", RuntimeWarning)  # two kappa batches do not converge
     report = gym_litmus.check(env, model, **options)
     print(f"== {scenario}\n{report}")
+    solver = report.knowledge.solver  # the kappa loops run compiled: nothing should need re-running
+    print(f"  kappa loops: {solver.n_flagged} compiled steps flagged, {solver.n_rerun} scenarios re-run stepwise")
     if paper is None:
         print(f"  ours vs paper: kappa {report.kappa:.3f}, verdict {report.verdict}; the paper has no such run\n")
     else:

@@ -145,6 +145,7 @@ def check(
     n_workers: int | None = None,
     progress: bool | None = None,
     checkpoint: str | os.PathLike[str] | None = None,
+    lockstep: bool | int = True,
     calibrate: bool = False,
     calibrate_params: Sequence[str] | None = None,
     identify: str = "linear",
@@ -234,6 +235,12 @@ def check(
             (even SIGKILL) the same call on the same directory resumes and returns the
             report an uninterrupted run gives (timings aside). A directory written with
             other settings is refused.
+        lockstep: Collect the episodes as a batch, with one batched MPC call per step
+            for all of them (:func:`~gym_litmus.collect.collect_trajectories`): the same
+            transitions as one after another. ``True`` batches them all, an int caps the
+            batch, ``False`` collects one at a time (envs whose hidden state carries
+            across episodes need that; user wrappers and callable behaviours fall back
+            to it by themselves).
         calibrate: Fit the model's declared parameters (``model.params``) to the
             recorded data (:func:`gym_litmus.calibrate`) and run the whole test again on
             the calibrated model, on the same data and seeds; ``report.calibration``
@@ -291,6 +298,7 @@ def check(
         n_workers=n_workers,
         progress=progress,
         checkpoint=checkpoint,
+        lockstep=lockstep,
         calibrate=calibrate,
         calibrate_params=calibrate_params,
         identify=identify,
@@ -358,6 +366,7 @@ def _identified_wrapper(
         seed=ss_identify,
         behaviour="random",
         progress=options.execution.progress,
+        lockstep=options.execution.lockstep,
     )
     identified = fit_model(recorder, options.model.identify, dt=dt or 1.0, task=task, seed=ss_identify)  # type: ignore[arg-type]
     wrapper = LitmusWrapper(env, identified, state_fn=state_fn, reset_fn=reset_fn)
@@ -542,6 +551,7 @@ def _run(
             solver=ko.solver,  # type: ignore[arg-type]
             jit=jit,
             progress=progress,
+            lockstep=eo.lockstep,
             on_episode=None
             if store is None
             else (lambda t: store.save_episode(len(wrapper.trajectories) - 1 + wrapper.n_dropped, t)),

@@ -29,7 +29,15 @@ from gym_litmus.model import SYMBOLIC_LOCK, ApproxModel, ControlTask
 from gym_litmus.mpc import MPC, SolverName, SolverStats
 from gym_litmus.type_aliases import Array
 
-__all__ = ["LOOPS", "Loop", "ScenarioResult", "ClosedLoopRunner", "sample_scenario", "run_scenarios"]
+__all__ = [
+    "LOOPS",
+    "Loop",
+    "ScenarioResult",
+    "ClosedLoopRunner",
+    "compile_here",
+    "sample_scenario",
+    "run_scenarios",
+]
 
 
 @dataclass(frozen=True)
@@ -180,25 +188,45 @@ def _runners(problem: Problem | bytes) -> _Runners:
     A pickled problem is compared as bytes before it is unpickled: unpickling a model
     runs its constructor (the cart pole solves a Riccati equation there), and that cost,
     paid for every chunk, was a fifth of a 2-worker run.
+
+    A thread keeps the runners of its last two problems (most recent first, about 30 MB
+    each for the cart pole): a check runs kappa and then kappa_irreducible on another
+    model, so on a cluster that stays up from check to check, a worker that kept only
+    the last would build kappa's NLP and closed loop again for every check (0.3-1.9 s
+    per worker, measured by ``benchmarks/scale_out.py``).
     """
+    keep = 2
+    entries = _LAST.entry
     if isinstance(problem, bytes):
         key: object = problem
-        if _LAST.entry and _LAST.entry[0][0] == key:
-            return _LAST.entry[0][1]
+        for i, (last_key, runners) in enumerate(entries):
+            if last_key == key:
+                entries.insert(0, entries.pop(i))
+                return runners
         with SYMBOLIC_LOCK:  # unpickling a model runs its constructor, which may build expressions
             model, task, solver, jit = pickle.loads(problem)
     else:
         model, task, solver, jit = problem
         packed = _pack(problem)
         key = packed if isinstance(packed, bytes) else None  # None: match by identity below
-        if _LAST.entry:
-            last_key, runners = _LAST.entry[0]
+        for i, (last_key, runners) in enumerate(entries):
             same = last_key == key if key is not None else (runners.model is model and runners.task is task)
             if same and runners.solver == solver and runners.jit == jit:
+                entries.insert(0, entries.pop(i))
                 return runners
     runners = _Runners(model, task, solver, jit)
-    _LAST.entry[:] = [(key, runners)]
+    entries[:] = [(key, runners), *entries[: keep - 1]]
     return runners
+
+
+def compile_here(model: ApproxModel, task: ControlTask, solver: SolverName, loop: Loop, jit: bool) -> None:
+    """Start the C compile of the closed loops in this process, for workers of a pool to find in the cache.
+
+    A pool worker's background compile dies with the worker when a phase ends and its
+    pool is stopped, so on a fresh cache the process that outlives the pools compiles.
+    """
+    if jit and loop != "stepwise":
+        _runners((model, task, solver, jit)).compiled(1 if loop == "rti" else 4)
 
 
 def _stepwise_chunk(runner: ClosedLoopRunner, W: DisturbanceSet, jobs: list[tuple[int, np.random.SeedSequence]]):

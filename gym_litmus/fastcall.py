@@ -8,6 +8,7 @@ MPC, the envs' stage cost, a model step) pay only for the arithmetic.
 
 from __future__ import annotations
 
+from concurrent.futures import Future
 from typing import Any
 
 import casadi as ca
@@ -16,7 +17,7 @@ import numpy as np
 from gym_litmus.errors import InvalidArgumentError
 from gym_litmus.type_aliases import Array
 
-__all__ = ["NumpyCall"]
+__all__ = ["NumpyCall", "SwitchingCall"]
 
 
 class NumpyCall:
@@ -61,3 +62,66 @@ class NumpyCall:
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.fn = state["fn"]
         self._bind()
+
+
+class SwitchingCall:
+    """A :class:`NumpyCall` of ``fn`` that switches to ``fn``'s compiled C once it is ready.
+
+    The C code comes from :func:`gym_litmus.jit.compile_in_background` and rounds exactly
+    as CasADi's virtual machine does, so the switch changes no result, only the speed.
+    Mapped versions (:meth:`mapped`) switch with it. Not thread-safe, as NumpyCall.
+
+    Args:
+        fn: The function (dense inputs and outputs).
+        compiled: Its compiled version, or ``None`` to stay on the virtual machine.
+    """
+
+    def __init__(self, fn: ca.Function, compiled: Future[ca.Function] | None) -> None:
+        self.fn, self._future = fn, compiled
+        self._call = NumpyCall(fn)
+        self._in_c = False
+        self._mapped: dict[tuple[bool, int], NumpyCall] = {}
+        self._vm: NumpyCall | None = None
+        #: Calls the C code could not finish, run again on the virtual machine.
+        self.n_vm_fallbacks = 0
+
+    @property
+    def in_c(self) -> bool:
+        """Whether calls now run the compiled C (checked, and switched to, here)."""
+        if not self._in_c and self._future is not None and self._future.done():
+            self._call = NumpyCall(self._future.result())  # a failed compile raises its CompilationError
+            self._in_c = True
+        return self._in_c
+
+    @property
+    def current(self) -> ca.Function:
+        """The function calls run now: the compiled one once it is ready, else ``fn``."""
+        self.in_c  # noqa: B018  (switches when the C code is ready)
+        return self._call.fn
+
+    def __call__(self, *args: Array | float) -> Array | list[Array]:
+        """:meth:`NumpyCall.__call__` on the current function."""
+        if not self.in_c:
+            return self._call(*args)
+        try:
+            return self._call(*args)
+        except RuntimeError:
+            # A general QP solver that fails inside generated C fails the whole call, whatever
+            # its error_on_fail; the virtual machine returns its (flagged) result instead.
+            self.n_vm_fallbacks += 1
+            if self._vm is None:
+                self._vm = NumpyCall(self.fn)
+            return self._vm(*args)
+
+    def mapped(self, n: int) -> NumpyCall:
+        """A call of ``n`` lanes of the current function (``Function.map``), kept per size."""
+        key = (self.in_c, n)
+        if key not in self._mapped:
+            self._mapped[key] = NumpyCall(self._call.fn.map(n))
+        return self._mapped[key]
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"fn": self.fn}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(state["fn"], None)  # type: ignore[misc]

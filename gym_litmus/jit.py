@@ -22,6 +22,7 @@ Whether code was compiled is the caller's choice (``jit=True/False``) or, with
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import hashlib
 import json
 import logging
@@ -29,7 +30,9 @@ import os
 import shutil
 import subprocess
 import tempfile
+import threading
 from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from types import ModuleType
 
@@ -38,7 +41,7 @@ import casadi as ca
 from gym_litmus.errors import CompilationError, InvalidArgumentError
 from gym_litmus.progress import announce
 
-__all__ = ["cache_dir", "compile_function", "compiler", "resolve_jit"]
+__all__ = ["cache_dir", "compile_function", "compile_in_background", "compiler", "resolve_jit"]
 
 _log = logging.getLogger(__name__)
 
@@ -52,7 +55,10 @@ except ImportError:  # Windows: no flock, so concurrent first runs may each comp
 _BUILD = "build-"
 
 #: Optimisation flags: -O1 compiles in a few seconds and runs within ~10 % of -O2 on this code.
-FLAGS = ("-O1", "-shared", "-fPIC")
+#: ``-ffp-contract=off``: no fused multiply-adds (the default on targets that have them,
+#: e.g. aarch64), so the C code rounds exactly as CasADi's virtual machine does and a
+#: result does not depend on which of the two ran it (see :func:`compile_in_background`).
+FLAGS = ("-O1", "-ffp-contract=off", "-shared", "-fPIC")
 
 
 def compiler() -> str | None:
@@ -94,26 +100,89 @@ def compile_function(fn: ca.Function) -> ca.Function:
         CompilationError: No C compiler was found, it failed (its output is included), the
             cache cannot be read or written, or the compiled library cannot be loaded.
     """
-    cc = compiler()
-    if cc is None:
-        raise CompilationError(f"no C compiler found (CC={os.environ.get('CC', 'cc')!r}); pass jit=False")
-    name = fn.name()
-    gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-    gen.add(fn)
-    code = gen.dump()
-    key = hashlib.sha256("\0".join([code, cc, *FLAGS, ca.__version__]).encode()).hexdigest()[:20]
-    folder = cache_dir()
-    stem = f"{name}_{key}"
-    target = folder / f"{stem}.so"
-    if _problem(target) is not None:
-        _build(fn, code, cc, folder, stem)
-    try:
-        return ca.external(name, str(target))
-    except RuntimeError as exc:  # e.g. a cache on a noexec mount
-        raise CompilationError(
-            f"cannot load the compiled {name!r} from {str(target)!r} ({str(exc).splitlines()[-1]}); "
-            "delete the file, set GYM_LITMUS_CACHE elsewhere, or pass jit=False"
-        ) from exc
+    job = _Job(fn)
+    if not job.cached():
+        job.build()
+    return job.load()
+
+
+def compile_in_background(fn: ca.Function) -> Future[ca.Function]:
+    """``fn`` compiled to C as :func:`compile_function` does, without waiting for the compiler.
+
+    A library already in the cache is loaded at once (the future is done on return);
+    otherwise the compile runs in a background thread of this process (the compiler is a
+    subprocess, so it takes the other core while the caller goes on with CasADi's virtual
+    machine). The code is generated here, so ``fn`` may be dropped after the call. C code
+    compiled with :data:`FLAGS` gives the virtual machine's results bit for bit, so a
+    caller may switch to it whenever it is ready.
+
+    Raises:
+        CompilationError: At once if there is no C compiler or the cache cannot be read;
+            a failing compile raises it from the future's ``result()``.
+    """
+    job = _Job(fn)
+    done: Future[ca.Function]
+    if job.cached():
+        done = Future()
+        done.set_result(job.load())
+        return done
+    # the caller's progress scope decides whether the compile is announced
+    return _background().submit(contextvars.copy_context().run, job.build_and_load)
+
+
+class _Job:
+    """One function's generated code, its key in the cache, and the steps to build and load it."""
+
+    def __init__(self, fn: ca.Function) -> None:
+        cc = compiler()
+        if cc is None:
+            raise CompilationError(f"no C compiler found (CC={os.environ.get('CC', 'cc')!r}); pass jit=False")
+        self.name, self.cc = fn.name(), cc
+        self.n_instructions = fn.n_instructions()
+        gen = ca.CodeGenerator(f"{self.name}.c", {"with_header": False})
+        gen.add(fn)
+        self.code = gen.dump()
+        key = hashlib.sha256("\0".join([self.code, cc, *FLAGS, ca.__version__]).encode()).hexdigest()[:20]
+        self.folder = cache_dir()
+        self.stem = f"{self.name}_{key}"
+        self.target = self.folder / f"{self.stem}.so"
+
+    def cached(self) -> bool:
+        return _problem(self.target) is None
+
+    def build(self) -> None:
+        _build(self.name, self.n_instructions, self.code, self.cc, self.folder, self.stem)
+
+    def load(self) -> ca.Function:
+        from gym_litmus.model import SYMBOLIC_LOCK  # a Function is made: not alongside another thread's
+
+        try:
+            with SYMBOLIC_LOCK:
+                return ca.external(self.name, str(self.target))
+        except RuntimeError as exc:  # e.g. a cache on a noexec mount
+            raise CompilationError(
+                f"cannot load the compiled {self.name!r} from {str(self.target)!r} ({str(exc).splitlines()[-1]}); "
+                "delete the file, set GYM_LITMUS_CACHE elsewhere, or pass jit=False"
+            ) from exc
+
+    def build_and_load(self) -> ca.Function:
+        if not self.cached():
+            self.build()
+        return self.load()
+
+
+# One compile thread per process: a forked pool worker must not inherit the parent's
+# executor (its thread does not exist in the child, so nothing submitted would run).
+_BACKGROUND: tuple[int, ThreadPoolExecutor] | None = None
+_BACKGROUND_LOCK = threading.Lock()
+
+
+def _background() -> ThreadPoolExecutor:
+    global _BACKGROUND
+    with _BACKGROUND_LOCK:
+        if _BACKGROUND is None or _BACKGROUND[0] != os.getpid():
+            _BACKGROUND = (os.getpid(), ThreadPoolExecutor(1, thread_name_prefix="gym-litmus-compile"))
+        return _BACKGROUND[1]
 
 
 def _record(lib: Path) -> Path:
@@ -186,6 +255,10 @@ def _lock(path: Path, *, wait: bool) -> Iterator[bool]:
     try:
         yield _flock(fcntl, fd, path, wait)  # the module passed: typed as present
     finally:
+        # Unlocked before closing: a process forked meanwhile (a pool worker) holds a copy
+        # of the descriptor, and a flock lasts until every copy is closed.
+        with contextlib.suppress(OSError):
+            fcntl.flock(fd, fcntl.LOCK_UN)
         os.close(fd)
 
 
@@ -210,13 +283,13 @@ def _flock(locks: ModuleType, fd: int, path: Path, wait: bool) -> bool:
     return True
 
 
-def _build(fn: ca.Function, code: str, cc: str, folder: Path, stem: str) -> None:
-    """Compile ``code`` into ``folder/<stem>.so`` with its record, unless another process just did.
+def _build(name: str, n_instructions: int, code: str, cc: str, folder: Path, stem: str) -> None:
+    """Compile ``code`` (of ``name``) into ``folder/<stem>.so`` with its record, unless another process just did.
 
     Raises:
         CompilationError: The compiler failed or cannot run, or the cache cannot be written.
     """
-    name, target = fn.name(), folder / f"{stem}.so"
+    target = folder / f"{stem}.so"
     try:
         folder.mkdir(parents=True, exist_ok=True)
         with _lock(folder / f"{stem}.lock", wait=True) as locked:
@@ -225,7 +298,7 @@ def _build(fn: ca.Function, code: str, cc: str, folder: Path, stem: str) -> None
                 return
             if target.exists():
                 _log.warning("the cached %s is not loaded (%s): compiling it again", target, problem)
-            _log.info("compiling %s to C (%d instructions), once: cached in %s", name, fn.n_instructions(), folder)
+            _log.info("compiling %s to C (%d instructions), once: cached in %s", name, n_instructions, folder)
             # the log reaches only those who configured logging; a watcher of progress bars is told too
             announce(f"gym_litmus: compiling {name} to C, once (a few seconds); cached in {folder}")
             if locked:

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from gym_litmus.closed_loop import Loop, PendingScenarios, ScenarioResult
+from gym_litmus.closed_loop import Loop, PendingScenarios, ScenarioResult, compile_here
 from gym_litmus.errors import InvalidArgumentError, InvalidModelError
 from gym_litmus.identify import DisturbanceSet
 from gym_litmus.jit import resolve_jit
@@ -213,6 +213,8 @@ def knowledge_advantage(
                 ahead = b + 1
                 if executor is not None and ahead < max_batches and not (store is not None and store.has(ahead)):
                     pending[ahead] = submit(ahead)
+                if executor is not None and b == 0 and jit:
+                    compile_here(model, task, solver, loop, jit)  # while the workers run the first batch
                 batch, st = current.result()
                 if store is not None:
                     store.save(b, batch, st)

@@ -10,9 +10,14 @@ fails falls back down that chain, and every event is counted.
 
 from __future__ import annotations
 
+import functools
+import threading
 import time
+from collections import OrderedDict
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import Future
 from dataclasses import dataclass, field
-from typing import Any, Literal, cast
+from typing import Any, Literal, NamedTuple, cast
 
 import casadi as ca
 import numpy as np
@@ -29,16 +34,18 @@ from gym_litmus.errors import (
     NonFiniteModelError,
     SolverError,
 )
-from gym_litmus.fastcall import NumpyCall
-from gym_litmus.jit import resolve_jit
+from gym_litmus.fastcall import NumpyCall, SwitchingCall
+from gym_litmus.jit import compile_in_background, resolve_jit
 from gym_litmus.model import SYMBOLIC_LOCK, ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.nlp import MPCProblem
 from gym_litmus.type_aliases import Array, StateFn
 
-__all__ = ["MPC", "SolverStats"]
+__all__ = ["MPC", "BatchSolve", "SolverStats"]
 
 SolverName = Literal["compiled", "sqp", "ipopt"]
 SOLVERS: tuple[str, ...] = ("compiled", "sqp", "ipopt")
+#: Batch sizes whose mapped step :meth:`MPC.solve_batch` keeps (lanes that end early shrink a batch).
+BATCH_CALLS_KEPT = 8
 
 
 @dataclass(frozen=True)
@@ -77,6 +84,78 @@ class SolverStats:
         return SolverStats(n, median_solve_ms=med, **counts)
 
 
+#: Packed steps (and their C compiles) kept per process, least recently used dropped first.
+_PACKED: OrderedDict[int, tuple[ca.Function, ca.Function, Future[ca.Function] | None]] = OrderedDict()
+_PACKED_LOCK = threading.Lock()
+
+
+def _packed_step(step: ca.Function, jit: bool) -> tuple[ca.Function, Future[ca.Function] | None]:
+    """``step`` with one packed input and output, and (with ``jit``) its C compile, once per step and process.
+
+    With ``jit`` the whole step is compiled to C in the background; until it is ready the
+    same graph runs on CasADi's virtual machine, with the same results
+    (:class:`~gym_litmus.fastcall.SwitchingCall`). Generating the code to look it up in
+    the cache costs 0.1 s, so every MPC of a problem in a process shares one.
+    """
+    with _PACKED_LOCK:
+        hit = _PACKED.get(id(step))
+        if hit is not None and hit[0] is step:  # the same object (ids of dropped ones are reused)
+            _PACKED.move_to_end(id(step))
+            if hit[2] is not None or not jit:
+                return hit[1], hit[2] if jit else None
+    ins = [ca.MX.sym(step.name_in(i), step.size_in(i)) for i in range(step.n_in())]
+    packed = ca.Function("sqp_step_packed", [ca.vertcat(*ins)], [ca.densify(ca.vertcat(*step(*ins)))])
+    compiled = compile_in_background(packed) if jit else None
+    with _PACKED_LOCK:
+        _PACKED[id(step)] = (step, packed, compiled)
+        while len(_PACKED) > 8:
+            _PACKED.popitem(last=False)
+    return packed, compiled
+
+
+class BatchSolve(NamedTuple):
+    """What :meth:`MPC.solve_batch` did, per lane.
+
+    Attributes:
+        u: First input of each lane's plan, shape ``(B, nu)``; NaN where the solve raised.
+        n_retried: Fallback solves each lane tried (as :attr:`SolverStats.n_retried` counts).
+        n_failed: 1 where every solver failed and the shifted previous plan was applied.
+        n_general_qp: QPs of each lane's compiled step that needed the general QP solver.
+        seconds: Wall time per lane: its share of the batched call, plus its own fallback.
+        errors: The exception each lane's solve raised, ``None`` where it did not.
+    """
+
+    u: Array
+    n_retried: np.ndarray
+    n_failed: np.ndarray
+    n_general_qp: np.ndarray
+    seconds: Array
+    errors: list[Exception | None]
+
+
+class _WarmRow(Mapping[str, Array]):
+    """A warm start (``z``, ``lam_g``, ``lam_x``) that is row ``row`` of a batched step's outputs.
+
+    Read as the dict :meth:`MPC.solve` keeps (views, made on access), and gathered by the
+    next :meth:`MPC.solve_batch` straight from those outputs, one copy for every lane.
+    """
+
+    __slots__ = ("out", "row", "layout")
+
+    def __init__(self, out: Array, row: int, layout: dict[str, tuple[int, int]]) -> None:
+        self.out, self.row, self.layout = out, row, layout
+
+    def __getitem__(self, key: str) -> Array:
+        start, stop = self.layout[key]
+        return self.out[self.row, start:stop]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.layout)
+
+    def __len__(self) -> int:
+        return len(self.layout)
+
+
 class MPC:
     """Multiple-shooting MPC with input bounds, optional state bounds and warm start.
 
@@ -92,8 +171,10 @@ class MPC:
             single observation from a VecEnv batch exactly. Without it a Box
             observation with more than one dimension, or a dict whose values all have
             one more dimension than a flat observation, is taken as a batch.
-        jit: For ``solver="compiled"``: compile the step's QP data to C
-            (:mod:`gym_litmus.jit`); ``None`` (default) does so if a C compiler is found.
+        jit: For ``solver="compiled"``: compile the whole step to C (:mod:`gym_litmus.jit`,
+            in the background: until it is ready the same graph runs on CasADi's virtual
+            machine, with the same results); ``None`` (default) does so if a C compiler
+            is found.
 
     The SB3-style :meth:`predict` makes the nominal MPC a ``PolicyPredictor``, so
     ``stable_baselines3.common.evaluation.evaluate_policy`` can score it.
@@ -125,7 +206,7 @@ class MPC:
         self.jit = resolve_jit(jit) and solver == "compiled"
         self.horizon = int(task.horizon)
         self._build()
-        self._warm: dict[int, dict[str, Any]] = {}
+        self._warm: dict[int, Mapping[str, Array]] = {}
         self._times: list[float] = []
         self._n_solves = self._n_retried = self._n_failed = self._n_general = 0
 
@@ -150,15 +231,20 @@ class MPC:
         # both costs more than the rest of a cached MPC (35 of 60 ms for the cart pole).
         self._nlpsol_options = {"ipopt": ipopt_opts, "sqpmethod": sqp_opts}
         self._solvers: dict[str, ca.Function] = {}
-        self._compiled = None
+        self._compiled: SwitchingCall | None = None
+        self._batch_calls: dict[tuple[bool, int, int], NumpyCall] = {}
         if self.solver_name == "compiled":
             # One packed input and output: each numpy <-> CasADi conversion costs more than the arithmetic.
-            step = sqp_step_function(prob, jit=self.jit)
-            ins = [ca.MX.sym(step.name_in(i), step.size_in(i)) for i in range(step.n_in())]
-            self._compiled = NumpyCall(
-                ca.Function("sqp_step_packed", [ca.vertcat(*ins)], [ca.densify(ca.vertcat(*step(*ins)))])
-            )
+            packed, compiled = _packed_step(sqp_step_function(prob), self.jit)
+            self._compiled = SwitchingCall(packed, compiled)
         self._lbz, self._ubz, self._sx, self._su = prob.lbz, prob.ubz, prob.sx, prob.su
+        nu, nz, ng = self.fns.nu, prob.nz, prob.ng
+        # where a warm start sits in a row of the compiled step's outputs (u, z, lam_g, lam_x, ok, n_qp)
+        self._warm_layout = {
+            "z": (nu, nu + nz),
+            "lam_g": (nu + nz, nu + nz + ng),
+            "lam_x": (nu + nz + ng, nu + 2 * nz + ng),
+        }
         self._ng, self._nz = prob.ng, prob.nz
 
     def _nlpsol(self, plugin: str) -> ca.Function:
@@ -210,22 +296,8 @@ class MPC:
                 raise DimensionMismatchError(f"w has shape {w.shape}, expected (horizon, nw) = ({N}, {nw})")
             w_flat = w.ravel()  # row k is w_k, matching vec(W) of the nw x N matrix
         warm = self._warm.get(slot)
-        if warm is None:
-            z0 = self.problem.initial_guess(x)
-            lam_x0, lam_g0 = np.zeros(self._nz), np.zeros(self._ng)
-        else:
-            z0, lam_x0, lam_g0 = warm["z"].copy(), warm["lam_x"], warm["lam_g"]
-            z0[:nx] = x / self._sx  # the solver works on scaled variables
-        args = dict(
-            x0=z0,
-            p=np.concatenate([x, w_flat]),
-            lbx=self._lbz,
-            ubx=self._ubz,
-            lbg=0.0,
-            ubg=0.0,
-            lam_x0=lam_x0,
-            lam_g0=lam_g0,
-        )
+        z0, lam_x0, lam_g0 = self._start(x, warm)
+        args = self._nlp_args(x, w_flat, z0, lam_x0, lam_g0)
         t0 = time.perf_counter()
         if self._compiled is not None:
             nu, nz, ng = self.fns.nu, self._nz, self._ng
@@ -242,6 +314,33 @@ class MPC:
                 self._n_solves += 1
                 return out[:nu].copy()
             self._n_retried += 1  # flagged: solve the same NLP with sqpmethod (then IPOPT)
+        return self._solve_nlp(x, w_flat, warm, slot, args, t0)
+
+    def _start(self, x: Array, warm: Mapping[str, Array] | None) -> tuple[Array, Array, Array]:
+        """The initial plan and multipliers ``(z0, lam_x0, lam_g0)`` of a solve from ``x``."""
+        if warm is None:
+            return self.problem.initial_guess(x), np.zeros(self._nz), np.zeros(self._ng)
+        z0 = warm["z"].copy()
+        z0[: self.fns.nx] = x / self._sx  # the solver works on scaled variables
+        return z0, warm["lam_x"], warm["lam_g"]
+
+    def _nlp_args(self, x: Array, w_flat: Array, z0: Array, lam_x0: Array, lam_g0: Array) -> dict[str, Any]:
+        """The arguments of a stepwise (``nlpsol``) solve."""
+        return dict(
+            x0=z0,
+            p=np.concatenate([x, w_flat]),
+            lbx=self._lbz,
+            ubx=self._ubz,
+            lbg=0.0,
+            ubg=0.0,
+            lam_x0=lam_x0,
+            lam_g0=lam_g0,
+        )
+
+    def _solve_nlp(
+        self, x: Array, w_flat: Array, warm: Mapping[str, Array] | None, slot: int, args: dict[str, Any], t0: float
+    ) -> Array:
+        """The stepwise solve (sqpmethod, IPOPT on failure) of one state, counted as one solve begun at ``t0``."""
         sol, ok = self._call(self._primary, args)
         if not ok and self.solver_name != "ipopt":
             self._n_retried += 1
@@ -259,6 +358,155 @@ class MPC:
         z = np.asarray(sol["x"], dtype=float).ravel()
         self._warm[slot] = self._shift(z, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
         return z[self.problem.u0_slice] * self._su
+
+    def solve_batch(
+        self,
+        states: Array,
+        slots: Sequence[int] | None = None,
+        w: Array | None = None,
+        *,
+        threads: int = 1,
+        raise_errors: bool = True,
+    ) -> BatchSolve:
+        """The first inputs of the optimal plans from ``B`` states, with one batched call.
+
+        Lane ``j`` gives bit for bit what ``solve(states[j], w[j], slot=slots[j])`` would
+        (and counts the same): with the compiled solver every lane runs the very SQP step
+        of :meth:`solve`, mapped over the lanes (``Function.map``: the same arithmetic
+        per lane) and called once through the buffer interface; a lane whose step is
+        flagged is then solved stepwise exactly as :meth:`solve` does (sqpmethod, then
+        IPOPT). The other solvers solve the lanes one after another.
+
+        Args:
+            states: Current states, shape ``(B, nx)``.
+            slots: Warm-start slot of each lane (distinct); ``range(B)`` by default.
+            w: Disturbances over the horizon per lane, shape ``(B, N, nw)``; ``None``
+                plans with ``w = 0`` (nominal).
+            threads: Evaluate the lanes on this many threads (CasADi's thread map: the
+                same arithmetic per lane, so the same results).
+            raise_errors: Raise the first lane's error (after every lane is done);
+                with ``False`` each lane's error is returned in :attr:`BatchSolve.errors`.
+
+        Returns:
+            The inputs and what each lane cost (:class:`BatchSolve`).
+        """
+        nx, nu, nw, N = self.fns.nx, self.fns.nu, self.fns.nw, self.horizon
+        X = np.asarray(states, dtype=float)
+        if X.ndim != 2 or X.shape[1] != nx:
+            raise DimensionMismatchError(f"states has shape {X.shape}, expected (B, nx) = (B, {nx})")
+        B = X.shape[0]
+        if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
+            raise InvalidArgumentError(f"threads must be an int >= 1, got {threads!r}")
+        threads = min(int(threads), max(B, 1))
+        lanes = list(range(B)) if slots is None else [int(s) for s in slots]
+        if len(lanes) != B or len(set(lanes)) != B:
+            raise InvalidArgumentError(f"slots must be {B} distinct ints (one per state), got {slots!r}")
+        bad = np.flatnonzero(~np.isfinite(X).all(axis=1))
+        if len(bad):
+            raise NonFiniteDataError(f"states must be finite, got {X[bad[0]].tolist()} in lane {int(bad[0])}")
+        if w is None:
+            W = np.zeros((B, nw * N))
+        else:
+            W = np.asarray(w, dtype=float)
+            if W.shape != (B, N, nw):
+                raise DimensionMismatchError(f"w has shape {W.shape}, expected (B, horizon, nw) = ({B}, {N}, {nw})")
+            W = W.reshape(B, N * nw)  # lane j's row is w[j].ravel(), as solve() flattens it
+        result = BatchSolve(
+            np.full((B, nu), np.nan), np.zeros(B, int), np.zeros(B, int), np.zeros(B, int), np.zeros(B), [None] * B
+        )
+        if self._compiled is None or B == 0:
+            for j, slot in enumerate(lanes):
+                w_j = None if w is None else W[j].reshape(N, nw)
+                self._solve_lane(result, j, functools.partial(self.solve, X[j], w_j, slot=slot))
+        else:
+            self._solve_compiled_batch(X, W, lanes, threads, result)
+        if raise_errors:
+            for error in result.errors:
+                if error is not None:
+                    raise error
+        return result
+
+    def _solve_lane(self, result: BatchSolve, j: int, solve: Callable[[], Array]) -> None:
+        """Run one lane's ``solve``, recording its input, counts and time (or its error) in ``result``."""
+        before = (self._n_retried, self._n_failed, self._n_general, len(self._times))
+        try:
+            result.u[j] = solve()
+        except Exception as exc:  # the caller decides what one lane's failure means for the others
+            result.errors[j] = exc
+        result.n_retried[j] += self._n_retried - before[0]
+        result.n_failed[j] += self._n_failed - before[1]
+        result.n_general_qp[j] += self._n_general - before[2]
+        result.seconds[j] += sum(self._times[before[3] :])
+
+    def _batch_call(self, B: int, threads: int) -> NumpyCall:
+        """The compiled step mapped over ``B`` lanes on ``threads`` threads, with buffers of its own."""
+        compiled = cast(SwitchingCall, self._compiled)  # only called where the step exists
+        key = (compiled.in_c, B, threads)  # the C code's own map once it is ready
+        call = self._batch_calls.pop(key, None)
+        if call is None:
+            step = compiled.current
+            call = NumpyCall(step.map(B) if threads == 1 else step.map(B, "thread", threads))
+        self._batch_calls[key] = call  # most recently used last
+        while len(self._batch_calls) > BATCH_CALLS_KEPT:
+            del self._batch_calls[next(iter(self._batch_calls))]
+        return call
+
+    def _solve_compiled_batch(self, X: Array, W: Array, lanes: list[int], threads: int, result: BatchSolve) -> None:
+        """:meth:`solve_batch` with the compiled step: one mapped call, then the flagged lanes one by one."""
+        nx, nu, nz, ng = self.fns.nx, self.fns.nu, self._nz, self._ng
+        B = len(lanes)
+        # One row per lane, laid out as solve() packs its single call: x, z, lam_g, lam_x, w, cold. The
+        # step's outputs (u, z, lam_g, lam_x, ok, n_qp) hold the next warm start as one block, nu : nu + 2 nz + ng.
+        packed = np.zeros((B, nx + 2 * nz + ng + W.shape[1] + 1))
+        packed[:, :nx] = X
+        warm_in = slice(nx, nx + 2 * nz + ng)
+        warms = [self._warm.get(slot) for slot in lanes]
+        rows: dict[int, tuple[Array, list[int], list[int]]] = {}  # previous outputs -> (them, lanes, their rows)
+        for j, warm in enumerate(warms):
+            if warm is None:
+                packed[j, nx : nx + nz] = self.problem.initial_guess(X[j])  # multipliers 0
+                packed[j, -1] = 1.0  # cold: a first solve may take more SQP iterations
+            elif type(warm) is _WarmRow:
+                entry = rows.setdefault(id(warm.out), (warm.out, [], []))
+                entry[1].append(j)
+                entry[2].append(warm.row)
+            else:  # left by solve() or a fallback
+                packed[j, nx : nx + nz] = warm["z"]
+                packed[j, nx + nz : nx + nz + ng] = warm["lam_g"]
+                packed[j, nx + nz + ng : nx + 2 * nz + ng] = warm["lam_x"]
+        for out, js, from_rows in rows.values():
+            packed[js, warm_in] = out[from_rows, nu : nu + 2 * nz + ng]
+        packed[:, nx : 2 * nx] = X / self._sx  # the solver works on scaled variables (as _start sets it)
+        packed[:, nx + 2 * nz + ng : -1] = W
+        call = self._batch_call(B, threads)
+        t0 = time.perf_counter()
+        try:
+            out = cast(Array, call(packed)).reshape(B, -1)  # lane j's outputs are row j
+        except RuntimeError:  # see SwitchingCall: a failed qrqp ends a C call, not a VM one
+            compiled = cast(SwitchingCall, self._compiled)
+            compiled.n_vm_fallbacks += 1
+            out = cast(Array, NumpyCall(compiled.fn.map(B))(packed)).reshape(B, -1)
+        share = (time.perf_counter() - t0) / B
+        general = out[:, -1].astype(int)  # QPs off the Riccati path
+        self._n_general += int(general.sum())
+        result.n_general_qp[:] = general
+        result.u[:] = out[:, :nu]
+        result.seconds[:] = share
+        ok = out[:, -2] == 1.0  # the step's ok flag
+        for j in np.flatnonzero(ok):
+            self._warm[lanes[j]] = _WarmRow(out, int(j), self._warm_layout)
+        n_ok = int(ok.sum())
+        self._times.extend([share] * n_ok)
+        self._n_solves += n_ok
+        for j in np.flatnonzero(~ok):  # as solve() goes on after a flag, lane by lane
+            self._n_retried += 1
+            result.n_retried[j] = 1
+            result.seconds[j] = 0.0
+            x, w_flat, slot, warm = X[j], W[j], lanes[j], warms[j]
+            args = self._nlp_args(x, w_flat, *self._start(x, warm))
+            t_lane = time.perf_counter() - share  # the lane's share of the batched call counts as its time
+            result.u[j] = np.nan
+            self._solve_lane(result, j, functools.partial(self._solve_nlp, x, w_flat, warm, slot, args, t_lane))
 
     def _first_solve_error(self, x: Array, w_flat: Array) -> LitmusError:
         """Why the first solve of an episode failed: a non-finite model or cost, or no plan found."""

@@ -222,9 +222,12 @@ class ExecutionOptions:
     n_workers: int | None = None
     progress: bool | None = None
     checkpoint: str | os.PathLike[str] | None = None
+    lockstep: bool | int = True
 
     def __post_init__(self) -> None:
         _int("seed", self.seed, 0)
+        if not isinstance(self.lockstep, bool):
+            _int("lockstep", self.lockstep, 1)
         _flag("jit", self.jit, optional=True)
         if self.executor is not None and not isinstance(self.executor, Executor):
             raise InvalidTypeError(

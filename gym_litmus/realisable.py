@@ -14,8 +14,14 @@ leaves, ``e``, stays unknown. Two figures price what learning buys:
   with a paired bootstrap interval over episodes. A second opinion no sampled
   disturbance can bias.
 
-The corrected model changes with every data set, so its MPC runs on CasADi's virtual
-machine rather than compiled C (a compile would cost more than it saves).
+The model closed loops run as :class:`~gym_litmus.compiled.CompiledClosedLoop` (one
+batched call per chunk; a flagged episode is re-run with the stepwise MPC and counted,
+as kappa's are). The corrected model changes with every data set, so they run on
+CasADi's virtual machine rather than compiled C: its compile (seconds) would cost more
+than it saves. Tried and measured: a correction family whose fit values are run-time
+parameters compiles once per model, but all its features (unused ones included) make
+its C code no faster than the virtual machine on the constant-folded corrected model,
+and the compile took 30 s.
 """
 
 from __future__ import annotations
@@ -28,8 +34,9 @@ import casadi as ca
 import gymnasium as gym
 import numpy as np
 
+from gym_litmus.compiled import CompiledClosedLoop
 from gym_litmus.correction import CorrectedModel, ResidualFit
-from gym_litmus.errors import InvalidArgumentError, NonFiniteDataError
+from gym_litmus.errors import InvalidArgumentError, NegativeCostError, NonFiniteDataError
 from gym_litmus.knowledge import scenario_seed
 from gym_litmus.model import SYMBOLIC_LOCK, ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.mpc import MPC, SolverName, SolverStats
@@ -110,6 +117,21 @@ def _normal_ci(deltas: Array) -> tuple[float, float]:
     return (float(deltas.mean()) - half, float(deltas.mean()) + half)
 
 
+def _learnable_scenario(
+    leftovers: Array, task: ControlTask, seed: np.random.SeedSequence, i: int
+) -> tuple[Array, Array]:
+    """Scenario ``i``'s initial state and leftover sequence ``e`` (its own child of ``seed``)."""
+    rng = np.random.default_rng(scenario_seed(seed, i))
+    x0 = rng.uniform(task.array("x0_lb"), task.array("x0_ub"))
+    return x0, leftovers[rng.integers(len(leftovers), size=task.n_steps)]
+
+
+def _compiled_loops(model: ApproxModel, corrected: CorrectedModel, task: ControlTask):
+    """The nominal and learnt closed loops on the corrected plant (virtual machine, see the module docstring)."""
+    with SYMBOLIC_LOCK:  # this may run in a thread pool
+        return CompiledClosedLoop(model, task, plant=corrected), CompiledClosedLoop(corrected, task)
+
+
 def _learnable_chunk(
     model: ApproxModel,
     fit: ResidualFit,
@@ -119,7 +141,45 @@ def _learnable_chunk(
     seed: np.random.SeedSequence,
     solver: SolverName,
 ) -> tuple[list[tuple[int, float, float]], SolverStats]:
-    """Scenarios ``indices`` of :func:`learnable_gain`: ``(index, J_nominal, J_learnt)`` each."""
+    """Scenarios ``indices`` of :func:`learnable_gain`: ``(index, J_nominal, J_learnt)`` each.
+
+    With ``solver="compiled"`` both loops run compiled, and the scenarios either loop
+    flagged are re-run stepwise (counted as ``n_rerun``).
+    """
+    if solver != "compiled":
+        return _learnable_stepwise(model, fit, leftovers, task, indices, seed, solver)
+    nominal, learnt = _compiled_loops(model, CorrectedModel(model, fit, task), task)
+    scenarios = [_learnable_scenario(leftovers, task, seed, i) for i in indices]
+    x0s, es = np.stack([x for x, _ in scenarios]), np.stack([e for _, e in scenarios])
+    J_nom, flags_nom, low_nom, general_nom = nominal.run(x0s, es, oracle=False)
+    J_learnt, flags_learnt, low_learnt, general_learnt = learnt.run(x0s, es, oracle=False)
+    trusted = (flags_nom == 0) & (flags_learnt == 0) & np.isfinite(J_nom) & np.isfinite(J_learnt)
+    if np.any(np.minimum(low_nom, low_learnt)[trusted] < 0):
+        raise NegativeCostError("task.stage_cost must be >= 0, got a negative one in the learnt-correction loops")
+    rows = [(i, float(J_nom[k]), float(J_learnt[k])) for k, i in enumerate(indices) if trusted[k]]
+    redo = [i for k, i in enumerate(indices) if not trusted[k]]
+    stats = SolverStats(
+        2 * len(indices) * task.n_steps,
+        n_flagged=int(flags_nom.sum() + flags_learnt.sum()),
+        n_rerun=len(redo),
+        n_general_qp=int(general_nom.sum() + general_learnt.sum()),
+    )
+    if redo:
+        again, stepwise = _learnable_stepwise(model, fit, leftovers, task, redo, seed, "sqp")
+        rows, stats = sorted(rows + again), SolverStats.merge([stats, stepwise])
+    return rows, stats
+
+
+def _learnable_stepwise(
+    model: ApproxModel,
+    fit: ResidualFit,
+    leftovers: Array,
+    task: ControlTask,
+    indices: list[int],
+    seed: np.random.SeedSequence,
+    solver: SolverName,
+) -> tuple[list[tuple[int, float, float]], SolverStats]:
+    """Scenarios ``indices`` of :func:`learnable_gain` with the stepwise MPC."""
     with SYMBOLIC_LOCK:  # this may run in a thread pool
         corrected = CorrectedModel(model, fit, task)
         plant = ModelFunctions(corrected)
@@ -128,9 +188,7 @@ def _learnable_chunk(
         cost = task.stage_cost_function(plant.nx, plant.nu).map(task.n_steps)
     out = []
     for i in indices:
-        rng = np.random.default_rng(scenario_seed(seed, i))
-        x0 = rng.uniform(task.array("x0_lb"), task.array("x0_ub"))
-        e = leftovers[rng.integers(len(leftovers), size=task.n_steps)]
+        x0, e = _learnable_scenario(leftovers, task, seed, i)
         costs = []
         for mpc in (nominal, learnt):
             mpc.reset()

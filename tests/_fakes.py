@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import gymnasium as gym
 import pandas as pd
 
 from gym_litmus import cli
@@ -22,3 +23,15 @@ class FakeReport:
 
     def to_json(self) -> str:
         return json.dumps({"fake": True})
+
+
+class CountingEnv(gym.Wrapper):
+    """A user's wrapper that counts steps across episodes, so a test can assert what ran (copies would count apart)."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.n_steps = 0
+
+    def step(self, action):
+        self.n_steps += 1
+        return self.env.step(action)

@@ -83,7 +83,11 @@ def test_oracle_does_no_worse_than_nominal_on_each_benchmark(env_id, kwargs, dis
         env, model, task=task, n_trajectories=3, batch_size=3, min_batches=2, max_batches=2, n_workers=1, seed=1
     )
     k = report.knowledge
-    if disturbed:
+    if disturbed and "CSTR" in env_id:
+        # The economic optimum of this short task sits on the input bounds whatever w is, so
+        # the two plans coincide to the bit (kappa = 0; with an inexact QP solver it was 4e-12).
+        assert k.oracle_cost <= k.nominal_cost and k.kappa >= 0.0
+    elif disturbed:
         assert k.oracle_cost < k.nominal_cost and k.kappa > 0.0
     else:  # at 1 m the ground effect is ~1e-5 of the state: kappa is zero within its error
         assert abs(k.kappa) <= 3 * k.stderr + 1e-9

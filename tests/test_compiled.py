@@ -42,8 +42,8 @@ def test_rti_is_close_but_not_exact(scenarios):
 
 def test_a_step_that_cannot_converge_is_flagged(scenarios):
     model, task, _, x0s, ws = scenarios
-    # one iteration cannot reach a 1e-12 step from a cold start: every first step is flagged
-    strict = CompiledClosedLoop(model, task, iterations=2, step_tol=1e-14, tol=1e-14)
+    # tolerances below round-off cannot be met, however many iterations: every episode is flagged
+    strict = CompiledClosedLoop(model, task, iterations=2, step_tol=1e-20, tol=1e-20)
     _, flags, *_ = strict.run(x0s, ws, False)
     assert np.all(flags >= 1)
 
@@ -89,7 +89,7 @@ def _qp_at(prob, x0, lam_x_guess):
     H, _ = ca.hessian(prob.f + ca.dot(lam_g, prob.g), prob.z)
     grad, J = ca.gradient(prob.f, prob.z), ca.jacobian(prob.g, prob.z)
     solution = riccati_qp(prob, prob.z, lam_x, H, grad, prob.g, J)
-    fast = ca.Function("fast", [prob.z, prob.p, lam_g, lam_x], list(solution))
+    fast = ca.Function("fast", [prob.z, prob.p, lam_g, lam_x], list(solution[:4]))  # d, lam_g, lam_x, verified
     data = ca.Function("data", [prob.z, prob.p, lam_g], [H, grad, prob.g, J])
     z = prob.initial_guess(x0)
     p = np.concatenate([x0, np.zeros(prob.p.numel() - x0.size)])
@@ -142,7 +142,7 @@ def test_compiled_c_gives_the_same_closed_loops_and_is_cached(scenarios, tmp_pat
     model, task, _, x0s, ws = scenarios
     monkeypatch.setenv("GYM_LITMUS_CACHE", str(tmp_path))
     vm = CompiledClosedLoop(model, task, jit=False).run(x0s, ws, True)
-    c = CompiledClosedLoop(model, task, jit=True).run(x0s, ws, True)
+    c = CompiledClosedLoop(model, task, jit=True, wait_for_compile=True).run(x0s, ws, True)
     np.testing.assert_allclose(c[0], vm[0], rtol=1e-12)
     assert np.array_equal(c[1], vm[1]) and np.array_equal(c[3], vm[3])
     libs = sorted(tmp_path.glob("*.so"))
@@ -255,8 +255,10 @@ def test_two_compiled_problems_in_one_process_keep_their_own_code(scenarios, dou
     rng = np.random.default_rng(0)
     di_x0 = rng.uniform(-0.5, 0.5, size=(3, 2))
     di_w = rng.uniform(-0.01, 0.01, size=(3, di_task.n_steps + di_task.horizon - 1, 2))
-    c_cart, c_di = CompiledClosedLoop(model, task, jit=True), CompiledClosedLoop(di, di_task, jit=True)
-    assert len(list(tmp_path.glob("*.so"))) == 2  # both named qp_data inside
+    c_cart = CompiledClosedLoop(model, task, jit=True, wait_for_compile=True)
+    c_di = CompiledClosedLoop(di, di_task, jit=True, wait_for_compile=True)
+    c_cart.run(x0s[:1], ws[:1], True), c_di.run(di_x0[:1], di_w[:1], True)
+    assert len(list(tmp_path.glob("*.so"))) == 2  # both named closed_loop_episode
     np.testing.assert_allclose(
         c_di.run(di_x0, di_w, True)[0], CompiledClosedLoop(di, di_task).run(di_x0, di_w, True)[0]
     )
@@ -284,3 +286,178 @@ def test_a_damaged_cached_library_is_a_clear_error(tmp_path, monkeypatch):
     lib.with_suffix(".json").write_text(json.dumps({"size": lib.stat().st_size, "sha256": digest}))
     with pytest.raises(CompilationError, match="delete the file"):
         compile_function(f)
+
+
+# --- nonconvex QPs, globalisation, and users' awkward models (issue 14) ---------------
+
+#: The CSTR's disturbance box as the litmus test identifies it from the env's data.
+CSTR_W = ((0.000473, -0.00978, -0.0585), (0.00978, -0.000473, -0.00283))
+
+
+@pytest.fixture(scope="module")
+def cstr():
+    from gym_litmus_envs.cstr import CSTRModel
+
+    model = CSTRModel()
+    task = model.task.replace(n_steps=120)
+    W = DisturbanceSet(*CSTR_W)
+    sc = [sample_scenario(scenario_seed(np.random.SeedSequence(5), i), task, W) for i in range(3)]
+    return model, task, W, np.stack([s[0] for s in sc]), np.stack([s[1] for s in sc])
+
+
+def test_cstr_compiled_loops_equal_sqpmethod_on_its_nonconvex_economic_qps(cstr):
+    # a cost linear in the states and the input: no QP is convex, the plans are bang-bang
+    model, task, _, x0s, ws = cstr
+    compiled, stepwise = CompiledClosedLoop(model, task), ClosedLoopRunner(model, task, solver="sqp")
+    for oracle in (False, True):
+        J, flags, _, _ = compiled.run(x0s, ws, oracle)
+        ref = [stepwise.episode_cost(x0, w, oracle) for x0, w in zip(x0s, ws, strict=True)]
+        assert np.all(flags == 0)
+        np.testing.assert_allclose(J, ref, rtol=1e-8)
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_cstr_kappa_from_the_compiled_loops_matches_stepwise(cstr):
+    model, task, W, _, _ = cstr
+    kw = dict(seed=6, batch_size=3, min_batches=1, max_batches=1)
+    stepwise = knowledge_advantage(model, W, task, loop="stepwise", **kw)
+    fast = knowledge_advantage(model, W, task, **kw)
+    assert fast.solver.n_rerun == 0 and fast.solver.n_flagged == 0
+    assert abs(fast.kappa - stepwise.kappa) < 1e-9
+
+
+def _step_counts(model, task, x0, n_steps):
+    """The step's ``counts`` summed over a nominal closed loop of ``n_steps`` from ``x0``, and its flags."""
+    from gym_litmus.compiled import STEP_COUNTS, sqp_step_function
+    from gym_litmus.model import ModelFunctions
+    from gym_litmus.nlp import MPCProblem
+
+    fns = ModelFunctions(model)
+    prob = MPCProblem.build(fns, task)
+    step = sqp_step_function(prob, counts=True)
+    assert step.n_out() == 7 and step.name_out(6) == "counts"
+    z, lam_g, lam_x, x = prob.initial_guess(x0), np.zeros(prob.ng), np.zeros(prob.nz), x0
+    total, flags = np.zeros(len(STEP_COUNTS)), 0
+    for k in range(n_steps):
+        u, z, lam_g, lam_x, ok, _, counts = (
+            np.asarray(v).ravel() for v in step(x, z, lam_g, lam_x, np.zeros(fns.nw * task.horizon), float(k == 0))
+        )
+        total, flags = total + counts, flags + int(ok[0] != 1.0)
+        x = np.asarray(fns.f(x, u, np.zeros(fns.nw))).ravel()
+    return dict(zip(STEP_COUNTS, total.astype(int).tolist(), strict=True)), flags
+
+
+def test_the_step_counts_its_active_set_updates_regularisations_and_backtracks(cstr):
+    from gym_litmus_envs.cartpole import CartPoleModel, cartpole_task
+
+    model = CartPoleModel()
+    counts, flags = _step_counts(model, cartpole_task(model, horizon=15), np.array([0.0, 0.0, 0.5, 0.0]), 30)
+    # convex QPs, a saturated start: the full steps are taken at once, nothing is regularised
+    assert flags == 0 and counts["sqp_iterations"] >= 30
+    assert counts["regularised_qps"] == counts["backtracks"] == counts["line_search_failures"] == 0
+    cstr_model, cstr_task, _, x0s, _ = cstr
+    counts, flags = _step_counts(cstr_model, cstr_task, x0s[0], 20)
+    # the receding horizon moves the bang-bang switch: the fast path follows it by updates
+    assert flags == 0 and counts["active_set_updates"] > 0
+
+
+def test_the_general_solvers_qp_is_strictly_convex_on_the_dynamics(cstr):
+    import casadi as ca
+    from scipy.linalg import null_space
+
+    from gym_litmus.model import ModelFunctions
+    from gym_litmus.nlp import MPCProblem
+    from gym_litmus.riccati import SHIFTS, input_diagonal, multiple_shooting, shift_is_enough
+
+    model, task, _, _, _ = cstr
+    prob = MPCProblem.build(ModelFunctions(model), task)
+    lam_g, mu = ca.SX.sym("lam_g", prob.ng), ca.SX.sym("mu")
+    H, _ = ca.hessian(prob.f + ca.dot(lam_g, prob.g), prob.z)
+    J = ca.jacobian(prob.g, prob.z)
+    assert multiple_shooting(prob, H, J)
+    data = ca.Function("data", [prob.z, prob.p, lam_g], [H, J])
+    enough = ca.Function("enough", [prob.z, prob.p, lam_g, mu], [shift_is_enough(prob, H, J, mu)])
+    # a plan with the multipliers of the economic cost's cost-to-go: an indefinite Hessian
+    x0 = np.array([0.85, 0.15, 320.0])
+    z = prob.initial_guess(x0)
+    p = np.concatenate([x0, np.zeros(prob.p.numel() - 3)])
+    lg = np.tile([-1.0, 1.0, 0.1], task.horizon + 1) * np.repeat(np.linspace(20, 1, task.horizon + 1), 3)
+    Hv, Jv = (np.asarray(ca.DM(m).full()) for m in data(z, p, lg))
+    Z = null_space(Jv)
+    assert np.linalg.eigvalsh(Z.T @ Hv @ Z).min() < 0 and float(enough(z, p, lg, 0.0)) == 0.0
+    scale = 1 + np.abs(Hv).max()
+    shift = next(s * scale for s in SHIFTS if float(enough(z, p, lg, s * scale)) == 1.0)
+    shifted = Hv + shift * np.asarray(ca.DM(input_diagonal(prob), 1.0).full())
+    assert np.linalg.eigvalsh(Z.T @ shifted @ Z).min() > 0
+
+
+def _stiff_friction_cartpole():
+    """A cart pole with Coulomb friction on the cart, ``tanh(v / 0.01)``: stiff, nearly nonsmooth."""
+    import casadi as ca
+
+    from gym_litmus_envs.cartpole import GRAVITY, TAU, CartPoleModel
+
+    class Friction(CartPoleModel):
+        def f(self, x, u, w):
+            v, th, om = x[1], x[2], x[3]
+            total, ml, half = 1.1, 0.05, 0.5
+            force = u[0] - 0.1 * total * GRAVITY * ca.tanh(v / 0.01)
+            temp = (force + ml * om**2 * ca.sin(th)) / total
+            th_acc = (GRAVITY * ca.sin(th) - ca.cos(th) * temp) / (half * (4 / 3 - 0.1 * ca.cos(th) ** 2 / total))
+            x_acc = temp - ml * th_acc * ca.cos(th) / total
+            return ca.vertcat(x[0] + TAU * v, v + TAU * x_acc, th + TAU * om, om + TAU * th_acc) + w
+
+    return Friction()
+
+
+def _clipped_cartpole():
+    """The cart pole with its force clipped to the bounds by fmin/fmax in f, as a user writes it."""
+    import casadi as ca
+
+    from gym_litmus_envs.cartpole import CartPoleModel
+
+    class Clipped(CartPoleModel):
+        def f(self, x, u, w):
+            return super().f(x, ca.fmin(ca.fmax(u, -10.0), 10.0), w)
+
+    return Clipped()
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_a_stiff_friction_model_falls_back_with_counts_not_errors():
+    model = _stiff_friction_cartpole()
+    task = model.task.replace(n_steps=60, horizon=15)
+    W = DisturbanceSet((-0.002,) * 4, (0.002,) * 4)
+    kw = dict(seed=1, batch_size=4, min_batches=1, max_batches=1)
+    fast = knowledge_advantage(model, W, task, **kw)
+    stepwise = knowledge_advantage(model, W, task, loop="stepwise", **kw)
+    # flagged episodes are re-run stepwise, and counted: the same kappa
+    assert fast.solver.n_flagged >= fast.solver.n_rerun and fast.solver.n_rerun <= 4
+    assert fast.solver.n_failed == 0 and abs(fast.kappa - stepwise.kappa) < 1e-9
+    # the MPC's compiled step solves most of them (a flagged one goes to sqpmethod, counted)
+    runner = ClosedLoopRunner(model, task, solver="compiled")
+    x0, w = sample_scenario(scenario_seed(np.random.SeedSequence(1), 0), task, W)
+    runner.episode_cost(x0, w, False)
+    stats = runner.mpc.stats()
+    assert stats.n_failed == 0 and stats.n_retried < stats.n_solves / 2
+
+
+def test_an_input_clip_in_the_model_runs_on_the_compiled_path():
+    from gym_litmus.mpc import MPC
+    from gym_litmus_envs.cartpole import CartPoleModel
+
+    clipped, plain = _clipped_cartpole(), CartPoleModel()
+    task = plain.task.replace(n_steps=80, horizon=15)
+    # a cold start inside X0 that saturates the force: the clip's kink is where the plan sits
+    x0 = np.array([-0.23077628192907323, -0.04764954663083762, -0.09865247675974427, -0.16076197311529916])
+    mpc = MPC(clipped, task, solver="compiled", jit=False)
+    u = mpc.solve(x0)
+    assert np.isfinite(u).all() and abs(u[0]) == 10.0 and mpc.stats().n_retried == 0
+    # the clip is inactive on the feasible set: the same closed loops as without it
+    W = DisturbanceSet((-0.002,) * 4, (0.002,) * 4)
+    sc = [sample_scenario(scenario_seed(np.random.SeedSequence(7), i), task, W) for i in range(3)]
+    x0s, ws = np.stack([x0, *[s[0] for s in sc]]), np.stack([sc[0][1], *[s[1] for s in sc]])
+    J, flags, *_ = CompiledClosedLoop(clipped, task).run(x0s, ws, False)
+    J_plain, *_ = CompiledClosedLoop(plain, task).run(x0s, ws, False)
+    assert np.all(flags == 0)
+    np.testing.assert_allclose(J, J_plain, rtol=1e-8)

@@ -1,12 +1,15 @@
 """kappa is identical bit for bit whatever runs the scenarios: serial, a process pool, Dask."""
 
+import os
 import warnings
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 
+import numpy as np
 import pytest
 
-from gym_litmus import DisturbanceSet, knowledge_advantage
-from gym_litmus.knowledge import executor_workers
+from gym_litmus import DisturbanceSet, knowledge_advantage, run_scenarios
+from gym_litmus.jit import resolve_jit
+from gym_litmus.knowledge import executor_workers, scenario_seed
 
 KW = dict(seed=11, batch_size=6, min_batches=2, max_batches=2)
 
@@ -55,6 +58,45 @@ def test_dask_local_cluster_gives_the_same_kappa_bit_for_bit(problem, serial):
     assert res.kappa == serial.kappa and res.history == serial.history
 
 
+#: The spread test: 8 batches of 50 scenarios, each split into one chunk per worker.
+SPREAD = dict(batch_size=50, min_batches=8, max_batches=8)
+
+
+def _chunk_tasks(stream) -> list[dict]:
+    """The ``_run_chunk`` tasks of a Dask task stream (address of the worker that ran each)."""
+    return [t for t in stream.data if str(t["key"]).startswith("_run_chunk")]
+
+
+def test_dask_cluster_spreads_hundreds_of_scenarios_over_two_processes_bit_for_bit(problem):
+    distributed = pytest.importorskip("distributed")
+    model, task, W = problem
+    root, jit = np.random.SeedSequence(2014), resolve_jit(None)
+    n = SPREAD["batch_size"] * SPREAD["max_batches"]
+    jobs = [(i, scenario_seed(root, i)) for i in range(n)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # fixed batches: "did not converge"
+        serial = knowledge_advantage(model, W, task, seed=root, jit=jit, **SPREAD)
+        serial_costs, _ = run_scenarios(model, task, W, jobs, jit=jit)
+        with distributed.LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+        ) as cluster:
+            with distributed.Client(cluster) as client:
+                executor = client.get_executor(pure=False)
+                pids = client.run(os.getpid)
+                with distributed.get_task_stream(client) as kappa_stream:
+                    res = knowledge_advantage(model, W, task, seed=root, jit=jit, executor=executor, **SPREAD)
+                with distributed.get_task_stream(client) as costs_stream:
+                    costs, _ = run_scenarios(model, task, W, jobs, jit=jit, executor=executor, n_chunks=8)
+    assert res.n_scenarios == n and res.kappa == serial.kappa and res.deltas == serial.deltas and res == serial
+    assert costs == serial_costs  # index, nominal and oracle cost of every scenario, exactly
+    # knowledge_advantage splits each batch into one chunk per worker (Dask's thread count)
+    kappa_chunks, cost_chunks = _chunk_tasks(kappa_stream), _chunk_tasks(costs_stream)
+    assert len(kappa_chunks) == 2 * SPREAD["max_batches"] and len(cost_chunks) == 8
+    for chunks in (kappa_chunks, cost_chunks):
+        used = {pids[t["worker"]] for t in chunks}
+        assert len(used) == 2 and os.getpid() not in used  # two worker processes, not this one
+
+
 def test_executor_worker_count():
     assert executor_workers(None) == 1
     with ThreadPoolExecutor(3) as pool:
@@ -76,3 +118,21 @@ def test_a_worker_reuses_its_runners_without_unpickling_the_problem_again(proble
     assert cl._runners(packed) is first and loads == []  # same bytes: no model constructor runs
     other = cl._pack((model, task, "compiled", True))
     assert cl._runners(other) is not first and loads == [1]
+
+
+def test_a_worker_alternating_between_two_problems_builds_each_once(problem, monkeypatch):
+    import pickle
+
+    import gym_litmus.closed_loop as cl
+
+    model, task, _ = problem
+    kappa, irreducible, third = (cl._pack((model, task, solver, False)) for solver in ("compiled", "sqp", "ipopt"))
+    cl._LAST.clear()
+    first, second = cl._runners(kappa), cl._runners(irreducible)
+    real, loads = pickle.loads, []
+    monkeypatch.setattr(pickle, "loads", lambda b: loads.append(1) or real(b))
+    for _ in range(3):  # check after check on a cluster that stays up: kappa, then kappa_irreducible
+        assert cl._runners(kappa) is first and cl._runners(irreducible) is second
+    assert loads == []
+    cl._runners(third)  # a third problem drops the least recently used one (kappa's)
+    assert cl._runners(irreducible) is second and cl._runners(kappa) is not first and loads == [1, 1]

@@ -12,24 +12,13 @@ import casadi as ca
 import gymnasium as gym
 import numpy as np
 import pytest
+from _fakes import CountingEnv
 
 import gym_litmus
 from gym_litmus import LitmusWrapper, errors
 from gym_litmus.model import Model
 
 QUICK = dict(batch_size=2, min_batches=2, max_batches=2, realisable=False, n_workers=1, progress=False)
-
-
-class CountingEnv(gym.Wrapper):
-    """Counts steps, so a test can assert that nothing ran before the error."""
-
-    def __init__(self, env):
-        super().__init__(env)
-        self.n_steps = 0
-
-    def step(self, action):
-        self.n_steps += 1
-        return self.env.step(action)
 
 
 @pytest.fixture

@@ -1,0 +1,100 @@
+"""The whole closed loop as generated C: the virtual machine's results, compiled in the background."""
+
+from __future__ import annotations
+
+import os
+import stat
+
+import numpy as np
+import pytest
+
+from gym_litmus import CompilationError, DisturbanceSet, knowledge_advantage
+from gym_litmus.closed_loop import sample_scenario
+from gym_litmus.compiled import CompiledClosedLoop
+from gym_litmus.jit import compile_in_background, compiler
+from gym_litmus.knowledge import scenario_seed
+
+pytestmark = pytest.mark.skipif(compiler() is None, reason="no C compiler")
+
+
+@pytest.fixture(scope="module")
+def scenarios():
+    from gym_litmus_envs.cartpole import CartPoleModel, cartpole_task
+
+    model = CartPoleModel()
+    task = cartpole_task(model, horizon=12, n_steps=60)
+    W = DisturbanceSet((-0.002,) * 4, (0.002,) * 4)
+    root = np.random.SeedSequence(11)
+    sc = [sample_scenario(scenario_seed(root, i), task, W) for i in range(6)]
+    return model, task, W, np.stack([s[0] for s in sc]), np.stack([s[1] for s in sc])
+
+
+def test_the_c_closed_loop_gives_the_virtual_machines_results(scenarios, tmp_path, monkeypatch):
+    model, task, _, x0s, ws = scenarios
+    monkeypatch.setenv("GYM_LITMUS_CACHE", str(tmp_path))
+    vm = CompiledClosedLoop(model, task, jit=False)
+    c = CompiledClosedLoop(model, task, jit=True, wait_for_compile=True)
+    for oracle in (False, True):
+        J_vm, flags_vm, low_vm, gen_vm = vm.run(x0s, ws, oracle)
+        J_c, flags_c, low_c, gen_c = c.run(x0s, ws, oracle)
+        assert np.max(np.abs(J_c - J_vm)) <= 1e-10 * np.max(np.abs(J_vm))
+        assert np.array_equal(flags_c, flags_vm) and np.array_equal(gen_c, gen_vm)
+        np.testing.assert_allclose(low_c, low_vm, rtol=1e-12)
+    assert c.n_vm_episodes == 0 and c.compiled_ready
+    kappa_vm = np.mean(1 - vm.run(x0s, ws, True)[0] / vm.run(x0s, ws, False)[0])
+    kappa_c = np.mean(1 - c.run(x0s, ws, True)[0] / c.run(x0s, ws, False)[0])
+    assert abs(kappa_c - kappa_vm) <= 1e-10
+
+
+def test_batches_run_on_the_virtual_machine_until_the_c_code_is_ready(scenarios, tmp_path, monkeypatch):
+    model, task, _, x0s, ws = scenarios
+    monkeypatch.setenv("GYM_LITMUS_CACHE", str(tmp_path))
+    # a compiler that waits for a file before compiling: the compile is still running while we look
+    gate = tmp_path / "go"
+    slow_cc = tmp_path / "slow-cc"
+    slow_cc.write_text(f'#!/bin/sh\nwhile [ ! -e "{gate}" ]; do sleep 0.05; done\nexec cc "$@"\n')
+    slow_cc.chmod(slow_cc.stat().st_mode | stat.S_IEXEC)
+    monkeypatch.setenv("CC", str(slow_cc))
+    loop = CompiledClosedLoop(model, task, jit=True)
+    early = loop.run(x0s[:2], ws[:2], True)
+    assert not loop.compiled_ready and loop.n_vm_episodes == 2
+    gate.write_text("")
+    loop._compiled.result(timeout=120)
+    late = loop.run(x0s[:2], ws[:2], True)
+    assert loop.compiled_ready and loop.n_vm_episodes == 2  # the second batch ran in C
+    assert np.array_equal(early[0], late[0])  # bit for bit: switching changes no result
+    assert len(list(tmp_path.glob("closed_loop_episode_*.so"))) == 1
+
+
+def test_a_failed_background_compile_is_a_typed_error_at_the_next_run(scenarios, tmp_path, monkeypatch):
+    model, task, _, x0s, ws = scenarios
+    monkeypatch.setenv("GYM_LITMUS_CACHE", str(tmp_path))
+    broken = tmp_path / "broken-cc"
+    broken.write_text("#!/bin/sh\necho 'no space left' >&2\nexit 1\n")
+    broken.chmod(broken.stat().st_mode | stat.S_IEXEC)
+    monkeypatch.setenv("CC", str(broken))
+    loop = CompiledClosedLoop(model, task, jit=True, wait_for_compile=True)
+    with pytest.raises(CompilationError, match="no space left"):
+        loop.run(x0s[:1], ws[:1], False)
+
+
+def test_a_cached_library_is_ready_at_once(tmp_path, monkeypatch):
+    import casadi as ca
+
+    monkeypatch.setenv("GYM_LITMUS_CACHE", str(tmp_path))
+    x = ca.SX.sym("x")
+    f = ca.Function("triple", [x], [3 * x])
+    assert float(compile_in_background(f).result(timeout=120)(2.0)) == 6.0
+    again = compile_in_background(f)
+    assert again.done() and float(again.result()(1.0)) == 3.0
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_kappa_is_the_same_whether_the_loops_ran_in_c_or_on_the_virtual_machine(scenarios, tmp_path, monkeypatch):
+    model, task, W, _, _ = scenarios
+    monkeypatch.setenv("GYM_LITMUS_CACHE", str(tmp_path))
+    options = dict(task=task, seed=5, batch_size=4, min_batches=2, max_batches=2)
+    vm = knowledge_advantage(model, W, jit=False, **options)
+    c = knowledge_advantage(model, W, jit=True, **options)  # a fresh cache: starts on the VM, ends in C
+    assert c.kappa == vm.kappa and c.deltas == vm.deltas
+    assert os.listdir(tmp_path)
