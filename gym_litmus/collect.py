@@ -41,7 +41,7 @@ from gym_litmus.model import ControlTask
 from gym_litmus.mpc import MPC, SolverName, SolverStats
 from gym_litmus.progress import progress_bar, progress_scope
 from gym_litmus.type_aliases import Array
-from gym_litmus.wrapper import LitmusWrapper
+from gym_litmus.wrapper import LitmusWrapper, check_same_shape
 
 __all__ = ["Behaviour", "CollectionSummary", "MAX_LOCKSTEP", "collect_trajectories", "episode_seeds"]
 
@@ -550,11 +550,7 @@ class _Batch:
                 if not np.isfinite(x).all():
                     raise self.nonfinite(obs, j, step)
                 for name, new, start in (("observation", f, lane.obs[0]), ("state", x, lane.states[0])):
-                    if new.shape != start.shape:
-                        raise DimensionMismatchError(
-                            f"the {name} at step {step} of {lane.where} has {new.size} values, the episode started "
-                            f"with {start.size}; the transition is not recorded"
-                        )
+                    check_same_shape(name, new, start, f"step {step} of {lane.where}")
             except LitmusError as exc:
                 self.fail(j, exc)
                 f, x = lane.obs[0], lane.states[0]  # placeholders of a failed lane, never recorded

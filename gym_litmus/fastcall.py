@@ -76,13 +76,17 @@ class SwitchingCall:
         compiled: Its compiled version, or ``None`` to stay on the virtual machine.
     """
 
+    #: Mapped calls kept (least recently used dropped first): lanes that end early shrink a batch.
+    MAPPED_KEPT = 8
+
     def __init__(self, fn: ca.Function, compiled: Future[ca.Function] | None) -> None:
         self.fn, self._future = fn, compiled
         self._call = NumpyCall(fn)
         self._in_c = False
-        self._mapped: dict[tuple[bool, int], NumpyCall] = {}
+        self._mapped: dict[tuple[bool, int, int], SwitchingCall] = {}
         self._vm: NumpyCall | None = None
-        #: Calls the C code could not finish, run again on the virtual machine.
+        self._owner: SwitchingCall = self
+        #: Calls the C code could not finish, run again on the virtual machine (mapped ones included).
         self.n_vm_fallbacks = 0
 
     @property
@@ -93,12 +97,6 @@ class SwitchingCall:
             self._in_c = True
         return self._in_c
 
-    @property
-    def current(self) -> ca.Function:
-        """The function calls run now: the compiled one once it is ready, else ``fn``."""
-        self.in_c  # noqa: B018  (switches when the C code is ready)
-        return self._call.fn
-
     def __call__(self, *args: Array | float) -> Array | list[Array]:
         """:meth:`NumpyCall.__call__` on the current function."""
         if not self.in_c:
@@ -108,17 +106,33 @@ class SwitchingCall:
         except RuntimeError:
             # A general QP solver that fails inside generated C fails the whole call, whatever
             # its error_on_fail; the virtual machine returns its (flagged) result instead.
-            self.n_vm_fallbacks += 1
+            self._owner.n_vm_fallbacks += 1
             if self._vm is None:
                 self._vm = NumpyCall(self.fn)
             return self._vm(*args)
 
-    def mapped(self, n: int) -> NumpyCall:
-        """A call of ``n`` lanes of the current function (``Function.map``), kept per size."""
-        key = (self.in_c, n)
-        if key not in self._mapped:
-            self._mapped[key] = NumpyCall(self._call.fn.map(n))
-        return self._mapped[key]
+    def mapped(self, n: int, threads: int = 1) -> SwitchingCall:
+        """``n`` lanes of this function in one call (``Function.map``, on ``threads`` threads), kept per size.
+
+        It runs the C code's map once the C code is ready, with the same fallback.
+        """
+        key = (self.in_c, n, threads)
+        call = self._mapped.pop(key, None)
+        if call is None:
+
+            def lanes(fn: ca.Function) -> ca.Function:
+                return fn.map(n) if threads == 1 else fn.map(n, "thread", threads)
+
+            compiled: Future[ca.Function] | None = None
+            if self._in_c:
+                compiled = Future()
+                compiled.set_result(lanes(self._call.fn))
+            call = SwitchingCall(lanes(self.fn), compiled)
+            call._owner = self
+        self._mapped[key] = call  # most recently used last
+        while len(self._mapped) > self.MAPPED_KEPT:
+            del self._mapped[next(iter(self._mapped))]
+        return call
 
     def __getstate__(self) -> dict[str, Any]:
         return {"fn": self.fn}

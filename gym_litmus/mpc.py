@@ -34,7 +34,7 @@ from gym_litmus.errors import (
     NonFiniteModelError,
     SolverError,
 )
-from gym_litmus.fastcall import NumpyCall, SwitchingCall
+from gym_litmus.fastcall import SwitchingCall
 from gym_litmus.jit import compile_in_background, resolve_jit
 from gym_litmus.model import SYMBOLIC_LOCK, ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.nlp import MPCProblem
@@ -44,8 +44,6 @@ __all__ = ["MPC", "BatchSolve", "SolverStats"]
 
 SolverName = Literal["compiled", "sqp", "ipopt"]
 SOLVERS: tuple[str, ...] = ("compiled", "sqp", "ipopt")
-#: Batch sizes whose mapped step :meth:`MPC.solve_batch` keeps (lanes that end early shrink a batch).
-BATCH_CALLS_KEPT = 8
 
 
 @dataclass(frozen=True)
@@ -232,7 +230,6 @@ class MPC:
         self._nlpsol_options = {"ipopt": ipopt_opts, "sqpmethod": sqp_opts}
         self._solvers: dict[str, ca.Function] = {}
         self._compiled: SwitchingCall | None = None
-        self._batch_calls: dict[tuple[bool, int, int], NumpyCall] = {}
         if self.solver_name == "compiled":
             # One packed input and output: each numpy <-> CasADi conversion costs more than the arithmetic.
             packed, compiled = _packed_step(sqp_step_function(prob), self.jit)
@@ -438,19 +435,6 @@ class MPC:
         result.n_general_qp[j] += self._n_general - before[2]
         result.seconds[j] += sum(self._times[before[3] :])
 
-    def _batch_call(self, B: int, threads: int) -> NumpyCall:
-        """The compiled step mapped over ``B`` lanes on ``threads`` threads, with buffers of its own."""
-        compiled = cast(SwitchingCall, self._compiled)  # only called where the step exists
-        key = (compiled.in_c, B, threads)  # the C code's own map once it is ready
-        call = self._batch_calls.pop(key, None)
-        if call is None:
-            step = compiled.current
-            call = NumpyCall(step.map(B) if threads == 1 else step.map(B, "thread", threads))
-        self._batch_calls[key] = call  # most recently used last
-        while len(self._batch_calls) > BATCH_CALLS_KEPT:
-            del self._batch_calls[next(iter(self._batch_calls))]
-        return call
-
     def _solve_compiled_batch(self, X: Array, W: Array, lanes: list[int], threads: int, result: BatchSolve) -> None:
         """:meth:`solve_batch` with the compiled step: one mapped call, then the flagged lanes one by one."""
         nx, nu, nz, ng = self.fns.nx, self.fns.nu, self._nz, self._ng
@@ -478,14 +462,9 @@ class MPC:
             packed[js, warm_in] = out[from_rows, nu : nu + 2 * nz + ng]
         packed[:, nx : 2 * nx] = X / self._sx  # the solver works on scaled variables (as _start sets it)
         packed[:, nx + 2 * nz + ng : -1] = W
-        call = self._batch_call(B, threads)
+        call = cast(SwitchingCall, self._compiled).mapped(B, threads)  # only called where the step exists
         t0 = time.perf_counter()
-        try:
-            out = cast(Array, call(packed)).reshape(B, -1)  # lane j's outputs are row j
-        except RuntimeError:  # see SwitchingCall: a failed qrqp ends a C call, not a VM one
-            compiled = cast(SwitchingCall, self._compiled)
-            compiled.n_vm_fallbacks += 1
-            out = cast(Array, NumpyCall(compiled.fn.map(B))(packed)).reshape(B, -1)
+        out = cast(Array, call(packed)).reshape(B, -1)  # lane j's outputs are row j
         share = (time.perf_counter() - t0) / B
         general = out[:, -1].astype(int)  # QPs off the Riccati path
         self._n_general += int(general.sum())

@@ -29,6 +29,19 @@ if TYPE_CHECKING:
 __all__ = ["LitmusWrapper"]
 
 
+def check_same_shape(name: str, new: Array, first: Array, where: str) -> None:
+    """Refuse a transition whose ``name`` (observation, state, action) changed shape within an episode.
+
+    Raises:
+        DimensionMismatchError: Naming the step (``where``) and both sizes.
+    """
+    if new.shape != first.shape:
+        raise DimensionMismatchError(
+            f"the {name} at {where} has {new.size} values, the episode started with {first.size}; "
+            "the transition is not recorded"
+        )
+
+
 class LitmusWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructorArgs):
     """Record every transition of an env for the litmus test, changing nothing the agent sees.
 
@@ -185,11 +198,7 @@ class LitmusWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructor
                 ("state", state, self._states[0]),
                 ("action", a, self._actions[0] if self._actions else a),
             ):
-                if new.shape != first.shape:
-                    raise DimensionMismatchError(
-                        f"the {name} at {where} has {new.size} values, the episode started with {first.size}; "
-                        "the transition is not recorded"
-                    )
+                check_same_shape(name, new, first, where)
             self._actions.append(a)
             self._rewards.append(float(reward))
             self._obs.append(flat)

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import os
 import stat
+from concurrent.futures import Future
 
+import casadi as ca
 import numpy as np
 import pytest
 
@@ -98,3 +100,35 @@ def test_kappa_is_the_same_whether_the_loops_ran_in_c_or_on_the_virtual_machine(
     c = knowledge_advantage(model, W, jit=True, **options)  # a fresh cache: starts on the VM, ends in C
     assert c.kappa == vm.kappa and c.deltas == vm.deltas
     assert os.listdir(tmp_path)
+
+
+class _Failing(ca.Callback):
+    """Stands in for generated C whose general QP solver failed: every evaluation raises."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.construct("failing_c", {})
+
+    def get_n_in(self) -> int:
+        return 1
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def eval(self, arg):
+        raise RuntimeError("qrqp failed")
+
+
+def test_a_call_the_c_code_cannot_finish_runs_on_the_virtual_machine_and_is_counted():
+    from gym_litmus.fastcall import SwitchingCall
+
+    x = ca.MX.sym("x")
+    failing = _Failing()
+    done: Future = Future()
+    done.set_result(ca.Function("c_code", [x], [failing(x)]))
+    call = SwitchingCall(ca.Function("vm", [x], [3 * x]), done)
+    assert call(2.0)[0] == 6.0 and call.in_c and call.n_vm_fallbacks == 1
+    lanes = call.mapped(3)
+    np.testing.assert_array_equal(lanes(np.arange(3.0)), [0.0, 3.0, 6.0])
+    assert call.n_vm_fallbacks == 2  # a mapped call's fallback is counted on its owner
+    assert call.mapped(3) is lanes
