@@ -589,7 +589,7 @@ def _run(
         task,
         seed=ss_kappa,
         jit=jit,
-        store=None if store is None else store.batches("kappa"),
+        store=None if store is None else store.batches("kappa", draws, ko.batch_size),
         **kappa_options,
     )
     timings["kappa"] = time.perf_counter() - t0
@@ -636,7 +636,7 @@ def _run(
                 task,
                 seed=ss_irreducible,
                 jit=False,
-                store=None if store is None else store.batches("irreducible"),
+                store=None if store is None else store.batches("irreducible", W_e, ko.batch_size),
                 name="kappa_irreducible",
                 **kappa_options,
             )
@@ -724,6 +724,7 @@ def _run(
         model_check=model_check,
         sanity=sanity,
         reset_method=summary.reset_method or model_check.reset_method,
+        collection_mode=summary.mode,
         w_quantile=float(io.w_quantile),
         w_conformance=ident.conformance,
         w_concentration=ident.concentration,

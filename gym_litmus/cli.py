@@ -14,7 +14,12 @@ and scenario; ``--html FILE`` writes one self-contained HTML page holding every 
 scenario of the run (summary table first), after the last check.
 
 Bad input (an unknown env or scenario, a negative seed, an unwritable output directory,
-...) is an argparse error: exit status 2 and a usage message, before any check runs.
+...) is an argparse error: exit status 2 and a usage message, before any check runs. So is
+every failure to import or call the user's code: a ``--model`` or ``--env module:Id``
+module that is not found, raises on import or has a syntax error, a factory or env
+constructor that raises; the message names the module and the exception (type, message,
+and where it was raised). As with ``python -m``, the current folder is importable:
+``--model idp:factory`` finds ``./idp.py``.
 During a run, an error of the package (:class:`~gym_litmus.errors.LitmusError`) prints
 ``error: <message>`` and exits 1; Ctrl-C prints ``interrupted`` and exits 130, SIGTERM ``terminated``, 143.
 """
@@ -33,6 +38,7 @@ import re
 import sys
 import tempfile
 import time
+import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -233,19 +239,85 @@ def _make_env(
     """
     try:
         env = gym.make(env_id) if scenario is None else gym.make(env_id, scenario=scenario)
-    except (gym.error.Error, ImportError) as e:  # unknown id, namespace or version; or the module of module:Id
+    except (gym.error.Error, ImportError) as e:  # unknown id, namespace or version; or the module of an entry point
         parser.error(f"argument --env: {e}")
     except (ValueError, TypeError) as e:
         # The env's constructor rejected its keywords: an unknown scenario (ValueError in
         # the benchmark envs), or an env that takes no scenario keyword at all (TypeError).
         option = "--env" if scenario is None else "--scenario"
         parser.error(f"argument {option}: cannot make {env_id} with scenario={scenario!r}: {e}")
+    except Exception as e:  # the env's constructor (a plugin's code) failed in any other way
+        parser.error(f"argument --env: cannot make {env_id} with scenario={scenario!r}: {_describe(e)}")
     if need_model and getattr(env.unwrapped, "approx_model", None) is None:
         env.close()
         parser.error(
             f"argument --env: {env_id} has no approx_model attribute; pass your model with --model MODULE:FACTORY"
         )
     return env
+
+
+def _describe(exc: BaseException) -> str:
+    """An exception of the user's code in one line: ``Type: message (at file:line)``.
+
+    The place is the innermost frame of the traceback outside the import machinery; a
+    ``SyntaxError`` gives its own (the file and line it could not parse).
+    """
+    if isinstance(exc, SyntaxError) and exc.filename and exc.lineno:  # its str() names the file without its folder
+        return f"{type(exc).__name__}: {exc.msg} ({exc.filename}, line {exc.lineno})"
+    text = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+    if not isinstance(exc, SyntaxError):
+        frames = [f for f in traceback.extract_tb(exc.__traceback__) if not f.filename.startswith("<frozen ")]
+        if frames:
+            text += f" (at {frames[-1].filename}:{frames[-1].lineno})"
+    return text
+
+
+def _current_folder_importable() -> None:
+    """Put the current folder first on ``sys.path``, as ``python -m`` does, unless it is there already.
+
+    The ``gym-litmus`` script starts with its own folder (the environment's ``bin``) on
+    ``sys.path`` instead, so ``--model idp:factory`` next to ``idp.py`` would not be found.
+    Worker processes inherit ``sys.path`` (spawned ones are given the parent's), so they
+    unpickle a model of that module too.
+    """
+    try:
+        cwd = os.getcwd()
+    except OSError:  # the current folder was deleted: there is nothing to import from it
+        return
+    if not any(os.path.abspath(p or os.curdir) == cwd for p in sys.path):
+        sys.path.insert(0, cwd)
+
+
+def _import_user_module(parser: argparse.ArgumentParser, option: str, module_name: str, what: str) -> Any:
+    """Import the module of ``--model`` or ``--env module:Id``, or end with a usage error naming it.
+
+    Args:
+        parser: The parser, to report the error through.
+        option: ``"--model"`` or ``"--env"``.
+        module_name: The module.
+        what: The argument's value, for the message.
+
+    Returns:
+        The module.
+    """
+    _current_folder_importable()
+    try:
+        return importlib.import_module(module_name)
+    except ModuleNotFoundError as e:
+        top = module_name.partition(".")[0]
+        if e.name is not None and (module_name == e.name or module_name.startswith(e.name + ".")):
+            where = (
+                f"it is not on the Python path, which holds the current folder {os.getcwd()}: run gym-litmus in the "
+                f"folder that holds {top}.py (or the package {top}/), add that folder to PYTHONPATH, or pip install "
+                "the package"
+            )
+        else:  # the module was found, but a module it imports was not
+            where = f"{module_name!r} was found, but not a module it imports: install {e.name or 'it'}"
+        if option == "--env":  # "argument --env: No module named ..." as for any other env id
+            parser.error(f"argument --env: {e} (ModuleNotFoundError), the module of {what}; {where}")
+        parser.error(f"argument {option}: cannot import {module_name!r}: {e} (ModuleNotFoundError); {where}")
+    except Exception as e:  # raises on import, a syntax error, ...
+        parser.error(f"argument {option}: cannot import {module_name!r}, the module of {what}: {_describe(e)}")
 
 
 #: What a ``--model`` factory may return besides the model.
@@ -268,14 +340,14 @@ def _load_model(parser: argparse.ArgumentParser, spec: str, env: gym.Env[Any, An
     module_name, sep, attr = spec.partition(":")
     if not (sep and module_name and attr):
         parser.error(f"argument --model: expected MODULE:FACTORY, e.g. mypackage.models:pendulum, got {spec!r}")
-    try:
-        target: Any = importlib.import_module(module_name)
-    except ImportError as e:
-        parser.error(f"argument --model: cannot import {module_name!r}: {e}")
+    target: Any = _import_user_module(parser, "--model", module_name, spec)
     for part in attr.split("."):
-        if not hasattr(target, part):
+        try:
+            target = getattr(target, part)
+        except AttributeError:
             parser.error(f"argument --model: {module_name!r} has no attribute {attr!r}")
-        target = getattr(target, part)
+        except Exception as e:  # a module __getattr__ or a class property that raises
+            parser.error(f"argument --model: getting {attr!r} from {module_name!r} raised {_describe(e)}")
     if not callable(target):
         parser.error(f"argument --model: {spec} is not callable (a function that returns the model)")
     try:
@@ -287,8 +359,8 @@ def _load_model(parser: argparse.ArgumentParser, spec: str, env: gym.Env[Any, An
         takes_env = False
     try:
         made = target(env) if takes_env else target()
-    except LitmusError as e:
-        parser.error(f"argument --model: {spec} raised {type(e).__name__}: {e}")
+    except Exception as e:  # any failure of the user's factory is a usage error naming it, not a traceback
+        parser.error(f"argument --model: {spec} raised {_describe(e)}")
     if isinstance(made, dict):
         unknown = sorted(set(made) - set(_FACTORY_KEYS))
         if unknown or "model" not in made:
@@ -308,6 +380,8 @@ def _load_model(parser: argparse.ArgumentParser, spec: str, env: gym.Env[Any, An
         validate_model(out.get("model"))
     except LitmusError as e:
         parser.error(f"argument --model: {spec} returned no valid model: {e}")
+    except Exception as e:  # an attribute of the model (a property) raised
+        parser.error(f"argument --model: {spec} returned no valid model: checking it raised {_describe(e)}")
     task = out.get("task", getattr(out["model"], "task", None))
     if not isinstance(task, ControlTask):
         parser.error(
@@ -374,6 +448,11 @@ def main(argv: list[str] | None = None) -> int:
     # checks on the scenarios before it.
     envs: list[gym.Env[Any, Any]] = []
     try:
+        if ":" in args.env:  # a plugin: import its module here, so that its failures name it
+            module_name, _, env_name = args.env.partition(":")
+            if not module_name or not env_name or ":" in env_name:
+                parser.error(f"argument --env: expected a registered id or MODULE:ID, got {args.env!r}")
+            _import_user_module(parser, "--env", module_name, args.env)
         for scenario in scenarios:
             envs.append(_make_env(parser, args.env, scenario, need_model=args.model is None))
         own = None if args.model is None else _load_model(parser, args.model, envs[0])

@@ -94,6 +94,9 @@ class CollectionSummary:
         reset_method: How the initial states were set (:data:`~gym_litmus.reset.RESET_METHODS`;
             ``None`` when nothing was collected).
         n_from_x0: Episodes that started from their X0 draw.
+        n_lockstep: Episodes that ran in a lockstep batch (the rest ran one after another).
+        sequential_because: Why episodes ran one after another (the last episode's reason),
+            ``None`` if every episode ran in lockstep or what recorded them did not say.
     """
 
     n_collected: int
@@ -101,18 +104,36 @@ class CollectionSummary:
     solver: SolverStats
     reset_method: str | None = None
     n_from_x0: int = 0
+    # How the episodes ran, not what they hold: left out of ==, as a report's timings are.
+    n_lockstep: int = field(default=0, compare=False)
+    sequential_because: str | None = field(default=None, compare=False)
+
+    @property
+    def mode(self) -> str | None:
+        """How the episodes ran, in words (``None`` when nothing was collected)."""
+        if not self.n_collected:
+            return None
+        if self.n_lockstep == self.n_collected:
+            return "lockstep"
+        reason = f": {self.sequential_because}" if self.sequential_because else ""
+        if not self.n_lockstep:
+            return f"sequential{reason}"
+        return f"lockstep ({self.n_lockstep} of {self.n_collected} episodes), the rest sequential{reason}"
 
     @classmethod
     def of(cls, trajectories: Sequence[Trajectory]) -> CollectionSummary:
         """The summary of the collected episodes among ``trajectories`` (their ``info``)."""
         infos = [t.info for t in trajectories if t.info is not None and "collection_index" in t.info]
         n_from_x0 = sum(bool(i["from_x0"]) for i in infos)
+        reasons = [i["sequential_because"] for i in infos if i.get("sequential_because")]
         return cls(
             len(infos),
             n_from_x0 == len(infos),
             SolverStats.merge([SolverStats(**i["solver"]) for i in infos]),
             reset_method=infos[-1]["reset_method"] if infos else None,
             n_from_x0=n_from_x0,
+            n_lockstep=sum("sequential_because" in i and not i["sequential_because"] for i in infos),
+            sequential_because=reasons[-1] if reasons else None,
         )
 
 
@@ -163,28 +184,84 @@ def _mpc_threads() -> int:
     return max(1, min(n, MAX_MPC_THREADS))
 
 
-def _env_copies(env: LitmusWrapper, n: int, task: ControlTask) -> list[gym.Env[Any, Any]] | None:
-    """``n`` independent copies of the env ``env`` records, or ``None`` where copies would not be faithful.
+def _env_copies(env: LitmusWrapper, n: int, task: ControlTask) -> tuple[list[gym.Env[Any, Any]] | None, str | None]:
+    """``n`` independent copies of the env ``env`` records, or ``None`` and why copies would not be faithful.
 
     A copy is ``copy.deepcopy`` of the env as it is now (its wrappers included), sharing
     only the approximate model and the tasks, which gym_litmus never changes (an env of
     our own holds its model). ``None`` where a wrapper may carry state across episodes
-    (see :data:`_EPISODIC_WRAPPERS`), where the env renders by itself, or where the env
-    cannot be copied.
+    (see :data:`_EPISODIC_WRAPPERS`), where the env renders by itself, where the env
+    cannot be copied, or where copies are not independent (:func:`_copies_step_apart`).
     """
     inner: gym.Env[Any, Any] = env.env
     layer: Any = inner
     while isinstance(layer, gym.Wrapper):
         if type(layer) not in _EPISODIC_WRAPPERS:
-            return None
+            return None, f"the env is wrapped in {type(layer).__name__}, which may carry state across episodes"
         layer = layer.env
     if getattr(layer, "render_mode", None) not in _QUIET_RENDER_MODES:
-        return None
+        return None, f"the env renders by itself (render_mode={layer.render_mode!r})"
+    shared = [o for o in (env.model, task, getattr(env.model, "task", None)) if o is not None]
+
+    def copy_env() -> gym.Env[Any, Any]:
+        return copy.deepcopy(inner, {id(o): o for o in shared})
+
     try:
-        shared = [env.model, task, getattr(env.model, "task", None)]
-        return [copy.deepcopy(inner, {id(o): o for o in shared if o is not None}) for _ in range(n)]
-    except Exception:  # anything that cannot be copied (a lock, a C handle, a connection) runs sequentially
-        return None
+        if not _copies_step_apart(copy_env, task):
+            return None, "stepping one copy of the env changed another (they share a simulator or other state)"
+        return [copy_env() for _ in range(n)], None
+    except Exception as exc:  # anything that cannot be copied (a lock, a C handle, a connection) runs sequentially
+        return None, f"the env cannot be copied ({type(exc).__name__}: {exc})"
+
+
+#: Where in the input box (fractions of its range) the independence probe's steps act.
+_PROBE_ACTIONS = (0.9, 0.1, 0.75, 0.3)
+
+
+def _copies_step_apart(copy_env: Callable[[], gym.Env[Any, Any]], task: ControlTask) -> bool:
+    """Whether two copies of the env, reset alike and stepped alike in turn, stay alike.
+
+    ``deepcopy`` copies what the env object holds, not a simulator it reaches through a
+    module, a class attribute or a C handle that copies by reference. Lanes of such an
+    env would all step one state. Two fresh copies are reset with the same seed and then
+    stepped in turn (as lanes are) with the same inputs, spread over the input box: copies
+    that are independent give the same transitions, a shared simulator does not. An env
+    that is not deterministic given its reset seed fails this too, and so runs sequentially,
+    as its recording could not be reproduced lane by lane anyway. The probe's copies are
+    dropped, not closed: closing one could close a shared simulator under the env itself.
+
+    Raises:
+        Exception: Whatever copying, resetting or stepping a copy raises (the caller runs
+            the episodes sequentially).
+    """
+    a, b = copy_env(), copy_env()
+    lb, ub = task.array("u_lb"), task.array("u_ub")
+    obs_a, _ = a.reset(seed=0)
+    obs_b, _ = b.reset(seed=0)
+    if not _same_value(obs_a, obs_b):
+        return False
+    dtype = a.action_space.dtype if isinstance(a.action_space, gym.spaces.Box) else np.float64
+    for frac in _PROBE_ACTIONS:
+        u = (lb + frac * (ub - lb)).astype(dtype)
+        step_a, step_b = a.step(u), b.step(u.copy())
+        if not all(_same_value(x, y) for x, y in zip(step_a[:4], step_b[:4], strict=True)):
+            return False
+        if step_a[2] or step_a[3]:
+            break
+    return True
+
+
+def _same_value(a: Any, b: Any) -> bool:
+    """Whether two observations (arrays, dicts, tuples, numbers) are equal, NaN equal to NaN."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same_value(a[k], b[k]) for k in a)
+    if isinstance(a, (tuple, list)) and isinstance(b, (tuple, list)):
+        return len(a) == len(b) and all(_same_value(x, y) for x, y in zip(a, b, strict=True))
+    try:
+        x, y = np.asarray(a), np.asarray(b)
+        return x.shape == y.shape and bool(np.array_equal(x, y, equal_nan=x.dtype.kind in "fc"))
+    except (TypeError, ValueError):
+        return bool(a == b)
 
 
 class _ThreadChoice:
@@ -281,6 +358,8 @@ class _Collection:
         self.nu = self.u_lb.shape[0]
         self.dtype = env.action_space.dtype
         self.collected: list[Trajectory] = []
+        #: Why episodes run one after another (``None`` while they may run in lockstep).
+        self.sequential_because: str | None = None
 
     def keep(self, episode: Trajectory) -> None:
         """``episode`` is in the wrapper: count it, and tell ``on_episode``."""
@@ -306,7 +385,12 @@ class _Collection:
                 raise
             except Exception as exc:
                 raise EnvStepError(f"env.reset raised {exc!r} at the start of {where}") from exc
-            info: dict[str, Any] = {"collection_index": index, "behaviour": self.kind, "from_x0": bool(ok)}
+            info: dict[str, Any] = {
+                "collection_index": index,
+                "behaviour": self.kind,
+                "from_x0": bool(ok),
+                "sequential_because": self.sequential_because or "a batch of one episode",
+            }
             env._episode_info = info  # the finished Trajectory keeps this dict
             state = env._to_state(obs)
             if mpc is not None:
@@ -434,7 +518,12 @@ class _Batch:
                 noise[j] = noise_rng.normal(0.0, 1.0, size=(run.max_steps, run.nu))
             else:  # "random"
                 noise[j] = noise_rng.uniform(run.u_lb, run.u_ub, size=(run.max_steps, run.nu))
-            info: dict[str, Any] = {"collection_index": index, "behaviour": run.kind, "from_x0": bool(ok)}
+            info: dict[str, Any] = {
+                "collection_index": index,
+                "behaviour": run.kind,
+                "from_x0": bool(ok),
+                "sequential_because": None,
+            }
             lane = _Lane(index, lane_env, info)
             lane.obs.append(flat)
             lane.states.append(state)
@@ -667,14 +756,21 @@ def collect_trajectories(
         env, task, seed, behaviour, exploration_noise, mpc, max_steps, on_episode, bar, threads=_mpc_threads()
     )
     # A callable policy is called in the sequential loop's order; an episode of no steps records nothing.
-    batchable = isinstance(behaviour, str) and max_steps >= 1
+    if not isinstance(behaviour, str):
+        run.sequential_because = "the behaviour is a callable policy (it may keep state between calls)"
+    elif max_steps < 1:
+        run.sequential_because = "episodes have no steps"
+    elif batch < 2:
+        run.sequential_because = "lockstep is off" if n_episodes > 1 else "one episode"
     remaining = int(n_episodes)
     while remaining:
         # batches of equal size: 65 episodes are 33 + 32, not 64 + 1
         size = -(-remaining // -(-remaining // batch))
-        envs = _env_copies(env, size - 1, task) if batchable and size >= 2 else None
+        envs = None
+        if run.sequential_because is None and size >= 2:
+            # an env that cannot be copied (or copied apart) now will not be later
+            envs, run.sequential_because = _env_copies(env, size - 1, task)
         if envs is None:
-            batchable = batchable and size < 2  # an env that cannot be copied now will not be later
             run.sequential_episode()
             remaining -= 1
         else:

@@ -353,6 +353,8 @@ def _data_lines(report: LitmusReport) -> list[str]:
         f"Data: {report.n_trajectories} episodes, {report.n_samples} transitions; {started} (initial states set "
         f"{reset})."
     ]
+    if report.collection_mode is not None and report.collection_mode != "lockstep":
+        lines.append(f"Collection ran {report.collection_mode}.")
     if report.model_source != "given":
         lines.append(f"Model: none was given; the test ran on a model {report.model_source}.")
     s = report.knowledge.solver

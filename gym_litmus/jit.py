@@ -7,41 +7,71 @@ C code, hash it, and compile it with the system's C compiler (``$CC``, else ``cc
 ``$GYM_LITMUS_CACHE`` (default ``~/.cache/gym_litmus``), so that pool workers and later
 runs load the shared library instead of compiling again.
 
+**Who can plant code.** Loading a library runs its code in this process, so a cache is
+used only if no one but its owner can write to it, as ssh's ``StrictModes`` treats a key
+file: the cache folder must be owned by the current user and not writable by group or
+others; every folder above it must be owned by the user or root and not writable by
+group or others unless it has the sticky bit (``/tmp``); a library and its record must be
+regular files (no symlinks) with the same owner and no group or other write bits. The
+default cache is created ``0700`` whatever the umask. A cache that fails these rules is
+not read or written: a :class:`~gym_litmus.errors.LitmusWarning` says why, and this
+process compiles into a private temporary cache instead (removed at exit). A shared
+cluster cache is an explicit opt-in: ``GYM_LITMUS_SHARED_CACHE=1`` also accepts a cache
+folder and files owned by other users and writable by the folder's group, which trusts
+every member of that group to run code in your process; a cache writable by others is
+refused even then (anyone could plant a library under a key not compiled yet).
+
 The cache is safe to share between processes. Each library ``<name>_<key>.so`` has a
 record ``<name>_<key>.json`` of its size and SHA-256, checked before every load: a
 damaged library (loading a truncated one kills the process with SIGBUS) is compiled
-again. Compiling holds the key's lock (``<name>_<key>.lock``, ``flock``; none on
-platforms without ``fcntl``), so concurrent first runs compile once and the others load.
-The build folder ``build-<name>_<key>`` is per key: one left by a killed compile (its
-lock is free) is removed by the next compile.
+again, and so is one that matches its record but cannot be loaded. Compiling holds the
+key's lock (``<name>_<key>.lock``, ``flock``; none on platforms without ``fcntl``), so
+concurrent first runs compile once and the others load. The build folder
+``build-<name>_<key>`` is per key: one left by a killed compile (its lock is free) is
+removed by the next compile.
+
+**Stopping.** The compiler runs under a small supervisor process that dies with this
+one (``PR_SET_PDEATHSIG`` on Linux) and then kills the compiler's whole process group,
+so a SIGKILL leaves no ``cc``/``cc1`` behind; at interpreter exit (after Ctrl-C or
+SIGTERM) queued compiles are cancelled and the running one is killed, without waiting
+for it.
 
 Whether code was compiled is the caller's choice (``jit=True/False``) or, with
-``jit=None``, whether a C compiler is on the ``PATH``; reports record which ran.
+``jit=None``, whether a C compiler is on the ``PATH`` and a small probe function compiles
+and loads from the cache (a cache on a ``noexec`` mount fails it: then the virtual
+machine runs, with a warning); reports record which ran.
 """
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import contextvars
 import hashlib
 import json
 import logging
 import os
+import queue
 import shutil
+import signal
+import stat
 import subprocess
+import sys
 import tempfile
 import threading
-from collections.abc import Iterator
-from concurrent.futures import Future, ThreadPoolExecutor
+import warnings
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future
 from pathlib import Path
 from types import ModuleType
+from typing import TypeVar
 
 import casadi as ca
 
-from gym_litmus.errors import CompilationError, InvalidArgumentError
+from gym_litmus.errors import CompilationError, InvalidArgumentError, LitmusWarning
 from gym_litmus.progress import announce
 
-__all__ = ["cache_dir", "compile_function", "compile_in_background", "compiler", "resolve_jit"]
+__all__ = ["cache_dir", "compile_function", "compile_in_background", "compiler", "resolve_jit", "stop_compiles"]
 
 _log = logging.getLogger(__name__)
 
@@ -50,6 +80,8 @@ try:
     import fcntl
 except ImportError:  # Windows: no flock, so concurrent first runs may each compile (still correct)
     fcntl = None
+
+_T = TypeVar("_T")
 
 #: Prefix of the per-key build folders in the cache.
 _BUILD = "build-"
@@ -60,6 +92,9 @@ _BUILD = "build-"
 #: result does not depend on which of the two ran it (see :func:`compile_in_background`).
 FLAGS = ("-O1", "-ffp-contract=off", "-shared", "-fPIC")
 
+#: The environment variable that opts in to a cache shared with the folder's group.
+SHARED_CACHE_VARIABLE = "GYM_LITMUS_SHARED_CACHE"
+
 
 def compiler() -> str | None:
     """Path of the C compiler (``$CC`` or ``cc``), or ``None`` if there is none."""
@@ -67,16 +102,22 @@ def compiler() -> str | None:
 
 
 def resolve_jit(jit: bool | None) -> bool:
-    """``jit`` as a decision: ``None`` means "if a C compiler is available"."""
+    """``jit`` as a decision: ``None`` means "if a C compiler is available and the cache works".
+
+    With ``None``, a probe function is compiled (once per machine: it is cached) and loaded;
+    if that fails (no compiler, a compiler that fails, a cache that cannot be written or a
+    library that cannot be loaded), a :class:`~gym_litmus.errors.LitmusWarning` says why and
+    the answer is ``False``: the virtual machine runs, with the same results.
+    """
     if jit is None:
-        return compiler() is not None
+        return compiler() is not None and _probe_works()
     if not isinstance(jit, bool):
         raise InvalidArgumentError(f"jit must be True, False or None (auto), got {jit!r}")
     return jit
 
 
 def cache_dir() -> Path:
-    """Where compiled functions are kept: ``$GYM_LITMUS_CACHE`` or ``~/.cache/gym_litmus``."""
+    """The configured cache: ``$GYM_LITMUS_CACHE`` or ``~/.cache/gym_litmus`` (used only if trusted)."""
     env = os.environ.get("GYM_LITMUS_CACHE")
     if env:
         return Path(env)
@@ -87,8 +128,9 @@ def cache_dir() -> Path:
 def compile_function(fn: ca.Function) -> ca.Function:
     """``fn`` compiled to C and loaded back (from the cache when the same code was compiled before).
 
-    A cached library is loaded only if it matches its record (size and SHA-256); one that
-    does not, or has none, is compiled again with a logged warning.
+    A cached library is loaded only if it matches its record (size and SHA-256) and passes
+    the ownership rules of this module; one that does not, has none, or cannot be loaded
+    is compiled again with a logged warning.
 
     Args:
         fn: The function; its name names the files in the cache.
@@ -100,10 +142,7 @@ def compile_function(fn: ca.Function) -> ca.Function:
         CompilationError: No C compiler was found, it failed (its output is included), the
             cache cannot be read or written, or the compiled library cannot be loaded.
     """
-    job = _Job(fn)
-    if not job.cached():
-        job.build()
-    return job.load()
+    return _Job(fn).build_and_load()
 
 
 def compile_in_background(fn: ca.Function) -> Future[ca.Function]:
@@ -121,13 +160,26 @@ def compile_in_background(fn: ca.Function) -> Future[ca.Function]:
             a failing compile raises it from the future's ``result()``.
     """
     job = _Job(fn)
-    done: Future[ca.Function]
     if job.cached():
-        done = Future()
-        done.set_result(job.load())
-        return done
+        done: Future[ca.Function] = Future()
+        with contextlib.suppress(CompilationError):  # a library that does not load is rebuilt below
+            done.set_result(job.load())
+            return done
     # the caller's progress scope decides whether the compile is announced
-    return _background().submit(contextvars.copy_context().run, job.build_and_load)
+    return _compiles().submit(contextvars.copy_context().run, job.build_and_load)
+
+
+def stop_compiles() -> None:
+    """Cancel this process's queued compiles and kill the running one (called at exit).
+
+    Their futures raise :class:`concurrent.futures.CancelledError` or
+    :class:`~gym_litmus.errors.CompilationError`; later compiles start a new queue.
+    """
+    global _COMPILES
+    with _COMPILES_LOCK:
+        compiles, _COMPILES = _COMPILES, None
+    if compiles is not None and compiles.pid == os.getpid():
+        compiles.stop()
 
 
 class _Job:
@@ -143,15 +195,15 @@ class _Job:
         gen.add(fn)
         self.code = gen.dump()
         key = hashlib.sha256("\0".join([self.code, cc, *FLAGS, ca.__version__]).encode()).hexdigest()[:20]
-        self.folder = cache_dir()
+        self.folder = _trusted_cache()
         self.stem = f"{self.name}_{key}"
         self.target = self.folder / f"{self.stem}.so"
 
     def cached(self) -> bool:
         return _problem(self.target) is None
 
-    def build(self) -> None:
-        _build(self.name, self.n_instructions, self.code, self.cc, self.folder, self.stem)
+    def build(self, *, again: bool = False) -> None:
+        _build(self.name, self.n_instructions, self.code, self.cc, self.folder, self.stem, again=again)
 
     def load(self) -> ca.Function:
         from gym_litmus.model import SYMBOLIC_LOCK  # a Function is made: not alongside another thread's
@@ -162,27 +214,308 @@ class _Job:
         except RuntimeError as exc:  # e.g. a cache on a noexec mount
             raise CompilationError(
                 f"cannot load the compiled {self.name!r} from {str(self.target)!r} ({str(exc).splitlines()[-1]}); "
-                "delete the file, set GYM_LITMUS_CACHE elsewhere, or pass jit=False"
+                "set GYM_LITMUS_CACHE to a folder on a mount that allows executables, or pass jit=False"
             ) from exc
 
     def build_and_load(self) -> ca.Function:
+        """Load the cached library, compiling it first if needed, or again if it does not load."""
         if not self.cached():
             self.build()
-        return self.load()
+            return self.load()  # freshly compiled: a failure is the mount's or the compiler's, not the file's
+        try:
+            return self.load()
+        except CompilationError as exc:
+            _log.warning(
+                "the cached %s matches its record but does not load (%s): compiling it again", self.target, exc
+            )
+            self.build(again=True)
+            return self.load()
 
 
-# One compile thread per process: a forked pool worker must not inherit the parent's
-# executor (its thread does not exist in the child, so nothing submitted would run).
-_BACKGROUND: tuple[int, ThreadPoolExecutor] | None = None
-_BACKGROUND_LOCK = threading.Lock()
+# --- the compile queue: one daemon thread per process, stopped at exit ---
 
 
-def _background() -> ThreadPoolExecutor:
-    global _BACKGROUND
-    with _BACKGROUND_LOCK:
-        if _BACKGROUND is None or _BACKGROUND[0] != os.getpid():
-            _BACKGROUND = (os.getpid(), ThreadPoolExecutor(1, thread_name_prefix="gym-litmus-compile"))
-        return _BACKGROUND[1]
+class _CompileQueue:
+    """Compiles run one at a time in a daemon thread, so that interpreter exit does not wait for them.
+
+    (A ``ThreadPoolExecutor``'s workers are joined at exit, queue and all: 30 s after a
+    SIGTERM.) :meth:`stop` cancels what is queued and kills the running compiler.
+    """
+
+    def __init__(self) -> None:
+        self.pid = os.getpid()
+        self._queue: queue.SimpleQueue[tuple[Future[ca.Function], Callable[[], ca.Function]] | None] = (
+            queue.SimpleQueue()
+        )
+        self._stopped = threading.Event()
+        self._thread = threading.Thread(target=self._work, name="gym-litmus-compile", daemon=True)
+        self._thread.start()
+
+    def submit(self, run: Callable[..., _T], *args: object) -> Future[_T]:
+        future: Future[_T] = Future()
+        self._queue.put((future, lambda: run(*args)))  # type: ignore[arg-type]
+        if self._stopped.is_set():
+            future.cancel()
+        return future
+
+    def _work(self) -> None:
+        while not self._stopped.is_set():
+            item = self._queue.get()
+            if item is None or self._stopped.is_set():
+                break
+            future, run = item
+            if not future.set_running_or_notify_cancel():
+                continue
+            try:
+                future.set_result(run())
+            except BaseException as exc:  # noqa: B036  (the future carries it to whoever waits)
+                future.set_exception(exc)
+        while True:  # stopped: whatever is left is cancelled
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            if item is not None:
+                item[0].cancel()
+
+    def stop(self) -> None:
+        self._stopped.set()
+        _kill_running()
+        self._queue.put(None)
+        with contextlib.suppress(queue.Empty):
+            while True:
+                item = self._queue.get_nowait()
+                if item is not None:
+                    item[0].cancel()
+
+
+_COMPILES: _CompileQueue | None = None
+_COMPILES_LOCK = threading.Lock()
+
+#: The compiler supervisors running now (see :func:`_run_compiler`).
+_RUNNING: set[subprocess.Popen[str]] = set()
+_RUNNING_LOCK = threading.Lock()
+
+
+def _compiles() -> _CompileQueue:
+    """This process's compile queue (a forked pool worker makes its own: the parent's thread is not in it)."""
+    global _COMPILES
+    with _COMPILES_LOCK:
+        if _COMPILES is None or _COMPILES.pid != os.getpid():
+            _COMPILES = _CompileQueue()
+        return _COMPILES
+
+
+def _kill_running() -> None:
+    with _RUNNING_LOCK:
+        running = list(_RUNNING)
+    for proc in running:
+        with contextlib.suppress(OSError):
+            proc.terminate()  # the supervisor kills the compiler's process group, then exits
+
+
+atexit.register(stop_compiles)
+
+#: Runs the compiler (argv[2:]) in a process group of its own and waits for it. Started by
+#: the process argv[1]: when that one dies (Linux: PR_SET_PDEATHSIG) or SIGTERM arrives,
+#: the whole group (cc, cc1, as, ld) is killed. SIGINT is ignored: Ctrl-C ends the check,
+#: whose exit then stops this; a caught Ctrl-C (a notebook) leaves the compile running.
+_SUPERVISOR = r"""
+import ctypes, os, signal, subprocess, sys
+parent = int(sys.argv[1])
+child = None
+def stop(*_):
+    if child is not None:
+        try:
+            os.killpg(child.pid, signal.SIGKILL)
+        except OSError:
+            pass
+    os._exit(128 + signal.SIGTERM)
+signal.signal(signal.SIGTERM, stop)
+signal.signal(signal.SIGINT, signal.SIG_IGN)
+if sys.platform.startswith("linux"):
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+if os.getppid() != parent:
+    stop()
+child = subprocess.Popen(sys.argv[2:], start_new_session=True)
+sys.exit(child.wait())
+"""
+
+
+def _run_compiler(argv: list[str]) -> subprocess.CompletedProcess[str]:
+    """``argv`` run to its end under the supervisor; killed with this process or by :func:`stop_compiles`.
+
+    Raises:
+        OSError: The supervisor or the compiler cannot start.
+    """
+    if os.name != "posix":  # no process groups to kill: a plain child
+        return subprocess.run(argv, capture_output=True, text=True)
+    cmd = [sys.executable, "-I", "-S", "-c", _SUPERVISOR, str(os.getpid()), *argv]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    with _RUNNING_LOCK:
+        _RUNNING.add(proc)
+    try:
+        out, err = proc.communicate()
+    finally:
+        with _RUNNING_LOCK:
+            _RUNNING.discard(proc)
+    if proc.returncode == 128 + signal.SIGTERM and not err:
+        raise CompilationError("the C compiler was stopped (the check is ending)")
+    return subprocess.CompletedProcess(argv, proc.returncode, out, err)
+
+
+# --- which cache may be used ---
+
+#: Private caches made by this process for configured caches that are not trusted, and why.
+_PRIVATE: dict[str, Path] = {}
+_PRIVATE_LOCK = threading.Lock()
+
+
+def _trusted_cache() -> Path:
+    """The configured cache if no one else can write to it (created ``0700`` if missing), else a private one.
+
+    Raises:
+        CompilationError: Not even a private temporary folder can be made.
+    """
+    folder = cache_dir()
+    problem = _folder_problem(folder)
+    if problem is None:
+        return folder
+    with _PRIVATE_LOCK:
+        key = f"{os.getpid()}:{folder}"
+        private = _PRIVATE.get(key)
+        if private is None:
+            try:
+                private = Path(tempfile.mkdtemp(prefix="gym_litmus-cache-"))  # 0700, ours
+            except OSError as exc:
+                raise CompilationError(
+                    f"the compile cache {str(folder)!r} is not used ({problem}), and no private one can be made "
+                    f"({exc}); pass jit=False"
+                ) from exc
+            _PRIVATE[key] = private
+            atexit.register(_remove_private, private, os.getpid())
+            warnings.warn(
+                f"the compile cache {str(folder)!r} is not used: {problem}. Loading a library from it would run "
+                f"code that others could have planted. Compiling into the private cache {str(private)!r} for this "
+                f"process instead (removed at exit). Fix: chmod go-w (and chown) the folder, set GYM_LITMUS_CACHE "
+                f"to a folder of your own, or, for a cache shared with a group you trust, set "
+                f"{SHARED_CACHE_VARIABLE}=1",
+                LitmusWarning,
+                stacklevel=4,
+            )
+        return private
+
+
+def _remove_private(private: Path, pid: int) -> None:
+    if os.getpid() == pid:  # not from a forked worker that inherited the handler
+        shutil.rmtree(private, ignore_errors=True)
+
+
+def _shared() -> bool:
+    return os.environ.get(SHARED_CACHE_VARIABLE, "").strip().lower() in ("1", "true", "yes")
+
+
+def _owner_name(uid: int) -> str:
+    try:
+        import pwd
+
+        return f"{pwd.getpwuid(uid).pw_name} (uid {uid})"
+    except (ImportError, KeyError):
+        return f"uid {uid}"
+
+
+def _folder_problem(folder: Path) -> str | None:
+    """Why ``folder`` must not be used as a cache (creating it ``0700`` if missing), or ``None``."""
+    if not hasattr(os, "geteuid"):  # no POSIX owners (Windows): the user's profile protects the default
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            return f"it cannot be created ({exc})"
+        return None
+    try:
+        _make_private_dirs(folder)
+        real = Path(os.path.realpath(folder))
+        st = os.stat(real)
+    except OSError as exc:
+        return f"it cannot be created or read ({exc})"
+    me, shared = os.geteuid(), _shared()
+    if not stat.S_ISDIR(st.st_mode):
+        return "it is not a folder"
+    if st.st_uid != me and not shared:
+        return f"it is owned by {_owner_name(st.st_uid)}, not by the current user ({_owner_name(me)})"
+    if st.st_mode & stat.S_IWOTH:
+        return f"it is writable by every user (mode {stat.S_IMODE(st.st_mode):o})"
+    if st.st_mode & stat.S_IWGRP and not shared:
+        return f"it is writable by its group (mode {stat.S_IMODE(st.st_mode):o})"
+    for parent in real.parents:  # one who may rename a folder above can swap the cache for their own
+        try:
+            pst = os.stat(parent)
+        except OSError as exc:
+            return f"{str(parent)!r} cannot be read ({exc})"
+        if pst.st_uid not in (me, 0) and not shared:
+            return f"the folder above it, {str(parent)!r}, is owned by {_owner_name(pst.st_uid)}"
+        writable = pst.st_mode & (stat.S_IWOTH | (0 if shared else stat.S_IWGRP))
+        if writable and not pst.st_mode & stat.S_ISVTX:
+            return f"the folder above it, {str(parent)!r}, is writable by others and not sticky"
+    return None
+
+
+def _make_private_dirs(folder: Path) -> None:
+    """Create ``folder`` and the missing folders above it with mode ``0700`` (whatever the umask)."""
+    missing = []
+    for path in (folder, *folder.parents):
+        if path.exists():
+            break
+        missing.append(path)
+    for path in reversed(missing):
+        with contextlib.suppress(FileExistsError):  # another process made it meanwhile
+            path.mkdir(mode=0o700)
+
+
+def _file_problem(path: Path, st: os.stat_result) -> str | None:
+    """Why the cached file ``path`` (its ``lstat``) must not be trusted, or ``None``."""
+    if not stat.S_ISREG(st.st_mode):
+        return "it is not a regular file (a symlink or other)"
+    if not hasattr(os, "geteuid"):
+        return None
+    shared = _shared()
+    if st.st_uid != os.geteuid() and not shared:
+        return f"it is owned by {_owner_name(st.st_uid)}, not by the current user"
+    if st.st_mode & (stat.S_IWOTH | (0 if shared else stat.S_IWGRP)):
+        return f"it is writable by others (mode {stat.S_IMODE(st.st_mode):o})"
+    return None
+
+
+# --- the probe of jit=None ---
+
+_PROBED: dict[tuple[int, str, str], bool] = {}
+_PROBE_LOCK = threading.Lock()
+
+
+def _probe_works() -> bool:
+    """Whether a tiny function compiles and loads here (cached per process, compiler and cache)."""
+    key = (os.getpid(), compiler() or "", str(cache_dir()))
+    with _PROBE_LOCK:
+        if key not in _PROBED:
+            x = ca.SX.sym("x")
+            try:
+                probe = compile_function(ca.Function("gym_litmus_probe", [x], [2 * x + 1]))
+                ok = float(probe(1.0)) == 3.0
+                reason = "" if ok else "the compiled probe computes a wrong value"
+            except CompilationError as exc:
+                ok, reason = False, str(exc)
+            if not ok:
+                warnings.warn(
+                    f"compiled C is not available ({reason}); running on CasADi's virtual machine (same results, "
+                    "about 3-4x slower). Pass jit=False to silence this, or jit=True to make it an error.",
+                    LitmusWarning,
+                    stacklevel=3,
+                )
+            _PROBED[key] = ok
+        return _PROBED[key]
 
 
 def _record(lib: Path) -> Path:
@@ -202,15 +535,22 @@ def _problem(lib: Path) -> str | None:
         CompilationError: The library or its record exists but cannot be read.
     """
     try:
-        size = lib.stat().st_size
+        lib_stat = os.lstat(lib)
     except FileNotFoundError:
         return "not compiled yet"
     except OSError as exc:
         raise CompilationError(
             f"cannot read the compiled library {str(lib)!r} ({exc}); set GYM_LITMUS_CACHE elsewhere or pass jit=False"
         ) from exc
+    size = lib_stat.st_size
     record = _record(lib)
+    untrusted = _file_problem(lib, lib_stat)
+    if untrusted is not None:
+        return f"the library is not trusted: {untrusted}"
     try:
+        untrusted = _file_problem(record, os.lstat(record))
+        if untrusted is not None:
+            return f"its record {record.name} is not trusted: {untrusted}"
         saved = json.loads(record.read_text())
         want_size, want_sha = int(saved["size"]), str(saved["sha256"])
     except FileNotFoundError:
@@ -251,7 +591,7 @@ def _lock(path: Path, *, wait: bool) -> Iterator[bool]:
     if fcntl is None:
         yield False
         return
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o600)
     try:
         yield _flock(fcntl, fd, path, wait)  # the module passed: typed as present
     finally:
@@ -283,19 +623,23 @@ def _flock(locks: ModuleType, fd: int, path: Path, wait: bool) -> bool:
     return True
 
 
-def _build(name: str, n_instructions: int, code: str, cc: str, folder: Path, stem: str) -> None:
+def _build(name: str, n_instructions: int, code: str, cc: str, folder: Path, stem: str, *, again: bool = False) -> None:
     """Compile ``code`` (of ``name``) into ``folder/<stem>.so`` with its record, unless another process just did.
+
+    With ``again``, compile even if the cached library matches its record (it did not load).
 
     Raises:
         CompilationError: The compiler failed or cannot run, or the cache cannot be written.
     """
     target = folder / f"{stem}.so"
     try:
-        folder.mkdir(parents=True, exist_ok=True)
+        _make_private_dirs(folder)
         with _lock(folder / f"{stem}.lock", wait=True) as locked:
             problem = _problem(target)  # again under the lock: the holder we waited for compiled it
-            if problem is None:
+            if problem is None and not again:
                 return
+            if problem is None:
+                problem = "it does not load"
             if target.exists():
                 _log.warning("the cached %s is not loaded (%s): compiling it again", target, problem)
             _log.info("compiling %s to C (%d instructions), once: cached in %s", name, n_instructions, folder)
@@ -305,7 +649,7 @@ def _build(name: str, n_instructions: int, code: str, cc: str, folder: Path, ste
                 _sweep(folder, stem)
                 build = folder / f"{_BUILD}{stem}"
                 shutil.rmtree(build, ignore_errors=True)  # we hold its lock, so its owner died mid-compile
-                build.mkdir()
+                build.mkdir(mode=0o700)
             else:  # no lock: a private folder, as another process may be compiling the same key
                 build = Path(tempfile.mkdtemp(dir=folder, prefix=f"{_BUILD}{stem}-"))
             try:
@@ -328,7 +672,7 @@ def _compile(code: str, cc: str, name: str, build: Path, target: Path) -> None:
     src, lib, record = build / f"{name}.c", build / f"{name}.so", build / "record.json"
     src.write_text(code)
     try:
-        run = subprocess.run([cc, *FLAGS, str(src), "-o", str(lib), "-lm"], capture_output=True, text=True)
+        run = _run_compiler([cc, *FLAGS, str(src), "-o", str(lib), "-lm"])
     except OSError as exc:
         raise CompilationError(
             f"cannot run the C compiler {cc!r} ({exc}); set CC to a C compiler or pass jit=False"
@@ -338,7 +682,10 @@ def _compile(code: str, cc: str, name: str, build: Path, target: Path) -> None:
             f"{cc} failed on the code of {name!r} for {str(target)!r} ({run.returncode}): {run.stderr[-2000:]}; "
             "set CC to another C compiler or pass jit=False"
         )
+    # No group or other write bits, whatever the umask: the next load checks them.
+    os.chmod(lib, 0o700)
     record.write_text(json.dumps({"size": lib.stat().st_size, "sha256": _sha256(lib)}))
+    os.chmod(record, 0o600)
     # Atomic replacements: a reader sees a whole file or none. Between the two it may see
     # the new library with the old record; it then waits for our lock and checks again.
     os.replace(lib, target)

@@ -26,6 +26,7 @@ __all__ = [
     "ApproxModel",
     "Model",
     "ODEModel",
+    "ProcessNoiseModel",
     "ControlTask",
     "ModelFunctions",
     "QuadraticCost",
@@ -341,6 +342,43 @@ class ControlTask:
         import dataclasses
 
         return dataclasses.replace(self, **changes)  # type: ignore[arg-type]
+
+
+class ProcessNoiseModel(Model):
+    """``model`` with additive process noise on every state: ``f(x, u, w) = model.f(x, u, []) + w``.
+
+    The litmus test prices knowledge of the disturbance ``w`` and identifies its box W from
+    the data, so it needs a model with a disturbance input. A model written without one
+    (``nw = 0``: "the plant is exactly f") gets it here. On a plant that the model predicts
+    exactly, the identified W is ``{0}``, kappa is 0 and the verdict is that model-based
+    control is sufficient; on any other plant, ``w`` is the one-step model error, as the
+    README's models have it. Names, units, angle states and the task are the model's.
+
+    Args:
+        model: An :class:`ApproxModel` with ``nw = 0``.
+
+    Raises:
+        InvalidModelError: ``model`` is not a model or already has a disturbance input.
+    """
+
+    def __init__(self, model: ApproxModel) -> None:
+        validate_model(model)
+        if int(model.nw) != 0:
+            raise InvalidModelError(f"model already has a disturbance input (nw = {model.nw}); use it as it is")
+        self.model = model
+        self.nx, self.nu, self.nw, self.dt = int(model.nx), int(model.nu), int(model.nx), float(model.dt)
+        self.disturbance_matrix = np.eye(self.nx)
+        self.angle_states = tuple(getattr(model, "angle_states", ()))
+        self.task = getattr(model, "task", None)
+        for name in ("state_names", "input_names", "state_units", "input_units"):
+            if hasattr(model, name):
+                setattr(self, name, getattr(model, name))
+
+    def f(self, x: Symbolic, u: Symbolic, w: Symbolic) -> Symbolic:
+        return self.model.f(x, u, ca.SX(0, 1) if isinstance(x, ca.SX) else ca.MX(0, 1)) + w
+
+    def g(self, x: Symbolic, u: Symbolic, w: Symbolic) -> Symbolic:
+        return self.model.g(x, u, ca.SX(0, 1) if isinstance(x, ca.SX) else ca.MX(0, 1))
 
 
 def validate_model(model: object, name: str = "model") -> ApproxModel:

@@ -16,6 +16,11 @@ They are drawn from the report alone (``report.figures`` and ``report.knowledge`
 a report loaded from JSON draws the same figures. matplotlib is an optional dependency
 (``pip install gym-litmus[plot]``), imported only when a figure is drawn; figures are
 made without pyplot, so nothing is left open in a global figure manager.
+
+Every string the figures draw (titles, labels, legend entries, notes) is drawn as plain
+text (:data:`PLAIN_TEXT`: no mathtext, no LaTeX, whatever ``rcParams`` say), so a name or
+unit of the model such as ``"$"`` or ``"x_{k}"`` shows as written instead of raising
+matplotlib's ``ValueError``. Tick labels, which matplotlib formats itself, are left to it.
 """
 
 from __future__ import annotations
@@ -45,6 +50,9 @@ COLOURS = {"nominal": "C0", "oracle": "C1", "learnt": "C2"}
 MAX_RESIDUAL_ROWS, MAX_RESIDUAL_COLUMNS = 8, 10
 #: Most disturbance components drawn.
 MAX_DISTURBANCE_PANELS = 12
+#: Text properties of every string drawn: shown as written (a ``$`` in a model's names and
+#: units is not mathtext, and no LaTeX runs even with ``rcParams["text.usetex"]``).
+PLAIN_TEXT: dict[str, Any] = {"parse_math": False, "usetex": False}
 
 
 def _matplotlib() -> Any:
@@ -120,11 +128,18 @@ def _legend(fig: Figure, handles: list[Any], labels: list[str]) -> None:
     """One legend for the whole figure, above the panels where the layout allows it."""
     constrained = type(fig.get_layout_engine()).__name__ == "ConstrainedLayoutEngine"
     loc = "outside lower center" if constrained else "lower center"
-    fig.legend(handles, labels, loc=loc, ncols=len(labels), fontsize=8, frameon=False)
+    _plain_legend(fig.legend(handles, labels, loc=loc, ncols=len(labels), fontsize=8, frameon=False))
+
+
+def _plain_legend(legend: Any) -> None:
+    """Draw a legend's entries as plain text (:data:`PLAIN_TEXT`): a legend takes no text properties."""
+    for text in legend.get_texts():
+        text.set_parse_math(False)
+        text.set_usetex(False)
 
 
 def _empty(axes: Axes, text: str) -> None:
-    axes.text(0.5, 0.5, text, ha="center", va="center", wrap=True, transform=axes.transAxes)
+    axes.text(0.5, 0.5, text, ha="center", va="center", wrap=True, transform=axes.transAxes, **PLAIN_TEXT)
     axes.set_axis_off()
 
 
@@ -164,17 +179,21 @@ def _closed_loops(report: LitmusReport, ax: Axes | None) -> Figure:
             learnt = fd.trace(s, "learnt")
             if learnt is not None:
                 title += f", learnt {learnt.cost:.3g}"
-            axes[0, col].set_title(title, fontsize=9)
-        axes[-1, col].set_xlabel("time [s]")
+            axes[0, col].set_title(title, fontsize=9, **PLAIN_TEXT)
+        axes[-1, col].set_xlabel("time [s]", **PLAIN_TEXT)
     for i in range(nx):
-        axes[i, 0].set_ylabel(names.state(i, unit=True))
+        axes[i, 0].set_ylabel(names.state(i, unit=True), **PLAIN_TEXT)
     for j in range(nu):
-        axes[nx + j, 0].set_ylabel(names.input(j, unit=True))
+        axes[nx + j, 0].set_ylabel(names.input(j, unit=True), **PLAIN_TEXT)
     handles, labels = axes[0, 0].get_legend_handles_labels()
     handles += axes[nx, 0].get_legend_handles_labels()[0][-1:]
     labels += ["input bound"]
     _legend(fig, handles, labels)
-    fig.suptitle("Closed loops of the first kappa scenarios (the model with the scenario's disturbances)", fontsize=10)
+    fig.suptitle(
+        "Closed loops of the first kappa scenarios (the model with the scenario's disturbances)",
+        fontsize=10,
+        **PLAIN_TEXT,
+    )
     return fig
 
 
@@ -201,10 +220,10 @@ def _kappa(report: LitmusReport, ax: Axes | None) -> Figure:
         left.hist(deltas, bins=int(np.clip(np.sqrt(len(deltas)) * 2, 10, 40)), color="C0", alpha=0.75)
         left.axvline(k.kappa, color="k", lw=1.5, label=f"kappa = {k.kappa:.3f} (mean)")
         left.axvline(threshold, color="C3", ls="--", lw=1.2, label=f"threshold {threshold:g}")
-        left.set_xlabel("delta = 1 - J_oracle / J_nominal, per scenario")
-        left.set_ylabel("scenarios")
-        left.set_title(f"{len(deltas)} scenarios, {k.n_negative} with delta < 0", fontsize=9)
-        left.legend(fontsize=8)
+        left.set_xlabel("delta = 1 - J_oracle / J_nominal, per scenario", **PLAIN_TEXT)
+        left.set_ylabel("scenarios", **PLAIN_TEXT)
+        left.set_title(f"{len(deltas)} scenarios, {k.n_negative} with delta < 0", fontsize=9, **PLAIN_TEXT)
+        _plain_legend(left.legend(fontsize=8))
     else:
         _empty(left, "the per-scenario deltas are not in this report")
     history = np.asarray(k.history, dtype=float)
@@ -215,13 +234,17 @@ def _kappa(report: LitmusReport, ax: Axes | None) -> Figure:
         band = np.array([_interval(deltas, int(m)) for m in n])
         right.fill_between(n, band[:, 0], band[:, 1], color="C0", alpha=0.2, label="95 % interval")
     right.axhline(threshold, color="C3", ls="--", lw=1.2, label=f"threshold {threshold:g}")
-    right.set_xlabel("scenarios run")
-    right.set_ylabel("kappa")
+    right.set_xlabel("scenarios run", **PLAIN_TEXT)
+    right.set_ylabel("kappa", **PLAIN_TEXT)
     right.set_title(
-        f"kappa after each batch of {batch} ({'converged' if k.converged else 'NOT converged'})", fontsize=9
+        f"kappa after each batch of {batch} ({'converged' if k.converged else 'NOT converged'})",
+        fontsize=9,
+        **PLAIN_TEXT,
     )
-    right.legend(fontsize=8)
-    fig.suptitle("Knowledge advantage: how much cheaper an MPC that knows the future disturbances is", fontsize=10)
+    _plain_legend(right.legend(fontsize=8))
+    fig.suptitle(
+        "Knowledge advantage: how much cheaper an MPC that knows the future disturbances is", fontsize=10, **PLAIN_TEXT
+    )
     return fig
 
 
@@ -256,8 +279,8 @@ def _disturbances(report: LitmusReport, ax: Axes | None) -> Figure:
             a.axhline(fd.w_tail_low[j], color="0.4", ls="--", lw=0.8, label="0.1 % / 99.9 % quantiles")
             a.axhline(fd.w_tail_high[j], color="0.4", ls="--", lw=0.8)
         unit = fd.disturbance_units[j]
-        a.set_ylabel(fd.disturbance_names[j] + (f" [{unit}]" if unit else ""))
-        a.set_xlabel("step within its episode")
+        a.set_ylabel(fd.disturbance_names[j] + (f" [{unit}]" if unit else ""), **PLAIN_TEXT)
+        a.set_xlabel("step within its episode", **PLAIN_TEXT)
         title = f"W = [{_short(lo)}, {_short(hi)}]"
         if hi - lo <= 1e-12 * max(1.0, abs(lo), abs(hi)):
             title += ": no width (a constant, or none at all)"
@@ -265,12 +288,13 @@ def _disturbances(report: LitmusReport, ax: Axes | None) -> Figure:
             title += f"; {conc.n_at_lower[j]} / {conc.n_at_upper[j]} transitions at the bounds"
             if np.isfinite(conc.tail_widening[j]) and conc.tail_widening[j] > 1.05:
                 title += f"; the 0.1 % most extreme widen it {conc.tail_widening[j]:.2g}x"
-        a.set_title(title, fontsize=8)
+        a.set_title(title, fontsize=8, **PLAIN_TEXT)
     handles, labels = axes.flat[0].get_legend_handles_labels()
     _legend(fig, handles, labels)
     fig.suptitle(
         f"Identified disturbances and the box W ({len(sample.rows)} of {sample.n_total} transitions shown)",
         fontsize=10,
+        **PLAIN_TEXT,
     )
     return fig
 
@@ -304,9 +328,9 @@ def _residuals(report: LitmusReport, ax: Axes | None) -> Figure:
                 a.axhline(column.mean, color="C3", lw=1.4, label="bias (mean)")
             a.tick_params(labelsize=7)
             if i == nr - 1:
-                a.set_xlabel(coords[j], fontsize=8)
+                a.set_xlabel(coords[j], fontsize=8, **PLAIN_TEXT)
         kind = "" if column is None else f"\n({column.kind}{', bias' if column.biased else ''})"
-        axes[i, 0].set_ylabel(f"error on {fd.residual_names[i]}{kind}", fontsize=8)
+        axes[i, 0].set_ylabel(f"error on {fd.residual_names[i]}{kind}", fontsize=8, **PLAIN_TEXT)
     cut = []
     if len(fd.residual_names) > nr:
         cut.append(f"first {nr} of {len(fd.residual_names)} errors")
@@ -317,6 +341,7 @@ def _residuals(report: LitmusReport, ax: Axes | None) -> Figure:
         f"One-step prediction errors {what} against state and input: rho {lr.rho:.3f}, null {lr.rho_null:.3f} "
         f"({len(sample.rows)} of {sample.n_total} transitions{'; ' + ', '.join(cut) if cut else ''})",
         fontsize=10,
+        **PLAIN_TEXT,
     )
     return fig
 

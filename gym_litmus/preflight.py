@@ -239,9 +239,10 @@ def check_model(
     validate_model(model)
     if int(model.nw) == 0:
         raise InvalidModelError(
-            "model.nw is 0: the litmus test identifies a disturbance set W for the model's disturbance input w, "
-            "and a model without one cannot reproduce measured data; give f a disturbance input, e.g. additive "
-            "process noise on every state, f(x, u, w) = f0(x, u) + w with nw = nx"
+            "model.nw is 0: the litmus test prices knowing the model's disturbance input w and identifies its box W "
+            "from the data, so the model needs one. For a model you believe exact, pass "
+            "gym_litmus.ProcessNoiseModel(model) (f(x, u, 0) + w, w on every state): if the plant matches it, W is "
+            "{0}, kappa is 0 and the verdict is model-based-sufficient"
         )
     task = resolve_task(model, task)
     fns = ModelFunctions(model)

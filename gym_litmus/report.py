@@ -12,8 +12,9 @@ JSON format (:data:`SCHEMA_VERSION` ``"gym_litmus.report/1"``)
     written (as ``"NaN"``, still JSON) but refused on load.
 
     :meth:`LitmusReport.from_json` is strict too: it refuses the non-standard literals
-    ``NaN``/``Infinity`` and checks every field against the dataclasses' type hints
-    (see :meth:`LitmusReport.from_dict`), raising
+    ``NaN``/``Infinity``, an object with a key twice (which JSON parsers resolve each their
+    own way), nesting deeper than :data:`MAX_JSON_DEPTH`, and checks every field against the
+    dataclasses' type hints (see :meth:`LitmusReport.from_dict`), raising
     :class:`~gym_litmus.errors.ReportFormatError` with the path of the offending field.
 """
 
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 import json
 import math
 import os
@@ -278,6 +280,28 @@ def _check_lengths(report: LitmusReport) -> None:
             raise _fail(path, f"expected {' or '.join(map(str, allowed))} (a length or index), got {got}")
 
 
+#: Deepest nesting of arrays and objects :meth:`LitmusReport.from_json` reads. A report
+#: nests about 6 deep; the limit stays far below Python's recursion limit, which the JSON
+#: parser and the checks of the parsed value would otherwise run into.
+MAX_JSON_DEPTH = 32
+#: A JSON string literal (escapes included), skipped when measuring the nesting. An
+#: unterminated one runs to the end of the text: every match succeeds at its first try, so
+#: the scan stays linear on any text.
+_JSON_STRING = re.compile(r'"(?:[^"\\]|\\.?)*"?', re.DOTALL)
+_NOT_BRACKET = re.compile(r"[^\[\]{}]+")
+
+
+def _json_depth(text: str) -> int:
+    """How deep the arrays and objects of JSON ``text`` nest, brackets inside strings aside.
+
+    Linear in the text and without recursion, so it runs before the parser sees a
+    100,000-deep nesting. On text that is not JSON the count may be off; the parser then
+    refuses it anyway.
+    """
+    brackets = _NOT_BRACKET.sub("", _JSON_STRING.sub("", text))
+    return max(itertools.accumulate(1 if c in "[{" else -1 for c in brackets), default=0)
+
+
 class _Constant:
     """What ``from_json`` parses ``NaN``, ``Infinity`` and ``-Infinity`` to, so that the error names the field."""
 
@@ -287,10 +311,36 @@ class _Constant:
         self.literal = literal
 
 
+class _DuplicateKeys(dict[str, Any]):
+    """What ``from_json`` parses an object with a repeated key to, so that the error names the object."""
+
+    def __init__(self, pairs: list[tuple[str, Any]], key: str) -> None:
+        super().__init__(pairs)
+        self.key = key
+
+
+def _object(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """``object_pairs_hook`` of ``from_json``: a dict, marked where a key comes twice."""
+    seen: set[str] = set()
+    for key, _ in pairs:
+        if key in seen:
+            return _DuplicateKeys(pairs, key)
+        seen.add(key)
+    return dict(pairs)
+
+
 def _find_constant(value: Any, path: str) -> tuple[str, str] | None:
-    """The path and text of the first non-JSON literal in parsed ``value``, if any."""
+    """The path of the first non-JSON literal or repeated key in parsed ``value``, and what is wrong there."""
     if isinstance(value, _Constant):
-        return path, value.literal
+        return path, (
+            f"{value.literal} is not JSON (strict parsers reject it); a report writes non-finite numbers as the "
+            f"strings {_INFINITY!r}, {_NEG_INFINITY!r} and {_NAN!r}"
+        )
+    if isinstance(value, _DuplicateKeys):
+        return path, (
+            f"duplicate key {value.key!r}: an object may hold each key once (JSON parsers disagree on which "
+            "value wins; a report never writes one twice)"
+        )
     items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
     for key, item in items:
         found = _find_constant(item, _join(path, key) if isinstance(key, str) else f"{path}[{key}]")
@@ -344,6 +394,9 @@ class LitmusReport:
             seeds; the verdict follows it.
         model_source: ``"given"``, or how the model was identified when ``check()`` got
             none (``"identified: linear least squares ..."``, :func:`gym_litmus.fit_model`).
+        collection_mode: How the collected episodes ran: ``"lockstep"``, or ``"sequential: <why>"``
+            (:attr:`gym_litmus.collect.CollectionSummary.mode`; the recording is the same
+            either way, so it is left out of equality).
     """
 
     knowledge: KnowledgeAdvantage
@@ -377,6 +430,7 @@ class LitmusReport:
     calibration: CalibrationSummary | None = None
     calibrated: LitmusReport | None = None
     model_source: str = "given"
+    collection_mode: str | None = field(default=None, compare=False)
 
     # --- headline numbers ---------------------------------------------------------
     @property
@@ -603,20 +657,33 @@ class LitmusReport:
 
         Raises:
             ReportFormatError: ``text`` is not JSON, holds a ``NaN`` or ``Infinity``
-                literal (named by the path of its field), or is not a valid report.
+                literal or an object with a key twice (named by the path of its field),
+                nests arrays and objects deeper than :data:`MAX_JSON_DEPTH`, or is not a
+                valid report.
         """
         try:
-            parsed = json.loads(text, parse_constant=_Constant)
-        except ValueError as exc:  # json.JSONDecodeError, UnicodeDecodeError
+            if isinstance(text, (bytes, bytearray)):  # as json.loads decodes bytes
+                raw = bytes(text)
+                text = raw.decode(json.detect_encoding(raw), "surrogatepass")
+            depth = _json_depth(text) if isinstance(text, str) else 0
+        except ValueError as exc:  # UnicodeDecodeError
             raise ReportFormatError(f"not JSON: {exc}") from exc
-        found = _find_constant(parsed, "")
-        if found is not None:
-            path, literal = found
-            raise _fail(
-                path,
-                f"{literal} is not JSON (strict parsers reject it); a report writes non-finite numbers as the "
-                f"strings {_INFINITY!r}, {_NEG_INFINITY!r} and {_NAN!r}",
+        if depth > MAX_JSON_DEPTH:
+            raise ReportFormatError(
+                f"not a report: arrays and objects nested {depth} deep; a report nests at most {MAX_JSON_DEPTH} deep"
             )
+        try:
+            parsed = json.loads(text, parse_constant=_Constant, object_pairs_hook=_object)
+            found = _find_constant(parsed, "")
+        except RecursionError as exc:  # a nesting the depth count missed: refused, typed, not a crash
+            raise ReportFormatError(
+                f"not a report: arrays and objects nested too deep to read (a report nests at most {MAX_JSON_DEPTH} "
+                "deep)"
+            ) from exc
+        except ValueError as exc:  # json.JSONDecodeError
+            raise ReportFormatError(f"not JSON: {exc}") from exc
+        if found is not None:
+            raise _fail(*found)
         return cls.from_dict(parsed)
 
     def to_frame(self) -> pd.DataFrame:

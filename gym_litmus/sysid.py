@@ -17,12 +17,21 @@ I``, identity output), so the litmus test runs on it; its :attr:`IdentifiedModel
 says how good it is: the spectral radius of ``A`` (stability; for the quadratic kind,
 of the Jacobian at the data mean), per-state R^2 of the one-step change, and the RMS
 one-step error on held-out episodes.
+
+Two kinds of data a least-squares fit cannot be trusted on are warned about
+(:class:`~gym_litmus.LitmusWarning`) and recorded in the fit report:
+
+- gross outliers (:data:`OUTLIER_LIMIT`): a glitched measurement far from the rest sets
+  the fit (one state of ``1e12`` gives a spectral radius of order ``1e9``);
+- inputs that never vary: nothing in the data tells what they do, so their column of
+  ``B`` is not identified (:attr:`ModelFit.unidentified_inputs`).
 """
 
 from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -32,11 +41,11 @@ import numpy as np
 
 from gym_litmus.calibration import _seed_sequence, as_transitions, episode_folds
 from gym_litmus.correction import RIDGE_GRID
-from gym_litmus.errors import InvalidArgumentError, InvalidTypeError, NoDataError
+from gym_litmus.errors import InvalidArgumentError, InvalidTypeError, LitmusWarning, NoDataError
 from gym_litmus.model import ControlTask
 from gym_litmus.type_aliases import Array, Symbolic
 
-__all__ = ["IdentifiedModel", "ModelFit", "fit_model", "COND_LIMIT", "MIN_TRANSITIONS_PER_FEATURE"]
+__all__ = ["IdentifiedModel", "ModelFit", "fit_model", "COND_LIMIT", "MIN_TRANSITIONS_PER_FEATURE", "OUTLIER_LIMIT"]
 
 Kind = Literal["linear", "quadratic"]
 
@@ -45,6 +54,19 @@ Kind = Literal["linear", "quadratic"]
 COND_LIMIT = 1e8
 #: :func:`fit_model` needs at least this many transitions per feature (per state equation).
 MIN_TRANSITIONS_PER_FEATURE = 10
+#: A transition is an outlier when one of its values (a state, an input, or the change of a
+#: state) lies more than this many robust standard deviations from the median of its
+#: column. The robust standard deviation is 1.4826 x the median absolute deviation (MAD),
+#: the standard deviation for normal data, and, unlike it, not inflated by the outliers
+#: themselves. Normal data never come near 50 of them (beyond 6 has a chance of 2e-9), nor
+#: do bounded ones; random-input recordings of the benchmark and classic-control envs,
+#: skewed as some are, stay below 20. What goes beyond is a glitch (a sensor fault, a unit
+#: slip, a missed reset) or data spanning orders of magnitude (a diverging episode), both
+#: of which set a least-squares fit.
+OUTLIER_LIMIT = 50.0
+#: An input whose standard deviation is at most this fraction of its largest magnitude
+#: (or that is 0 throughout) never varies.
+_STILL = 1e-12
 
 
 def _pairs(nx: int, nu: int) -> list[tuple[int, int]]:
@@ -91,6 +113,11 @@ class ModelFit:
             least squares).
         condition_number: Of the column-standardised feature matrix.
         seconds: Wall time (left out of equality).
+        unidentified_inputs: Inputs that never vary in the data: their effect is not
+            identified (their column of ``B`` is 0 for want of evidence, not because the
+            input does nothing).
+        n_outliers: Transitions with a value beyond :data:`OUTLIER_LIMIT` robust standard
+            deviations of its column's median (warned about; still fitted).
     """
 
     spectral_radius: float
@@ -105,6 +132,8 @@ class ModelFit:
     ridge: float
     condition_number: float
     seconds: float = field(compare=False)
+    unidentified_inputs: tuple[int, ...] = ()
+    n_outliers: int = 0
 
     @property
     def stable(self) -> bool:
@@ -201,6 +230,15 @@ class IdentifiedModel:
         ]
         for j in range(self.nx):
             lines.append(f"    x{j}: R^2 {fit.r2[j]:.4f} / {fit.cv_r2[j]:.4f}, RMS {fit.cv_rms[j]:.3g}")
+        for j in fit.unidentified_inputs:
+            lines.append(
+                f"  u{j}: NOT identified (it never varied in the data; its column of B is 0 for want of evidence)"
+            )
+        if fit.n_outliers:
+            lines.append(
+                f"  {fit.n_outliers} outlier transitions (beyond {OUTLIER_LIMIT:g} robust standard deviations) "
+                "were fitted: they may set the model"
+            )
         return "\n".join(lines)
 
 
@@ -230,6 +268,73 @@ def _r2(target: Array, pred: Array) -> Array:
     return np.where(sst > tiny, 1 - sse / np.where(sst > tiny, sst, 1.0), np.where(sse <= tiny, 1.0, 0.0))
 
 
+def _robust_z(V: Array) -> Array:
+    """Per column, how many robust standard deviations each value lies from the column's median.
+
+    The robust standard deviation is 1.4826 x the median absolute deviation (MAD). Where
+    more than half of a column is one value (an input at its bound, a state at rest), the
+    MAD is 0 and the MAD of the other values stands in; a column with no spread at all,
+    or one odd value only, has no outliers (0).
+    """
+    dev = np.abs(V - np.median(V, axis=0))
+    z = np.zeros_like(dev)
+    for j in range(V.shape[1]):
+        mad = float(np.median(dev[:, j]))
+        if mad == 0:
+            others = dev[:, j][dev[:, j] > 0]
+            mad = float(np.median(others)) if len(others) > 1 else 0.0
+        if mad > 0:
+            z[:, j] = dev[:, j] / (1.4826 * mad)
+    return z
+
+
+def _warn_outliers(X: Array, U: Array, change: Array, episode: Array) -> int:
+    """Warn about the transitions with a value beyond :data:`OUTLIER_LIMIT`; their number."""
+    nx, nu = X.shape[1], U.shape[1]
+    names = [f"x{i}" for i in range(nx)] + [f"u{j}" for j in range(nu)] + [f"the change of x{i}" for i in range(nx)]
+    z = _robust_z(np.hstack([X, U, change]))
+    rows = np.flatnonzero((z > OUTLIER_LIMIT).any(axis=1))
+    if len(rows) == 0:
+        return 0
+    columns = [names[c] for c in np.flatnonzero((z[rows] > OUTLIER_LIMIT).any(axis=0))]
+    row, col = np.unravel_index(int(np.argmax(z)), z.shape)
+    value = np.hstack([X, U, change])[row, col]
+    shown = ("row " if len(rows) == 1 else "rows ") + ", ".join(str(int(r)) for r in rows[:5])
+    shown += ", ..." if len(rows) > 5 else ""
+    warnings.warn(
+        f"fit_model: {len(rows)} of {len(X)} transitions are outliers, with a value more than {OUTLIER_LIMIT:g} "
+        f"robust standard deviations (1.4826 x the median absolute deviation) from its median, in "
+        f"{', '.join(columns)} ({shown}; the farthest: {names[col]} = {value:.6g} in row {row}, episode "
+        f"{int(episode[row])}, {z[row, col]:.3g} robust standard deviations out). A least-squares fit follows "
+        "such points, so they may set the model (its spectral radius, B): check them (a sensor glitch, a unit slip, "
+        "a missed reset) and drop them, or, where the plant does go there, record more data there",
+        LitmusWarning,
+        stacklevel=3,
+    )
+    return len(rows)
+
+
+def _still_inputs(U: Array, task: ControlTask | None) -> tuple[int, ...]:
+    """The inputs that never vary in ``U``; warn about those a controller could move."""
+    if U.shape[1] == 0 or len(U) == 0:
+        return ()
+    still = tuple(int(j) for j in np.flatnonzero(U.std(axis=0) <= _STILL * np.abs(U).max(axis=0)))
+    for j in still:
+        held = float(U[0, j])
+        if task is not None and task.u_lb[j] == task.u_ub[j] and math.isclose(task.u_lb[j], held, abs_tol=1e-12):
+            continue  # the task pins it where the data held it: its effect is in c, and nothing moves it
+        warnings.warn(
+            f"fit_model: input u{j} never varies in the data (it is {held:.6g} in all {len(U)} transitions): its "
+            f"effect on the state cannot be identified. The model's B[:, {j}] is 0 for want of evidence, not because "
+            f"the input does nothing (fit.unidentified_inputs), so a controller planning with the model will not use "
+            f"u{j}. Record data that varies it (e.g. random inputs), or pin it in the task (u_lb[{j}] = u_ub[{j}] = "
+            f"{held:.6g})",
+            LitmusWarning,
+            stacklevel=3,
+        )
+    return still
+
+
 def fit_model(
     data: object,
     kind: Kind = "linear",
@@ -255,6 +360,20 @@ def fit_model(
 
     Returns:
         The :class:`IdentifiedModel`, with its fit report in ``.fit``.
+
+    Warns:
+        LitmusWarning: The data hold gross outliers (:data:`OUTLIER_LIMIT`; counted in
+            ``fit.n_outliers``). They are still fitted: whether a point far from the rest
+            is a glitch or the plant is for the user to say, and the warning names them.
+        LitmusWarning: An input never varies in the data (unless ``task`` pins it at the
+            value it held, ``u_lb = u_ub``, where its effect does not matter). What it
+            does cannot be identified: it is listed in ``fit.unidentified_inputs`` and
+            its column of ``B`` (and its products, for ``"quadratic"``) is left at 0, the
+            effect being unknown rather than known to be nothing. This is a warning, not
+            an error, as a system-identification tool warns of an input that is not
+            persistently exciting: the rest of the model is identified all the same, and
+            data where one actuator was held are common; but a controller planning with
+            the model will not use that input.
 
     Raises:
         InvalidArgumentError: A bad ``kind``, ``dt``, ``angle_states``, ``seed`` or ``n_folds``.
@@ -291,8 +410,11 @@ def fit_model(
     if angles:
         idx = list(angles)
         change[:, idx] = (change[:, idx] + np.pi) % (2 * np.pi) - np.pi
+    n_outliers = _warn_outliers(trans.x, trans.u, change, trans.episode)
+    still = _still_inputs(trans.u, task)
     Zraw = np.hstack([trans.x, trans.u])
     z_mean, z_std = Zraw.mean(axis=0), Zraw.std(axis=0)
+    z_std[[nx + j for j in still]] = 0.0  # round-off is no variation: left out below, not standardised into one
     z_scale = np.where(z_std > 0, z_std, 1.0)
     Phi = _features((Zraw - z_mean) / z_scale, kind, nx, nu)
     col_std = Phi.std(axis=0)
@@ -358,5 +480,7 @@ def fit_model(
         ridge=float(lam),
         condition_number=cond,
         seconds=time.perf_counter() - t0,
+        unidentified_inputs=still,
+        n_outliers=n_outliers,
     )
     return IdentifiedModel(fit=fit, **model_args)

@@ -1,12 +1,15 @@
-"""Stand-ins the CLI tests share."""
+"""Stand-ins the tests share: a report, a counting wrapper, a model of other equations, a fake check()."""
 
 from __future__ import annotations
 
 import json
+from typing import Any
 
 import gymnasium as gym
 import pandas as pd
+import pytest
 
+import gym_litmus
 from gym_litmus import cli
 
 COLUMNS = [c for c in cli.SUMMARY_COLUMNS if c != "scenario"] + ["env_id"]
@@ -35,3 +38,30 @@ class CountingEnv(gym.Wrapper):
     def step(self, action):
         self.n_steps += 1
         return self.env.step(action)
+
+
+class Shifted(gym_litmus.Model):
+    """The dimensions and task of ``base``, other equations (a model a recording was not made with)."""
+
+    def __init__(self, base):
+        self.base = base
+        self.nx, self.nu, self.nw, self.dt, self.task = base.nx, base.nu, base.nw, base.dt, base.task
+
+    def f(self, x, u, w):
+        return self.base.f(x, u, w) + 1e-6
+
+    def g(self, x, u, w):
+        return self.base.g(x, u, w)
+
+
+@pytest.fixture
+def calls(monkeypatch: pytest.MonkeyPatch) -> list[dict[str, Any]]:
+    """Replace gym_litmus.check by a fake that records each call's env, model and keywords."""
+    recorded: list[dict[str, Any]] = []
+
+    def check(env: Any, model: Any, **kwargs: Any) -> FakeReport:
+        recorded.append({"env_id": env.spec.id, "model": model, **kwargs})
+        return FakeReport()
+
+    monkeypatch.setattr(gym_litmus, "check", check)
+    return recorded

@@ -8,6 +8,7 @@ import tempfile
 import casadi as ca
 import numpy as np
 import pytest
+from _fakes import calls  # noqa: F401  (a fixture the CLI tests share)
 
 import gym_litmus
 from gym_litmus import ControlTask, Model, QuadraticCost

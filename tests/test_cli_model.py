@@ -7,24 +7,9 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from _fakes import FakeReport
 
-import gym_litmus
 from gym_litmus import cli
 from gym_litmus.plots import PLOT_KINDS
-
-
-@pytest.fixture
-def calls(monkeypatch: pytest.MonkeyPatch) -> list[dict[str, Any]]:
-    """Replace gym_litmus.check by a fake that records each call's env, model and keywords."""
-    recorded: list[dict[str, Any]] = []
-
-    def check(env: Any, model: Any, **kwargs: Any) -> FakeReport:
-        recorded.append({"env_id": env.spec.id, "model": model, **kwargs})
-        return FakeReport()
-
-    monkeypatch.setattr(gym_litmus, "check", check)
-    return recorded
 
 
 def _usage_error(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:

@@ -112,14 +112,27 @@ def test_a_library_without_a_valid_record_is_compiled_again(cache, caplog, recor
     assert lib.stat().st_ino != inode and json.loads(saved.read_text()) == want
 
 
-def test_a_library_that_matches_its_record_but_cannot_load_is_a_clear_error(cache):
+def test_a_library_that_matches_its_record_but_cannot_load_is_compiled_again(cache, caplog):
     compile_function(_fn("f_unloadable"))
     lib = _library(cache)
     lib.write_bytes(b"not a shared library")
     digest = hashlib.sha256(lib.read_bytes()).hexdigest()
     lib.with_suffix(".json").write_text(json.dumps({"size": lib.stat().st_size, "sha256": digest}))
-    with pytest.raises(CompilationError, match="delete the file"):
-        compile_function(_fn("f_unloadable"))
+    with caplog.at_level(logging.WARNING, logger="gym_litmus.jit"):
+        f = compile_function(_fn("f_unloadable"))
+    assert float(f(2.0)) == pytest.approx(2.0 * 0.9092974268256817)
+    assert "does not load" in caplog.text and lib.read_bytes() != b"not a shared library"
+
+
+def test_a_fresh_library_that_cannot_load_is_a_clear_error(cache, monkeypatch):
+    import gym_litmus.jit as jit
+
+    def refuse(name, path):
+        raise RuntimeError(f"{path}: failed to map segment from shared object")  # what a noexec mount says
+
+    monkeypatch.setattr(jit.ca, "external", refuse)
+    with pytest.raises(CompilationError, match="allows executables"):
+        compile_function(_fn("f_noexec"))
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="needs fcntl and a POSIX shell")

@@ -73,6 +73,22 @@ class LockedCart(DriftingCart):
         self.lock = threading.Lock()
 
 
+#: The simulator every SharedSimCart steps: a module's object, which ``copy.deepcopy`` does not copy.
+_SHARED_SIMULATOR: dict[str, Any] = {}
+
+
+class SharedSimCart(DriftingCart):
+    """DriftingCart whose state lives in one simulator shared by every instance and copy."""
+
+    @property
+    def x(self):
+        return _SHARED_SIMULATOR["x"]
+
+    @x.setter
+    def x(self, value):
+        _SHARED_SIMULATOR["x"] = value
+
+
 def cartpole() -> gym.Env:
     return gym.make("gym_litmus/CartPole-v0", scenario="velocity-noise")
 
@@ -83,7 +99,7 @@ def deterministic(info: dict[str, Any] | None) -> dict[str, Any] | None:
     if info is None:
         return None
     solver = {k: v for k, v in info["solver"].items() if k != "median_solve_ms"}
-    return {**info, "solver": solver}
+    return {k: v for k, v in {**info, "solver": solver}.items() if k != "sequential_because"}  # how, not what
 
 
 def assert_same_recording(a: LitmusWrapper, b: LitmusWrapper) -> None:
@@ -281,6 +297,24 @@ def test_an_env_that_cannot_be_copied_runs_sequentially_with_the_same_result(no_
         )
         wrappers.append(wrapper)
     assert_same_recording(*wrappers)
+
+
+def test_an_env_whose_copies_share_a_simulator_runs_sequentially(no_lockstep):
+    model = DoubleIntegrator()
+    (seq, seq_summary), (lock, lock_summary) = collect_both(
+        lambda: gym.wrappers.TimeLimit(SharedSimCart(), 25), model, model.task, 4, jit=False
+    )
+    assert_same_recording(seq, lock)
+    assert lock_summary.n_lockstep == 0 and "share a simulator" in lock_summary.mode
+    assert seq_summary.mode == "sequential: lockstep is off"
+
+
+def test_a_batched_collection_says_it_ran_in_lockstep():
+    model = DoubleIntegrator()
+    (_, seq), (_, lock) = collect_both(
+        lambda: gym.wrappers.TimeLimit(DriftingCart(), 25), model, model.task, 4, jit=False
+    )
+    assert (lock.n_lockstep, lock.mode) == (4, "lockstep") and seq.n_lockstep == 0
 
 
 def test_a_users_wrapper_or_policy_runs_sequentially(no_lockstep):

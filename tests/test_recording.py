@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 import pandas as pd
 import pytest
+from _fakes import Shifted
 
 import gym_litmus
 from gym_litmus import LitmusWrapper, errors
@@ -71,20 +72,6 @@ def test_a_recording_from_another_model_or_env_is_refused(recorded, model, tmp_p
         LitmusWrapper.load(path, make_env("state-noise"), model)
 
 
-class Shifted(gym_litmus.Model):
-    """The same dimensions, other equations."""
-
-    def __init__(self, base):
-        self.base = base
-        self.nx, self.nu, self.nw, self.dt, self.task = base.nx, base.nu, base.nw, base.dt, base.task
-
-    def f(self, x, u, w):
-        return self.base.f(x, u, w) + 1e-6
-
-    def g(self, x, u, w):
-        return self.base.g(x, u, w)
-
-
 def test_a_file_that_is_not_a_recording_is_refused(model, tmp_path):
     plain = tmp_path / "plain.parquet"
     pd.DataFrame({"a": [1.0, 2.0]}).to_parquet(plain)
@@ -128,11 +115,12 @@ def test_an_unwritable_checkpoint_fails_before_any_work(model, task, tmp_path):
 def test_a_full_disk_mid_run_is_a_typed_error_and_keeps_the_episodes(model, task, tmp_path, monkeypatch):
     from gym_litmus import recording
 
-    real, calls = os.replace, {"n": 0}
+    real, calls, ckpt = os.replace, {"n": 0}, str(tmp_path / "ckpt")
 
     def replace(src, dst):
-        calls["n"] += 1
-        if calls["n"] == 3:  # the manifest and one episode fit, the second episode does not
+        calls["n"] += str(dst).startswith(ckpt)  # the compile cache renames files too
+        # the manifest, one episode and its manifest entry fit, the second episode does not
+        if calls["n"] == 4 and str(dst).startswith(ckpt):
             raise OSError(errno.ENOSPC, "No space left on device")
         real(src, dst)
 
