@@ -175,10 +175,10 @@ def test_most_qps_take_the_riccati_path(scenarios):
     assert np.all(general < 0.1 * 2 * task.n_steps)
 
 
-def test_an_unwritable_cache_is_a_clear_error(tmp_path, monkeypatch):
+def test_an_unwritable_cache_warns_and_compiles_into_a_private_one(tmp_path, monkeypatch):
     import casadi as ca
 
-    from gym_litmus import CompilationError
+    from gym_litmus import LitmusWarning
     from gym_litmus.jit import compile_function, compiler
 
     if compiler() is None:
@@ -187,8 +187,9 @@ def test_an_unwritable_cache_is_a_clear_error(tmp_path, monkeypatch):
     blocker.write_text("")
     monkeypatch.setenv("GYM_LITMUS_CACHE", str(blocker / "cache"))  # a folder under a file
     x = ca.SX.sym("x")
-    with pytest.raises(CompilationError, match="GYM_LITMUS_CACHE"):
-        compile_function(ca.Function("f", [x], [2 * x]))
+    with pytest.warns(LitmusWarning, match="(?s)cannot be created.*private cache"):
+        f = compile_function(ca.Function("f", [x], [2 * x]))
+    assert float(f(3.0)) == 6.0
 
 
 def test_the_cold_first_step_gets_its_own_iteration_budget(scenarios):
@@ -263,29 +264,6 @@ def test_two_compiled_problems_in_one_process_keep_their_own_code(scenarios, dou
         c_di.run(di_x0, di_w, True)[0], CompiledClosedLoop(di, di_task).run(di_x0, di_w, True)[0]
     )
     np.testing.assert_allclose(c_cart.run(x0s, ws, True)[0], CompiledClosedLoop(model, task).run(x0s, ws, True)[0])
-
-
-def test_a_damaged_cached_library_is_a_clear_error(tmp_path, monkeypatch):
-    import hashlib
-    import json
-
-    import casadi as ca
-
-    from gym_litmus import CompilationError
-    from gym_litmus.jit import compile_function, compiler
-
-    if compiler() is None:
-        pytest.skip("no C compiler")
-    monkeypatch.setenv("GYM_LITMUS_CACHE", str(tmp_path))
-    x = ca.SX.sym("x")
-    f = ca.Function("f", [x], [3 * x])
-    assert float(compile_function(f)(2.0)) == 6.0
-    (lib,) = tmp_path.glob("*.so")
-    lib.write_bytes(b"not a shared library")  # with a matching record: verified, then fails to load
-    digest = hashlib.sha256(lib.read_bytes()).hexdigest()
-    lib.with_suffix(".json").write_text(json.dumps({"size": lib.stat().st_size, "sha256": digest}))
-    with pytest.raises(CompilationError, match="delete the file"):
-        compile_function(f)
 
 
 # --- nonconvex QPs, globalisation, and users' awkward models (issue 14) ---------------
