@@ -34,11 +34,11 @@ import numpy as np
 
 import gym_litmus
 from gym_litmus import DisturbanceSet, knowledge_advantage, rdc_permutation_null
-from gym_litmus.closed_loop import run_scenarios, sample_scenario
-from gym_litmus.compiled import CompiledClosedLoop, sqp_step_function
-from gym_litmus.jit import compiler
-from gym_litmus.knowledge import scenario_seed
-from gym_litmus.mpc import MPC
+from gym_litmus.control.closed_loop import run_scenarios, sample_scenario
+from gym_litmus.control.compiled import CompiledClosedLoop, sqp_step_function
+from gym_litmus.control.jit import compiler
+from gym_litmus.control.mpc import MPC
+from gym_litmus.runtime.seeding import scenario_seed
 from gym_litmus_envs.cartpole import CartPoleModel
 
 W_STATE_NOISE = DisturbanceSet((-0.002,) * 4, (0.002,) * 4)
@@ -103,9 +103,9 @@ def section(title: str) -> None:
 
 def arithmetic_floor(model: CartPoleModel) -> float | None:
     """Seconds of one SQP iteration's arithmetic (QP data and Riccati sweep) as generated C, per call."""
-    from gym_litmus.jit import compile_function
-    from gym_litmus.model import ModelFunctions
-    from gym_litmus.nlp import MPCProblem
+    from gym_litmus.control.jit import compile_function
+    from gym_litmus.control.nlp import MPCProblem
+    from gym_litmus.model.approx import ModelFunctions
 
     prob = MPCProblem.build(ModelFunctions(model), model.task)
     try:

@@ -25,9 +25,9 @@ import numpy as np
 
 import gym_litmus  # noqa: F401  (registers the envs)
 from gym_litmus import LitmusWrapper
-from gym_litmus.collect import collect_trajectories
-from gym_litmus.data import Trajectory
-from gym_litmus.mpc import MPC
+from gym_litmus.control.mpc import MPC
+from gym_litmus.data.collect import collect_trajectories
+from gym_litmus.data.trajectory import Trajectory
 from gym_litmus_envs._base import ModelEnv
 from gym_litmus_envs.cartpole import CartPoleEnv
 

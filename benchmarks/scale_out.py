@@ -36,10 +36,12 @@ from distributed import Client, LocalCluster, get_task_stream
 
 import gym_litmus
 from gym_litmus import DisturbanceSet, knowledge_advantage
-from gym_litmus.closed_loop import PendingScenarios, ScenarioResult, _pack, _run_chunk, _runners, run_scenarios
-from gym_litmus.jit import resolve_jit
-from gym_litmus.knowledge import KnowledgeAdvantage, executor_workers, scenario_seed
-from gym_litmus.mpc import SolverStats
+from gym_litmus.control.closed_loop import PendingScenarios, ScenarioResult, _pack, _run_chunk, _runners, run_scenarios
+from gym_litmus.control.jit import resolve_jit
+from gym_litmus.control.mpc import SolverStats
+from gym_litmus.measure.knowledge import KnowledgeAdvantage
+from gym_litmus.runtime.seeding import scenario_seed
+from gym_litmus.runtime.workers import executor_workers
 from gym_litmus_envs.cartpole import CartPoleModel
 
 #: The cart pole's state-noise set (as in ``bench.py``).
@@ -103,7 +105,7 @@ def _kappa(results: list[ScenarioResult]) -> float:
 def _import_time(model: CartPoleModel) -> float:
     """Seconds a fresh interpreter takes to import gym_litmus and the model's module (best of 3)."""
     code = (
-        "import time; t = time.perf_counter(); import gym_litmus.closed_loop, "
+        "import time; t = time.perf_counter(); import gym_litmus.control.closed_loop, "
         f"{type(model).__module__}; print(time.perf_counter() - t)"
     )
     runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True) for _ in range(3)]
@@ -118,7 +120,7 @@ def _warm_up(client: Client, model: CartPoleModel, jobs: Jobs, jit: bool) -> lis
     They are timed in a fresh interpreter instead; a worker building alone (a large
     cluster) is nearer the in-process build than two workers building on two cores.
     """
-    client.run(importlib.import_module, "gym_litmus.closed_loop")
+    client.run(importlib.import_module, "gym_litmus.control.closed_loop")
     client.run(importlib.import_module, type(model).__module__)
     t_import = _import_time(model)
     packed = _pack((model, model.task, "compiled", jit))

@@ -16,8 +16,8 @@ import gymnasium as gym
 import numpy as np
 
 from gym_litmus.errors import InvalidArgumentError, InvalidModelError
-from gym_litmus.fastcall import NumpyCall
-from gym_litmus.model import Model
+from gym_litmus.model.approx import Model
+from gym_litmus.model.fastcall import NumpyCall
 from gym_litmus.type_aliases import Array
 
 __all__ = ["ModelEnv"]

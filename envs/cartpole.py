@@ -26,10 +26,10 @@ from typing import Any, Literal
 import casadi as ca
 import numpy as np
 
-from gym_litmus.calibration import merge_params
 from gym_litmus.errors import InvalidArgumentError
-from gym_litmus.fastcall import NumpyCall
-from gym_litmus.model import ControlTask, Model, QuadraticCost, lqr_terminal_cost
+from gym_litmus.model.approx import ControlTask, Model, QuadraticCost, lqr_terminal_cost
+from gym_litmus.model.fastcall import NumpyCall
+from gym_litmus.model.params import merge_params
 from gym_litmus.type_aliases import Array, Symbolic
 from gym_litmus_envs._base import ModelEnv
 

@@ -34,8 +34,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from gym_litmus.calibration import merge_params
-from gym_litmus.model import ControlTask, Model, discretize
+from gym_litmus.model.approx import ControlTask, Model, discretize
+from gym_litmus.model.params import merge_params
 from gym_litmus.type_aliases import Array, Symbolic
 from gym_litmus_envs._base import ModelEnv
 

@@ -26,7 +26,7 @@ import casadi as ca
 import numpy as np
 
 from gym_litmus.errors import InvalidArgumentError
-from gym_litmus.model import ControlTask, Model, QuadraticCost, discretize, lqr_terminal_cost
+from gym_litmus.model.approx import ControlTask, Model, QuadraticCost, discretize, lqr_terminal_cost
 from gym_litmus.type_aliases import Array, Symbolic
 from gym_litmus_envs._base import ModelEnv
 

@@ -26,7 +26,7 @@ import numpy as np
 from _args import parse_args, quick_check_options
 
 import gym_litmus
-from gym_litmus.collect import collect_trajectories
+from gym_litmus.data.collect import collect_trajectories
 from gym_litmus_envs.cartpole import NOMINAL_PARAMS, CartPoleModel
 
 

@@ -10,11 +10,12 @@ It does not import torch or stable-baselines3.
 from __future__ import annotations
 
 import gym_litmus_envs  # noqa: F401  (registers the benchmark envs)
-from gym_litmus import plots  # noqa: F401  (gym_litmus.plots.plot; matplotlib only when a figure is drawn)
-from gym_litmus.calibration import Calibration, calibrate, with_params
-from gym_litmus.check import check
-from gym_litmus.closed_loop import ScenarioResult, run_scenarios
-from gym_litmus.data import Trajectory, Transitions
+from gym_litmus import plots  # noqa: F401  (the old path of gym_litmus.report.figures; no matplotlib until drawn)
+from gym_litmus.control.closed_loop import ScenarioResult, run_scenarios
+from gym_litmus.control.mpc import MPC, SolverStats
+from gym_litmus.data.reset import InitialStateSetter, ResetFn
+from gym_litmus.data.trajectory import Trajectory, Transitions
+from gym_litmus.data.wrapper import LitmusWrapper
 from gym_litmus.errors import (
     CheckpointError,
     CompilationError,
@@ -38,10 +39,15 @@ from gym_litmus.errors import (
     Terminated,
     TrainingAborted,
 )
-from gym_litmus.identify import BoxConcentration, DisturbanceSet, Identification, identify_disturbance_set
-from gym_litmus.knowledge import KnowledgeAdvantage, knowledge_advantage
-from gym_litmus.learnability import Learnability, learnability
-from gym_litmus.model import (
+from gym_litmus.fit.calibration import Calibration, calibrate
+from gym_litmus.fit.sysid import IdentifiedModel, ModelFit, fit_model
+from gym_litmus.measure.identify import BoxConcentration, Identification, identify_disturbance_set
+from gym_litmus.measure.knowledge import KnowledgeAdvantage, knowledge_advantage
+from gym_litmus.measure.learnability import Learnability, learnability
+from gym_litmus.measure.preflight import ModelCheck, check_model
+from gym_litmus.measure.rdc import rdc, rdc_permutation_null
+from gym_litmus.measure.sanity import Sanity
+from gym_litmus.model.approx import (
     ApproxModel,
     ControlTask,
     Model,
@@ -52,15 +58,12 @@ from gym_litmus.model import (
     discretize,
     lqr_terminal_cost,
 )
-from gym_litmus.mpc import MPC, SolverStats
-from gym_litmus.preflight import ModelCheck, check_model
-from gym_litmus.rdc import rdc, rdc_permutation_null
-from gym_litmus.report import VERDICTS, LitmusReport
-from gym_litmus.reset import InitialStateSetter, ResetFn
-from gym_litmus.sanity import Sanity
-from gym_litmus.sysid import IdentifiedModel, ModelFit, fit_model
+from gym_litmus.model.disturbance import DisturbanceSet
+from gym_litmus.model.params import with_params
+from gym_litmus.pipeline.check import check
+from gym_litmus.report.findings import VERDICTS
+from gym_litmus.report.litmus_report import LitmusReport
 from gym_litmus.validate import ValidationResult, validate
-from gym_litmus.wrapper import LitmusWrapper
 
 __version__ = "0.1.0"
 

@@ -9,7 +9,7 @@ first env, if it takes one), and returns the model, or a tuple ``(model, task,
 state_fn)`` (task and state_fn optional), or a dict with the keys ``"model"`` and
 optionally ``"task"``, ``"state_fn"`` and ``"reset_fn"``.
 
-``--plot DIR`` writes one PNG per figure (:data:`gym_litmus.plots.PLOT_KINDS`) per env
+``--plot DIR`` writes one PNG per figure (:data:`gym_litmus.report.figures.PLOT_KINDS`) per env
 and scenario; ``--html FILE`` writes one self-contained HTML page holding every env and
 scenario of the run (summary table first), after the last check.
 
@@ -48,7 +48,7 @@ import pandas as pd
 
 import gym_litmus
 from gym_litmus.errors import LitmusError, Terminated
-from gym_litmus.model import ControlTask, validate_model
+from gym_litmus.model.approx import ControlTask, validate_model
 
 __all__ = ["main"]
 
@@ -497,7 +497,7 @@ def _write_figures(report: gym_litmus.LitmusReport, folder: Path, stem: str) -> 
     Returns:
         Whether every figure was written.
     """
-    from gym_litmus.plots import PLOT_KINDS, plot, png
+    from gym_litmus.report.figures import PLOT_KINDS, plot, png
 
     for kind in PLOT_KINDS:
         path = folder / f"{stem}_{kind}.png"
@@ -581,7 +581,7 @@ def _run(
             plot_ok = _write_figures(report, args.plot, _file_stem(args.env, scenario))
     html_ok = True
     if args.html is not None:
-        from gym_litmus.html_report import write_html
+        from gym_litmus.report.html import write_html
 
         try:
             write_html(reports, args.html, labels=labels, note=QUICK_LABEL if args.quick else None)

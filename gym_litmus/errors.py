@@ -116,7 +116,7 @@ class TrainingAborted(LitmusError, RuntimeError):
     """Raised by :class:`gym_litmus.sb3.LitmusCallback` (``on_fail="raise"``) when RL is not worth it.
 
     Attributes:
-        report: The :class:`~gym_litmus.report.LitmusReport` that failed.
+        report: The :class:`~gym_litmus.report.litmus_report.LitmusReport` that failed.
     """
 
     def __init__(self, message: str, report: object) -> None:

@@ -18,11 +18,11 @@ from typing import Any, Literal
 import gymnasium as gym
 from stable_baselines3.common.callbacks import BaseCallback
 
-from gym_litmus.check import check
-from gym_litmus.envspec import remake_env
+from gym_litmus.data.envspec import remake_env
 from gym_litmus.errors import InvalidArgumentError, InvalidTypeError, TrainingAborted
-from gym_litmus.model import ApproxModel
-from gym_litmus.report import LitmusReport
+from gym_litmus.model.approx import ApproxModel
+from gym_litmus.pipeline.check import check
+from gym_litmus.report.litmus_report import LitmusReport
 
 __all__ = ["LitmusCallback"]
 
@@ -39,7 +39,7 @@ class LitmusCallback(BaseCallback):
 
     The test runs on a fresh copy of the training env, made from its spec (reached
     through ``VecEnv.get_attr``, so it works with ``DummyVecEnv`` and ``SubprocVecEnv``)
-    with the wrappers the training env has (:func:`gym_litmus.envspec.remake_env`; a
+    with the wrappers the training env has (:func:`gym_litmus.data.envspec.remake_env`; a
     wrapper that cannot be rebuilt is an error naming ``env_fn``), or from ``env_fn``;
     the training env itself is not stepped, so SB3's first observation stays valid.
 

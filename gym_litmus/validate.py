@@ -21,12 +21,12 @@ import gymnasium as gym
 import numpy as np
 import pandas as pd
 
-from gym_litmus.envspec import remake_env
+from gym_litmus.control.mpc import MPC
+from gym_litmus.data.envspec import remake_env
+from gym_litmus.data.reset import InitialStateSetter, ResetFn, make_to_state
 from gym_litmus.errors import InvalidArgumentError, InvalidModelError
-from gym_litmus.model import ApproxModel, ControlTask, ModelFunctions
-from gym_litmus.mpc import MPC
-from gym_litmus.progress import showing
-from gym_litmus.reset import InitialStateSetter, ResetFn, make_to_state
+from gym_litmus.model.approx import ApproxModel, ControlTask, ModelFunctions
+from gym_litmus.runtime.progress import showing
 from gym_litmus.type_aliases import Array, StateFn
 
 __all__ = ["CostReward", "ValidationResult", "validate"]
@@ -193,9 +193,9 @@ def validate(
         curve_points: The budget is trained in this many chunks, each followed by an
             evaluation of the agent, giving the learning curve.
         eval_env: Env to evaluate on; by default a fresh copy made from ``env.spec``,
-            with the env's wrappers (:func:`gym_litmus.envspec.remake_env`).
+            with the env's wrappers (:func:`gym_litmus.data.envspec.remake_env`).
         reset_fn: ``reset_fn(env, x0) -> observation`` for an env that ignores
-            ``reset(options={"initial_state": x0})`` (see :mod:`gym_litmus.reset`);
+            ``reset(options={"initial_state": x0})`` (see :mod:`gym_litmus.data.reset`);
             evaluation episodes start from the same X0 draws for RL and MPC.
         progress: SB3's own progress bar over each training chunk (it needs ``tqdm`` and
             ``rich``; without them there is none); ``None`` (default) shows it only on a

@@ -230,7 +230,7 @@ def test_a_reset_fn_puts_a_stubborn_env_into_x0(double_integrator):
 
 
 def test_classic_control_and_mujoco_conventions_set_the_state():
-    from gym_litmus.reset import InitialStateSetter, make_to_state
+    from gym_litmus.data.reset import InitialStateSetter, make_to_state
 
     setter = InitialStateSetter(make_to_state(None))
     x0 = np.array([0.1, -0.2, 0.05, 0.3])

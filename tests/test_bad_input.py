@@ -26,7 +26,7 @@ import pytest
 import gym_litmus
 from gym_litmus import ControlTask, LitmusReport, LitmusWarning, QuadraticCost, fit_model
 from gym_litmus.cli import main
-from gym_litmus.data import Transitions
+from gym_litmus.data.trajectory import Transitions
 from gym_litmus.errors import ReportFormatError
 from gym_litmus_envs.cartpole import CartPoleModel
 
@@ -184,7 +184,7 @@ def dollar_report() -> LitmusReport:
 
 def test_names_and_units_with_dollars_are_drawn_as_plain_text(dollar_report: LitmusReport) -> None:
     pytest.importorskip("matplotlib")
-    from gym_litmus.plots import PLOT_KINDS
+    from gym_litmus.report.figures import PLOT_KINDS
 
     page = dollar_report.to_html()  # draws every figure (mathtext is parsed when a figure is rendered)
     assert page.count("data:image/png;base64,") == 4

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from gym_litmus import CompilationError, DisturbanceSet, knowledge_advantage
-from gym_litmus.closed_loop import sample_scenario
-from gym_litmus.compiled import CompiledClosedLoop
-from gym_litmus.jit import compile_in_background, compiler
-from gym_litmus.knowledge import scenario_seed
+from gym_litmus.control.closed_loop import sample_scenario
+from gym_litmus.control.compiled import CompiledClosedLoop
+from gym_litmus.control.jit import compile_in_background, compiler
+from gym_litmus.runtime.seeding import scenario_seed
 
 pytestmark = pytest.mark.skipif(compiler() is None, reason="no C compiler")
 
@@ -120,7 +120,7 @@ class _Failing(ca.Callback):
 
 
 def test_a_call_the_c_code_cannot_finish_runs_on_the_virtual_machine_and_is_counted():
-    from gym_litmus.fastcall import SwitchingCall
+    from gym_litmus.model.fastcall import SwitchingCall
 
     x = ca.MX.sym("x")
     failing = _Failing()

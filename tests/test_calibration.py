@@ -14,9 +14,9 @@ from _third_party import PENDULUM_DT, pendulum_angle
 
 import gym_litmus
 from gym_litmus import ControlTask, Model, QuadraticCost, calibrate, fit_model, with_params
-from gym_litmus.collect import collect_trajectories
+from gym_litmus.data.collect import collect_trajectories
+from gym_litmus.data.recording import model_fingerprint
 from gym_litmus.errors import InvalidArgumentError, InvalidModelError, NoDataError
-from gym_litmus.recording import model_fingerprint
 from gym_litmus_envs.cartpole import NOMINAL_PARAMS, CartPoleModel
 from gym_litmus_envs.cstr import MODEL_PARAMS, TRUE_PARAMS, CSTRModel
 

@@ -75,7 +75,7 @@ def test_same_seed_gives_the_same_report():
 
 
 def test_compiled_c_and_the_casadi_vm_give_the_same_report():
-    from gym_litmus.jit import compiler
+    from gym_litmus.control.jit import compiler
 
     if compiler() is None:
         pytest.skip("no C compiler")

@@ -9,7 +9,7 @@ from typing import Any
 import pytest
 
 from gym_litmus import cli
-from gym_litmus.plots import PLOT_KINDS
+from gym_litmus.report.figures import PLOT_KINDS
 
 
 def _usage_error(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:

@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 
 import gym_litmus
-from gym_litmus.jit import compile_function, compiler
+from gym_litmus.control.jit import compile_function, compiler
 
 pytestmark = [
     pytest.mark.skipif(compiler() is None, reason="no C compiler"),
@@ -37,7 +37,7 @@ import json, sys, types, warnings
 sys.modules["gym_litmus"] = types.ModuleType("gym_litmus")
 sys.modules["gym_litmus"].__path__ = [{_PACKAGE}]
 import casadi as ca
-from gym_litmus.jit import compile_function
+from gym_litmus.control.jit import compile_function
 x = ca.SX.sym("x")
 with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
@@ -174,7 +174,7 @@ def test_the_default_cache_is_private_whatever_the_umask(tmp_path, monkeypatch):
 
 
 def test_auto_jit_runs_on_the_virtual_machine_when_the_cache_cannot_load(cache, monkeypatch):
-    import gym_litmus.jit as jit
+    import gym_litmus.control.jit as jit
 
     def refuse(name, path):
         raise RuntimeError(f"{path}: failed to map segment from shared object")
@@ -196,7 +196,7 @@ import sys, time, types
 sys.modules["gym_litmus"] = types.ModuleType("gym_litmus")
 sys.modules["gym_litmus"].__path__ = [{_PACKAGE}]
 import casadi as ca
-from gym_litmus.jit import compile_in_background
+from gym_litmus.control.jit import compile_in_background
 x = ca.SX.sym("x", 20)
 y = x
 for i in range(600):
@@ -204,7 +204,7 @@ for i in range(600):
 first = compile_in_background(ca.Function("slow_first", [x], [y]))
 queued = compile_in_background(ca.Function("slow_second", [x], [y + 1]))
 print("started", flush=True)
-from gym_litmus.workers import sigterm_as_interrupt
+from gym_litmus.runtime.workers import sigterm_as_interrupt
 with sigterm_as_interrupt():  # as check() runs: SIGTERM ends it as Ctrl-C does, then the interpreter exits
     time.sleep(600)
 """

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from gym_litmus import DisturbanceSet, knowledge_advantage
-from gym_litmus.closed_loop import ClosedLoopRunner, sample_scenario
-from gym_litmus.compiled import CompiledClosedLoop
-from gym_litmus.knowledge import scenario_seed
+from gym_litmus.control.closed_loop import ClosedLoopRunner, sample_scenario
+from gym_litmus.control.compiled import CompiledClosedLoop
+from gym_litmus.runtime.seeding import scenario_seed
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +51,7 @@ def test_a_step_that_cannot_converge_is_flagged(scenarios):
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
 def test_flagged_scenarios_are_rerun_stepwise_and_counted(scenarios, monkeypatch):
     model, task, W, _, _ = scenarios
-    import gym_litmus.closed_loop as cl
+    import gym_litmus.control.closed_loop as cl
 
     real = cl.CompiledClosedLoop.run
 
@@ -83,7 +83,7 @@ def _qp_at(prob, x0, lam_x_guess):
     """The SQP's first QP from a cold start at x0, solved by qrqp and by the Riccati fast path."""
     import casadi as ca
 
-    from gym_litmus.riccati import riccati_qp
+    from gym_litmus.control.riccati import riccati_qp
 
     lam_g, lam_x = ca.SX.sym("lam_g", prob.ng), ca.SX.sym("lam_x", prob.nz)
     H, _ = ca.hessian(prob.f + ca.dot(lam_g, prob.g), prob.z)
@@ -102,8 +102,8 @@ def _qp_at(prob, x0, lam_x_guess):
 
 @pytest.mark.parametrize("x0", [[0.05, 0.0, 0.05, 0.0], [0.0, 0.0, 0.6, 0.0]], ids=["free", "on-bounds"])
 def test_riccati_fast_path_solves_the_qp_exactly_when_it_verifies_its_guess(x0):
-    from gym_litmus.model import ModelFunctions
-    from gym_litmus.nlp import MPCProblem
+    from gym_litmus.control.nlp import MPCProblem
+    from gym_litmus.model.approx import ModelFunctions
     from gym_litmus_envs.cartpole import CartPoleModel, cartpole_task
 
     model = CartPoleModel()
@@ -118,8 +118,8 @@ def test_riccati_fast_path_solves_the_qp_exactly_when_it_verifies_its_guess(x0):
 
 
 def test_riccati_fast_path_rejects_a_wrong_active_set():
-    from gym_litmus.model import ModelFunctions
-    from gym_litmus.nlp import MPCProblem
+    from gym_litmus.control.nlp import MPCProblem
+    from gym_litmus.model.approx import ModelFunctions
     from gym_litmus_envs.cartpole import CartPoleModel, cartpole_task
 
     model = CartPoleModel()
@@ -135,7 +135,7 @@ def test_riccati_fast_path_rejects_a_wrong_active_set():
 
 
 def test_compiled_c_gives_the_same_closed_loops_and_is_cached(scenarios, tmp_path, monkeypatch):
-    from gym_litmus.jit import compiler
+    from gym_litmus.control.jit import compiler
 
     if compiler() is None:
         pytest.skip("no C compiler")
@@ -154,7 +154,7 @@ def test_compiled_c_gives_the_same_closed_loops_and_is_cached(scenarios, tmp_pat
 
 def test_jit_needs_a_compiler_and_a_clear_choice(monkeypatch):
     from gym_litmus import CompilationError, InvalidArgumentError
-    from gym_litmus.jit import compile_function, resolve_jit
+    from gym_litmus.control.jit import compile_function, resolve_jit
 
     monkeypatch.setenv("CC", "/nonexistent/cc")
     assert resolve_jit(None) is False
@@ -179,7 +179,7 @@ def test_an_unwritable_cache_warns_and_compiles_into_a_private_one(tmp_path, mon
     import casadi as ca
 
     from gym_litmus import LitmusWarning
-    from gym_litmus.jit import compile_function, compiler
+    from gym_litmus.control.jit import compile_function, compiler
 
     if compiler() is None:
         pytest.skip("no C compiler")
@@ -206,10 +206,10 @@ def test_the_cold_first_step_gets_its_own_iteration_budget(scenarios):
 def test_a_non_finite_step_is_flagged_not_raised():
     import casadi as ca
 
-    from gym_litmus.compiled import sqp_step_function
-    from gym_litmus.model import ModelFunctions
-    from gym_litmus.nlp import MPCProblem
-    from gym_litmus.riccati import finite
+    from gym_litmus.control.compiled import sqp_step_function
+    from gym_litmus.control.nlp import MPCProblem
+    from gym_litmus.control.riccati import finite
+    from gym_litmus.model.approx import ModelFunctions
     from gym_litmus_envs.cartpole import CartPoleModel, cartpole_task
 
     v = ca.MX.sym("v", 3)
@@ -225,9 +225,9 @@ def test_a_non_finite_step_is_flagged_not_raised():
 
 
 def test_the_fast_path_does_not_change_the_step():
-    from gym_litmus.compiled import sqp_step_function
-    from gym_litmus.model import ModelFunctions
-    from gym_litmus.nlp import MPCProblem
+    from gym_litmus.control.compiled import sqp_step_function
+    from gym_litmus.control.nlp import MPCProblem
+    from gym_litmus.model.approx import ModelFunctions
     from gym_litmus_envs.cartpole import CartPoleModel, cartpole_task
 
     model = CartPoleModel()
@@ -246,7 +246,7 @@ def test_the_fast_path_does_not_change_the_step():
 
 
 def test_two_compiled_problems_in_one_process_keep_their_own_code(scenarios, double_integrator, tmp_path, monkeypatch):
-    from gym_litmus.jit import compiler
+    from gym_litmus.control.jit import compiler
 
     if compiler() is None:
         pytest.skip("no C compiler")
@@ -306,9 +306,9 @@ def test_cstr_kappa_from_the_compiled_loops_matches_stepwise(cstr):
 
 def _step_counts(model, task, x0, n_steps):
     """The step's ``counts`` summed over a nominal closed loop of ``n_steps`` from ``x0``, and its flags."""
-    from gym_litmus.compiled import STEP_COUNTS, sqp_step_function
-    from gym_litmus.model import ModelFunctions
-    from gym_litmus.nlp import MPCProblem
+    from gym_litmus.control.compiled import STEP_COUNTS, sqp_step_function
+    from gym_litmus.control.nlp import MPCProblem
+    from gym_litmus.model.approx import ModelFunctions
 
     fns = ModelFunctions(model)
     prob = MPCProblem.build(fns, task)
@@ -343,9 +343,9 @@ def test_the_general_solvers_qp_is_strictly_convex_on_the_dynamics(cstr):
     import casadi as ca
     from scipy.linalg import null_space
 
-    from gym_litmus.model import ModelFunctions
-    from gym_litmus.nlp import MPCProblem
-    from gym_litmus.riccati import SHIFTS, input_diagonal, multiple_shooting, shift_is_enough
+    from gym_litmus.control.nlp import MPCProblem
+    from gym_litmus.control.riccati import SHIFTS, input_diagonal, multiple_shooting, shift_is_enough
+    from gym_litmus.model.approx import ModelFunctions
 
     model, task, _, _, _ = cstr
     prob = MPCProblem.build(ModelFunctions(model), task)
@@ -421,7 +421,7 @@ def test_a_stiff_friction_model_falls_back_with_counts_not_errors():
 
 
 def test_an_input_clip_in_the_model_runs_on_the_compiled_path():
-    from gym_litmus.mpc import MPC
+    from gym_litmus.control.mpc import MPC
     from gym_litmus_envs.cartpole import CartPoleModel
 
     clipped, plain = _clipped_cartpole(), CartPoleModel()

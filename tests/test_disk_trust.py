@@ -22,10 +22,10 @@ from _fakes import Shifted
 
 import gym_litmus
 from gym_litmus import LitmusWrapper, errors
-from gym_litmus.check import _phase_seed
-from gym_litmus.checkpoint import Checkpoint
-from gym_litmus.collect import collect_trajectories
-from gym_litmus.recording import read_episodes, write_episodes
+from gym_litmus.data.checkpoint import Checkpoint
+from gym_litmus.data.collect import collect_trajectories
+from gym_litmus.data.recording import read_episodes, write_episodes
+from gym_litmus.runtime.seeding import phase_seed
 
 # Batches of 4 scenarios, 2 batches; a huge tol so that kappa "converges" at the second
 # batch (no convergence warning); no realisable split: the kappa store is what is tested.
@@ -121,7 +121,7 @@ def test_an_episode_file_of_another_seed_is_refused(ckpt, model, task, tmp_path)
     """Episode 0 of the same check with seed=1, saved by that check's checkpoint."""
     fingerprint = {**manifest_fingerprint(ckpt), "option.seed": 1}
     wrapper = LitmusWrapper(make_env(), model)
-    collect_trajectories(wrapper, task, 1, seed=_phase_seed(1, "collect"), progress=False)
+    collect_trajectories(wrapper, task, 1, seed=phase_seed(1, "collect"), progress=False)
     target = plant_episode(ckpt, tmp_path, fingerprint, model, make_env(), wrapper.trajectories[0])
     message = refused(errors.RecordingError, lambda: rerun(model, task, ckpt), target)
     assert "seed 1" in message

@@ -9,7 +9,7 @@ from _third_party import ConstantPush, UnrecordedPush
 
 import gym_litmus
 from gym_litmus import InvalidArgumentError
-from gym_litmus.envspec import remake_env
+from gym_litmus.data.envspec import remake_env
 from gym_litmus_envs.cartpole import CartPoleModel, cartpole_task
 
 CHECK = dict(n_trajectories=4, batch_size=4, min_batches=2, max_batches=2, n_workers=1, seed=0, progress=False)

@@ -62,7 +62,7 @@ def test_a_dict_observation_recording_loads_back_through_state_fn(tmp_path):
     """PointMaze's Dict observations are stored flattened and unflattened on load to check state_fn."""
     import numpy as np
 
-    from gym_litmus.collect import collect_trajectories
+    from gym_litmus.data.collect import collect_trajectories
 
     guess = pointmaze.PointMassModel()
 

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from gym_litmus import DisturbanceSet, knowledge_advantage, run_scenarios
-from gym_litmus.jit import resolve_jit
-from gym_litmus.knowledge import executor_workers, scenario_seed
+from gym_litmus.control.jit import resolve_jit
+from gym_litmus.runtime.seeding import scenario_seed
+from gym_litmus.runtime.workers import executor_workers
 
 KW = dict(seed=11, batch_size=6, min_batches=2, max_batches=2)
 
@@ -106,7 +107,7 @@ def test_executor_worker_count():
 def test_a_worker_reuses_its_runners_without_unpickling_the_problem_again(problem, monkeypatch):
     import pickle
 
-    import gym_litmus.closed_loop as cl
+    import gym_litmus.control.closed_loop as cl
 
     model, task, _ = problem
     packed = cl._pack((model, task, "compiled", False))
@@ -123,7 +124,7 @@ def test_a_worker_reuses_its_runners_without_unpickling_the_problem_again(proble
 def test_a_worker_alternating_between_two_problems_builds_each_once(problem, monkeypatch):
     import pickle
 
-    import gym_litmus.closed_loop as cl
+    import gym_litmus.control.closed_loop as cl
 
     model, task, _ = problem
     kappa, irreducible, third = (cl._pack((model, task, solver, False)) for solver in ("compiled", "sqp", "ipopt"))

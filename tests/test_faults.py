@@ -16,7 +16,7 @@ from _fakes import CountingEnv
 
 import gym_litmus
 from gym_litmus import LitmusWrapper, errors
-from gym_litmus.model import Model
+from gym_litmus.model.approx import Model
 
 QUICK = dict(batch_size=2, min_batches=2, max_batches=2, realisable=False, n_workers=1, progress=False)
 

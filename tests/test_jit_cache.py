@@ -1,4 +1,4 @@
-"""The compile cache of :mod:`gym_litmus.jit`: damaged libraries, concurrent first runs, dead builds.
+"""The compile cache of :mod:`gym_litmus.control.jit`: damaged libraries, concurrent first runs, dead builds.
 
 Whatever loads a damaged library runs in a subprocess: a truncated one kills the process
 (SIGBUS), which would take pytest with it.
@@ -18,7 +18,7 @@ import pytest
 
 import gym_litmus
 from gym_litmus import CompilationError
-from gym_litmus.jit import compile_function, compiler
+from gym_litmus.control.jit import compile_function, compiler
 
 pytestmark = pytest.mark.skipif(compiler() is None, reason="no C compiler")
 
@@ -31,7 +31,7 @@ from pathlib import Path
 sys.modules["gym_litmus"] = types.ModuleType("gym_litmus")
 sys.modules["gym_litmus"].__path__ = [@PACKAGE@]
 import casadi as ca
-from gym_litmus.jit import compile_function
+from gym_litmus.control.jit import compile_function
 
 logging.basicConfig(level=logging.INFO, stream=sys.stderr)
 x = ca.SX.sym("x")
@@ -106,7 +106,7 @@ def test_a_library_without_a_valid_record_is_compiled_again(cache, caplog, recor
     else:
         saved.write_text(record)
     inode = lib.stat().st_ino
-    with caplog.at_level(logging.WARNING, logger="gym_litmus.jit"):
+    with caplog.at_level(logging.WARNING, logger="gym_litmus.control.jit"):
         compile_function(_fn(name))
     assert "compiling it again" in caplog.text
     assert lib.stat().st_ino != inode and json.loads(saved.read_text()) == want
@@ -118,14 +118,14 @@ def test_a_library_that_matches_its_record_but_cannot_load_is_compiled_again(cac
     lib.write_bytes(b"not a shared library")
     digest = hashlib.sha256(lib.read_bytes()).hexdigest()
     lib.with_suffix(".json").write_text(json.dumps({"size": lib.stat().st_size, "sha256": digest}))
-    with caplog.at_level(logging.WARNING, logger="gym_litmus.jit"):
+    with caplog.at_level(logging.WARNING, logger="gym_litmus.control.jit"):
         f = compile_function(_fn("f_unloadable"))
     assert float(f(2.0)) == pytest.approx(2.0 * 0.9092974268256817)
     assert "does not load" in caplog.text and lib.read_bytes() != b"not a shared library"
 
 
 def test_a_fresh_library_that_cannot_load_is_a_clear_error(cache, monkeypatch):
-    import gym_litmus.jit as jit
+    import gym_litmus.control.jit as jit
 
     def refuse(name, path):
         raise RuntimeError(f"{path}: failed to map segment from shared object")  # what a noexec mount says
@@ -200,7 +200,7 @@ def test_the_sweep_removes_dead_build_folders_and_keeps_live_ones(cache):
 
 
 def test_without_fcntl_it_compiles_without_a_lock(cache, monkeypatch):
-    import gym_litmus.jit as jit
+    import gym_litmus.control.jit as jit
 
     monkeypatch.setattr(jit, "fcntl", None)
     assert float(compile_function(_fn("f_nolock"))(2.0)) == pytest.approx(2.0 * 0.9092974268256817)

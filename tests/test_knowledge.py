@@ -10,7 +10,7 @@ from gym_litmus import (
     ScenarioResult,
     knowledge_advantage,
 )
-from gym_litmus.closed_loop import ClosedLoopRunner
+from gym_litmus.control.closed_loop import ClosedLoopRunner
 
 
 def test_kappa_is_zero_for_a_model_with_zero_W(cartpole_model, short_cartpole_task):

@@ -21,12 +21,12 @@ from _fakes import CountingEnv
 from _third_party import PendulumModel, pendulum_angle
 from conftest import DoubleIntegrator
 
-import gym_litmus.collect as collect_module
+import gym_litmus.data.collect as collect_module
 from gym_litmus import LitmusWrapper, errors
-from gym_litmus.collect import collect_trajectories
-from gym_litmus.data import Trajectory
-from gym_litmus.fastcall import SwitchingCall
-from gym_litmus.mpc import MPC
+from gym_litmus.control.mpc import MPC
+from gym_litmus.data.collect import collect_trajectories
+from gym_litmus.data.trajectory import Trajectory
+from gym_litmus.model.fastcall import SwitchingCall
 from gym_litmus_envs._base import ModelEnv
 from gym_litmus_envs.cartpole import SCENARIOS, CartPoleEnv
 

@@ -5,7 +5,7 @@ import pytest
 
 import gym_litmus
 from gym_litmus import ControlTask, ModelFunctions, ODEModel, QuadraticCost, discretize
-from gym_litmus.collect import collect_trajectories
+from gym_litmus.data.collect import collect_trajectories
 
 
 def decay(x, u, w):
@@ -125,7 +125,7 @@ def test_numpy_call_matches_the_function_and_survives_pickling():
     import gymnasium as gym
 
     from gym_litmus import InvalidArgumentError
-    from gym_litmus.fastcall import NumpyCall
+    from gym_litmus.model.fastcall import NumpyCall
 
     x, u = ca.SX.sym("x", 3), ca.SX.sym("u")
     f = ca.Function("f", [x, u], [ca.vertcat(ca.sin(x[0]) * u, x[1] + x[2]), ca.dot(x, x)])

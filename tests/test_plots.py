@@ -17,8 +17,8 @@ import pytest
 import gym_litmus
 from gym_litmus import LitmusReport
 from gym_litmus.errors import InvalidArgumentError, MissingDependencyError
-from gym_litmus.figure_data import MAX_POINTS, _sample_rows
-from gym_litmus.plots import PLOT_KINDS
+from gym_litmus.report.figure_data import MAX_POINTS, _sample_rows
+from gym_litmus.report.figures import PLOT_KINDS
 
 matplotlib = pytest.importorskip("matplotlib")
 matplotlib.use("Agg")
@@ -238,7 +238,7 @@ def test_html_report_is_well_formed_and_embeds_every_figure(report: LitmusReport
 
 
 def test_one_page_for_several_reports_links_each(report: LitmusReport, loaded: LitmusReport) -> None:
-    from gym_litmus.html_report import write_html
+    from gym_litmus.report.html import write_html
 
     page = write_html([report, loaded], labels=["first run", "second run"], note="smoke test")
     parser = _parse(page)
@@ -281,7 +281,7 @@ def _variants(report: LitmusReport) -> dict[str, LitmusReport]:
     ["as measured", "paper's test", "paper's test, not learnable", "split, nothing realisable", "not converged"],
 )
 def test_the_opening_says_the_verdict_what_it_means_and_the_number(report: LitmusReport, case: str) -> None:
-    from gym_litmus.describe import _VERDICT_WORDS, pct
+    from gym_litmus.report.words import _VERDICT_WORDS, pct
 
     r = _variants(report)[case]
     text = r.headline
@@ -302,7 +302,7 @@ def test_a_report_without_figure_data_still_makes_a_page(report: LitmusReport) -
 
 
 def test_numbers_that_round_to_zero_print_without_a_sign() -> None:
-    from gym_litmus.describe import fixed, fmt, pct
+    from gym_litmus.report.words import fixed, fmt, pct
 
     assert (fmt(-0.0), fmt(-1e-4, 1), fmt(-0.0123)) == ("0", "-0.0001", "-0.0123")
     assert (pct(-1e-5), pct(0.1234), pct(-0.02)) == ("0 %", "12.3 %", "-2.0 %")

@@ -8,8 +8,8 @@ import casadi as ca
 import pytest
 
 import gym_litmus
-from gym_litmus import knowledge
-from gym_litmus.progress import announce, progress_scope
+from gym_litmus.measure import knowledge
+from gym_litmus.runtime.progress import announce, progress_scope
 
 
 @pytest.fixture(autouse=True)
@@ -83,7 +83,7 @@ def test_announce_follows_the_scope_and_defers_to_a_configured_log(capsys: pytes
 def test_a_one_time_compile_is_announced_when_progress_is_on(
     capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, tmp_path: Any
 ) -> None:
-    from gym_litmus.jit import compile_function, compiler
+    from gym_litmus.control.jit import compile_function, compiler
 
     if compiler() is None:
         pytest.skip("no C compiler")

@@ -92,7 +92,7 @@ def test_streaming_rdc_equals_the_plain_definition(n):
 
 
 def test_blas_threads_restores_the_count():
-    from gym_litmus.blas import _FOUND, blas_threads
+    from gym_litmus.runtime.blas import _FOUND, blas_threads
 
     with blas_threads(1) as controlled:
         pass

@@ -14,7 +14,7 @@ from _third_party import LightPendulumModel, PendulumModel, TorqueNoise, pendulu
 
 import gym_litmus
 from gym_litmus import ModelFunctions, Transitions
-from gym_litmus.correction import CorrectedModel, fit_residual_model
+from gym_litmus.fit.correction import CorrectedModel, fit_residual_model
 from gym_litmus_envs.cartpole import CartPoleModel, cartpole_task
 
 SMALL = dict(

@@ -13,7 +13,7 @@ from _fakes import Shifted
 
 import gym_litmus
 from gym_litmus import LitmusWrapper, errors
-from gym_litmus.checkpoint import Checkpoint
+from gym_litmus.data.checkpoint import Checkpoint
 
 QUICK = dict(batch_size=2, min_batches=2, max_batches=2, n_plant_episodes=2, n_workers=1, progress=False)
 
@@ -113,7 +113,7 @@ def test_an_unwritable_checkpoint_fails_before_any_work(model, task, tmp_path):
 
 
 def test_a_full_disk_mid_run_is_a_typed_error_and_keeps_the_episodes(model, task, tmp_path, monkeypatch):
-    from gym_litmus import recording
+    from gym_litmus.data import recording
 
     real, calls, ckpt = os.replace, {"n": 0}, str(tmp_path / "ckpt")
 
@@ -146,7 +146,7 @@ def test_a_checkpoint_of_other_settings_is_refused(model, task, tmp_path):
 def test_a_finished_checkpoint_gives_the_same_report_without_collecting(model, task, tmp_path, monkeypatch):
     import importlib
 
-    check_module = importlib.import_module("gym_litmus.check")  # the attribute gym_litmus.check is the function
+    check_module = importlib.import_module("gym_litmus.pipeline.check")  # not the function of that name
 
     ckpt = tmp_path / "ckpt"
     first = gym_litmus.check(make_env(), model, task=task, n_trajectories=3, checkpoint=ckpt, **QUICK)

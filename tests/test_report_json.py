@@ -172,7 +172,7 @@ def test_a_nan_literal_is_refused_naming_its_field(report: LitmusReport) -> None
 
 
 def test_the_schema_is_written_and_checked(report: LitmusReport) -> None:
-    from gym_litmus.report import SCHEMA_VERSION
+    from gym_litmus.report.findings import SCHEMA_VERSION
 
     assert SCHEMA_VERSION == "gym_litmus.report/1" and report.to_dict()["schema"] == SCHEMA_VERSION
     with pytest.raises(

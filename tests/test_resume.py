@@ -27,8 +27,8 @@ JOB = textwrap.dedent(
     warnings.simplefilter("ignore")
     import gymnasium as gym
     import gym_litmus
-    from gym_litmus import checkpoint, recording
-
+    from gym_litmus.data import checkpoint
+    from gym_litmus.data import recording
     out, ckpt, kill_at, workers = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
     what, _, count = kill_at.partition(":")
     seen = {"n": 0}

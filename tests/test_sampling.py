@@ -1,10 +1,10 @@
-"""Resampling the measured disturbances for the kappa loops (gym_litmus.sampling)."""
+"""Resampling the measured disturbances for the kappa loops (gym_litmus.model.sampling)."""
 
 import numpy as np
 import pytest
 
 from gym_litmus import DisturbanceSet, InvalidArgumentError
-from gym_litmus.sampling import ResampledDisturbances, disturbance_sampler
+from gym_litmus.model.sampling import ResampledDisturbances, disturbance_sampler
 
 
 def test_empirical_draws_are_measured_disturbances_with_their_distribution():

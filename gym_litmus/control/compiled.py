@@ -1,0 +1,827 @@
+"""Compiled MPC steps and closed loops: no Python round trip per SQP iteration or control step.
+
+:func:`sqp_step_function` is one MPC solve as a CasADi Function: up to ``iterations``
+globalised SQP steps on the NLP of :class:`~gym_litmus.control.nlp.MPCProblem` (exact Hessian
+of the Lagrangian, linearised constraints; an l1-merit Armijo or filter line search),
+warm-started from the previous plan and multipliers shifted by one step. Each QP is
+solved by the verified Riccati fast path of :mod:`gym_litmus.control.riccati`, on the warm
+start's active-set guess and then up to 8 updated guesses; else by ``qrqp`` on the exact
+QP where it is convex on the dynamics, or on a convexified one (an input-block shift)
+where it is not, so the general solver never sees a nonconvex QP. Only the Hessian or the
+way the QP is solved changes, so a converged point is a KKT point of the true NLP. A
+CasADi conditional runs only the branch taken. Once converged, the remaining iterations
+are skipped at run time, so a warm-started step usually costs two; a warm solve not
+converged after ``iterations`` may take ``extra_iterations`` more, and a cold solve (the
+first of an episode) has its own, larger budget, each in a separate branch. With
+``jit=True`` the QP data and the fast path are compiled to C (:mod:`gym_litmus.control.jit`).
+
+:class:`CompiledClosedLoop` puts that step, the stage cost and the plant (the model
+with the scenario's ``w``, or another plant) into a nested ``mapaccum`` over the control
+steps, and maps the episode over a batch of scenarios: a batch of closed loops costs one
+call from Python. With ``jit`` the whole episode is generated as C, compiled in the
+background while CasADi's virtual machine runs the same graph.
+
+Failures are detected inside the graph: a step is *flagged* when its QP data or result
+is not finite (tested by sums: CasADi's ``norm_inf`` skips NaN), when its last QP did
+not satisfy its own KKT conditions, or (with more than one iteration) when the plan has
+not converged within ``iterations + extra_iterations`` (scaled shooting defect above
+``tol`` or last SQP step above ``step_tol``). An episode skips its steps after the first
+flag; callers re-run flagged scenarios with the stepwise solver (sqpmethod with an IPOPT
+retry) and count them, so flags cost time, not accuracy.
+
+With ``iterations=1`` this is the real-time iteration (RTI): the fastest, converged
+only along the trajectory, which can bias J slightly. It is flagged only for failure.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import threading
+from collections import OrderedDict
+from collections.abc import Callable
+from concurrent.futures import Future
+
+import casadi as ca
+import numpy as np
+
+from gym_litmus.control.jit import cache_dir, compile_function, compile_in_background, compiler
+from gym_litmus.control.nlp import MPCProblem
+from gym_litmus.control.riccati import (
+    SHIFTS,
+    active_set_update,
+    finite,
+    input_diagonal,
+    multiple_shooting,
+    riccati_qp,
+    shift_is_enough,
+)
+from gym_litmus.errors import InvalidArgumentError
+from gym_litmus.model.approx import ApproxModel, ControlTask, ModelFunctions
+from gym_litmus.type_aliases import Array
+
+__all__ = ["CompiledClosedLoop", "sqp_step_function"]
+
+
+def sqp_step_function(
+    prob: MPCProblem,
+    iterations: int = 4,
+    tol: float = 1e-8,
+    step_tol: float = 1e-4,
+    *,
+    cold_iterations: int = 20,
+    extra_iterations: int = 16,
+    fast_qp: bool = True,
+    counts: bool = False,
+    jit: bool = False,
+) -> ca.Function:
+    """One MPC solve: ``(x, z, lam_g, lam_x, w_window, cold) -> (u, z+, lam_g+, lam_x+, ok, n_qp)``.
+
+    ``z``, ``lam_g`` and ``lam_x`` are the previous (scaled) plan and multipliers, already
+    shifted; the outputs are this solve's, shifted for the next step. ``ok`` is 1 unless
+    the step is flagged (see the module docstring); ``n_qp`` counts the QPs that qrqp
+    solved (the fast path could not). ``cold = 1`` marks a solve without a real warm start (the first
+    of an episode), which may take up to ``cold_iterations``.
+
+    Each iteration is a globalised SQP step on the exact Hessian of the Lagrangian:
+
+    1. The QP, solved by the verified Riccati fast path (:mod:`gym_litmus.control.riccati`) on
+       the warm start's active set; where that guess fails, by the fast path again on a
+       few active-set updates of it. Failing those: qrqp where the QP is convex on the
+       dynamics; where it is not, qrqp on the QP convexified by the smallest sufficient
+       shift of the input blocks, whose active set starts the updates once more, so that
+       the fast path can certify a strict local minimiser of the exact QP, the
+       convexified step being the fallback. An active-set step moves an input along
+       which the QP is concave (an economic cost's bang-bang plans) straight to its
+       bound, where a convexified QP creeps towards it and may settle on a KKT point that
+       is no minimum. Only how the QP is solved, or its Hessian, changes, so the fixed
+       points are the NLP's KKT points. The QP's data are evaluated with an input on a
+       bound moved inside by round-off, so that a model that clips its input there
+       (``fmin``/``fmax``) has the one-sided derivative.
+    2. A line search: Armijo on the l1 merit ``f + rho |g|_1`` (``rho`` twice the largest
+       multiplier of the dynamics, never lowered within a solve), or a filter's test
+       against the current point (less cost with bounded defects: the full step where the
+       defects grow at second order, Maratos). The full step is tried first, and its
+       evaluation is the defect check that the convergence test needs anyway; only if it
+       is rejected are the step lengths ``1/2 .. 1/64`` evaluated (in a branch run only
+       then, one mapped model evaluation), taking the first accepted, else the one of
+       lowest merit. A step below ``step_tol`` is taken in full (converged: the merit's
+       change is round-off or second order). New iterates are put exactly on the bounds
+       they reach. The multipliers of the dynamics move with the step; those of the
+       bounds are the QP's (the next fast path's active-set guess).
+
+    The convergence test and the flag judge the last QP (an inaccurate earlier one only
+    cost an iteration).
+
+    Args:
+        prob: The NLP.
+        iterations: SQP iterations of a warm-started solve, unless it has not converged
+            by then (see ``extra_iterations``). 1 is the RTI: one iteration, flagged only
+            for failure.
+        tol: Tolerance on the scaled shooting defect and on the last QP's own KKT conditions.
+        step_tol: Converged once the last QP step is below this (scaled units): with
+            Newton-type convergence the remaining error is about its square.
+        cold_iterations: Most SQP iterations of a cold solve (``cold = 1``); a cold start
+            from a constant plan needs more than the shifted previous plan does.
+        extra_iterations: Iterations a warm solve that has not converged after
+            ``iterations`` may take on before it is flagged (in a branch run only then:
+            a stiff model's hard steps); none for the RTI.
+        fast_qp: Try the Riccati fast path before ``qrqp`` (the same result where the QP
+            is convex).
+        counts: Add an output ``counts``: per solve, the SQP iterations run, the QPs the
+            fast path solved on an updated active set, the QPs convexified, the line
+            search's halvings and the line searches that accepted no step length
+            (:data:`STEP_COUNTS`, in that order).
+        jit: Compile the QP data and fast path to C (:func:`gym_litmus.control.jit.compile_function`).
+
+    The step is built once per problem and options in a process, and shared after that
+    (see :func:`_step_key`).
+    """
+    for name, n in (("iterations", iterations), ("cold_iterations", cold_iterations)):
+        if not (isinstance(n, int) and n >= 1):
+            raise InvalidArgumentError(f"{name} must be an int >= 1, got {n!r}")
+    if not (isinstance(extra_iterations, int) and extra_iterations >= 0):
+        raise InvalidArgumentError(f"extra_iterations must be an int >= 0, got {extra_iterations!r}")
+    for name, v in (("tol", tol), ("step_tol", step_tol)):
+        if not (np.isfinite(v) and v > 0):
+            raise InvalidArgumentError(f"{name} must be positive, got {v!r}")
+    options = (iterations, tol, step_tol, cold_iterations, extra_iterations, fast_qp, counts, jit)
+    key = _step_key(prob, options)
+    with _STEPS_LOCK:
+        if key in _STEPS:
+            _STEPS.move_to_end(key)
+            return _STEPS[key]
+    step = _build_sqp_step(
+        prob,
+        iterations,
+        tol,
+        step_tol,
+        cold_iterations=cold_iterations,
+        extra_iterations=extra_iterations,
+        fast_qp=fast_qp,
+        counts=counts,
+        jit=jit,
+    )
+    with _STEPS_LOCK:
+        _STEPS[key] = step
+        while len(_STEPS) > STEP_CACHE_SIZE:
+            _STEPS.popitem(last=False)
+    return step
+
+
+#: Built SQP steps kept per process (least recently used dropped first).
+STEP_CACHE_SIZE = 8
+_STEPS: OrderedDict[str, ca.Function] = OrderedDict()
+_STEPS_LOCK = threading.Lock()
+
+
+def _step_key(prob: MPCProblem, options: tuple[object, ...]) -> str:
+    """What :func:`sqp_step_function` builds from: the NLP's graph, its bounds, the options, and where C goes.
+
+    Building the step's graph (Hessian, Riccati sweep) takes 0.25 s for the cart pole,
+    serialising the NLP a few milliseconds, so every MPC of the same problem in one
+    process (collection, plant check, the report's figures) shares one step. A CasADi
+    Function is immutable, and each MPC calls it through buffers of its own. With
+    ``jit`` (the last option) the cache folder and the compiler are part of the key, so
+    a changed ``$GYM_LITMUS_CACHE`` or ``$CC`` builds (and compiles) again.
+    """
+    h = hashlib.sha256(ca.Function("nlp", [prob.z, prob.p], [prob.f, prob.g]).serialize().encode())
+    for bounds in (prob.lbz, prob.ubz):
+        h.update(np.ascontiguousarray(bounds, dtype=float).tobytes())
+    where = (str(cache_dir()), compiler()) if options[-1] else None
+    h.update(repr((prob.fns.nx, prob.fns.nu, prob.fns.nw, prob.horizon, options, where)).encode())
+    return h.hexdigest()
+
+
+#: What the ``counts`` output of :func:`sqp_step_function` holds, per solve, in order.
+STEP_COUNTS = ("sqp_iterations", "active_set_updates", "regularised_qps", "backtracks", "line_search_failures")
+#: How an iteration's QP was solved: the fast path on the warm start's guess, the fast path
+#: on updates of it, qrqp on a convex QP, the fast path on updates of the convexified QP's
+#: active set (a nonconvex QP), qrqp on the convexified QP.
+QP_FAST, QP_UPDATED, QP_CONVEX, QP_HINTED, QP_CONVEXIFIED = 0, 1, 2, 3, 4
+#: Sufficient decrease of the l1 merit, as a fraction of its directional derivative.
+ARMIJO = 1e-4
+#: Trial step lengths after a rejected full step: 1/2, 1/4, ..., 1/2**BACKTRACKS.
+BACKTRACKS = 6
+#: The merit's penalty on the defects, relative to the largest QP multiplier (> 1: exact).
+PENALTY_MARGIN = 2.0
+#: The filter's margin: a trial point is accepted on less defect or cost by this fraction of the defect.
+FILTER_MARGIN = 1e-5
+#: The filter accepts defects up to this multiple of the current ones, or THETA_FLOOR per
+#: constraint (scaled units), whichever is larger.
+THETA_GROWTH, THETA_FLOOR = 1e2, 1e-3
+#: The QP's data are evaluated this far (relative to the bounds' range) inside a bound the iterate is on.
+INSIDE = 1e-12
+#: A general QP's step within this of a bound (scaled units) has reached it.
+BOUND_TOL = 1e-8
+#: Active-set guesses the fast path tries in a row (one change each) before the next resort.
+ACTIVE_SET_ROUNDS = 8
+
+
+def _build_sqp_step(
+    prob: MPCProblem,
+    iterations: int,
+    tol: float,
+    step_tol: float,
+    *,
+    cold_iterations: int,
+    extra_iterations: int,
+    fast_qp: bool,
+    counts: bool,
+    jit: bool,
+) -> ca.Function:
+    """:func:`sqp_step_function` without the cache (arguments validated there)."""
+    fns = prob.fns
+    nx, nu, nw, N, nz, ng, n_p = fns.nx, fns.nu, fns.nw, prob.horizon, prob.nz, prob.ng, prob.p.numel()
+    lbz, ubz = ca.DM(prob.lbz), ca.DM(prob.ubz)
+    z_sx, p_sx = prob.z, prob.p
+    lam_g_sx, lam_x_sx = ca.SX.sym("lam_g", ng), ca.SX.sym("lam_x", nz)
+    hess, _ = ca.hessian(prob.f + ca.dot(lam_g_sx, prob.g), z_sx)
+    grad_sx, jac_sx = ca.gradient(prob.f, z_sx), ca.jacobian(prob.g, z_sx)
+    # The QP's data are evaluated with every variable on a bound moved inside by INSIDE (of
+    # its range): a model that clips its input (fmin/fmax) has a kink exactly at the bound,
+    # where CasADi's derivative is the two sides' average (half the input's effect), and the
+    # iterates sit exactly on the bounds they reach (the SQP would cycle between the two
+    # sides). Just inside, the derivative is the one-sided one that the feasible set sees;
+    # values move by round-off.
+    bounded = np.flatnonzero(np.isfinite(prob.lbz) | np.isfinite(prob.ubz))
+    z_eval = ca.SX(z_sx)
+    for i in bounded:
+        lo, hi = float(prob.lbz[i]), float(prob.ubz[i])
+        margin = INSIDE * (hi - lo if np.isfinite(lo) and np.isfinite(hi) else max(1.0, abs(lo), abs(hi)))
+        if np.isfinite(hi):
+            z_eval[i] = ca.if_else(z_sx[i] >= hi, hi - margin, z_eval[i])
+        if np.isfinite(lo):
+            z_eval[i] = ca.if_else(z_sx[i] <= lo, lo + margin, z_eval[i])
+    f_sx, g_sx, hess, grad_sx, jac_sx = ca.substitute([prob.f, prob.g, hess, grad_sx, jac_sx], [z_sx], [z_eval])
+
+    def summaries(
+        d: ca.SX | ca.MX, lam_a: ca.SX | ca.MX, lam_x: ca.SX | ca.MX, grad: ca.SX | ca.MX, residual: ca.SX | ca.MX
+    ) -> list[ca.SX | ca.MX]:
+        """What the line search and the convergence test need of a QP step: residual, grad'd, |lam|, |d|."""
+        ok = ca.logic_and(finite(d), ca.logic_and(finite(lam_a), finite(lam_x)))
+        # norm_inf skips NaN (fmax): a non-finite step must not look small
+        return [
+            ca.if_else(ok, residual, np.inf),
+            ca.dot(grad, d),
+            ca.norm_inf(lam_a),  # the dynamics multipliers: the bounds hold at every iterate
+            ca.if_else(ok, ca.norm_inf(d), np.inf),
+        ]
+
+    # --- QP data at z and the Riccati fast path: one SX function (compiled with jit) ---
+    fast = riccati_qp(prob, z_sx, lam_x_sx, hess, grad_sx, g_sx, jac_sx) if fast_qp else None
+    if fast is not None:
+        # relative to the terms of the inputs' stationarity: their gradient and the multipliers
+        scale = ca.fmax(ca.norm_inf(grad_sx[nx * (N + 1) :]), ca.norm_inf(fast.lam_g))
+        relative = fast.residual / (1 + scale)
+        fast_out = [fast.d, fast.lam_g, fast.lam_x, *summaries(fast.d, fast.lam_g, fast.lam_x, grad_sx, relative)]
+        # a result that lost accuracy (a near-singular pivot) goes to the general QP instead of being flagged
+        use_fast = ca.logic_and(fast.verified, relative <= tol)
+        pivots = fast.pivots
+    else:
+        fast_out = [ca.SX.zeros(nz), ca.SX.zeros(ng), ca.SX.zeros(nz), *(ca.SX(v) for v in (np.inf, 0, 0, np.inf))]
+        use_fast, pivots = ca.SX(0), ca.SX.zeros(nu * N)
+    # The QP's matrices are outputs too, for the general QP's branch, which calls this
+    # function again for them: the fast path leaves them unrequested (its call passes no
+    # memory for them, so nothing is written), and the Hessian's code exists once.
+    wide = hess.sparsity() + input_diagonal(prob)  # the pattern of H and of H + mu I_u
+    matrices = [ca.project(hess, wide), grad_sx, g_sx, jac_sx]
+    qp_data = ca.Function(  # cse: the Riccati sweep repeats products (13 % fewer instructions, faster compile)
+        "qp_data",
+        [z_sx, p_sx, lam_g_sx, lam_x_sx],
+        [f_sx, ca.sum1(ca.fabs(g_sx)), *fast_out, use_fast, pivots, *matrices],
+        {"cse": True},
+    )
+    n_data = qp_data.n_out() - len(matrices)
+    if jit:
+        qp_data = compile_function(qp_data)
+
+    def qp_matrices(z: ca.MX, p: ca.MX, lam_g: ca.MX) -> list[ca.MX]:
+        """The QP's ``H`` (with the input diagonals in its pattern), gradient, defects and Jacobian at ``z``."""
+        return qp_data(z, p, lam_g, ca.MX.zeros(nz))[n_data:]
+
+    # --- the general QP, run only where the fast path is not ---
+    # (1) The fast path on updates of its failed guess (riccati.active_set_update); failing
+    # that, (2) qrqp where the QP is convex on the dynamics (no input shift is needed);
+    # where it is not, (3) qrqp on the QP convexified by the smallest sufficient shift,
+    # whose active set (the bounds its step reaches) starts the updates again on the exact
+    # QP, for the fast path to certify a strict local minimiser; failing that, (4) the
+    # convexified step. qrqp is not run on a nonconvex QP: it may stop anywhere, and in
+    # generated C a qrqp that fails fails the whole call.
+    Hs, As, mus = ca.SX.sym("H", wide), ca.SX.sym("A", jac_sx.sparsity()), ca.SX.sym("mu")
+    # One sweep's code, mapped over the shifts (the smallest sufficient one is taken).
+    # Without the multiple-shooting structure no shift is certified: qrqp gets the exact QP.
+    enough = shift_is_enough(prob, Hs, As, mus) if multiple_shooting(prob, hess, jac_sx) else mus == 0
+    shifts_ok = ca.Function("shift_is_enough", [Hs, As, mus], [enough], {"cse": True}).map(1 + len(SHIFTS))
+    u_diagonal = ca.DM(input_diagonal(prob), 1.0)
+    # The QP's own KKT conditions: primal (linearised constraints) and stationarity, so
+    # that a QP solver that stopped early (its iterate merely feasible) is caught too.
+    # MX (sparse products in a loop, small code): only a general QP's result needs them,
+    # the fast path's residual comes out of its sweep.
+    Hc, Ac = ca.MX.sym("H", wide), ca.MX.sym("A", jac_sx.sparsity())
+    gs, cs, ds = ca.MX.sym("grad", nz), ca.MX.sym("g", ng), ca.MX.sym("d", nz)
+    las, lxs = ca.MX.sym("lam_a", ng), ca.MX.sym("lam_x", nz)
+    stationarity = ca.norm_inf(ca.mtimes(Hc, ds) + gs + ca.mtimes(Ac.T, las) + lxs)
+    qp_res = ca.fmax(ca.norm_inf(cs + ca.mtimes(Ac, ds)), stationarity / (1 + ca.norm_inf(gs)))
+    qp_check = ca.Function("qp_check", [Hc, gs, Ac, cs, ds, las, lxs], summaries(ds, las, lxs, gs, qp_res))
+    qp_opts = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
+    qp_sparsity = {"h": wide, "a": jac_sx.sparsity()}
+    qp = ca.conic("qp", "qrqp", qp_sparsity, qp_opts)
+
+    def qrqp(
+        solver: ca.Function, H: ca.MX, grad: ca.MX, A: ca.MX, g: ca.MX, z: ca.MX, lam_x: ca.MX, lam_g: ca.MX
+    ) -> list[ca.MX]:
+        sol = solver(h=H, g=grad, a=A, lba=-g, uba=-g, lbx=lbz - z, ubx=ubz - z, lam_x0=lam_x, lam_a0=lam_g)
+        return [sol["x"], sol["lam_a"], sol["lam_x"], *qp_check(H, grad, A, g, sol["x"], sol["lam_a"], sol["lam_x"])]
+
+    def function_of(name: str, values: list[ca.MX], body: Callable[..., list[ca.MX]]) -> ca.Function:
+        """``body`` as a Function of symbols shaped like ``values`` (a conditional's branch)."""
+        syms = [ca.MX.sym(f"{name}_{i}", v.sparsity()) for i, v in enumerate(values)]
+        return ca.Function(name, syms, body(*syms))
+
+    zg, gg, dg, lg_ = (ca.SX.sym(n, nz) for n in ("z", "guess", "d", "lam_x"))
+    pg = ca.SX.sym("pivots", nu * N)
+    update_guess = ca.Function(
+        "active_set_update", [zg, gg, dg, lg_, pg], [active_set_update(prob, zg, gg, dg, lg_, pg)]
+    )
+
+    def pdas_from(r: int) -> ca.Function:
+        """Guesses ``r..`` of the active-set updates: ``(z, p, lam_g, guess) -> (*step, certified)``."""
+        z, p, lam_g, guess = ca.MX.sym("z", nz), ca.MX.sym("p", n_p), ca.MX.sym("lam_g", ng), ca.MX.sym("guess", nz)
+        out = qp_data(z, p, lam_g, guess)
+        step, verified, pivots = out[2 : 2 + len(fast_out)], out[2 + len(fast_out)], out[3 + len(fast_out)]
+        update = update_guess(z, guess, step[0], step[2], pivots)
+        if r == ACTIVE_SET_ROUNDS - 1:
+            return ca.Function(f"pdas_{r}", [z, p, lam_g, guess], [*step, verified])
+        rest = pdas_from(r + 1)
+        values = [z, p, lam_g, update, *step]
+        go_on = function_of(f"pdas_go_on_{r}", values, lambda *v: rest(*v[:4]))
+        stop = function_of(f"pdas_stop_{r}", values, lambda *v: [*v[4:], 1])
+        then = ca.Function.conditional(f"pdas_then_{r}", [go_on], stop)  # 0 -> go on
+        return ca.Function(f"pdas_{r}", [z, p, lam_g, guess], then(verified, *values))
+
+    pdas = pdas_from(0) if fast is not None else None
+
+    def certified_or(
+        name: str, found: ca.MX, values: list[ca.MX], kind: int, otherwise: Callable[..., list[ca.MX]]
+    ) -> list[ca.MX]:
+        """The certified step (the last of ``values``) and ``kind`` where ``found``, else ``otherwise(*values)``."""
+        n = len(fast_out)
+        certified = function_of(f"{name}_certified", values, lambda *v: [*v[-n:], kind])
+        return ca.Function.conditional(name, [function_of(f"{name}_not", values, otherwise)], certified)(found, *values)
+
+    def nonconvex(
+        H: ca.MX, H_conv: ca.MX, grad: ca.MX, A: ca.MX, g: ca.MX, z: ca.MX, p: ca.MX, lam_g: ca.MX, lam_x: ca.MX
+    ) -> list[ca.MX]:
+        convexified = qrqp(qp, H_conv, grad, A, g, z, lam_x, lam_g)
+        if pdas is None:
+            return [*convexified, QP_CONVEXIFIED]
+        # Its active set (a bound its step reaches is active) starts the updates on the exact QP.
+        z_qp = z + convexified[0]
+        guess = ca.if_else(z_qp >= ubz - BOUND_TOL, 1, ca.if_else(z_qp <= lbz + BOUND_TOL, -1, convexified[2]))
+        *step, found = pdas(z, p, lam_g, guess)
+        return certified_or(
+            "hinted", found, [*convexified, *step], QP_HINTED, lambda *v: [*v[: len(step)], QP_CONVEXIFIED]
+        )
+
+    def qp_at(
+        z: ca.MX, p: ca.MX, lam_g: ca.MX, lam_x: ca.MX, H_exact: ca.MX, grad: ca.MX, g: ca.MX, A: ca.MX
+    ) -> list[ca.MX]:
+        """The general QP at ``z``: qrqp on a convex one, else certified active sets or the convexified QP.
+
+        A non-finite QP (the plant diverged, or the model is NaN there) must not reach qrqp,
+        which raises on NaN bounds (and in generated C fails the whole call): its step is
+        NaN, and the solve is flagged.
+        """
+        data = [H_exact, grad, A, g, z, p, lam_g, lam_x]
+        sane = ca.logic_and(ca.logic_and(finite(z), finite(H_exact)), ca.logic_and(finite(grad), finite(g)))
+        nan = [np.nan * ca.DM.ones(nz), ca.DM.zeros(ng), ca.DM.zeros(nz), np.inf, 0, 0, np.inf, QP_CONVEX]
+        insane = function_of("non_finite_qp", data, lambda *_: nan)
+        return ca.Function.conditional("finite_or_not", [insane], function_of("finite_qp", data, solvable))(sane, *data)
+
+    def solvable(
+        H_exact: ca.MX, grad: ca.MX, A: ca.MX, g: ca.MX, z: ca.MX, p: ca.MX, lam_g: ca.MX, lam_x: ca.MX
+    ) -> list[ca.MX]:
+        candidates = (1 + ca.mmax(ca.fabs(H_exact))) * ca.DM([[0.0, *SHIFTS]])
+        enough = shifts_ok(H_exact, A, candidates)
+        mu = candidates[-1]
+        for i in reversed(range(len(SHIFTS))):  # the smallest that is enough
+            mu = ca.if_else(enough[i], candidates[i], mu)
+        H_conv = H_exact + mu * u_diagonal
+        data = [H_exact, H_conv, grad, A, g, z, p, lam_g, lam_x]
+        convex = function_of(
+            "convex_qp", data, lambda H, _, gr, A, g, z, p, lg, lx: [*qrqp(qp, H, gr, A, g, z, lx, lg), QP_CONVEX]
+        )
+        settle = ca.Function.conditional("convex_or_not", [convex], function_of("nonconvex_qp", data, nonconvex))
+        return settle(mu > 0, *data)
+
+    zi, pi, lgi, lxi = ca.MX.sym("z", nz), ca.MX.sym("p", n_p), ca.MX.sym("lam_g", ng), ca.MX.sym("lam_x", nz)
+    fast_in = [ca.MX.sym(f"fast_{i}", qp_data.size1_out(2 + i)) for i in range(len(fast_out))]  # dense
+    pivots_in = ca.MX.sym("pivots", nu * N)
+    qp_ins = [zi, pi, lgi, lxi, *fast_in, pivots_in]
+    if pdas is not None:
+        # First the fast path again, on the updates of its own failed guess (cheap, and where
+        # the active set moved by a few inputs, e.g. a bang-bang plan's switch, enough).
+        *step, found = pdas(zi, pi, lgi, update_guess(zi, lxi, fast_in[0], fast_in[2], pivots_in))
+        general_out = certified_or(
+            "updated", found, [zi, pi, lgi, lxi, *step], QP_UPDATED, lambda *v: qp_at(*v[:4], *qp_matrices(*v[:3]))
+        )
+    else:
+        general_out = qp_at(zi, pi, lgi, lxi, *qp_matrices(zi, pi, lgi))
+    general = ca.Function("general_qp", qp_ins, general_out)
+    take_fast = ca.Function("fast_qp", qp_ins, [*fast_in, QP_FAST])
+    solve_qp = ca.Function.conditional("solve_qp", [general], take_fast)  # 0 -> general, 1 -> fast
+
+    # --- the line search: the l1 merit f + rho |g|_1, or a filter's test (SX) ---
+    fg = ca.Function("fg", [z_sx, p_sx], [prob.f, prob.g])
+
+    def onto_bounds(v: ca.SX) -> ca.SX:
+        """``v`` with entries beyond a bound put on it (comparisons, not fmin/fmax: a NaN stays NaN)."""
+        out = ca.SX(v)
+        for i in bounded:
+            lo, hi = float(prob.lbz[i]), float(prob.ubz[i])
+            out[i] = ca.if_else(v[i] > hi, hi, ca.if_else(v[i] < lo, lo, v[i]))
+        return out
+
+    def trial(z: ca.SX, d: ca.SX, p: ca.SX, alpha: ca.SX | float) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+        """The point ``z + alpha d`` (on its bounds), its cost, its |defects|_1 and largest defect."""
+        point = onto_bounds(z + alpha * d)
+        f, c = fg(point, p)
+        ok = finite(ca.vertcat(f, c))  # a NaN fails every comparison below, so it is never accepted
+        return point, ca.if_else(ok, f, np.nan), ca.sum1(ca.fabs(c)), ca.if_else(ok, ca.norm_inf(c), np.inf)
+
+    def acceptable(
+        f: ca.SX, theta: ca.SX, alpha: float, f_0: ca.SX, theta_0: ca.SX, grad_d: ca.SX, rho: ca.SX
+    ) -> ca.SX:
+        """Whether the point at step length ``alpha`` (cost ``f``, defects ``theta``) is accepted.
+
+        Armijo on the l1 merit (its slope along ``d`` is ``grad'd - rho theta_0``, capped at
+        0: along a direction that is not one of descent, only a decrease counts), or the
+        tests of Waechter and Biegler's filter against the current point, within
+        ``theta_max``: along a descent direction of the cost with small defects, Armijo on
+        the cost; else a fraction less defect or cost. The filter takes the full step where
+        the defects grow at second order while the cost falls (Maratos: a large ``rho``
+        would reject it), and the next iteration removes them.
+        """
+        merit_0 = f_0 + rho * theta_0
+        slope = ca.fmin(grad_d - rho * theta_0, 0)
+        merit_ok = f + rho * theta <= merit_0 + ARMIJO * alpha * slope + 1e-12 * (1 + ca.fabs(merit_0))
+        cost_type = ca.logic_and(grad_d < 0, -grad_d > theta_0**1.1)
+        cost_ok = f <= f_0 + ARMIJO * alpha * grad_d + 1e-12 * (1 + ca.fabs(f_0))
+        either_ok = ca.logic_or(theta <= (1 - FILTER_MARGIN) * theta_0, f <= f_0 - FILTER_MARGIN * theta_0)
+        theta_max = ca.fmax(THETA_GROWTH * theta_0, THETA_FLOOR * ng)
+        filter_ok = ca.logic_and(theta <= theta_max, ca.if_else(cost_type, cost_ok, either_ok))
+        return ca.logic_or(merit_ok, filter_ok)
+
+    zs, ds, ps = ca.SX.sym("z", nz), ca.SX.sym("d", nz), ca.SX.sym("p", n_p)
+    lgs, las = ca.SX.sym("lam_g", ng), ca.SX.sym("lam_a", ng)
+    f0, theta0, grad_d, lam_max, d_max, rho_prev, rho_s, merit1 = (
+        ca.SX.sym(n) for n in ("f", "theta", "grad_d", "lam_max", "d_max", "rho_prev", "rho", "merit1")
+    )
+    # One trial point's terms; the full step's evaluation is also the convergence test's defect check.
+    alpha_s = ca.SX.sym("alpha")
+    trial_terms = ca.Function("trial_terms", [zs, ds, ps, alpha_s], list(trial(zs, ds, ps, alpha_s)), {"cse": True})
+    f1, theta1 = ca.SX.sym("f1"), ca.SX.sym("theta1")
+    rho = ca.fmax(rho_prev, PENALTY_MARGIN * lam_max)
+    accept = ca.logic_or(acceptable(f1, theta1, 1.0, f0, theta0, grad_d, rho), d_max <= step_tol)
+    judge = ca.Function(
+        "judge_full_step",
+        [f1, theta1, f0, theta0, grad_d, lam_max, d_max, rho_prev],
+        [rho, f1 + rho * theta1, accept],
+    )
+    full_ins = [ca.MX.sym(n, nz) for n in ("z", "d")] + [ca.MX.sym("p", n_p)]
+    full_ins += [ca.MX.sym(n) for n in ("f", "theta", "grad_d", "lam_max", "d_max", "rho_prev")]
+    z1_m, f1_m, theta1_m, defect1_m = trial_terms(*full_ins[:3], 1.0)
+    full_step = ca.Function("full_step", full_ins, [z1_m, defect1_m, *judge(f1_m, theta1_m, *full_ins[3:])])
+    # Backtracking, run only after a rejected full step: the longest of 1/2 .. 1/2**BACKTRACKS
+    # that is accepted; failing that, the one of lowest merit, the full step included (a
+    # comparison skips a NaN merit); failing that too, the shortest. The trial points are
+    # evaluated by one map of the model (one copy of its code, however many steps).
+    alphas = [0.5**i for i in range(1, BACKTRACKS + 1)]
+    point = onto_bounds(zs + alpha_s * ds)
+    terms = trial_terms.map(BACKTRACKS)
+    F_s, T_s, D_s = (ca.SX.sym(n, 1, BACKTRACKS) for n in ("f", "theta", "defect"))
+    defect1_s = ca.SX.sym("defect1")
+    trials = [(F_s[i], T_s[i], D_s[i]) for i in range(BACKTRACKS)]
+    first, found = ca.SX(alphas[-1]), ca.SX(0)
+    for (f_a, theta_a, _), a in reversed(list(zip(trials, alphas, strict=True))):
+        ok = acceptable(f_a, theta_a, a, f0, theta0, grad_d, rho_s)
+        first, found = ca.if_else(ok, a, first), ca.logic_or(found, ok)
+    best, best_merit = ca.SX(alphas[-1]), ca.SX(np.inf)
+    for merit, a in [(merit1, 1.0), *((f_a + rho_s * t_a, a) for (f_a, t_a, _), a in zip(trials, alphas, strict=True))]:
+        better = merit < best_merit
+        best, best_merit = ca.if_else(better, a, best), ca.if_else(better, merit, best_merit)
+    alpha = ca.if_else(found, first, best)
+    defect_bt = defect1_s
+    for (_, _, defect_a), a in zip(trials, alphas, strict=True):
+        defect_bt = ca.if_else(alpha == a, defect_a, defect_bt)
+    halvings = sum((alpha < a for a in [1.0, *alphas[:-1]]), ca.SX(0))
+    select = ca.Function(
+        "select_step",
+        [zs, ds, F_s, T_s, D_s, defect1_s, lgs, las, f0, theta0, grad_d, rho_s, merit1],
+        [ca.substitute(point, alpha_s, alpha), lgs + alpha * (las - lgs), defect_bt, halvings, ca.logic_not(found)],
+        {"cse": True},
+    )
+    ls_ins = [
+        *(ca.MX.sym(n, nz) for n in ("z", "d")),
+        ca.MX.sym("p", n_p),
+        *(ca.MX.sym(n, ng) for n in ("lam_g", "lam_a")),
+        *(ca.MX.sym(n) for n in ("f", "theta", "grad_d", "rho", "merit1")),
+        ca.MX.sym("z1", nz),
+        ca.MX.sym("defect1"),
+    ]
+    take_full = ca.Function("take_full_step", ls_ins, [ls_ins[10], ls_ins[4], ls_ins[11], 0, 0])
+    _, F_trials, T_trials, D_trials = terms(ls_ins[0], ls_ins[1], ls_ins[2], ca.DM([alphas]))
+    shorter = ca.Function(
+        "shorter_step",
+        ls_ins,
+        select(ls_ins[0], ls_ins[1], F_trials, T_trials, D_trials, ls_ins[11], *ls_ins[3:10]),
+    )
+    line_search = ca.Function.conditional("line_search", [shorter], take_full)  # 0 -> backtrack
+
+    # --- one SQP iteration, and a do-nothing twin for the iterations after convergence ---
+    rho_i, last_step, last_defect, last_res = (ca.MX.sym(n) for n in ("rho", "last_step", "last_defect", "last_res"))
+    f_z, g_l1, *fast_vals, use_fast_z, pivots_z = qp_data(zi, pi, lgi, lxi)[:n_data]
+    d, lam_a, lam_x, res, grad_d_z, lam_max_z, d_max_z, kind = solve_qp(
+        use_fast_z, zi, pi, lgi, lxi, *fast_vals, pivots_z
+    )
+    z_full, defect_full, rho_new, merit1_z, accept_z = full_step(
+        zi, d, pi, f_z, g_l1, grad_d_z, lam_max_z, d_max_z, rho_i
+    )
+    z_new, lam_g_new, defect, n_back, ls_failed = line_search(
+        accept_z, zi, d, pi, lgi, lam_a, f_z, g_l1, grad_d_z, rho_new, merit1_z, z_full, defect_full
+    )
+    state = [zi, pi, lgi, lxi, rho_i, last_step, last_defect, last_res]
+    iterate = ca.Function(
+        "iterate",
+        state,
+        [
+            *(z_new, lam_g_new, lam_x, rho_new, d_max_z, defect, res),
+            kind >= QP_CONVEX,  # qrqp ran
+            ca.logic_or(kind == QP_UPDATED, kind == QP_HINTED),
+            kind == QP_CONVEXIFIED,
+            n_back,
+            ls_failed,
+        ],
+    )
+    # Skipping passes everything through, the last step's size included: after
+    # convergence it is small, after an exhausted budget it is not, and the step is flagged.
+    # So is the last QP's residual: the solution is judged by the QP that found it (an
+    # earlier, inaccurate QP only cost an iteration; the line search guards the path).
+    skip = ca.Function("skip", state, [zi, lgi, lxi, rho_i, last_step, last_defect, last_res, 0, 0, 0, 0, 0])
+    maybe_iterate = ca.Function.conditional("maybe_iterate", [iterate], skip)
+
+    x, z_prev, w_window = ca.MX.sym("x", nx), ca.MX.sym("z", nz), ca.MX.sym("w_window", nw * N)
+    lam_g_prev, lam_x_prev, cold = ca.MX.sym("lam_g", ng), ca.MX.sym("lam_x", nz), ca.MX.sym("cold")
+    ins = [x, z_prev, lam_g_prev, lam_x_prev, w_window]
+
+    def shift(v: ca.MX, with_inputs: bool = True) -> ca.MX:
+        states = ca.vertcat(v[nx : nx * (N + 1)], v[nx * N : nx * (N + 1)])
+        if not with_inputs:
+            return states
+        return ca.vertcat(states, v[nx * (N + 1) + nu :], v[nz - nu :])
+
+    def unrolled(state: list[ca.MX], p: ca.MX, n: int) -> list[ca.MX]:
+        """``n`` more iterations (each skipped once converged) of the loop's ``state``."""
+        z, lam_g, lam_x, rho, step_norm, defect, qp_res, n_iter, *tally = state
+        for _ in range(n):
+            converged = ca.logic_and(step_norm <= step_tol, defect <= tol)  # 1 selects skip
+            z, lam_g, lam_x, rho, step_norm, defect, qp_res, *tally_i = maybe_iterate(
+                converged, z, p, lam_g, lam_x, rho, step_norm, defect, qp_res
+            )
+            tally = [t + t_i for t, t_i in zip(tally, tally_i, strict=True)]
+            n_iter = n_iter + 1 - converged
+        return [z, lam_g, lam_x, rho, step_norm, defect, qp_res, n_iter, *tally]
+
+    def solve(budget: int, extra: int, name: str) -> ca.Function:
+        """The solve with at most ``budget`` SQP iterations, unrolled, and ``extra`` more where needed."""
+        p = ca.vertcat(x, w_window)
+        z = ca.vertcat(x / ca.DM(prob.sx), z_prev[nx:])
+        z, lam_g, lam_x, rho, step_norm, defect, qp_res, *tally = iterate(
+            z, p, lam_g_prev, lam_x_prev, 0, np.inf, np.inf, np.inf
+        )
+        state = unrolled([z, lam_g, lam_x, rho, step_norm, defect, qp_res, ca.MX(1), *tally], p, budget - 1)
+        if extra:
+            # A branch run only where the budget was not enough: the rare solve that needs
+            # more costs more, the others pay one test.
+            syms = [ca.MX.sym(f"state_{i}", v.sparsity()) for i, v in enumerate(state)]
+            p_sym = ca.MX.sym("p", p.sparsity())
+            more = ca.Function(f"{name}_more", [*syms, p_sym], unrolled(syms, p_sym, extra))
+            done = ca.Function(f"{name}_done", [*syms, p_sym], syms)
+            converged = ca.logic_and(state[4] <= step_tol, state[5] <= tol)
+            state = ca.Function.conditional(f"{name}_more_or_done", [more], done)(converged, *state, p)
+        z, lam_g, lam_x, rho, step_norm, defect, qp_res, n_iter, n_general, *events = state
+        u = ca.DM(prob.su) * z[prob.u0_slice]
+        ok = qp_res <= tol  # norm_inf skips NaN (fmax), hence the separate finiteness test below
+        if iterations > 1:
+            ok = ca.logic_and(ok, ca.logic_and(step_norm <= step_tol, defect <= tol))
+        ok = ca.logic_and(ok, finite(z))  # NaN multipliers make the next QP non-finite: flagged there
+        outs = [u, shift(z), shift(lam_g, False), shift(lam_x), ok, n_general]
+        if counts:
+            outs.append(ca.vertcat(n_iter, *events))
+        return ca.Function(name, ins, outs)
+
+    # Separate unrolled solves, so a warm step does not pay for the cold budget's skips.
+    warm = solve(iterations, extra_iterations if iterations > 1 else 0, "warm_solve")
+    either = ca.Function.conditional("warm_or_cold", [warm], solve(cold_iterations, 0, "cold_solve"))
+    names = ["u", "z_next", "lam_g_next", "lam_x_next", "ok", "n_general_qp"] + (["counts"] if counts else [])
+    return ca.Function(
+        "sqp_step", [*ins, cold], either(cold, *ins), ["x", "z", "lam_g", "lam_x", "w_window", "cold"], names
+    )
+
+
+def _repeat(step: ca.Function, n: int, n_accum: int) -> ca.Function:
+    """``step`` applied ``n`` times to its first ``n_accum`` inputs; returns only the final values.
+
+    ``mapaccum`` keeps every step's outputs (1 MB of work memory for a 200-step cart-pole
+    episode, which two workers then fight over in the shared cache); nesting two of
+    them, about ``sqrt(n)`` steps each, keeps about ``2 sqrt(n)`` steps' worth.
+    """
+    inner_n = max(1, int(round(np.sqrt(n))))
+    blocks, rest = divmod(n, inner_n)
+
+    def last_only(f: ca.Function, name: str) -> ca.Function:
+        ins = [ca.MX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
+        outs = f(*ins)
+        return ca.Function(name, ins, [o[:, -1] for o in outs])
+
+    inner = last_only(step.mapaccum(f"{step.name()}_x{inner_n}", inner_n, n_accum), f"block{inner_n}")
+    parts = [(last_only(inner.mapaccum(f"block_x{blocks}", blocks, n_accum), "blocks"), blocks * inner_n)]
+    if rest:
+        parts.append((last_only(step.mapaccum(f"{step.name()}_x{rest}", rest, n_accum), "rest"), rest))
+    ins = [ca.MX.sym(step.name_in(i), step.sparsity_in(i)) for i in range(n_accum)]
+    per_step = [ca.MX.sym(step.name_in(i), step.size1_in(i), n) for i in range(n_accum, step.n_in())]
+    acc, col = list(ins), 0
+    for f, m in parts:
+        acc = f(*acc, *(v[:, col : col + m] for v in per_step))
+        col += m
+    return ca.Function("repeat", ins + per_step, acc)
+
+
+class CompiledClosedLoop:
+    """Batches of nominal or oracle closed-loop episodes in one call, as generated C where possible.
+
+    An episode (every control step's SQP solve, the stage cost, the plant and the flag
+    logic) is one CasADi Function. With ``jit`` that whole Function is generated as C
+    and compiled (:func:`gym_litmus.control.jit.compile_in_background`), so a closed loop runs
+    without CasADi's virtual machine between the QP-data code and the rest. Until the
+    compiler has finished (a few seconds, once per problem and machine), batches run on
+    the virtual machine; the generated C rounds exactly as the virtual machine does, so
+    the results do not depend on which of the two ran a batch. :attr:`n_vm_episodes`
+    counts the episodes the virtual machine ran.
+
+    Args:
+        model: The approximate model (plans and plant).
+        task: Control task.
+        iterations: Most SQP iterations per control step (1 = RTI).
+        tol: See :func:`sqp_step_function`.
+        step_tol: See :func:`sqp_step_function`.
+        cold_iterations: Most SQP iterations of each episode's first (cold) step.
+        jit: Compile the whole episode to C (in the background; see above).
+        wait_for_compile: With ``jit``, wait for the compiler at the first :meth:`run`
+            instead of running on the virtual machine meanwhile (for benchmarks).
+        plant: The plant the loops run on, if not ``model`` (the plans are ``model``'s).
+            Its ``w`` is the scenario's; only the planning model's ``w`` is what the
+            oracle knows.
+
+    Raises:
+        CompilationError: With ``jit``, there is no C compiler or the cache cannot be
+            read (at once), or the compile failed (at the next :meth:`run`).
+    """
+
+    def __init__(
+        self,
+        model: ApproxModel,
+        task: ControlTask,
+        *,
+        iterations: int = 4,
+        tol: float = 1e-8,
+        step_tol: float = 1e-4,
+        cold_iterations: int = 20,
+        jit: bool = False,
+        wait_for_compile: bool = False,
+        plant: ApproxModel | None = None,
+    ) -> None:
+        self.fns = fns = ModelFunctions(model)
+        plant_fns = fns if plant is None else ModelFunctions(plant)
+        self.task = task
+        self.problem = prob = MPCProblem.build(fns, task)
+        self.iterations = iterations
+        # jit=False here: the QP data stays SX inside the graph, so the whole episode is generated as C below
+        sqp_step = sqp_step_function(prob, iterations, tol, step_tol, cold_iterations=cold_iterations)
+        nx, nu, N, nz, ng = fns.nx, fns.nu, prob.horizon, prob.nz, prob.ng
+        #: Disturbance entries the plans and the plant take per step.
+        self.nw_plan, self.nw_plant = fns.nw, plant_fns.nw
+        xs, us = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
+        stage = ca.Function("l", [xs, us], [task.stage_cost(xs, us)])
+
+        x, z, lam_g, lam_x = ca.MX.sym("x", nx), ca.MX.sym("z", nz), ca.MX.sym("lam_g", ng), ca.MX.sym("lam_x", nz)
+        cost, flags, min_stage, general = ca.MX.sym("J"), ca.MX.sym("flags"), ca.MX.sym("min_l"), ca.MX.sym("n_qp")
+        w_window, w_now, cold = ca.MX.sym("w_window", fns.nw * N), ca.MX.sym("w", plant_fns.nw), ca.MX.sym("cold")
+        u, z_next, lam_g_next, lam_x_next, ok, n_general = sqp_step(x, z, lam_g, lam_x, w_window, cold)
+        ell = stage(x, u)
+        step_ins = [x, z, lam_g, lam_x, cost, flags, min_stage, general, w_window, w_now, cold]
+        active = ca.Function(
+            "closed_loop_step",
+            step_ins,
+            [
+                plant_fns.f(x, u, w_now),
+                z_next,
+                lam_g_next,
+                lam_x_next,
+                cost + ell,
+                flags + 1 - ok,
+                ca.fmin(min_stage, ell),
+                general + n_general,
+            ],
+        )
+        # After the first flagged step the episode is re-run stepwise anyway: skip the rest.
+        idle = ca.Function("flagged_step", step_ins, step_ins[:8])
+        step = ca.Function.conditional("maybe_step", [active], idle)
+        flagged_steps = ca.Function("closed_loop_step_or_skip", step_ins, step(ca.fmin(flags, 1), *step_ins))
+        loop = _repeat(flagged_steps, task.n_steps, 8)
+        x0 = ca.MX.sym("x0", nx)
+        W_window = ca.MX.sym("W_window", fns.nw * N, task.n_steps)
+        W_now = ca.MX.sym("W_now", self.nw_plant, task.n_steps)
+        z0 = ca.vertcat(ca.repmat(x0 / ca.DM(prob.sx), N + 1), ca.DM(prob.initial_guess(np.zeros(nx))[nx * (N + 1) :]))
+        first = ca.DM(np.eye(1, task.n_steps))  # the first step starts cold
+        out = loop(x0, z0, ca.DM.zeros(ng), ca.DM.zeros(nz), 0, 0, np.inf, 0, W_window, W_now, first)
+        self._episode = ca.Function(
+            "closed_loop_episode",
+            [x0, W_window, W_now],
+            [out[4], out[5], out[6], out[7]],
+            ["x0", "W_window", "W_now"],
+            ["J", "flags", "min_stage_cost", "n_general_qp"],
+        )
+        self.jit, self.wait_for_compile = jit, wait_for_compile
+        self._compiled: Future[ca.Function] | None = None
+        self._compiled_pid = 0
+        self._batched: dict[tuple[bool, int], ca.Function] = {}
+        #: Episodes run on CasADi's virtual machine while the C code was being compiled.
+        self.n_vm_episodes = 0
+        if jit:
+            self._request_compile()
+
+    def _request_compile(self) -> Future[ca.Function]:
+        self._compiled = compile_in_background(self._episode)
+        self._compiled_pid = os.getpid()
+        return self._compiled
+
+    def _episode_function(self) -> tuple[bool, ca.Function]:
+        """Whether the C code runs, and the episode Function to run (C once compiled, else the VM's)."""
+        if not self.jit:
+            return False, self._episode
+        compiled = self._compiled
+        if compiled is None or self._compiled_pid != os.getpid():
+            compiled = self._request_compile()  # a forked worker: the parent's compile thread does not run here
+        if self.wait_for_compile or compiled.done():
+            return True, compiled.result()  # raises the compile's CompilationError
+        return False, self._episode
+
+    @property
+    def compiled_ready(self) -> bool:
+        """Whether the next batch runs the compiled C code."""
+        return self.jit and self._compiled is not None and self._compiled.done() and self._compiled_pid == os.getpid()
+
+    def _windows(self, w: Array, oracle: bool) -> tuple[Array, Array]:
+        """The horizon window each step plans with, and the plant's disturbance, for one episode."""
+        T, N = self.task.n_steps, self.problem.horizon
+        now = w[:T, : self.nw_plant].T
+        if not oracle:
+            return np.zeros((self.nw_plan * N, T)), now
+        idx = np.arange(T)[:, None] + np.arange(N)[None, :]
+        return w[idx].reshape(T, N * self.nw_plan).T, now
+
+    def run(self, x0s: Array, ws: Array, oracle: bool) -> tuple[Array, Array, Array, Array]:
+        """Episodes from ``x0s`` (B, nx) under ``ws`` (B, n_steps + N - 1, nw).
+
+        ``ws`` holds the plant's disturbances; the oracle plans with them too (so an
+        oracle run needs the plant's ``w`` to be the planning model's).
+
+        Returns:
+            ``J`` (B,), flagged steps (B,), the smallest stage cost of each episode (B,)
+            and the QPs that needed the general solver (B,).
+        """
+        B = x0s.shape[0]
+        if oracle and self.nw_plan != self.nw_plant:
+            raise InvalidArgumentError(
+                f"an oracle plans with the plant's w: the plant takes {self.nw_plant} entries, the plans {self.nw_plan}"
+            )
+        in_c, episode = self._episode_function()
+        if (in_c, B) not in self._batched:
+            self._batched[in_c, B] = episode.map(B)
+        if not in_c:
+            self.n_vm_episodes += B
+        windows, now = zip(*(self._windows(w, oracle) for w in ws), strict=True)
+        args = (x0s.T, np.hstack(windows), np.hstack(now))
+        try:
+            out = self._batched[in_c, B](*args)
+        except RuntimeError:
+            if not in_c:
+                raise
+            # A general QP solver that fails inside generated C fails the whole call, whatever
+            # its error_on_fail; the virtual machine returns the same (flagged) results.
+            self.n_vm_episodes += B
+            out = self._episode.map(B)(*args)
+        J, flags, min_l, general = (np.asarray(o, dtype=float).ravel() for o in out)
+        return J, flags, min_l, general

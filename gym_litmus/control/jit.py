@@ -1,0 +1,719 @@
+"""Compile CasADi functions to C once per machine, and load them from a disk cache after that.
+
+The SQP's QP data (Hessian, gradients, Jacobians and the Riccati fast path of
+:mod:`gym_litmus.control.riccati`) is a long straight-line SX program; CasADi's virtual machine
+runs it about 4x slower than the same program compiled by a C compiler. We generate its
+C code, hash it, and compile it with the system's C compiler (``$CC``, else ``cc``) into
+``$GYM_LITMUS_CACHE`` (default ``~/.cache/gym_litmus``), so that pool workers and later
+runs load the shared library instead of compiling again.
+
+**Who can plant code.** Loading a library runs its code in this process, so a cache is
+used only if no one but its owner can write to it, as ssh's ``StrictModes`` treats a key
+file: the cache folder must be owned by the current user and not writable by group or
+others; every folder above it must be owned by the user or root and not writable by
+group or others unless it has the sticky bit (``/tmp``); a library and its record must be
+regular files (no symlinks) with the same owner and no group or other write bits. The
+default cache is created ``0700`` whatever the umask. A cache that fails these rules is
+not read or written: a :class:`~gym_litmus.errors.LitmusWarning` says why, and this
+process compiles into a private temporary cache instead (removed at exit). A shared
+cluster cache is an explicit opt-in: ``GYM_LITMUS_SHARED_CACHE=1`` also accepts a cache
+folder and files owned by other users and writable by the folder's group, which trusts
+every member of that group to run code in your process; a cache writable by others is
+refused even then (anyone could plant a library under a key not compiled yet).
+
+The cache is safe to share between processes. Each library ``<name>_<key>.so`` has a
+record ``<name>_<key>.json`` of its size and SHA-256, checked before every load: a
+damaged library (loading a truncated one kills the process with SIGBUS) is compiled
+again, and so is one that matches its record but cannot be loaded. Compiling holds the
+key's lock (``<name>_<key>.lock``, ``flock``; none on platforms without ``fcntl``), so
+concurrent first runs compile once and the others load. The build folder
+``build-<name>_<key>`` is per key: one left by a killed compile (its lock is free) is
+removed by the next compile.
+
+**Stopping.** The compiler runs under a small supervisor process that dies with this
+one (``PR_SET_PDEATHSIG`` on Linux) and then kills the compiler's whole process group,
+so a SIGKILL leaves no ``cc``/``cc1`` behind; at interpreter exit (after Ctrl-C or
+SIGTERM) queued compiles are cancelled and the running one is killed, without waiting
+for it.
+
+Whether code was compiled is the caller's choice (``jit=True/False``) or, with
+``jit=None``, whether a C compiler is on the ``PATH`` and a small probe function compiles
+and loads from the cache (a cache on a ``noexec`` mount fails it: then the virtual
+machine runs, with a warning); reports record which ran.
+"""
+
+from __future__ import annotations
+
+import atexit
+import contextlib
+import contextvars
+import hashlib
+import json
+import logging
+import os
+import queue
+import shutil
+import signal
+import stat
+import subprocess
+import sys
+import tempfile
+import threading
+import warnings
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future
+from pathlib import Path
+from types import ModuleType
+from typing import TypeVar
+
+import casadi as ca
+
+from gym_litmus.errors import CompilationError, InvalidArgumentError, LitmusWarning
+from gym_litmus.runtime.progress import announce
+
+__all__ = ["cache_dir", "compile_function", "compile_in_background", "compiler", "resolve_jit", "stop_compiles"]
+
+_log = logging.getLogger(__name__)
+
+fcntl: ModuleType | None
+try:
+    import fcntl
+except ImportError:  # Windows: no flock, so concurrent first runs may each compile (still correct)
+    fcntl = None
+
+_T = TypeVar("_T")
+
+#: Prefix of the per-key build folders in the cache.
+_BUILD = "build-"
+
+#: Optimisation flags: -O1 compiles in a few seconds and runs within ~10 % of -O2 on this code.
+#: ``-ffp-contract=off``: no fused multiply-adds (the default on targets that have them,
+#: e.g. aarch64), so the C code rounds exactly as CasADi's virtual machine does and a
+#: result does not depend on which of the two ran it (see :func:`compile_in_background`).
+FLAGS = ("-O1", "-ffp-contract=off", "-shared", "-fPIC")
+
+#: The environment variable that opts in to a cache shared with the folder's group.
+SHARED_CACHE_VARIABLE = "GYM_LITMUS_SHARED_CACHE"
+
+
+def compiler() -> str | None:
+    """Path of the C compiler (``$CC`` or ``cc``), or ``None`` if there is none."""
+    return shutil.which(os.environ.get("CC", "cc"))
+
+
+def resolve_jit(jit: bool | None) -> bool:
+    """``jit`` as a decision: ``None`` means "if a C compiler is available and the cache works".
+
+    With ``None``, a probe function is compiled (once per machine: it is cached) and loaded;
+    if that fails (no compiler, a compiler that fails, a cache that cannot be written or a
+    library that cannot be loaded), a :class:`~gym_litmus.errors.LitmusWarning` says why and
+    the answer is ``False``: the virtual machine runs, with the same results.
+    """
+    if jit is None:
+        return compiler() is not None and _probe_works()
+    if not isinstance(jit, bool):
+        raise InvalidArgumentError(f"jit must be True, False or None (auto), got {jit!r}")
+    return jit
+
+
+def cache_dir() -> Path:
+    """The configured cache: ``$GYM_LITMUS_CACHE`` or ``~/.cache/gym_litmus`` (used only if trusted)."""
+    env = os.environ.get("GYM_LITMUS_CACHE")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "gym_litmus"
+
+
+def compile_function(fn: ca.Function) -> ca.Function:
+    """``fn`` compiled to C and loaded back (from the cache when the same code was compiled before).
+
+    A cached library is loaded only if it matches its record (size and SHA-256) and passes
+    the ownership rules of this module; one that does not, has none, or cannot be loaded
+    is compiled again with a logged warning.
+
+    Args:
+        fn: The function; its name names the files in the cache.
+
+    Returns:
+        The compiled function, loaded with ``casadi.external``.
+
+    Raises:
+        CompilationError: No C compiler was found, it failed (its output is included), the
+            cache cannot be read or written, or the compiled library cannot be loaded.
+    """
+    return _Job(fn).build_and_load()
+
+
+def compile_in_background(fn: ca.Function) -> Future[ca.Function]:
+    """``fn`` compiled to C as :func:`compile_function` does, without waiting for the compiler.
+
+    A library already in the cache is loaded at once (the future is done on return);
+    otherwise the compile runs in a background thread of this process (the compiler is a
+    subprocess, so it takes the other core while the caller goes on with CasADi's virtual
+    machine). The code is generated here, so ``fn`` may be dropped after the call. C code
+    compiled with :data:`FLAGS` gives the virtual machine's results bit for bit, so a
+    caller may switch to it whenever it is ready.
+
+    Raises:
+        CompilationError: At once if there is no C compiler or the cache cannot be read;
+            a failing compile raises it from the future's ``result()``.
+    """
+    job = _Job(fn)
+    if job.cached():
+        done: Future[ca.Function] = Future()
+        with contextlib.suppress(CompilationError):  # a library that does not load is rebuilt below
+            done.set_result(job.load())
+            return done
+    # the caller's progress scope decides whether the compile is announced
+    return _compiles().submit(contextvars.copy_context().run, job.build_and_load)
+
+
+def stop_compiles() -> None:
+    """Cancel this process's queued compiles and kill the running one (called at exit).
+
+    Their futures raise :class:`concurrent.futures.CancelledError` or
+    :class:`~gym_litmus.errors.CompilationError`; later compiles start a new queue.
+    """
+    global _COMPILES
+    with _COMPILES_LOCK:
+        compiles, _COMPILES = _COMPILES, None
+    if compiles is not None and compiles.pid == os.getpid():
+        compiles.stop()
+
+
+class _Job:
+    """One function's generated code, its key in the cache, and the steps to build and load it."""
+
+    def __init__(self, fn: ca.Function) -> None:
+        cc = compiler()
+        if cc is None:
+            raise CompilationError(f"no C compiler found (CC={os.environ.get('CC', 'cc')!r}); pass jit=False")
+        self.name, self.cc = fn.name(), cc
+        self.n_instructions = fn.n_instructions()
+        gen = ca.CodeGenerator(f"{self.name}.c", {"with_header": False})
+        gen.add(fn)
+        self.code = gen.dump()
+        key = hashlib.sha256("\0".join([self.code, cc, *FLAGS, ca.__version__]).encode()).hexdigest()[:20]
+        self.folder = _trusted_cache()
+        self.stem = f"{self.name}_{key}"
+        self.target = self.folder / f"{self.stem}.so"
+
+    def cached(self) -> bool:
+        return _problem(self.target) is None
+
+    def build(self, *, again: bool = False) -> None:
+        _build(self.name, self.n_instructions, self.code, self.cc, self.folder, self.stem, again=again)
+
+    def load(self) -> ca.Function:
+        from gym_litmus.model.approx import SYMBOLIC_LOCK  # a Function is made: not alongside another thread's
+
+        try:
+            with SYMBOLIC_LOCK:
+                return ca.external(self.name, str(self.target))
+        except RuntimeError as exc:  # e.g. a cache on a noexec mount
+            raise CompilationError(
+                f"cannot load the compiled {self.name!r} from {str(self.target)!r} ({str(exc).splitlines()[-1]}); "
+                "set GYM_LITMUS_CACHE to a folder on a mount that allows executables, or pass jit=False"
+            ) from exc
+
+    def build_and_load(self) -> ca.Function:
+        """Load the cached library, compiling it first if needed, or again if it does not load."""
+        if not self.cached():
+            self.build()
+            return self.load()  # freshly compiled: a failure is the mount's or the compiler's, not the file's
+        try:
+            return self.load()
+        except CompilationError as exc:
+            _log.warning(
+                "the cached %s matches its record but does not load (%s): compiling it again", self.target, exc
+            )
+            self.build(again=True)
+            return self.load()
+
+
+# --- the compile queue: one daemon thread per process, stopped at exit ---
+
+
+class _CompileQueue:
+    """Compiles run one at a time in a daemon thread, so that interpreter exit does not wait for them.
+
+    (A ``ThreadPoolExecutor``'s workers are joined at exit, queue and all: 30 s after a
+    SIGTERM.) :meth:`stop` cancels what is queued and kills the running compiler.
+    """
+
+    def __init__(self) -> None:
+        self.pid = os.getpid()
+        self._queue: queue.SimpleQueue[tuple[Future[ca.Function], Callable[[], ca.Function]] | None] = (
+            queue.SimpleQueue()
+        )
+        self._stopped = threading.Event()
+        self._thread = threading.Thread(target=self._work, name="gym-litmus-compile", daemon=True)
+        self._thread.start()
+
+    def submit(self, run: Callable[..., _T], *args: object) -> Future[_T]:
+        future: Future[_T] = Future()
+        self._queue.put((future, lambda: run(*args)))  # type: ignore[arg-type]
+        if self._stopped.is_set():
+            future.cancel()
+        return future
+
+    def _work(self) -> None:
+        while not self._stopped.is_set():
+            item = self._queue.get()
+            if item is None or self._stopped.is_set():
+                break
+            future, run = item
+            if not future.set_running_or_notify_cancel():
+                continue
+            try:
+                future.set_result(run())
+            except BaseException as exc:  # noqa: B036  (the future carries it to whoever waits)
+                future.set_exception(exc)
+        while True:  # stopped: whatever is left is cancelled
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            if item is not None:
+                item[0].cancel()
+
+    def stop(self) -> None:
+        self._stopped.set()
+        _kill_running()
+        self._queue.put(None)
+        with contextlib.suppress(queue.Empty):
+            while True:
+                item = self._queue.get_nowait()
+                if item is not None:
+                    item[0].cancel()
+
+
+_COMPILES: _CompileQueue | None = None
+_COMPILES_LOCK = threading.Lock()
+
+#: The compiler supervisors running now (see :func:`_run_compiler`).
+_RUNNING: set[subprocess.Popen[str]] = set()
+_RUNNING_LOCK = threading.Lock()
+
+
+def _compiles() -> _CompileQueue:
+    """This process's compile queue (a forked pool worker makes its own: the parent's thread is not in it)."""
+    global _COMPILES
+    with _COMPILES_LOCK:
+        if _COMPILES is None or _COMPILES.pid != os.getpid():
+            _COMPILES = _CompileQueue()
+        return _COMPILES
+
+
+def _kill_running() -> None:
+    with _RUNNING_LOCK:
+        running = list(_RUNNING)
+    for proc in running:
+        with contextlib.suppress(OSError):
+            proc.terminate()  # the supervisor kills the compiler's process group, then exits
+
+
+atexit.register(stop_compiles)
+
+#: Runs the compiler (argv[2:]) in a process group of its own and waits for it. Started by
+#: the process argv[1]: when that one dies (Linux: PR_SET_PDEATHSIG) or SIGTERM arrives,
+#: the whole group (cc, cc1, as, ld) is killed. SIGINT is ignored: Ctrl-C ends the check,
+#: whose exit then stops this; a caught Ctrl-C (a notebook) leaves the compile running.
+_SUPERVISOR = r"""
+import ctypes, os, signal, subprocess, sys
+parent = int(sys.argv[1])
+child = None
+def stop(*_):
+    if child is not None:
+        try:
+            os.killpg(child.pid, signal.SIGKILL)
+        except OSError:
+            pass
+    os._exit(128 + signal.SIGTERM)
+signal.signal(signal.SIGTERM, stop)
+signal.signal(signal.SIGINT, signal.SIG_IGN)
+if sys.platform.startswith("linux"):
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+if os.getppid() != parent:
+    stop()
+child = subprocess.Popen(sys.argv[2:], start_new_session=True)
+sys.exit(child.wait())
+"""
+
+
+def _run_compiler(argv: list[str]) -> subprocess.CompletedProcess[str]:
+    """``argv`` run to its end under the supervisor; killed with this process or by :func:`stop_compiles`.
+
+    Raises:
+        OSError: The supervisor or the compiler cannot start.
+    """
+    if os.name != "posix":  # no process groups to kill: a plain child
+        return subprocess.run(argv, capture_output=True, text=True)
+    cmd = [sys.executable, "-I", "-S", "-c", _SUPERVISOR, str(os.getpid()), *argv]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    with _RUNNING_LOCK:
+        _RUNNING.add(proc)
+    try:
+        out, err = proc.communicate()
+    finally:
+        with _RUNNING_LOCK:
+            _RUNNING.discard(proc)
+    if proc.returncode == 128 + signal.SIGTERM and not err:
+        raise CompilationError("the C compiler was stopped (the check is ending)")
+    return subprocess.CompletedProcess(argv, proc.returncode, out, err)
+
+
+# --- which cache may be used ---
+
+#: Private caches made by this process for configured caches that are not trusted, and why.
+_PRIVATE: dict[str, Path] = {}
+_PRIVATE_LOCK = threading.Lock()
+
+
+def _trusted_cache() -> Path:
+    """The configured cache if no one else can write to it (created ``0700`` if missing), else a private one.
+
+    Raises:
+        CompilationError: Not even a private temporary folder can be made.
+    """
+    folder = cache_dir()
+    problem = _folder_problem(folder)
+    if problem is None:
+        return folder
+    with _PRIVATE_LOCK:
+        key = f"{os.getpid()}:{folder}"
+        private = _PRIVATE.get(key)
+        if private is None:
+            try:
+                private = Path(tempfile.mkdtemp(prefix="gym_litmus-cache-"))  # 0700, ours
+            except OSError as exc:
+                raise CompilationError(
+                    f"the compile cache {str(folder)!r} is not used ({problem}), and no private one can be made "
+                    f"({exc}); pass jit=False"
+                ) from exc
+            _PRIVATE[key] = private
+            atexit.register(_remove_private, private, os.getpid())
+            warnings.warn(
+                f"the compile cache {str(folder)!r} is not used: {problem}. Loading a library from it would run "
+                f"code that others could have planted. Compiling into the private cache {str(private)!r} for this "
+                f"process instead (removed at exit). Fix: chmod go-w (and chown) the folder, set GYM_LITMUS_CACHE "
+                f"to a folder of your own, or, for a cache shared with a group you trust, set "
+                f"{SHARED_CACHE_VARIABLE}=1",
+                LitmusWarning,
+                stacklevel=4,
+            )
+        return private
+
+
+def _remove_private(private: Path, pid: int) -> None:
+    if os.getpid() == pid:  # not from a forked worker that inherited the handler
+        shutil.rmtree(private, ignore_errors=True)
+
+
+def _shared() -> bool:
+    return os.environ.get(SHARED_CACHE_VARIABLE, "").strip().lower() in ("1", "true", "yes")
+
+
+def _owner_name(uid: int) -> str:
+    try:
+        import pwd
+
+        return f"{pwd.getpwuid(uid).pw_name} (uid {uid})"
+    except (ImportError, KeyError):
+        return f"uid {uid}"
+
+
+def _folder_problem(folder: Path) -> str | None:
+    """Why ``folder`` must not be used as a cache (creating it ``0700`` if missing), or ``None``."""
+    if not hasattr(os, "geteuid"):  # no POSIX owners (Windows): the user's profile protects the default
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            return f"it cannot be created ({exc})"
+        return None
+    try:
+        _make_private_dirs(folder)
+        real = Path(os.path.realpath(folder))
+        st = os.stat(real)
+    except OSError as exc:
+        return f"it cannot be created or read ({exc})"
+    me, shared = os.geteuid(), _shared()
+    if not stat.S_ISDIR(st.st_mode):
+        return "it is not a folder"
+    if st.st_uid != me and not shared:
+        return f"it is owned by {_owner_name(st.st_uid)}, not by the current user ({_owner_name(me)})"
+    if st.st_mode & stat.S_IWOTH:
+        return f"it is writable by every user (mode {stat.S_IMODE(st.st_mode):o})"
+    if st.st_mode & stat.S_IWGRP and not shared:
+        return f"it is writable by its group (mode {stat.S_IMODE(st.st_mode):o})"
+    for parent in real.parents:  # one who may rename a folder above can swap the cache for their own
+        try:
+            pst = os.stat(parent)
+        except OSError as exc:
+            return f"{str(parent)!r} cannot be read ({exc})"
+        if pst.st_uid not in (me, 0) and not shared:
+            return f"the folder above it, {str(parent)!r}, is owned by {_owner_name(pst.st_uid)}"
+        writable = pst.st_mode & (stat.S_IWOTH | (0 if shared else stat.S_IWGRP))
+        if writable and not pst.st_mode & stat.S_ISVTX:
+            return f"the folder above it, {str(parent)!r}, is writable by others and not sticky"
+    return None
+
+
+def _make_private_dirs(folder: Path) -> None:
+    """Create ``folder`` and the missing folders above it with mode ``0700`` (whatever the umask)."""
+    missing = []
+    for path in (folder, *folder.parents):
+        if path.exists():
+            break
+        missing.append(path)
+    for path in reversed(missing):
+        with contextlib.suppress(FileExistsError):  # another process made it meanwhile
+            path.mkdir(mode=0o700)
+
+
+def _file_problem(path: Path, st: os.stat_result) -> str | None:
+    """Why the cached file ``path`` (its ``lstat``) must not be trusted, or ``None``."""
+    if not stat.S_ISREG(st.st_mode):
+        return "it is not a regular file (a symlink or other)"
+    if not hasattr(os, "geteuid"):
+        return None
+    shared = _shared()
+    if st.st_uid != os.geteuid() and not shared:
+        return f"it is owned by {_owner_name(st.st_uid)}, not by the current user"
+    if st.st_mode & (stat.S_IWOTH | (0 if shared else stat.S_IWGRP)):
+        return f"it is writable by others (mode {stat.S_IMODE(st.st_mode):o})"
+    return None
+
+
+# --- the probe of jit=None ---
+
+_PROBED: dict[tuple[int, str, str], bool] = {}
+_PROBE_LOCK = threading.Lock()
+
+
+def _probe_works() -> bool:
+    """Whether a tiny function compiles and loads here (cached per process, compiler and cache)."""
+    key = (os.getpid(), compiler() or "", str(cache_dir()))
+    with _PROBE_LOCK:
+        if key not in _PROBED:
+            x = ca.SX.sym("x")
+            try:
+                probe = compile_function(ca.Function("gym_litmus_probe", [x], [2 * x + 1]))
+                ok = float(probe(1.0)) == 3.0
+                reason = "" if ok else "the compiled probe computes a wrong value"
+            except CompilationError as exc:
+                ok, reason = False, str(exc)
+            if not ok:
+                warnings.warn(
+                    f"compiled C is not available ({reason}); running on CasADi's virtual machine (same results, "
+                    "about 3-4x slower). Pass jit=False to silence this, or jit=True to make it an error.",
+                    LitmusWarning,
+                    stacklevel=3,
+                )
+            _PROBED[key] = ok
+        return _PROBED[key]
+
+
+def _record(lib: Path) -> Path:
+    """The record (size and SHA-256) of the cached library ``lib``."""
+    return lib.with_suffix(".json")
+
+
+def _sha256(path: Path) -> str:
+    """SHA-256 of the file at ``path``, in hex."""
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _problem(lib: Path) -> str | None:
+    """Why the cached library ``lib`` must not be loaded, or ``None`` if it matches its record.
+
+    Raises:
+        CompilationError: The library or its record exists but cannot be read.
+    """
+    try:
+        lib_stat = os.lstat(lib)
+    except FileNotFoundError:
+        return "not compiled yet"
+    except OSError as exc:
+        raise CompilationError(
+            f"cannot read the compiled library {str(lib)!r} ({exc}); set GYM_LITMUS_CACHE elsewhere or pass jit=False"
+        ) from exc
+    size = lib_stat.st_size
+    record = _record(lib)
+    untrusted = _file_problem(lib, lib_stat)
+    if untrusted is not None:
+        return f"the library is not trusted: {untrusted}"
+    try:
+        untrusted = _file_problem(record, os.lstat(record))
+        if untrusted is not None:
+            return f"its record {record.name} is not trusted: {untrusted}"
+        saved = json.loads(record.read_text())
+        want_size, want_sha = int(saved["size"]), str(saved["sha256"])
+    except FileNotFoundError:
+        return f"no record {record.name} of its size and hash (written by an older gym_litmus, or a compile died)"
+    except (ValueError, TypeError, KeyError) as exc:  # JSONDecodeError is a ValueError
+        return f"its record {record.name} is unreadable ({exc!r})"
+    except OSError as exc:
+        raise CompilationError(
+            f"cannot read {str(record)!r} ({exc}); set GYM_LITMUS_CACHE elsewhere or pass jit=False"
+        ) from exc
+    if size != want_size:  # checked first: a truncated file is the usual damage, and it is free to see
+        return f"{size} bytes instead of {want_size} (truncated or overwritten)"
+    try:
+        sha = _sha256(lib)
+    except OSError as exc:
+        raise CompilationError(
+            f"cannot read the compiled library {str(lib)!r} ({exc}); set GYM_LITMUS_CACHE elsewhere or pass jit=False"
+        ) from exc
+    if sha != want_sha:
+        return "its SHA-256 does not match its record (the file was changed)"
+    return None
+
+
+@contextlib.contextmanager
+def _lock(path: Path, *, wait: bool) -> Iterator[bool]:
+    """Hold an exclusive ``flock`` on ``path`` (created if missing) for the ``with`` block.
+
+    Closing the file releases the lock, so a process that dies never leaves it held.
+
+    Args:
+        path: The lock file.
+        wait: Block until the lock is free; otherwise give up at once if it is held.
+
+    Yields:
+        Whether the lock is held: ``False`` without ``fcntl``, where the file system has no
+        locks, or (``wait=False``) where another process holds it.
+    """
+    if fcntl is None:
+        yield False
+        return
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o600)
+    try:
+        yield _flock(fcntl, fd, path, wait)  # the module passed: typed as present
+    finally:
+        # Unlocked before closing: a process forked meanwhile (a pool worker) holds a copy
+        # of the descriptor, and a flock lasts until every copy is closed.
+        with contextlib.suppress(OSError):
+            fcntl.flock(fd, fcntl.LOCK_UN)
+        os.close(fd)
+
+
+def _flock(locks: ModuleType, fd: int, path: Path, wait: bool) -> bool:
+    """Take the exclusive ``flock`` on ``fd`` (the open lock file ``path``) with ``locks`` (fcntl); if it was taken."""
+    try:
+        locks.flock(fd, locks.LOCK_EX | locks.LOCK_NB)
+        return True
+    except BlockingIOError:
+        if not wait:
+            return False
+    except OSError as exc:  # e.g. an NFS mount without locks: no worse than before locks existed
+        if wait:
+            _log.warning("cannot lock %s (%s): compiling without a lock", path, exc)
+        return False
+    _log.info("waiting for another process that is compiling the same code (lock %s)", path)
+    try:
+        locks.flock(fd, locks.LOCK_EX)
+    except OSError as exc:
+        _log.warning("cannot lock %s (%s): compiling without a lock", path, exc)
+        return False
+    return True
+
+
+def _build(name: str, n_instructions: int, code: str, cc: str, folder: Path, stem: str, *, again: bool = False) -> None:
+    """Compile ``code`` (of ``name``) into ``folder/<stem>.so`` with its record, unless another process just did.
+
+    With ``again``, compile even if the cached library matches its record (it did not load).
+
+    Raises:
+        CompilationError: The compiler failed or cannot run, or the cache cannot be written.
+    """
+    target = folder / f"{stem}.so"
+    try:
+        _make_private_dirs(folder)
+        with _lock(folder / f"{stem}.lock", wait=True) as locked:
+            problem = _problem(target)  # again under the lock: the holder we waited for compiled it
+            if problem is None and not again:
+                return
+            if problem is None:
+                problem = "it does not load"
+            if target.exists():
+                _log.warning("the cached %s is not loaded (%s): compiling it again", target, problem)
+            _log.info("compiling %s to C (%d instructions), once: cached in %s", name, n_instructions, folder)
+            # the log reaches only those who configured logging; a watcher of progress bars is told too
+            announce(f"gym_litmus: compiling {name} to C, once (a few seconds); cached in {folder}")
+            if locked:
+                _sweep(folder, stem)
+                build = folder / f"{_BUILD}{stem}"
+                shutil.rmtree(build, ignore_errors=True)  # we hold its lock, so its owner died mid-compile
+                build.mkdir(mode=0o700)
+            else:  # no lock: a private folder, as another process may be compiling the same key
+                build = Path(tempfile.mkdtemp(dir=folder, prefix=f"{_BUILD}{stem}-"))
+            try:
+                _compile(code, cc, name, build, target)
+            finally:
+                shutil.rmtree(build, ignore_errors=True)
+    except OSError as exc:
+        raise CompilationError(
+            f"cannot build in the compile cache {str(folder)!r} ({exc}); set GYM_LITMUS_CACHE or pass jit=False"
+        ) from exc
+
+
+def _compile(code: str, cc: str, name: str, build: Path, target: Path) -> None:
+    """Compile ``code`` in the folder ``build``, then move the library and its record into place.
+
+    Raises:
+        CompilationError: The compiler failed or cannot run.
+        OSError: A file cannot be written.
+    """
+    src, lib, record = build / f"{name}.c", build / f"{name}.so", build / "record.json"
+    src.write_text(code)
+    try:
+        run = _run_compiler([cc, *FLAGS, str(src), "-o", str(lib), "-lm"])
+    except OSError as exc:
+        raise CompilationError(
+            f"cannot run the C compiler {cc!r} ({exc}); set CC to a C compiler or pass jit=False"
+        ) from exc
+    if run.returncode != 0:
+        raise CompilationError(
+            f"{cc} failed on the code of {name!r} for {str(target)!r} ({run.returncode}): {run.stderr[-2000:]}; "
+            "set CC to another C compiler or pass jit=False"
+        )
+    # No group or other write bits, whatever the umask: the next load checks them.
+    os.chmod(lib, 0o700)
+    record.write_text(json.dumps({"size": lib.stat().st_size, "sha256": _sha256(lib)}))
+    os.chmod(record, 0o600)
+    # Atomic replacements: a reader sees a whole file or none. Between the two it may see
+    # the new library with the old record; it then waits for our lock and checks again.
+    os.replace(lib, target)
+    os.replace(record, _record(target))
+
+
+def _sweep(folder: Path, own: str) -> None:
+    """Remove the build folders in ``folder`` left by dead compiles (their key's lock is free).
+
+    Best effort: a folder that cannot be removed now is left for a later compile.
+
+    Args:
+        folder: The cache.
+        own: The stem of the key being compiled, whose lock the caller holds.
+    """
+    try:
+        builds = [p for p in folder.iterdir() if p.name.startswith(_BUILD) and p.is_dir()]
+    except OSError:
+        return
+    for build in builds:
+        # A lockless compile's private folder is build-<stem>-<random>; names and keys have no "-".
+        stem = build.name[len(_BUILD) :].split("-")[0]
+        if stem == own:
+            continue
+        try:
+            with _lock(folder / f"{stem}.lock", wait=False) as free:
+                if free:
+                    _log.info("removing %s, left by a compile that did not finish", build)
+                    shutil.rmtree(build, ignore_errors=True)
+        except OSError as exc:
+            _log.debug("cannot check %s (%s)", build, exc)

@@ -1,0 +1,294 @@
+"""What a learner could take from the data: a regression of the one-step residual on (x, u).
+
+The residual ``r(x, u) = x_{k+1} - f(x_k, u_k, 0)`` (state coordinates, angles modulo
+2 pi) is fitted by ridge regression on a documented feature set of ``z = [x, u]``,
+standardised by the data:
+
+- a constant, the linear terms and every pairwise product ``z_i z_j`` (i <= j);
+- Gaussian bumps ``exp(-|z - c|^2 / (2 h^2))`` at ``n_bumps`` centres drawn from the
+  data (seeded), with ``h`` the median distance between centres.
+
+The ridge weight is chosen by cross-validation over episodes (whole episodes are held
+out, so that the autocorrelation of a trajectory cannot leak into the score), and the
+cross-validated R^2 of every state is reported. A state whose R^2 is not positive gets
+no correction: nothing about it was learnt. The fit is written with CasADi, so an MPC
+can plan with ``f + m_hat`` (:class:`CorrectedModel`).
+
+What the regression leaves, ``e_k = r_k - m_hat(x_k, u_k)``, is the irreducible part:
+no causal learner that sees (x, u) can predict it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from gym_litmus.data.trajectory import Transitions, episode_folds, state_residuals
+from gym_litmus.errors import InvalidArgumentError
+from gym_litmus.model.approx import ApproxModel, ControlTask, ModelFunctions
+from gym_litmus.type_aliases import Array, Symbolic
+
+__all__ = [
+    "ResidualFit",
+    "fit_residual_model",
+    "CorrectedModel",
+    "RIDGE_GRID",
+    "MEASUREMENT_NOISE_LAG1",
+    "MEASUREMENT_NOISE_MAX_R2",
+    "lag1_autocorrelation",
+    "process_share",
+]
+
+#: Lag-1 autocorrelation of the leftovers at or below which a state counts as measured with
+#: noise (pure measurement noise: -1/2; process noise: 0; equal parts of both: -1/3).
+MEASUREMENT_NOISE_LAG1 = -0.3
+#: Held-out R^2 above which a residual is not measurement noise, whatever its lag-1 value.
+#: White noise n on the measured state gives the residual n_{k+1} - A n_k; a regression on
+#: the measured x_k = x + n_k can at best predict the -A n_k half of it (A = I: R^2 = 1/2),
+#: never n_{k+1}. A fit that predicts more is learning a real effect (a parameter error
+#: driven by an exploration input can also have a negative lag-1 autocorrelation).
+MEASUREMENT_NOISE_MAX_R2 = 0.5
+#: Ridge weights tried, relative to the number of samples.
+RIDGE_GRID = tuple(float(v) for v in np.logspace(-8, 2, 11))
+
+
+@dataclass(frozen=True)
+class ResidualFit:
+    """A fitted residual model ``m_hat(x, u)``, in plain tuples so that it pickles.
+
+    Attributes:
+        nx: State dimension.
+        nu: Input dimension.
+        z_mean: Mean of ``[x, u]`` on the data (standardisation).
+        z_scale: Standard deviation of ``[x, u]`` (at least 1e-12).
+        centres: Bump centres in standardised coordinates, ``(n_bumps, nx + nu)``.
+        width: Bump width ``h``.
+        coef: Coefficients, ``(n_features, nx)``; zero columns for states not learnt.
+        ridge: The chosen ridge weight (relative to the number of samples).
+        cv_r2: Cross-validated R^2 per state (over held-out episodes).
+        n_folds: Folds of the cross-validation.
+        residual_std: Standard deviation of the residual per state.
+        leftover_std: Standard deviation of what the fit leaves, per state.
+        lag1: Lag-1 autocorrelation of what the fit leaves, per state (within episodes):
+            about -1/2 for measurement noise, 0 for process noise.
+    """
+
+    nx: int
+    nu: int
+    z_mean: tuple[float, ...]
+    z_scale: tuple[float, ...]
+    centres: tuple[tuple[float, ...], ...]
+    width: float
+    coef: tuple[tuple[float, ...], ...]
+    ridge: float
+    cv_r2: tuple[float, ...]
+    n_folds: int
+    residual_std: tuple[float, ...]
+    leftover_std: tuple[float, ...]
+    lag1: tuple[float, ...] = ()
+    measured: tuple[bool, ...] = ()
+
+    @property
+    def measurement_noise(self) -> tuple[bool, ...]:
+        """Per state: whether its residual has the signature of measurement noise.
+
+        The lag-1 autocorrelation of what the fit leaves is at or below
+        :data:`MEASUREMENT_NOISE_LAG1`, the fit predicts at most
+        :data:`MEASUREMENT_NOISE_MAX_R2` of the residual on held-out episodes, and the
+        residual is more than round-off.
+        """
+        return self.measured or tuple(v <= MEASUREMENT_NOISE_LAG1 for v in self.lag1)
+
+    @property
+    def null(self) -> bool:
+        """Nothing was learnt: ``m_hat`` is identically zero."""
+        return not any(self.learnt)
+
+    @property
+    def learnt(self) -> tuple[bool, ...]:
+        """Per state: whether a correction was kept (cross-validated R^2 > 0)."""
+        return tuple(bool(np.any(np.asarray(self.coef)[:, j] != 0)) for j in range(self.nx))
+
+    def casadi(self, x: Symbolic, u: Symbolic) -> Symbolic:
+        """``m_hat(x, u)`` as a CasADi expression (column of length ``nx``), without unused features."""
+        z = (ca.vertcat(x, u) - ca.DM(self.z_mean)) / ca.DM(self.z_scale)
+        coef = np.asarray(self.coef)
+        used = np.flatnonzero(np.any(coef != 0, axis=1))
+        if len(used) == 0:
+            return ca.DM.zeros(self.nx)
+        phi = _features_casadi(z, np.asarray(self.centres), self.width)
+        return ca.mtimes(ca.DM(coef[used]).T, ca.vertcat(*[phi[int(i)] for i in used]))
+
+    def predict(self, X: Array, U: Array) -> Array:
+        """Numeric ``m_hat`` for rows of ``X``, ``U``; shape ``(n, nx)``."""
+        Z = (np.hstack([X, U]) - np.asarray(self.z_mean)) / np.asarray(self.z_scale)
+        return _features(Z, np.asarray(self.centres), self.width) @ np.asarray(self.coef)
+
+
+def _pairs(nz: int) -> list[tuple[int, int]]:
+    return [(i, j) for i in range(nz) for j in range(i, nz)]
+
+
+def _features(Z: Array, centres: Array, width: float) -> Array:
+    n, nz = Z.shape
+    cols = [np.ones((n, 1)), Z] + [(Z[:, i] * Z[:, j])[:, None] for i, j in _pairs(nz)]
+    if len(centres):
+        d2 = ((Z[:, None, :] - centres[None, :, :]) ** 2).sum(axis=2)
+        cols.append(np.exp(-d2 / (2 * width**2)))
+    return np.hstack(cols)
+
+
+def _features_casadi(z: Symbolic, centres: Array, width: float) -> Symbolic:
+    nz = z.shape[0]
+    parts = [ca.DM.ones(1), z] + [z[i] * z[j] for i, j in _pairs(nz)]
+    for c in centres:
+        d = z - ca.DM(c)
+        parts.append(ca.exp(-ca.dot(d, d) / (2 * width**2)))
+    return ca.vertcat(*parts)
+
+
+def _ridge(Phi: Array, R: Array, lam: float) -> Array:
+    """Ridge coefficients with an unpenalised constant (column 0)."""
+    penalty = np.full(Phi.shape[1], lam * Phi.shape[0])
+    penalty[0] = 0.0
+    A = Phi.T @ Phi + np.diag(penalty)
+    return np.linalg.lstsq(A, Phi.T @ R, rcond=None)[0]
+
+
+def fit_residual_model(
+    fns: ModelFunctions,
+    data: Transitions,
+    *,
+    seed: np.random.SeedSequence | int = 0,
+    n_bumps: int = 16,
+    n_folds: int = 5,
+) -> ResidualFit:
+    """Fit ``m_hat(x, u)`` to the one-step state residuals by cross-validated ridge regression.
+
+    Args:
+        fns: Compiled model functions.
+        data: Measured transitions.
+        seed: Seeds the choice of bump centres.
+        n_bumps: Gaussian bumps (0: polynomial features only).
+        n_folds: Cross-validation folds (over episodes where there are at least two).
+    """
+    if not (isinstance(n_bumps, int) and n_bumps >= 0):
+        raise InvalidArgumentError(f"n_bumps must be an int >= 0, got {n_bumps!r}")
+    if not (isinstance(n_folds, int) and n_folds >= 2):
+        raise InvalidArgumentError(f"n_folds must be an int >= 2, got {n_folds!r}")
+    rng = np.random.default_rng(seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed))
+    R = state_residuals(fns, data)
+    Zraw = np.hstack([data.x, data.u])
+    mean, scale = Zraw.mean(axis=0), np.maximum(Zraw.std(axis=0), 1e-12)
+    Z = (Zraw - mean) / scale
+    n = len(Z)
+    centres = Z[rng.choice(n, size=min(n_bumps, n), replace=False)] if n_bumps else np.zeros((0, Z.shape[1]))
+    if len(centres) >= 2:
+        dist = np.sqrt(((centres[:, None] - centres[None]) ** 2).sum(axis=2))
+        width = float(np.median(dist[np.triu_indices(len(centres), 1)])) or 1.0
+    else:
+        width = 1.0
+    Phi = _features(Z, centres, width)
+    r_std = R.std(axis=0)
+    Rs = R / np.where(r_std > 0, r_std, 1.0)  # each state weighs the same in the choice of ridge
+    folds = episode_folds(data.episode, n_folds)
+    best: tuple[float, float, Array] = (-np.inf, RIDGE_GRID[0], np.zeros(R.shape[1]))
+    for lam in RIDGE_GRID:
+        pred = np.empty_like(Rs)
+        for held in folds:
+            pred[held] = Phi[held] @ _ridge(Phi[~held], Rs[~held], lam)
+        sse = ((Rs - pred) ** 2).sum(axis=0)
+        sst = ((Rs - Rs.mean(axis=0)) ** 2).sum(axis=0)
+        r2 = np.where(sst > 0, 1 - sse / np.where(sst > 0, sst, 1.0), 0.0)
+        if float(r2.sum()) > best[0]:
+            best = (float(r2.sum()), lam, r2)
+    _, lam, r2 = best
+    coef = _ridge(Phi, R, lam)
+    # A constant residual (sst = 0) is learnt exactly by the intercept alone; a state whose
+    # held-out R^2 is not positive was not learnt at all.
+    constant = r_std <= 1e-12 * np.maximum(np.abs(R).max(axis=0), 1e-300)
+    coef[:, constant] = 0.0
+    coef[0, constant] = R.mean(axis=0)[constant]
+    # a "constant" that is round-off of the state's own size is nothing to learn
+    roundoff = constant & (np.abs(R.mean(axis=0)) <= 1e-12 * np.maximum(np.abs(data.x_next).max(axis=0), 1.0))
+    keep = ((r2 > 0) | constant) & ~roundoff
+    coef[:, ~keep] = 0.0
+    # Features that change no prediction by more than 1e-6 of its spread are dropped, so
+    # that the MPC's graph carries only what matters (a bias leaves the intercept alone).
+    effect = np.abs(coef) * Phi.std(axis=0)[:, None]
+    negligible = np.all(effect <= 1e-6 * np.maximum(r_std, 1e-300), axis=1)
+    negligible[0] = False
+    coef[negligible] = 0.0
+    # Measurement noise n on the observed state makes the residual n_{k+1} - A n_k: its
+    # lag-1 autocorrelation is about -1/2, where process noise gives 0 and an unlearnt
+    # smooth error a positive value. A fit to it learns the noise of x_k (errors in
+    # variables), which would make control worse: such a state gets no correction.
+    lag1 = lag1_autocorrelation(R - Phi @ coef, data.episode)
+    tiny = r_std <= 1e-9 * np.maximum(np.abs(data.x_next).max(axis=0), 1.0)  # round-off is not noise
+    measured = (lag1 <= MEASUREMENT_NOISE_LAG1) & (r2 <= MEASUREMENT_NOISE_MAX_R2) & ~constant & ~tiny
+    coef[:, measured] = 0.0
+    leftover = R - Phi @ coef
+    return ResidualFit(
+        nx=fns.nx,
+        nu=fns.nu,
+        z_mean=tuple(float(v) for v in mean),
+        z_scale=tuple(float(v) for v in scale),
+        centres=tuple(tuple(float(v) for v in c) for c in centres),
+        width=width,
+        coef=tuple(tuple(float(v) for v in row) for row in coef),
+        ridge=float(lam),
+        cv_r2=tuple(float(v) if not c else 1.0 for v, c in zip(r2, constant, strict=True)),
+        n_folds=len(folds),
+        residual_std=tuple(float(v) for v in r_std),
+        leftover_std=tuple(float(v) for v in leftover.std(axis=0)),
+        lag1=tuple(float(v) for v in lag1),
+        measured=tuple(bool(v) for v in measured),
+    )
+
+
+def lag1_autocorrelation(e: Array, episode: np.ndarray) -> Array:
+    """Per column, the correlation of ``e_k`` with ``e_{k+1}`` within episodes (0 for a constant column)."""
+    same = episode[1:] == episode[:-1]
+    a, b = e[:-1][same], e[1:][same]
+    a, b = a - a.mean(axis=0), b - b.mean(axis=0)
+    den = np.sqrt((a * a).sum(axis=0) * (b * b).sum(axis=0))
+    return np.where(den > 0, (a * b).sum(axis=0) / np.where(den > 0, den, 1.0), 0.0)
+
+
+def process_share(fit: ResidualFit) -> Array:
+    """Per state, the factor that leaves the process-noise part of what the fit leaves.
+
+    For ``e = w + n_{k+1} - n_k`` the lag-1 covariance is ``-var(n)``, so the process part
+    has variance ``var(e) + 2 cov``; states without the measurement-noise signature keep 1.
+    """
+    rho = np.asarray(fit.lag1)
+    share = np.sqrt(np.clip(1.0 + 2.0 * np.minimum(rho, 0.0), 0.0, 1.0))
+    return np.where(np.asarray(fit.measurement_noise, dtype=bool), share, 1.0)
+
+
+class CorrectedModel:
+    """``f(x, u, 0) + m_hat(x, u) + w``: the model with its learnt correction, ``w`` additive on the state.
+
+    Args:
+        model: The approximate model.
+        fit: The residual fit.
+        task: The control task (``model.task`` by default).
+    """
+
+    def __init__(self, model: ApproxModel, fit: ResidualFit, task: ControlTask | None = None) -> None:
+        self.model, self.fit = model, fit
+        self.nx, self.nu, self.nw, self.dt = int(model.nx), int(model.nu), int(model.nx), float(model.dt)
+        self.disturbance_matrix = np.eye(self.nx)
+        self.angle_states = tuple(getattr(model, "angle_states", ()) or ())
+        self.task = getattr(model, "task", None) if task is None else task
+
+    def f(self, x: Symbolic, u: Symbolic, w: Symbolic) -> Symbolic:
+        return ca.vertcat(self.model.f(x, u, ca.DM.zeros(int(self.model.nw)))) + self.fit.casadi(x, u) + w
+
+    def g(self, x: Symbolic, u: Symbolic, w: Symbolic) -> Symbolic:
+        return x
+
+    def __reduce__(self) -> tuple[type, tuple[ApproxModel, ResidualFit, ControlTask | None]]:
+        return (CorrectedModel, (self.model, self.fit, self.task))

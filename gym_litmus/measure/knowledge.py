@@ -1,0 +1,221 @@
+"""Part 1 of the litmus test: the knowledge advantage kappa (paper Sec. III-A).
+
+Scenarios are run in batches of ``batch_size``; after each batch kappa is the mean of
+all relative cost differences so far. Sampling stops once a batch changes kappa by
+less than ``tol`` (and at least ``min_batches`` batches ran), or at ``max_batches``,
+in which case ``converged`` is False. Scenario ``i`` always gets the ``i``-th child
+of the seed, so kappa is the same whatever the executor or worker count.
+"""
+
+from __future__ import annotations
+
+import warnings
+from concurrent.futures import Executor
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from gym_litmus.control.closed_loop import Loop, PendingScenarios, ScenarioResult, compile_here
+from gym_litmus.control.jit import resolve_jit
+from gym_litmus.control.mpc import SolverName, SolverStats
+from gym_litmus.errors import InvalidArgumentError, InvalidModelError
+from gym_litmus.model.approx import ApproxModel, ControlTask, ModelFunctions
+from gym_litmus.model.disturbance import DisturbanceSet
+from gym_litmus.runtime.progress import progress_bar, progress_scope
+from gym_litmus.runtime.seeding import scenario_seed
+from gym_litmus.runtime.workers import executor_workers
+
+if TYPE_CHECKING:
+    from gym_litmus.data.checkpoint import BatchStore
+
+__all__ = ["KnowledgeAdvantage", "knowledge_advantage"]
+
+
+@dataclass(frozen=True)
+class KnowledgeAdvantage:
+    """Result of the knowledge-advantage test.
+
+    Attributes:
+        kappa: Mean relative cost difference ``1 - c_oracle / c_nominal``.
+        stderr: Standard error of kappa over scenarios.
+        ci_low: Lower end of the 95 % normal confidence interval.
+        ci_high: Upper end.
+        n_scenarios: Scenarios run.
+        converged: Whether the last batch changed kappa by less than ``tol``.
+        history: kappa after each batch.
+        n_negative: Scenarios where the oracle did worse than the nominal MPC (delta < 0,
+            e.g. a local minimum); kept in the mean, not clipped.
+        min_delta: Smallest delta seen.
+        nominal_cost: Mean ``J`` of the nominal MPC.
+        oracle_cost: Mean ``J`` of the oracle MPC.
+        solver: MPC solver counts over all closed loops.
+        deltas: Each scenario's delta, in scenario order (kappa is their mean; the
+            report's figures draw their histogram and the interval after each batch).
+    """
+
+    kappa: float
+    stderr: float
+    ci_low: float
+    ci_high: float
+    n_scenarios: int
+    converged: bool
+    history: tuple[float, ...]
+    n_negative: int
+    min_delta: float
+    nominal_cost: float
+    oracle_cost: float
+    solver: SolverStats
+    deltas: tuple[float, ...] = ()
+
+    @classmethod
+    def from_results(
+        cls, results: list[ScenarioResult], history: list[float], converged: bool, solver: SolverStats
+    ) -> KnowledgeAdvantage:
+        deltas = np.array([r.delta for r in results])
+        kappa = float(deltas.mean())
+        se = float(deltas.std(ddof=1) / np.sqrt(len(deltas))) if len(deltas) > 1 else float("inf")
+        return cls(
+            kappa=kappa,
+            stderr=se,
+            ci_low=kappa - 1.96 * se,
+            ci_high=kappa + 1.96 * se,
+            n_scenarios=len(results),
+            converged=converged,
+            history=tuple(history),
+            n_negative=int(np.sum(deltas < 0)),
+            min_delta=float(deltas.min()),
+            nominal_cost=float(np.mean([r.nominal_cost for r in results])),
+            oracle_cost=float(np.mean([r.oracle_cost for r in results])),
+            solver=solver,
+            deltas=tuple(float(d) for d in deltas),
+        )
+
+
+def _kappa_postfix(results: list[ScenarioResult]) -> str:
+    """kappa so far with its 95 % interval, for the progress bar."""
+    deltas = np.array([r.delta for r in results])
+    kappa = float(deltas.mean())
+    if len(deltas) < 2:
+        return f"kappa {kappa:.3f}"
+    half = 1.96 * float(deltas.std(ddof=1)) / np.sqrt(len(deltas))
+    return f"kappa {kappa:.3f} (95% CI {kappa - half:.3f} to {kappa + half:.3f})"
+
+
+def knowledge_advantage(
+    model: ApproxModel,
+    W: DisturbanceSet,
+    task: ControlTask | None = None,
+    *,
+    seed: np.random.SeedSequence | int = 0,
+    batch_size: int = 10,
+    tol: float = 1e-3,
+    min_batches: int = 3,
+    max_batches: int = 50,
+    solver: SolverName = "compiled",
+    loop: Loop = "compiled",
+    jit: bool | None = None,
+    executor: Executor | None = None,
+    progress: bool | None = None,
+    store: BatchStore | None = None,
+    name: str = "kappa",
+) -> KnowledgeAdvantage:
+    """Estimate the knowledge advantage of an oracle MPC over the nominal MPC.
+
+    Args:
+        model: The approximate model; closed loops run on it with the sampled ``w``.
+        W: Disturbance set to sample from.
+        task: Control task (``model.task`` by default).
+        seed: Root seed; scenario ``i`` uses its ``i``-th child.
+        batch_size: Scenarios per batch (paper: ``n_b = 10``).
+        tol: Convergence threshold on the change of kappa per batch (paper: 0.001).
+        min_batches: Batches always run, so a lucky first change cannot stop sampling.
+        max_batches: Cap on the number of batches.
+        solver: Stepwise MPC solver (``"compiled"``, ``"sqp"`` or ``"ipopt"``) for
+            ``loop="stepwise"`` and for re-running scenarios whose compiled loop was flagged.
+        loop: ``"compiled"`` (default: converged SQP, one CasADi call per batch),
+            ``"rti"`` (one SQP iteration per step, fastest, may bias J slightly) or
+            ``"stepwise"`` (the MPC called from Python every step).
+        jit: Compile the MPC's QP data to C (:mod:`gym_litmus.control.jit`): about 3x faster
+            loops, same kappa; ``None`` (default) does so if a C compiler is found.
+        executor: Any ``concurrent.futures.Executor`` (a process pool, Dask's
+            ``Client.get_executor(pure=False)``, ...); each batch is split into one chunk
+            per worker. ``None`` runs here.
+        progress: Progress bar (scenarios run, kappa and its interval); ``None`` shows it
+            only on a terminal.
+        store: Where finished batches are kept (:class:`~gym_litmus.data.checkpoint.BatchStore`):
+            a batch found there is not run again, a batch run is written there.
+        name: What the progress bar and the convergence warning call this estimate
+            (``check()`` runs a second one, ``"kappa_irreducible"``).
+    """
+    task = getattr(model, "task", None) if task is None else task
+    if not isinstance(task, ControlTask):
+        raise InvalidModelError(f"task must be a ControlTask (or model.task must be set), got {type(task).__name__}")
+    fns = ModelFunctions(model)
+    if W.nw != fns.nw:
+        raise InvalidArgumentError(f"W has dimension {W.nw} but model.nw is {fns.nw}")
+    for name, v, lo in (
+        ("batch_size", batch_size, 1),
+        ("min_batches", min_batches, 1),
+        ("max_batches", max_batches, 1),
+    ):
+        if not (isinstance(v, (int, np.integer)) and v >= lo):
+            raise InvalidArgumentError(f"{name} must be an int >= {lo}, got {v!r}")
+    if max_batches < min_batches:
+        raise InvalidArgumentError(f"max_batches ({max_batches}) must be >= min_batches ({min_batches})")
+    if not (np.isfinite(tol) and tol > 0):
+        raise InvalidArgumentError(f"tol must be a positive number, got {tol!r}")
+    jit = resolve_jit(jit)
+    root = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
+    n_chunks = executor_workers(executor)
+    results: list[ScenarioResult] = []
+    stats: list[SolverStats] = []
+    history: list[float] = []
+    converged = False
+    # No total: kappa usually converges long before max_batches, so a bar out of
+    # max_batches would never fill; it counts scenarios and shows kappa with its interval.
+    bar = progress_bar(None, name, progress, unit="scenario")
+
+    def submit(b: int) -> PendingScenarios:
+        jobs = [(i, scenario_seed(root, i)) for i in range(b * batch_size, (b + 1) * batch_size)]
+        return PendingScenarios(
+            model, task, W, jobs, solver=solver, loop=loop, jit=jit, executor=executor, n_chunks=n_chunks
+        )
+
+    # With an executor the next batch is already running while this one is judged, so
+    # workers never wait on the convergence test; its results are used only if needed.
+    pending: dict[int, PendingScenarios] = {}
+    with progress_scope(progress):  # a one-time C compile in this process is announced beside the bar
+        for b in range(max_batches):
+            saved = store.load(b) if store is not None else None
+            if saved is not None:
+                batch, st = saved
+            else:
+                current = pending.pop(b, None) or submit(b)
+                ahead = b + 1
+                if executor is not None and ahead < max_batches and not (store is not None and store.has(ahead)):
+                    pending[ahead] = submit(ahead)
+                if executor is not None and b == 0 and jit:
+                    compile_here(model, task, solver, loop, jit)  # while the workers run the first batch
+                batch, st = current.result()
+                if store is not None:
+                    store.save(b, batch, st)
+            results.extend(batch)
+            stats.append(st)
+            history.append(float(np.mean([r.delta for r in results])))
+            bar.set_postfix_str(_kappa_postfix(results), refresh=False)  # drawn by the update
+            bar.update(len(batch))
+            if b + 1 >= max(min_batches, 2) and abs(history[-1] - history[-2]) < tol:
+                converged = True
+                break
+    for rest in pending.values():
+        rest.cancel()
+    bar.close()
+    if not converged:
+        warnings.warn(
+            f"{name} did not converge to tol={tol} within max_batches={max_batches} "
+            f"({len(results)} scenarios); the report says converged=False",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    return KnowledgeAdvantage.from_results(results, history, converged, SolverStats.merge(stats))

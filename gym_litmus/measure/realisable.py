@@ -1,0 +1,363 @@
+"""What a learner could realise: the learnt correction, on the model and on the real env.
+
+The paper's kappa prices perfect knowledge of every future ``w``. A learner that sees
+``(x, u)`` can at best learn ``m_hat(x, u)`` (:mod:`gym_litmus.fit.correction`); what it
+leaves, ``e``, stays unknown. Two figures price what learning buys:
+
+- :func:`learnable_gain` (on the model): closed loops on the plant
+  ``f(x, u, 0) + m_hat(x, u) + e_k``, with ``e_k`` resampled from the regression's
+  leftovers, of the nominal MPC (plans with ``f``) and of the MPC that plans with
+  ``f + m_hat``; ``kappa_learnable`` is the mean of ``1 - J_learnt / J_nominal`` over
+  scenarios, as the paper's kappa is.
+- :func:`plant_gain` (on the real env): the same two MPCs from the same initial states
+  and env seeds, scored by the task's J; ``gain = 1 - mean J_learnt / mean J_nominal``
+  with a paired bootstrap interval over episodes. A second opinion no sampled
+  disturbance can bias.
+
+The model closed loops run as :class:`~gym_litmus.control.compiled.CompiledClosedLoop` (one
+batched call per chunk; a flagged episode is re-run with the stepwise MPC and counted,
+as kappa's are). The corrected model changes with every data set, so they run on
+CasADi's virtual machine rather than compiled C: its compile (seconds) would cost more
+than it saves. Tried and measured: a correction family whose fit values are run-time
+parameters compiles once per model, but all its features (unused ones included) make
+its C code no faster than the virtual machine on the constant-folded corrected model,
+and the compile took 30 s.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import Executor
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import gymnasium as gym
+import numpy as np
+
+from gym_litmus.control.compiled import CompiledClosedLoop
+from gym_litmus.control.mpc import MPC, SolverName, SolverStats
+from gym_litmus.data.reset import InitialStateSetter
+from gym_litmus.errors import InvalidArgumentError, NegativeCostError, NonFiniteDataError
+from gym_litmus.fit.correction import CorrectedModel, ResidualFit
+from gym_litmus.model.approx import SYMBOLIC_LOCK, ApproxModel, ControlTask, ModelFunctions
+from gym_litmus.runtime.seeding import scenario_seed
+from gym_litmus.type_aliases import Array
+
+__all__ = ["LearnableGain", "PlantGain", "learnable_gain", "plant_gain", "N_BOOTSTRAP"]
+
+#: Resamples of the paired bootstrap.
+N_BOOTSTRAP = 2000
+
+
+@dataclass(frozen=True)
+class LearnableGain:
+    """The knowledge advantage of the learnt correction, on the model.
+
+    Attributes:
+        kappa: Mean over scenarios of ``1 - J_learnt / J_nominal``.
+        ci_low: Lower end of its 95 % normal interval.
+        ci_high: Upper end.
+        n_scenarios: Scenarios run (0 when nothing was learnt: the two MPCs are the
+            same, the gain is 0 by construction and no costs were measured).
+        nominal_cost: Mean J of the nominal MPC (None when no scenario ran).
+        learnt_cost: Mean J of the MPC with the learnt correction (None likewise).
+        solver: Solver counts over both loops.
+    """
+
+    kappa: float
+    ci_low: float
+    ci_high: float
+    n_scenarios: int
+    nominal_cost: float | None
+    learnt_cost: float | None
+    solver: SolverStats
+
+
+@dataclass(frozen=True)
+class PlantGain:
+    """Nominal MPC against the MPC with the learnt correction, on the real env.
+
+    Attributes:
+        gain: ``1 - mean J_learnt / mean J_nominal``.
+        ci_low: 2.5 % point of the paired bootstrap over episodes.
+        ci_high: 97.5 % point.
+        n_episodes: Episodes per controller.
+        nominal_cost: Mean J of the nominal MPC on the env.
+        learnt_cost: Mean J of the corrected MPC on the env.
+        nominal_cost_per_step: Mean stage cost per step of the nominal MPC (no
+            exploration noise), the plant's figure beside the kappa loops'.
+        n_terminated: Episodes (of either controller) the env ended early.
+        from_x0: Episodes that started in their X0 draw.
+        solver: Solver counts over both controllers.
+        true_gain: ``1 - mean J_true / mean J_nominal`` of an MPC with the true model,
+            when one was given (the ground truth of what any model knowledge is worth).
+        true_ci_low: Its bootstrap interval's 2.5 % point.
+        true_ci_high: Its 97.5 % point.
+    """
+
+    gain: float
+    ci_low: float
+    ci_high: float
+    n_episodes: int
+    nominal_cost: float
+    learnt_cost: float
+    nominal_cost_per_step: float
+    n_terminated: int
+    from_x0: int
+    solver: SolverStats
+    true_gain: float | None = None
+    true_ci_low: float | None = None
+    true_ci_high: float | None = None
+
+
+def _normal_ci(deltas: Array) -> tuple[float, float]:
+    if len(deltas) < 2:
+        return (-np.inf, np.inf)
+    half = 1.96 * float(deltas.std(ddof=1)) / np.sqrt(len(deltas))
+    return (float(deltas.mean()) - half, float(deltas.mean()) + half)
+
+
+def _learnable_scenario(
+    leftovers: Array, task: ControlTask, seed: np.random.SeedSequence, i: int
+) -> tuple[Array, Array]:
+    """Scenario ``i``'s initial state and leftover sequence ``e`` (its own child of ``seed``)."""
+    rng = np.random.default_rng(scenario_seed(seed, i))
+    x0 = rng.uniform(task.array("x0_lb"), task.array("x0_ub"))
+    return x0, leftovers[rng.integers(len(leftovers), size=task.n_steps)]
+
+
+def _compiled_loops(model: ApproxModel, corrected: CorrectedModel, task: ControlTask):
+    """The nominal and learnt closed loops on the corrected plant (virtual machine, see the module docstring)."""
+    with SYMBOLIC_LOCK:  # this may run in a thread pool
+        return CompiledClosedLoop(model, task, plant=corrected), CompiledClosedLoop(corrected, task)
+
+
+def _learnable_chunk(
+    model: ApproxModel,
+    fit: ResidualFit,
+    leftovers: Array,
+    task: ControlTask,
+    indices: list[int],
+    seed: np.random.SeedSequence,
+    solver: SolverName,
+) -> tuple[list[tuple[int, float, float]], SolverStats]:
+    """Scenarios ``indices`` of :func:`learnable_gain`: ``(index, J_nominal, J_learnt)`` each.
+
+    With ``solver="compiled"`` both loops run compiled, and the scenarios either loop
+    flagged are re-run stepwise (counted as ``n_rerun``).
+    """
+    if solver != "compiled":
+        return _learnable_stepwise(model, fit, leftovers, task, indices, seed, solver)
+    nominal, learnt = _compiled_loops(model, CorrectedModel(model, fit, task), task)
+    scenarios = [_learnable_scenario(leftovers, task, seed, i) for i in indices]
+    x0s, es = np.stack([x for x, _ in scenarios]), np.stack([e for _, e in scenarios])
+    J_nom, flags_nom, low_nom, general_nom = nominal.run(x0s, es, oracle=False)
+    J_learnt, flags_learnt, low_learnt, general_learnt = learnt.run(x0s, es, oracle=False)
+    trusted = (flags_nom == 0) & (flags_learnt == 0) & np.isfinite(J_nom) & np.isfinite(J_learnt)
+    if np.any(np.minimum(low_nom, low_learnt)[trusted] < 0):
+        raise NegativeCostError("task.stage_cost must be >= 0, got a negative one in the learnt-correction loops")
+    rows = [(i, float(J_nom[k]), float(J_learnt[k])) for k, i in enumerate(indices) if trusted[k]]
+    redo = [i for k, i in enumerate(indices) if not trusted[k]]
+    stats = SolverStats(
+        2 * len(indices) * task.n_steps,
+        n_flagged=int(flags_nom.sum() + flags_learnt.sum()),
+        n_rerun=len(redo),
+        n_general_qp=int(general_nom.sum() + general_learnt.sum()),
+    )
+    if redo:
+        again, stepwise = _learnable_stepwise(model, fit, leftovers, task, redo, seed, "sqp")
+        rows, stats = sorted(rows + again), SolverStats.merge([stats, stepwise])
+    return rows, stats
+
+
+def _learnable_stepwise(
+    model: ApproxModel,
+    fit: ResidualFit,
+    leftovers: Array,
+    task: ControlTask,
+    indices: list[int],
+    seed: np.random.SeedSequence,
+    solver: SolverName,
+) -> tuple[list[tuple[int, float, float]], SolverStats]:
+    """Scenarios ``indices`` of :func:`learnable_gain` with the stepwise MPC."""
+    with SYMBOLIC_LOCK:  # this may run in a thread pool
+        corrected = CorrectedModel(model, fit, task)
+        plant = ModelFunctions(corrected)
+        nominal = MPC(model, task, solver=solver, jit=False)
+        learnt = MPC(corrected, task, solver=solver, jit=False)
+        cost = task.stage_cost_function(plant.nx, plant.nu).map(task.n_steps)
+    out = []
+    for i in indices:
+        x0, e = _learnable_scenario(leftovers, task, seed, i)
+        costs = []
+        for mpc in (nominal, learnt):
+            mpc.reset()
+            X, U = np.empty((task.n_steps, plant.nx)), np.empty((task.n_steps, plant.nu))
+            x = x0
+            for k in range(task.n_steps):
+                u = mpc.solve(x)
+                X[k], U[k] = x, u
+                x = plant.step(x, u, e[k])
+            if not np.isfinite(X).all():
+                raise NonFiniteDataError(f"a closed loop on the corrected model diverged from x0 = {x0.tolist()}")
+            costs.append(float(np.sum(np.asarray(cost(X.T, U.T)))))
+        out.append((i, costs[0], costs[1]))
+    return out, SolverStats.merge([nominal.stats(), learnt.stats()])
+
+
+def learnable_gain(
+    model: ApproxModel,
+    fit: ResidualFit,
+    leftovers: Array,
+    task: ControlTask,
+    *,
+    n_scenarios: int,
+    seed: np.random.SeedSequence,
+    solver: SolverName = "compiled",
+    executor: Executor | None = None,
+    n_chunks: int = 1,
+) -> LearnableGain:
+    """``kappa_learnable``: what the learnt correction buys on the model (see the module docstring).
+
+    Args:
+        model: The approximate model.
+        fit: The residual fit ``m_hat``.
+        leftovers: What the fit leaves, ``(n, nx)``; resampled row-wise (i.i.d.) as ``e``.
+        task: The control task.
+        n_scenarios: Closed-loop scenarios.
+        seed: Scenario ``i`` draws ``x0`` and its ``e`` sequence from the ``i``-th child,
+            so the result does not depend on the executor.
+        solver: Stepwise MPC solver.
+        executor: Runs ``n_chunks`` chunks of scenarios; ``None`` runs them here.
+        n_chunks: Chunks to split the scenarios into.
+    """
+    if not (isinstance(n_scenarios, (int, np.integer)) and n_scenarios >= 1):
+        raise InvalidArgumentError(f"n_scenarios must be an int >= 1, got {n_scenarios!r}")
+    if fit.null:  # both MPCs plan with f: every scenario's gain is exactly 0
+        return LearnableGain(0.0, 0.0, 0.0, 0, None, None, SolverStats())
+    chunks = [c.tolist() for c in np.array_split(np.arange(int(n_scenarios)), max(1, n_chunks)) if len(c)]
+    args = (model, fit, leftovers, task)
+    if executor is None:
+        parts = [_learnable_chunk(*args, c, seed, solver) for c in chunks]
+    else:
+        futures = [executor.submit(_learnable_chunk, *args, c, seed, solver) for c in chunks]
+        parts = [f.result() for f in futures]
+    rows = sorted(r for part, _ in parts for r in part)
+    j_nom, j_learnt = np.array([r[1] for r in rows]), np.array([r[2] for r in rows])
+    d = np.where(j_nom == 0, 0.0, 1.0 - j_learnt / np.where(j_nom == 0, 1.0, j_nom))
+    lo, hi = _normal_ci(d)
+    return LearnableGain(
+        float(d.mean()),
+        lo,
+        hi,
+        int(n_scenarios),
+        float(j_nom.mean()),
+        float(j_learnt.mean()),
+        SolverStats.merge([st for _, st in parts]),
+    )
+
+
+def _episode(
+    env: gym.Env[Any, Any],
+    setter: InitialStateSetter,
+    mpc: MPC,
+    x0: Array,
+    env_seed: int,
+    task: ControlTask,
+    cost: ca.Function,
+) -> tuple[float, int, bool, bool]:
+    obs, _, ok = setter.reset(env, x0, seed=env_seed)
+    mpc.reset()
+    lb, ub = task.array("u_lb"), task.array("u_ub")
+    X, U, terminated = [], [], False
+    for _ in range(task.n_steps):
+        x = setter.to_state(obs)
+        u = np.clip(mpc.solve(x), lb, ub)
+        X.append(x), U.append(u)
+        obs, _, term, trunc, _ = env.step(u.astype(env.action_space.dtype))
+        if term or trunc:
+            terminated = bool(term)
+            break
+    J = float(np.sum(np.asarray(cost.map(len(X))(np.array(X).T, np.array(U).T))))
+    return J, len(X), terminated, ok
+
+
+def _paired_gain(j_ref: Array, j_new: Array, idx: np.ndarray) -> tuple[float, float, float]:
+    """``1 - mean j_new / mean j_ref`` and its paired bootstrap 95 % interval (resampled rows ``idx``)."""
+    gain = 0.0 if j_ref.mean() == 0 else float(1 - j_new.mean() / j_ref.mean())
+    ref, new = j_ref[idx].mean(axis=1), j_new[idx].mean(axis=1)
+    boot = np.where(ref > 0, 1 - new / np.where(ref > 0, ref, 1.0), 0.0)
+    lo, hi = np.quantile(boot, [0.025, 0.975])
+    return gain, float(lo), float(hi)
+
+
+def plant_gain(
+    env: gym.Env[Any, Any],
+    setter: InitialStateSetter,
+    model: ApproxModel,
+    fit: ResidualFit,
+    task: ControlTask,
+    *,
+    n_episodes: int,
+    seed: np.random.SeedSequence,
+    solver: SolverName = "compiled",
+    jit: bool = False,
+    true_model: ApproxModel | None = None,
+) -> PlantGain:
+    """The learnt correction's gain on the real env (see the module docstring).
+
+    Args:
+        env: The env (not a recording wrapper: these episodes are not data).
+        setter: Puts the env into initial states (the wrapper's, which knows the way).
+        model: The approximate model.
+        fit: The residual fit.
+        task: The control task.
+        n_episodes: Episodes per controller.
+        seed: Seeds the initial states, the env seeds and the bootstrap.
+        solver: Stepwise MPC solver.
+        jit: Compile the nominal MPC (its C code is the collection's, cached).
+        true_model: The plant's true model, where known: its MPC runs in the same
+            episodes, and its gain over the nominal MPC is reported as ``true_gain``.
+    """
+    if not (isinstance(n_episodes, (int, np.integer)) and n_episodes >= 1):
+        raise InvalidArgumentError(f"n_episodes must be an int >= 1, got {n_episodes!r}")
+    ss_x0, ss_env, ss_boot = seed.spawn(3)
+    x0s = np.random.default_rng(ss_x0).uniform(
+        task.array("x0_lb"), task.array("x0_ub"), size=(int(n_episodes), len(task.x0_lb))
+    )
+    env_seeds = [int(s) for s in ss_env.generate_state(int(n_episodes))]
+    nominal = MPC(model, task, solver=solver, jit=jit)
+    learnt = nominal if fit.null else MPC(CorrectedModel(model, fit, task), task, solver=solver, jit=False)
+    controllers = [nominal, learnt] + ([] if true_model is None else [MPC(true_model, task, solver=solver, jit=jit)])
+    cost = task.stage_cost_function(int(model.nx), int(model.nu))
+    J = np.empty((int(n_episodes), len(controllers)))
+    steps, n_term, from_x0 = 0, 0, 0
+    for i, (x0, s) in enumerate(zip(x0s, env_seeds, strict=True)):
+        for c, mpc in enumerate(controllers):
+            if c == 1 and fit.null:  # the same controller: the same episode
+                J[i, 1] = J[i, 0]
+                continue
+            J[i, c], n, term, ok = _episode(env, setter, mpc, x0, s, task, cost)
+            n_term += int(term)
+            if c == 0:
+                steps += n
+                from_x0 += int(ok)
+    idx = np.random.default_rng(ss_boot).integers(len(J), size=(N_BOOTSTRAP, len(J)))
+    gain, lo, hi = _paired_gain(J[:, 0], J[:, 1], idx)
+    true = None if true_model is None else _paired_gain(J[:, 0], J[:, 2], idx)
+    mean = J.mean(axis=0)
+    return PlantGain(
+        gain=gain,
+        ci_low=lo,
+        ci_high=hi,
+        n_episodes=int(n_episodes),
+        nominal_cost=float(mean[0]),
+        learnt_cost=float(mean[1]),
+        nominal_cost_per_step=float(J[:, 0].sum() / max(steps, 1)),
+        n_terminated=n_term,
+        from_x0=from_x0,
+        solver=SolverStats.merge([m.stats() for m in ({id(m): m for m in controllers}).values()]),
+        true_gain=None if true is None else true[0],
+        true_ci_low=None if true is None else true[1],
+        true_ci_high=None if true is None else true[2],
+    )

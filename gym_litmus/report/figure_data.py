@@ -1,0 +1,346 @@
+"""What the report's figures need beyond its numbers, computed once at the end of a check.
+
+:func:`build_figure_data` runs where :func:`gym_litmus.check` has everything at hand (the
+model, the recorded transitions, the identified disturbances, the kappa seeds) and keeps
+a small, JSON-friendly :class:`FigureData` in the report (``report.figures``), so that
+:mod:`gym_litmus.report.figures` can draw a report loaded back from JSON:
+
+- the closed loops of the first kappa scenarios (:data:`N_TRACES`), replayed by the
+  stepwise MPC from the same scenario seeds: nominal, oracle and, where something was
+  learnt, in the first (:data:`N_LEARNT_TRACES`) the MPC with the learnt correction;
+- a sample of the recorded transitions (at most :data:`MAX_POINTS`, drawn from an
+  explicit seed, and always including the transitions that set the box W and the
+  extreme residuals): ``[x_k, u_k]``, the identified ``w_k`` and the residual the
+  learnability test saw;
+- the names and units of the states and inputs (:mod:`gym_litmus.model.names`).
+
+The kappa histogram and its interval after each batch come from the report's own
+``knowledge.deltas`` and ``knowledge.history``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from gym_litmus.control.closed_loop import ClosedLoopRunner, sample_scenario
+from gym_litmus.control.mpc import MPC, SolverName
+from gym_litmus.data.trajectory import Transitions, output_residuals, state_residuals
+from gym_litmus.errors import DimensionMismatchError, LitmusError
+from gym_litmus.fit.correction import CorrectedModel, ResidualFit
+from gym_litmus.measure.identify import TAIL_FRACTION, Identification
+from gym_litmus.measure.knowledge import KnowledgeAdvantage
+from gym_litmus.measure.learnability import Learnability
+from gym_litmus.model.approx import SYMBOLIC_LOCK, ApproxModel, ControlTask
+from gym_litmus.model.disturbance import DisturbanceSet
+from gym_litmus.model.names import VariableNames, variable_names
+from gym_litmus.runtime.seeding import scenario_seed
+from gym_litmus.type_aliases import Array
+
+__all__ = [
+    "MAX_POINTS",
+    "N_LEARNT_TRACES",
+    "N_TRACES",
+    "ClosedLoopTrace",
+    "FigureData",
+    "TransitionSample",
+    "build_figure_data",
+]
+
+#: Most transitions kept in :class:`TransitionSample`.
+MAX_POINTS = 1000
+#: kappa scenarios whose closed loops are replayed.
+N_TRACES = 3
+#: Of those, how many also replay the MPC with the learnt correction: it runs on CasADi's
+#: virtual machine, 35-90 ms per cart-pole episode, against 15 ms for the compiled MPC.
+N_LEARNT_TRACES = 1
+#: Significant digits kept of sampled values and trajectories: 0.1 % of a value is
+#: below what a figure shows, and the JSON is half as long as with full doubles.
+DIGITS = 4
+
+Controller = Literal["nominal", "oracle", "learnt"]
+Rows = tuple[tuple[float, ...], ...]
+
+
+def _significant(a: Array, digits: int = DIGITS) -> Array:
+    """``a`` rounded to ``digits`` significant digits (the nearest doubles, so JSON writes them short)."""
+    a = np.asarray(a, dtype=float)
+    with np.errstate(divide="ignore"):
+        exponent = np.where(a == 0, 0, np.floor(np.log10(np.abs(a))))
+    k = (digits - 1 - exponent).astype(int)
+    up = np.where(k >= 0, 10.0 ** np.abs(k), 1.0)  # multiply then divide by an exact power of ten
+    down = np.where(k < 0, 10.0 ** np.abs(k), 1.0)
+    return np.round(a * up / down) * down / up
+
+
+def _rows(a: Array) -> Rows:
+    """A 2-D array as a tuple of row tuples, rounded to :data:`DIGITS` significant digits."""
+    return tuple(tuple(row) for row in _significant(a).tolist())
+
+
+@dataclass(frozen=True)
+class ClosedLoopTrace:
+    """One closed-loop episode of a kappa scenario, replayed by the stepwise MPC.
+
+    Attributes:
+        scenario: The kappa scenario (its seed is kappa's scenario seed of that index).
+        controller: ``"nominal"`` (plans with ``w = 0``), ``"oracle"`` (knows the future
+            ``w``) or ``"learnt"`` (plans with the learnt correction ``f + m_hat``, on the
+            same plant: the model with the scenario's ``w``).
+        x: The state before each step, ``n_steps`` rows of ``nx``.
+        u: The input applied at each step, ``n_steps`` rows of ``nu``.
+        cost: The episode's ``J``.
+    """
+
+    scenario: int
+    controller: Controller
+    x: Rows
+    u: Rows
+    cost: float
+
+
+@dataclass(frozen=True)
+class TransitionSample:
+    """A sample of the recorded transitions (not all of them: see ``n_total``).
+
+    At most :data:`MAX_POINTS` transitions, drawn uniformly without replacement from a
+    seed of the check, plus, always, those with the smallest and largest ``w_k`` and
+    residual of each component (they set the box W and the axes' range). Rows are in
+    recording order.
+
+    Attributes:
+        n_total: Transitions recorded; the sample has ``len(rows)`` of them.
+        rows: Position of each sampled transition in the recording.
+        episode: Its episode.
+        step: Its step within the episode.
+        z: ``[x_k, u_k]``.
+        w: The identified disturbance ``w_k`` (``nw`` values; none for ``nw = 0``).
+        r: The residual the learnability test saw (state or output, ``report.learnability.residuals``).
+    """
+
+    n_total: int
+    rows: tuple[int, ...]
+    episode: tuple[int, ...]
+    step: tuple[int, ...]
+    z: Rows
+    w: Rows
+    r: Rows
+
+    def __post_init__(self) -> None:
+        n = len(self.rows)
+        for name in ("episode", "step", "z", "w", "r"):
+            if len(getattr(self, name)) != n:
+                raise DimensionMismatchError(f"TransitionSample.{name} has {len(getattr(self, name))} rows, not {n}")
+
+
+@dataclass(frozen=True)
+class FigureData:
+    """What the figures and the readable report need beyond the report's numbers.
+
+    Small on purpose: the transitions are a sample (:class:`TransitionSample` says of
+    how many), the closed loops are :data:`N_TRACES` scenarios, and values are rounded to
+    :data:`DIGITS` significant digits.
+
+    Attributes:
+        names: Names and units of the states and inputs (:mod:`gym_litmus.model.names`).
+        residual_names: Name of each residual component (the states' for state
+            residuals, ``y0, y1, ...`` for output residuals).
+        disturbance_names: Name of each component of ``w``: the state's where ``w`` is
+            additive on that state alone, else ``w0, w1, ...``.
+        disturbance_units: Their units (the state's unit, or ``""``).
+        dt: The model's time step, seconds.
+        u_lb: The task's input lower bounds.
+        u_ub: The task's input upper bounds.
+        x_lb: The task's state lower bounds, if it has any (None for an infinite one).
+        x_ub: The task's state upper bounds, if it has any.
+        traces: The replayed closed loops, per scenario nominal and oracle, and (where a
+            correction was learnt) learnt in the first :data:`N_LEARNT_TRACES` scenarios.
+        traces_note: Why there are fewer traces than scenarios asked for (a replay that
+            failed; empty if none did).
+        transitions: The sample of recorded transitions.
+        w_tail_low: Per component of ``w``, the 0.1 % quantile of all identified ``w_k``
+            (the inner box that ``report.w_concentration.tail_widening`` compares W with).
+        w_tail_high: The 99.9 % quantile.
+    """
+
+    names: VariableNames
+    residual_names: tuple[str, ...]
+    disturbance_names: tuple[str, ...]
+    disturbance_units: tuple[str, ...]
+    dt: float
+    u_lb: tuple[float, ...]
+    u_ub: tuple[float, ...]
+    x_lb: tuple[float | None, ...] | None
+    x_ub: tuple[float | None, ...] | None
+    traces: tuple[ClosedLoopTrace, ...]
+    traces_note: str
+    transitions: TransitionSample
+    w_tail_low: tuple[float, ...]
+    w_tail_high: tuple[float, ...]
+
+    @property
+    def scenarios(self) -> tuple[int, ...]:
+        """The replayed scenarios, in order."""
+        return tuple(dict.fromkeys(t.scenario for t in self.traces))
+
+    def trace(self, scenario: int, controller: Controller) -> ClosedLoopTrace | None:
+        """The trace of ``controller`` in ``scenario``, if it was replayed."""
+        return next((t for t in self.traces if t.scenario == scenario and t.controller == controller), None)
+
+
+def _disturbance_names(E: Array | None, nw: int, names: VariableNames) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """Each ``w`` component named after the one state it is added to (where ``E`` says so), else ``w0, w1, ...``."""
+    out, units = [f"w{j}" for j in range(nw)], [""] * nw
+    if E is None or E.shape[1] != nw:
+        return tuple(out), tuple(units)
+    for j in range(nw):
+        rows = np.flatnonzero(E[:, j])
+        if len(rows) == 1 and E[rows[0], j] == 1.0 and np.count_nonzero(E[rows[0]]) == 1:
+            out[j], units[j] = f"w on {names.states[rows[0]]}", names.state_units[rows[0]]
+    return tuple(out), tuple(units)
+
+
+def _bounds(a: Array | None) -> tuple[float | None, ...] | None:
+    """Bounds for JSON: None for none at all, and for each infinite one (JSON has no infinity)."""
+    return None if a is None else tuple(float(v) if np.isfinite(v) else None for v in a)
+
+
+def _steps(episode: np.ndarray) -> np.ndarray:
+    """Each row's step within its episode (episodes are contiguous runs of rows)."""
+    n = len(episode)
+    new = np.r_[True, episode[1:] != episode[:-1]] if n else np.zeros(0, bool)
+    starts = np.maximum.accumulate(np.where(new, np.arange(n), 0))
+    return np.arange(n) - starts
+
+
+def _sample_rows(columns: list[Array], n: int, rng: np.random.Generator, max_points: int) -> np.ndarray:
+    """Sorted row indices: the extremes of each column of ``columns``, then uniform draws up to ``max_points``."""
+    if n <= max_points:
+        return np.arange(n)
+    keep: set[int] = set()
+    for c in columns:
+        for j in range(c.shape[1]):
+            keep.update((int(np.argmin(c[:, j])), int(np.argmax(c[:, j]))))
+    rest = np.setdiff1d(np.arange(n), np.fromiter(keep, int, len(keep)))
+    extra = rng.choice(rest, size=max(0, max_points - len(keep)), replace=False)
+    return np.sort(np.concatenate([np.fromiter(keep, int, len(keep)), extra]))
+
+
+def _replay(
+    model: ApproxModel,
+    task: ControlTask,
+    draws: DisturbanceSet,
+    knowledge: KnowledgeAdvantage,
+    correction: ResidualFit | None,
+    kappa_seed: np.random.SeedSequence,
+    runner: ClosedLoopRunner,
+    solver: SolverName,
+    n_traces: int,
+) -> tuple[list[ClosedLoopTrace], str]:
+    """The closed loops of kappa's first scenarios, and why some are missing (empty if none)."""
+    traces: list[ClosedLoopTrace] = []
+    try:
+        learnt = None
+        if correction is not None and not correction.null:
+            with SYMBOLIC_LOCK:  # built as the plant check builds it, so its SQP step is shared (compiled.py)
+                learnt = MPC(CorrectedModel(model, correction, task), task, solver=solver, jit=False)
+        for i in range(min(n_traces, knowledge.n_scenarios)):
+            x0, w = sample_scenario(scenario_seed(kappa_seed, i), task, draws)
+            runs: list[tuple[Controller, bool, MPC | None]] = [("nominal", False, None), ("oracle", True, None)]
+            if learnt is not None and i < N_LEARNT_TRACES:
+                runs.append(("learnt", False, learnt))
+            for name, oracle, mpc in runs:
+                X, U, J = runner.trajectory(x0, w, oracle, mpc)
+                traces.append(ClosedLoopTrace(i, name, _rows(X), _rows(U), J))
+    except LitmusError as exc:  # a figure must not cost the report: say what is missing and why
+        return traces, f"the replay of the closed loops stopped: {exc}"
+    return traces, ""
+
+
+def build_figure_data(
+    model: ApproxModel,
+    task: ControlTask,
+    draws: DisturbanceSet,
+    ident: Identification,
+    data: Transitions,
+    knowledge: KnowledgeAdvantage,
+    learn: Learnability,
+    correction: ResidualFit | None,
+    *,
+    kappa_seed: np.random.SeedSequence,
+    sample_seed: np.random.SeedSequence,
+    solver: SolverName = "compiled",
+    jit: bool = False,
+    max_points: int = MAX_POINTS,
+    n_traces: int = N_TRACES,
+) -> FigureData:
+    """The :class:`FigureData` of a finished check (see the module docstring).
+
+    Args:
+        model: The approximate model.
+        task: The control task.
+        draws: What the kappa loops drew ``w`` from (the box W, or its resampler).
+        ident: The identification, with the identified ``w_k`` (``ident.samples``).
+        data: The recorded transitions.
+        knowledge: kappa's result (how many scenarios ran).
+        learn: The learnability result (which residuals it used).
+        correction: The residual fit, if the check made one.
+        kappa_seed: kappa's root seed: scenario ``i`` replays from its ``i``-th child.
+        sample_seed: Seeds the sample of transitions.
+        solver: The stepwise MPC solver (the check's).
+        jit: Whether the MPC's QP data runs as compiled C (the check's).
+        max_points: Most transitions sampled.
+        n_traces: kappa scenarios to replay.
+
+    Returns:
+        The figure data. A replay that fails (a solver or non-finite error) does not
+        raise: the traces from there on are left out, and ``traces_note`` says why.
+    """
+    names = variable_names(model)
+    with SYMBOLIC_LOCK:
+        runner = ClosedLoopRunner(model, task, solver, jit)
+    fns = runner.fns
+    if learn.residuals == "output":
+        r = output_residuals(fns, data)
+        residual_names = tuple(f"y{i}" for i in range(r.shape[1]))
+    else:
+        r = state_residuals(fns, data)
+        residual_names = names.states
+    n = len(data)
+    w = ident.samples if ident.samples is not None else np.zeros((n, 0))
+    rows = _sample_rows([w, r], n, np.random.default_rng(sample_seed), max_points)
+    z = np.hstack([data.x, data.u])
+    if w.shape[1]:
+        tail_low, tail_high = np.quantile(w, [TAIL_FRACTION, 1 - TAIL_FRACTION], axis=0)
+    else:
+        tail_low = tail_high = np.zeros(0)
+    sample = TransitionSample(
+        n_total=n,
+        rows=tuple(int(i) for i in rows),
+        episode=tuple(int(e) for e in data.episode[rows]),
+        step=tuple(int(s) for s in _steps(data.episode)[rows]),
+        z=_rows(z[rows]),
+        w=_rows(w[rows]),
+        r=_rows(r[rows]),
+    )
+    traces, note = _replay(model, task, draws, knowledge, correction, kappa_seed, runner, solver, n_traces)
+    x_lb, x_ub = task.array("x_lb"), task.array("x_ub")
+    w_names, w_units = _disturbance_names(fns.disturbance_matrix, w.shape[1], names)
+    return FigureData(
+        names=names,
+        residual_names=residual_names,
+        disturbance_names=w_names,
+        disturbance_units=w_units,
+        dt=float(model.dt),
+        u_lb=tuple(float(v) for v in task.array("u_lb")),
+        u_ub=tuple(float(v) for v in task.array("u_ub")),
+        x_lb=_bounds(x_lb),
+        x_ub=_bounds(x_ub),
+        traces=tuple(traces),
+        traces_note=note,
+        transitions=sample,
+        w_tail_low=tuple(float(v) for v in tail_low),
+        w_tail_high=tuple(float(v) for v in tail_high),
+    )

@@ -1,0 +1,753 @@
+"""``Findings``: what the litmus test measured, and its verdict, as data (no views).
+
+:class:`~gym_litmus.report.litmus_report.LitmusReport` is this with its views (words,
+figures, HTML); everything that reads or writes a report's data works on ``Findings``.
+
+JSON format (:data:`SCHEMA_VERSION` ``"gym_litmus.report/1"``)
+    :meth:`Findings.to_json` writes strict JSON (RFC 8259): an object with
+    ``"schema"``, one member per field of the report (nested dataclasses as objects,
+    tuples as arrays) and ``"summary"``, the derived headline figures (verdict, kappa,
+    rho, ...) for readers that do not load the report. JSON has no infinity or NaN, so a
+    non-finite float is written as one of the strings ``"Infinity"``, ``"-Infinity"``
+    and ``"NaN"``. No float field ever holds a string, so this is unambiguous, and the
+    infinities round-trip exactly (``null`` is not used for them: it already means
+    ``None`` in the optional fields). No field may be NaN, so a report holding one is
+    written (as ``"NaN"``, still JSON) but refused on load.
+
+    :meth:`Findings.from_json` is strict too: it refuses the non-standard literals
+    ``NaN``/``Infinity``, an object with a key twice (which JSON parsers resolve each their
+    own way), nesting deeper than :data:`MAX_JSON_DEPTH`, and checks every field against the
+    dataclasses' type hints (see :meth:`Findings.from_dict`), raising
+    :class:`~gym_litmus.errors.ReportFormatError` with the path of the offending field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import itertools
+import json
+import math
+import re
+import types
+import typing
+from contextvars import ContextVar
+from dataclasses import dataclass, field
+from typing import Any, Literal, TypeVar, Union
+
+import pandas as pd
+
+from gym_litmus.control.mpc import SolverStats
+from gym_litmus.errors import ReportFormatError
+from gym_litmus.fit.calibration import CalibrationSummary
+from gym_litmus.fit.correction import ResidualFit
+from gym_litmus.measure.identify import BoxConcentration
+from gym_litmus.measure.knowledge import KnowledgeAdvantage
+from gym_litmus.measure.learnability import Learnability, ResidualColumn
+from gym_litmus.measure.preflight import ModelCheck
+from gym_litmus.measure.realisable import LearnableGain, PlantGain
+from gym_litmus.measure.sanity import Sanity
+from gym_litmus.model.disturbance import DisturbanceSet
+from gym_litmus.model.names import VariableNames
+from gym_litmus.report.figure_data import FigureData
+from gym_litmus.report.format import pct
+from gym_litmus.type_aliases import Verdict
+
+__all__ = ["Findings", "NON_FINITE_FIELDS", "SCHEMA_VERSION", "VERDICTS"]
+
+VERDICTS: tuple[Verdict, ...] = (
+    "model-based-sufficient",
+    "rl-unlikely-to-help",
+    "rl-recommended",
+    "model-based-sufficient-after-calibration",
+)
+
+#: The format :meth:`Findings.to_dict` writes and :meth:`Findings.from_dict` reads.
+#: Bump it whenever a field is added, removed, renamed or changes meaning.
+SCHEMA_VERSION = "gym_litmus.report/1"
+
+#: The fields that may hold an infinity, as ``(dataclass, field name)`` (for a tuple, each
+#: element); every other float of a report must be finite, and none may be NaN (nothing
+#: in the litmus test leaves one undefined). Standard errors and normal intervals are
+#: infinite from fewer than two scenarios or episodes; a t-statistic is infinite for a
+#: residual whose batch means do not vary; a tail widening is infinite where the inner
+#: quantile box has zero width.
+NON_FINITE_FIELDS: frozenset[tuple[type, str]] = frozenset(
+    {
+        (KnowledgeAdvantage, "stderr"),
+        (KnowledgeAdvantage, "ci_low"),
+        (KnowledgeAdvantage, "ci_high"),
+        (LearnableGain, "ci_low"),
+        (LearnableGain, "ci_high"),
+        (PlantGain, "ci_low"),
+        (PlantGain, "ci_high"),
+        (PlantGain, "true_ci_low"),
+        (PlantGain, "true_ci_high"),
+        (ResidualColumn, "t_stat"),
+        (BoxConcentration, "tail_widening"),
+        (CalibrationSummary, "stderrs"),
+    }
+)
+
+_R = TypeVar("_R", bound="Findings")
+
+#: The class :meth:`Findings.from_dict` is building: its nested reports are of it too.
+_REPORT_CLASS: ContextVar[type] = ContextVar("report_class")
+
+# JSON has no literal for these; strings are unambiguous because no float field holds one.
+_INFINITY, _NEG_INFINITY, _NAN = "Infinity", "-Infinity", "NaN"
+_FROM_STRING = {_INFINITY: math.inf, _NEG_INFINITY: -math.inf}
+# The members of the serialised report that are not dataclass fields.
+_SCHEMA_KEY, _SUMMARY_KEY = "schema", "summary"
+
+
+def _to_json_value(value: Any) -> Any:
+    """``value`` with tuples as lists and non-finite floats as their strings, ready for strict JSON."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return _NAN if math.isnan(value) else (_INFINITY if value > 0 else _NEG_INFINITY)
+    if isinstance(value, dict):
+        return {k: _to_json_value(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_to_json_value(v) for v in value]
+    return value
+
+
+# An indented JSON array holding only numbers (and null, true, false). The newline after
+# "[" is what indentation writes and what no JSON string holds, so no string is touched.
+_NUMBER_ARRAY = re.compile(r"\[\n[ \t\n\-+.,0-9eEnulltruefas]*\]")
+
+
+def _one_line(match: re.Match[str]) -> str:
+    return "[" + ", ".join(item.strip() for item in match.group(0)[1:-1].split(",")) + "]"
+
+
+def _pct(value: float) -> str:
+    """A fraction as a percentage, as the printed report writes it (``0 %``, never ``-0.0 %``)."""
+    return pct(value)
+
+
+def _fail(path: str, message: str) -> ReportFormatError:
+    return ReportFormatError(f"{path or 'report'}: {message}")
+
+
+def _show(value: Any) -> str:
+    """``repr(value)``, cut short: an error message should not print a 10,000-element list."""
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def _join(path: str, name: str) -> str:
+    return f"{path}.{name}" if path else name
+
+
+@functools.cache
+def _field_types(cls: type) -> tuple[tuple[str, Any, bool], ...]:
+    """Per init field of dataclass ``cls``: its name, resolved type hint, and whether it may be infinite."""
+    # the modules use ``from __future__ import annotations``: the hints are strings until resolved
+    hints = typing.get_type_hints(cls)
+    return tuple((f.name, hints[f.name], (cls, f.name) in NON_FINITE_FIELDS) for f in dataclasses.fields(cls) if f.init)
+
+
+def _load_float(value: Any, path: str, infinite_ok: bool) -> float:
+    if isinstance(value, str) and infinite_ok and value in _FROM_STRING:
+        return _FROM_STRING[value]
+    # bool is an int in Python, but true is no number in a report
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        try:
+            out = float(value)
+        except OverflowError:  # an int beyond the float range would not round-trip
+            out = math.nan
+        if math.isfinite(out) or (infinite_ok and not math.isnan(out)):
+            return out
+    if infinite_ok:
+        raise _fail(path, f"expected a number, {_INFINITY!r} or {_NEG_INFINITY!r}, got {_show(value)}")
+    raise _fail(path, f"expected a finite number, got {_show(value)}")
+
+
+def _load(tp: Any, value: Any, path: str, infinite_ok: bool = False) -> Any:
+    """``value`` (parsed JSON) checked against type hint ``tp`` and turned into it.
+
+    Raises:
+        ReportFormatError: ``value`` does not fit ``tp``; the message starts with ``path``.
+    """
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if tp is Any:
+        return value
+    if tp is Findings:  # a nested report (``calibrated``) is of the class being loaded
+        tp = _REPORT_CLASS.get()
+    if dataclasses.is_dataclass(tp):
+        return _load_dataclass(typing.cast(type, tp), value, path)
+    if origin in (Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        options = [a for a in args if a is not type(None)]
+        if len(options) == 1:
+            return _load(options[0], value, path, infinite_ok)
+        for option in options:  # no field has such a union yet; the first that fits wins
+            try:
+                return _load(option, value, path, infinite_ok)
+            except ReportFormatError:
+                pass
+        raise _fail(path, f"expected {tp}, got {_show(value)}")
+    if origin is Literal:
+        if isinstance(value, str) and value in args:
+            return value
+        raise _fail(path, f"expected one of {', '.join(map(repr, args))}, got {_show(value)}")
+    if tp is float:
+        return _load_float(value, path, infinite_ok)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise _fail(path, f"expected true or false, got {_show(value)}")
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise _fail(path, f"expected an integer, got {_show(value)}")
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise _fail(path, f"expected a string, got {_show(value)}")
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise _fail(path, f"expected an array, got {_show(value)}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            kinds = (args[0],) * len(value)
+        elif len(args) != len(value):
+            raise _fail(path, f"expected an array of {len(args)} elements, got {len(value)}")
+        else:
+            kinds = args
+        return tuple(
+            _load(k, v, f"{path}[{i}]", infinite_ok) for i, (k, v) in enumerate(zip(kinds, value, strict=True))
+        )
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise _fail(path, f"expected an object, got {_show(value)}")
+        key_type, value_type = args
+        return {
+            _load(key_type, k, path, infinite_ok): _load(value_type, v, _join(path, str(k)), infinite_ok)
+            for k, v in value.items()
+        }
+    raise ReportFormatError(f"{path}: no loader for the type hint {tp!r}")  # a field of a type added without one
+
+
+def _load_dataclass(cls: type, value: Any, path: str, extra: frozenset[str] = frozenset()) -> Any:
+    """An instance of dataclass ``cls`` from a dict with exactly its init fields (plus ``extra``, ignored)."""
+    if not isinstance(value, dict):
+        raise _fail(path, f"expected an object ({cls.__name__}), got {_show(value)}")
+    fields = _field_types(cls)
+    names = [name for name, _, _ in fields]  # a list: the first missing one is reported in field order
+    unknown = [k for k in value if k not in names and k not in extra]
+    if unknown:
+        raise _fail(_join(path, str(unknown[0])), f"unknown field of {cls.__name__}")
+    missing = [name for name in names if name not in value]
+    if missing:
+        raise _fail(_join(path, missing[0]), f"missing field of {cls.__name__}")
+    kwargs = {name: _load(tp, value[name], _join(path, name), infinite_ok) for name, tp, infinite_ok in fields}
+    try:
+        return cls(**kwargs)
+    except (ValueError, TypeError) as exc:  # the dataclass's own checks (DisturbanceSet: lower <= upper)
+        raise _fail(path, str(exc)) from exc
+
+
+def _check_lengths(report: Findings) -> None:
+    """Tuples that describe the same components have the lengths the report's dimensions imply."""
+    nw = len(report.W.lower)
+    need: list[tuple[str, int, tuple[int, ...]]] = []
+    if report.w_concentration is not None:
+        c = report.w_concentration
+        need += [
+            ("w_concentration.n_at_lower", len(c.n_at_lower), (nw,)),
+            ("w_concentration.n_at_upper", len(c.n_at_upper), (nw,)),
+            ("w_concentration.tail_widening", len(c.tail_widening), (nw,)),
+            ("w_concentration.std", len(c.std), (0, nw)),
+        ]
+    if report.model_check is not None:
+        m = report.model_check
+        need += [
+            ("model_check.nw", m.nw, (nw,)),
+            ("model_check.prediction_rms", len(m.prediction_rms), (m.nx,)),
+            ("model_check.step_rms", len(m.step_rms), (m.nx,)),
+        ]
+    if report.correction is not None:
+        fit = report.correction
+        nz = fit.nx + fit.nu
+        # the features of correction._features: 1, z, the products z_i z_j (i <= j), one bump per centre
+        n_features = 1 + nz + nz * (nz + 1) // 2 + len(fit.centres)
+        need += [
+            ("correction.z_mean", len(fit.z_mean), (nz,)),
+            ("correction.z_scale", len(fit.z_scale), (nz,)),
+            *((f"correction.centres[{i}]", len(c), (nz,)) for i, c in enumerate(fit.centres)),
+            ("correction.coef", len(fit.coef), (n_features,)),
+            *((f"correction.coef[{i}]", len(row), (fit.nx,)) for i, row in enumerate(fit.coef)),
+            ("correction.cv_r2", len(fit.cv_r2), (fit.nx,)),
+            ("correction.residual_std", len(fit.residual_std), (fit.nx,)),
+            ("correction.leftover_std", len(fit.leftover_std), (fit.nx,)),
+            ("correction.lag1", len(fit.lag1), (0, fit.nx)),
+        ]
+    need += [(f"learnability.columns[{i}].index", c.index, (i,)) for i, c in enumerate(report.learnability.columns)]
+    for path, got, allowed in need:
+        if got not in allowed:
+            raise _fail(path, f"expected {' or '.join(map(str, allowed))} (a length or index), got {got}")
+
+
+#: Deepest nesting of arrays and objects :meth:`Findings.from_json` reads. A report
+#: nests about 6 deep; the limit stays far below Python's recursion limit, which the JSON
+#: parser and the checks of the parsed value would otherwise run into.
+MAX_JSON_DEPTH = 32
+#: A JSON string literal (escapes included), skipped when measuring the nesting. An
+#: unterminated one runs to the end of the text: every match succeeds at its first try, so
+#: the scan stays linear on any text.
+_JSON_STRING = re.compile(r'"(?:[^"\\]|\\.?)*"?', re.DOTALL)
+_NOT_BRACKET = re.compile(r"[^\[\]{}]+")
+
+
+def _json_depth(text: str) -> int:
+    """How deep the arrays and objects of JSON ``text`` nest, brackets inside strings aside.
+
+    Linear in the text and without recursion, so it runs before the parser sees a
+    100,000-deep nesting. On text that is not JSON the count may be off; the parser then
+    refuses it anyway.
+    """
+    brackets = _NOT_BRACKET.sub("", _JSON_STRING.sub("", text))
+    return max(itertools.accumulate(1 if c in "[{" else -1 for c in brackets), default=0)
+
+
+class _Constant:
+    """What ``from_json`` parses ``NaN``, ``Infinity`` and ``-Infinity`` to, so that the error names the field."""
+
+    __slots__ = ("literal",)
+
+    def __init__(self, literal: str) -> None:
+        self.literal = literal
+
+
+class _DuplicateKeys(dict[str, Any]):
+    """What ``from_json`` parses an object with a repeated key to, so that the error names the object."""
+
+    def __init__(self, pairs: list[tuple[str, Any]], key: str) -> None:
+        super().__init__(pairs)
+        self.key = key
+
+
+def _object(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """``object_pairs_hook`` of ``from_json``: a dict, marked where a key comes twice."""
+    seen: set[str] = set()
+    for key, _ in pairs:
+        if key in seen:
+            return _DuplicateKeys(pairs, key)
+        seen.add(key)
+    return dict(pairs)
+
+
+def _find_constant(value: Any, path: str) -> tuple[str, str] | None:
+    """The path of the first non-JSON literal or repeated key in parsed ``value``, and what is wrong there."""
+    if isinstance(value, _Constant):
+        return path, (
+            f"{value.literal} is not JSON (strict parsers reject it); a report writes non-finite numbers as the "
+            f"strings {_INFINITY!r}, {_NEG_INFINITY!r} and {_NAN!r}"
+        )
+    if isinstance(value, _DuplicateKeys):
+        return path, (
+            f"duplicate key {value.key!r}: an object may hold each key once (JSON parsers disagree on which "
+            "value wins; a report never writes one twice)"
+        )
+    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
+    for key, item in items:
+        found = _find_constant(item, _join(path, key) if isinstance(key, str) else f"{path}[{key}]")
+        if found is not None:
+            return found
+    return None
+
+
+@dataclass(frozen=True)
+class Findings:
+    """Everything the litmus test measured, and the verdict it implies.
+
+    Attributes:
+        knowledge: Part 1, the knowledge advantage kappa with its interval and history.
+        learnability: Part 2, rho with its permutation null, and the bias finding.
+        W: The identified disturbance set.
+        w_center: How its centre was chosen (``"identified"`` or ``"zero"``).
+        max_containment_violation: Largest distance of a measured ``w`` outside W.
+        n_trajectories: Measured trajectories used.
+        n_samples: Measured transitions used.
+        initial_states_from_x0: Whether collected episodes started from X0 draws.
+        collection_solver: MPC solver stats of the data-collection policy.
+        kappa_threshold: kappa below which model-based control is judged sufficient.
+        timings: Wall seconds per phase (left out of equality: the same seed gives an
+            equal report).
+        seed: The root seed.
+        versions: Package versions.
+        env_id: The env's registered id, if any.
+        jit: Whether the MPC's QP data ran as compiled C (:mod:`gym_litmus.control.jit`).
+        model_check: The pre-flight :class:`~gym_litmus.measure.preflight.ModelCheck`.
+        sanity: Sanity figures of the data, W and the kappa loops
+            (:class:`~gym_litmus.measure.sanity.Sanity`).
+        reset_method: How episodes were started in X0 (:data:`~gym_litmus.data.reset.RESET_METHODS`).
+        w_quantile: Tail fraction trimmed from W (0: the paper's smallest box).
+        w_conformance: Fraction of the measured transitions whose disturbance lies in W.
+        w_concentration: How few transitions set each bound of the box
+            (:class:`~gym_litmus.measure.identify.BoxConcentration`).
+        w_sampling: How the kappa loops drew w (:mod:`gym_litmus.model.sampling`).
+        irreducible_sampling: How the kappa_irreducible loops drew what the fit leaves.
+        correction: The residual fit ``m_hat(x, u)`` (:mod:`gym_litmus.fit.correction`).
+        learnable: ``kappa_learnable``: the learnt correction's gain on the model.
+        irreducible: ``kappa_irreducible``: the paper's kappa on what the fit leaves.
+        plant: The learnt correction's gain on the real env (the plant check).
+        figures: What the figures need beyond the numbers (a sample of the data, the
+            replayed closed loops, the names of states and inputs;
+            :class:`~gym_litmus.report.figure_data.FigureData`); left out of equality, so that
+            reports stay comparable.
+        calibration: The parameters ``check(..., calibrate=True)`` fitted
+            (:class:`~gym_litmus.fit.calibration.CalibrationSummary`).
+        calibrated: The whole test again on the calibrated model, on the same data and
+            seeds; the verdict follows it.
+        model_source: ``"given"``, or how the model was identified when ``check()`` got
+            none (``"identified: linear least squares ..."``, :func:`gym_litmus.fit_model`).
+        collection_mode: How the collected episodes ran: ``"lockstep"``, or ``"sequential: <why>"``
+            (:attr:`gym_litmus.data.collect.CollectionSummary.mode`; the recording is the same
+            either way, so it is left out of equality).
+    """
+
+    knowledge: KnowledgeAdvantage
+    learnability: Learnability
+    W: DisturbanceSet
+    w_center: str
+    max_containment_violation: float
+    n_trajectories: int
+    n_samples: int
+    initial_states_from_x0: bool
+    collection_solver: SolverStats
+    kappa_threshold: float
+    timings: dict[str, float] = field(compare=False)
+    seed: int
+    versions: dict[str, str]
+    env_id: str | None = None
+    jit: bool = False
+    model_check: ModelCheck | None = None
+    sanity: Sanity | None = None
+    reset_method: str | None = None
+    w_quantile: float = 0.0
+    w_conformance: float = 1.0
+    w_concentration: BoxConcentration | None = None
+    w_sampling: str = "uniform"
+    irreducible_sampling: str = "empirical"
+    correction: ResidualFit | None = None
+    learnable: LearnableGain | None = None
+    irreducible: KnowledgeAdvantage | None = None
+    plant: PlantGain | None = None
+    figures: FigureData | None = field(default=None, compare=False)
+    calibration: CalibrationSummary | None = None
+    calibrated: Findings | None = None
+    model_source: str = "given"
+    collection_mode: str | None = field(default=None, compare=False)
+
+    # --- headline numbers ---------------------------------------------------------
+    @property
+    def kappa(self) -> float:
+        return self.knowledge.kappa
+
+    @property
+    def kappa_ci(self) -> tuple[float, float]:
+        return (self.knowledge.ci_low, self.knowledge.ci_high)
+
+    @property
+    def rho(self) -> float:
+        return self.learnability.rho
+
+    @property
+    def rho_null(self) -> float:
+        return self.learnability.rho_null
+
+    @property
+    def bias_detected(self) -> bool:
+        return self.learnability.bias_detected
+
+    @property
+    def warnings(self) -> tuple[str, ...]:
+        """Every doubt the pre-flight and the sanity checks raised, in words."""
+        out: tuple[str, ...] = ()
+        if self.model_check is not None:
+            out += self.model_check.warnings
+        if self.sanity is not None:
+            out += self.sanity.warnings
+        return out
+
+    @property
+    def n_scenarios(self) -> int:
+        return self.knowledge.n_scenarios
+
+    @property
+    def paper_verdict(self) -> Verdict:
+        """The paper's verdict: ``"model-based-sufficient"`` when kappa < kappa_threshold;
+        otherwise ``"rl-recommended"`` if the uncertainty is learnable (rho or a bias),
+        else ``"rl-unlikely-to-help"``."""
+        if self.kappa < self.kappa_threshold:
+            return "model-based-sufficient"
+        return "rl-recommended" if self.learnability.learnable else "rl-unlikely-to-help"
+
+    @property
+    def kappa_learnable(self) -> float | None:
+        """What a correction learnt from the data gains, on the model (None without the split)."""
+        return None if self.learnable is None else self.learnable.kappa
+
+    @property
+    def kappa_irreducible(self) -> float | None:
+        """The paper's kappa on what the learnt correction leaves (None without the split)."""
+        return None if self.irreducible is None else self.irreducible.kappa
+
+    @property
+    def plant_gain(self) -> float | None:
+        """The learnt correction's gain measured on the real env (None without the plant check)."""
+        return None if self.plant is None else self.plant.gain
+
+    @property
+    def realisable_gain(self) -> float | None:
+        """What learning could realise: the plant gain where measured, else ``kappa_learnable``."""
+        return self.plant_gain if self.plant is not None else self.kappa_learnable
+
+    @property
+    def verdict(self) -> Verdict:
+        """What to do, from what a learner could realise (the paper's verdict without the split).
+
+        ``"rl-recommended"`` when the realisable gain (the plant gain, else
+        ``kappa_learnable``) reaches ``kappa_threshold``: learning from (x, u) pays.
+        Otherwise ``"rl-unlikely-to-help"`` when ``kappa_irreducible`` does: knowing
+        the future would pay, but what is left after learning cannot be learnt. Otherwise
+        ``"model-based-sufficient"``.
+
+        With a calibration (``check(..., calibrate=True)``) the test on the calibrated
+        model decides; when it says ``"model-based-sufficient"`` and the model as given
+        did not, the verdict is ``"model-based-sufficient-after-calibration"``: fit the
+        parameters (``report.calibration``) and use MPC. ``passed`` stays False then.
+        """
+        if self.calibrated is not None:
+            # the calibrated model explains the same data better, so its test decides
+            after = self.calibrated.verdict
+            if after == "model-based-sufficient" and self.uncalibrated_verdict != "model-based-sufficient":
+                return "model-based-sufficient-after-calibration"
+            return after
+        return self.uncalibrated_verdict
+
+    @property
+    def uncalibrated_verdict(self) -> Verdict:
+        """The verdict on the model as given (without ``check(..., calibrate=True)``'s second test)."""
+        realisable = self.realisable_gain
+        if realisable is None or self.irreducible is None:
+            return self.paper_verdict
+        if realisable >= self.kappa_threshold:
+            return "rl-recommended"
+        if self.irreducible.kappa >= self.kappa_threshold:
+            return "rl-unlikely-to-help"
+        return "model-based-sufficient"
+
+    @property
+    def explanation(self) -> str:
+        """One plain sentence on which figure the verdict follows, and why."""
+        if self.calibration is not None and self.calibrated is not None:
+            fitted = self.calibration.describe()
+            if self.verdict == "model-based-sufficient-after-calibration":
+                return (
+                    f"Model-based control is sufficient after calibration: fit {fitted} and use MPC. The model as "
+                    f"given left a gap ({self.uncalibrated_verdict}); with these parameters it does not. "
+                    + self.calibrated.explanation
+                )
+            moved = f"kappa went from {_pct(self.kappa)} to {_pct(self.calibrated.kappa)}"
+            before, after = self.realisable_gain, self.calibrated.realisable_gain
+            if before is not None and after is not None:
+                moved = f"what learning can realise went from {_pct(before)} to {_pct(after)}, " + moved
+            return (
+                f"The test was repeated with calibrated parameters ({fitted}): {moved}. " + self.calibrated.explanation
+            )
+        if self.realisable_gain is None:
+            return (
+                f"An MPC that knew every future disturbance would cut the cost by {_pct(self.kappa)} (the paper's "
+                "kappa); the verdict is the paper's."
+            )
+        where = "on the real env" if self.plant is not None else "on the model"
+        learnt = f"a correction learnt from the recorded data cuts the cost by {_pct(self.realisable_gain)} {where}" + (
+            f" (95 % CI {_pct(self.plant.ci_low)} to {_pct(self.plant.ci_high)})" if self.plant is not None else ""
+        )
+        paper = f"the paper's kappa, which prices perfect knowledge of i.i.d. draws from W, is {_pct(self.kappa)}"
+        if self.paper_verdict != self.verdict:
+            return (
+                f"The verdict follows what learning can realise: {learnt}, while {paper}; believe the measured "
+                "figure, because W's draws need not resemble the plant's own uncertainty."
+            )
+        return f"The paper's kappa and what learning can realise agree: {learnt}, and {paper}."
+
+    @property
+    def passed(self) -> bool:
+        """True only for ``"rl-recommended"``: training an RL agent is worth it."""
+        return self.verdict == "rl-recommended"
+
+    # --- serialisation ------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """A dict ready for strict JSON: the format described in the module docstring.
+
+        ``"schema"`` is :data:`SCHEMA_VERSION`; then every field, nested dataclasses as
+        dicts, tuples as lists, and non-finite floats as the strings ``"Infinity"``,
+        ``"-Infinity"`` or ``"NaN"``; then ``"summary"``, the derived headline figures
+        (the verdict, kappa, rho, ...), which :meth:`from_dict` does not read.
+        """
+        summary = {
+            "verdict": self.verdict,
+            "passed": self.passed,
+            "kappa": self.kappa,
+            "rho": self.rho,
+            "rho_null": self.rho_null,
+            "bias_detected": self.bias_detected,
+            "paper_verdict": self.paper_verdict,
+            "kappa_learnable": self.kappa_learnable,
+            "kappa_irreducible": self.kappa_irreducible,
+            "plant_gain": self.plant_gain,
+            "explanation": self.explanation,
+            "warnings": list(self.warnings),
+        }
+        # asdict recurses into the nested dataclasses and copies, so nothing is shared with self
+        body = dataclasses.asdict(self)
+        return _to_json_value({_SCHEMA_KEY: SCHEMA_VERSION, **body, _SUMMARY_KEY: summary})
+
+    def to_json(self, **kwargs: Any) -> str:
+        """Strict JSON text (no ``NaN``/``Infinity`` literals); ``kwargs`` go to :func:`json.dumps`.
+
+        ``indent=2`` is the default, with each array of numbers on one line;
+        ``allow_nan`` is always False (:meth:`to_dict` has already written the
+        non-finite floats as strings).
+        """
+        kwargs.setdefault("indent", 2)
+        kwargs["allow_nan"] = False
+        text = json.dumps(self.to_dict(), **kwargs)
+        # an indented array of numbers takes a line per number: the figures' samples would fill 20,000 lines
+        return text if kwargs["indent"] is None else _NUMBER_ARRAY.sub(_one_line, text)
+
+    @classmethod
+    def from_dict(cls: type[_R], d: dict[str, Any]) -> _R:
+        """Inverse of :meth:`to_dict`, checking every field.
+
+        ``d["schema"]`` must be :data:`SCHEMA_VERSION`. Reports written before the schema
+        existed carry none and are refused rather than guessed at: they may hold the
+        non-JSON literal ``Infinity`` and lack fields added since; run the check again.
+
+        Every field of the report and of its nested dataclasses must be present, and no
+        other (``"summary"`` aside: it is derived from the rest, so it is ignored rather
+        than trusted; the rules that derive it may change between versions of the same
+        schema). Each value must fit the field's type hint: a bool is not an int, an int
+        is a float; tuples are lists. Floats must be finite, except that the fields in
+        :data:`NON_FINITE_FIELDS` may be infinite (written ``"Infinity"`` or
+        ``"-Infinity"``, or given as a float); NaN is refused everywhere. ``W`` needs
+        ``lower <= upper`` of equal length, and the tuples that describe the same
+        components (of ``w``, of the state) need matching lengths.
+
+        Raises:
+            ReportFormatError: ``d`` is not such a report; the message starts with the
+                path of the field, e.g. ``knowledge.kappa: expected a finite number, got 'high'``.
+        """
+        if not isinstance(d, dict):
+            raise _fail("", f"expected an object, got {_show(d)}")
+        schema = d.get(_SCHEMA_KEY)
+        if schema is None:
+            raise _fail(
+                _SCHEMA_KEY,
+                f"missing; expected {SCHEMA_VERSION!r} (a report written before gym_litmus wrote a schema is not "
+                "read: run the check again)",
+            )
+        if schema != SCHEMA_VERSION:
+            raise _fail(_SCHEMA_KEY, f"expected {SCHEMA_VERSION!r}, got {_show(schema)}")
+        summary = d.get(_SUMMARY_KEY)
+        if summary is not None and not isinstance(summary, dict):
+            raise _fail(_SUMMARY_KEY, f"expected an object, got {_show(summary)}")
+        token = _REPORT_CLASS.set(cls)
+        try:
+            report = _load_dataclass(cls, d, "", extra=frozenset({_SCHEMA_KEY, _SUMMARY_KEY}))
+        finally:
+            _REPORT_CLASS.reset(token)
+        _check_lengths(report)
+        return typing.cast(_R, report)
+
+    @classmethod
+    def from_json(cls: type[_R], text: str | bytes) -> _R:
+        """Inverse of :meth:`to_json`: strict JSON, checked as :meth:`from_dict` does.
+
+        Raises:
+            ReportFormatError: ``text`` is not JSON, holds a ``NaN`` or ``Infinity``
+                literal or an object with a key twice (named by the path of its field),
+                nests arrays and objects deeper than :data:`MAX_JSON_DEPTH`, or is not a
+                valid report.
+        """
+        try:
+            if isinstance(text, (bytes, bytearray)):  # as json.loads decodes bytes
+                raw = bytes(text)
+                text = raw.decode(json.detect_encoding(raw), "surrogatepass")
+            depth = _json_depth(text) if isinstance(text, str) else 0
+        except ValueError as exc:  # UnicodeDecodeError
+            raise ReportFormatError(f"not JSON: {exc}") from exc
+        if depth > MAX_JSON_DEPTH:
+            raise ReportFormatError(
+                f"not a report: arrays and objects nested {depth} deep; a report nests at most {MAX_JSON_DEPTH} deep"
+            )
+        try:
+            parsed = json.loads(text, parse_constant=_Constant, object_pairs_hook=_object)
+            found = _find_constant(parsed, "")
+        except RecursionError as exc:  # a nesting the depth count missed: refused, typed, not a crash
+            raise ReportFormatError(
+                f"not a report: arrays and objects nested too deep to read (a report nests at most {MAX_JSON_DEPTH} "
+                "deep)"
+            ) from exc
+        except ValueError as exc:  # json.JSONDecodeError
+            raise ReportFormatError(f"not JSON: {exc}") from exc
+        if found is not None:
+            raise _fail(*found)
+        return cls.from_dict(parsed)
+
+    def to_frame(self) -> pd.DataFrame:
+        """One row of headline figures; ``pd.concat`` several reports into a table."""
+        k, lr = self.knowledge, self.learnability
+        return pd.DataFrame(
+            [
+                {
+                    "env_id": self.env_id,
+                    "verdict": self.verdict,
+                    "passed": self.passed,
+                    "paper_verdict": self.paper_verdict,
+                    "kappa": k.kappa,
+                    "kappa_learnable": self.kappa_learnable,
+                    "kappa_irreducible": self.kappa_irreducible,
+                    "plant_gain": self.plant_gain,
+                    "kappa_ci_low": k.ci_low,
+                    "kappa_ci_high": k.ci_high,
+                    "kappa_converged": k.converged,
+                    "n_scenarios": k.n_scenarios,
+                    "n_negative_delta": k.n_negative,
+                    "nominal_cost": k.nominal_cost,
+                    "oracle_cost": k.oracle_cost,
+                    "rho": lr.rho,
+                    "rho_null": lr.rho_null,
+                    "rho_p_value": lr.p_value,
+                    "naive_rho": lr.naive_rho,
+                    "bias_detected": lr.bias_detected,
+                    "n_trajectories": self.n_trajectories,
+                    "n_samples": self.n_samples,
+                    "solver_failures": k.solver.n_failed,
+                    "median_solve_ms": k.solver.median_solve_ms,
+                    "jit": self.jit,
+                    "residuals": lr.residuals,
+                    "reset_method": self.reset_method,
+                    "w_quantile": self.w_quantile,
+                    "w_conformance": self.w_conformance,
+                    "n_warnings": len(self.warnings),
+                    "seconds": self.timings["total"],
+                    "seed": self.seed,
+                }
+            ]
+        )
+
+    # --- in words, in figures, in HTML ----------------------------------------------
+    @property
+    def names(self) -> VariableNames:
+        """What to call the states and inputs, with their units (the model's, else ``x0, ...``, ``u0, ...``)."""
+        if self.figures is not None:
+            return self.figures.names
+        nx = self.model_check.nx if self.model_check is not None else len(self.learnability.columns)
+        nu = self.model_check.nu if self.model_check is not None else 0
+        return VariableNames.default(nx, nu)

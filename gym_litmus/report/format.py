@@ -1,0 +1,29 @@
+"""Numbers as the report prints them: significant digits, fixed decimals, percentages."""
+
+from __future__ import annotations
+
+import math
+
+__all__ = ["fixed", "fmt", "pct"]
+
+
+def fmt(value: float, digits: int = 3) -> str:
+    """``value`` in ``digits`` significant digits; ``0`` (no sign) when it rounds to zero."""
+    if not math.isfinite(value):
+        return "infinite" if value > 0 else ("minus infinite" if value < 0 else "undefined")
+    text = f"{value:.{digits}g}"
+    return "0" if float(text) == 0 else text
+
+
+def fixed(value: float, decimals: int = 2) -> str:
+    """``value`` with ``decimals`` decimals; ``0.00`` (no sign) when it rounds to zero."""
+    text = f"{value:.{decimals}f}"
+    return text.lstrip("-") if float(text) == 0 else text
+
+
+def pct(value: float, digits: int = 1) -> str:
+    """A fraction as a percentage with ``digits`` decimals (``0 %`` when it rounds to zero)."""
+    if not math.isfinite(value):
+        return fmt(value)
+    text = f"{100 * value:.{digits}f}"
+    return "0 %" if float(text) == 0 else f"{text} %"

@@ -1,0 +1,74 @@
+"""Progress bars that stay silent when nobody is watching, and one-line announcements beside them.
+
+A bar is shown when ``enabled`` is True, or when it is None and stderr is a terminal.
+:func:`announce` writes a line (the one-time C compile of :mod:`gym_litmus.control.jit`) where
+a bar would be shown: inside :func:`progress_scope` by that scope's setting, elsewhere
+when stderr is a terminal; not where logging already shows gym_litmus's INFO messages
+(the CLI). It writes through ``tqdm.write``, so a running bar is not torn.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import contextvars
+import logging
+import sys
+from collections.abc import Iterator
+from typing import Any
+
+__all__ = ["announce", "progress_bar", "progress_scope", "showing"]
+
+# What the innermost progress_scope said: None outside any scope (then: a terminal decides).
+_SCOPE: contextvars.ContextVar[bool | None] = contextvars.ContextVar("gym_litmus_progress", default=None)
+
+
+def showing(enabled: bool | None) -> bool:
+    """Whether bars (and announcements) are shown: ``enabled``, or for None whether stderr is a terminal."""
+    if enabled is None:
+        stream = sys.stderr
+        return bool(stream is not None and hasattr(stream, "isatty") and stream.isatty())
+    return bool(enabled)
+
+
+def progress_bar(total: int | None, desc: str, enabled: bool | None, **kwargs: Any) -> Any:
+    """A tqdm bar. ``enabled=None`` shows it only on a terminal; False never.
+
+    Args:
+        total: The count at which the bar is full, or None for a bar that counts without a
+            total (for work whose end is not known in advance, like kappa's convergence).
+        desc: The bar's label.
+        enabled: True, False, or None (on a terminal).
+        **kwargs: Passed to ``tqdm`` (``unit=...``).
+    """
+    from tqdm.auto import tqdm
+
+    return tqdm(
+        total=total,
+        desc=desc,
+        leave=False,
+        disable=True if enabled is False else (None if enabled is None else False),
+        **kwargs,
+    )
+
+
+@contextlib.contextmanager
+def progress_scope(enabled: bool | None) -> Iterator[None]:
+    """Within the block, :func:`announce` follows ``enabled`` (as the bars of the block do)."""
+    token = _SCOPE.set(showing(enabled))
+    try:
+        yield
+    finally:
+        _SCOPE.reset(token)
+
+
+def announce(message: str) -> None:
+    """Write ``message`` as a line on stderr where progress bars are shown (see the module docstring)."""
+    scope = _SCOPE.get()
+    if not (showing(None) if scope is None else scope):
+        return
+    log = logging.getLogger("gym_litmus")
+    if log.isEnabledFor(logging.INFO) and log.hasHandlers():  # the log says it already (the CLI's)
+        return
+    from tqdm.auto import tqdm
+
+    tqdm.write(message, file=sys.stderr)
