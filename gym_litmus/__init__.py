@@ -61,6 +61,7 @@ from gym_litmus.model.approx import (
 from gym_litmus.model.disturbance import DisturbanceSet
 from gym_litmus.model.params import with_params
 from gym_litmus.pipeline.check import check
+from gym_litmus.pipeline.options import CheckOptions, ExecutionOptions
 from gym_litmus.report.findings import VERDICTS
 from gym_litmus.report.litmus_report import LitmusReport
 from gym_litmus.validate import ValidationResult, validate
@@ -69,6 +70,8 @@ __version__ = "0.1.0"
 
 __all__ = [
     "check",
+    "CheckOptions",
+    "ExecutionOptions",
     "check_model",
     "ModelCheck",
     "calibrate",

@@ -27,6 +27,7 @@ During a run, an error of the package (:class:`~gym_litmus.errors.LitmusError`) 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import importlib.metadata
 import inspect
@@ -48,7 +49,10 @@ import pandas as pd
 
 import gym_litmus
 from gym_litmus.errors import LitmusError, Terminated
+from gym_litmus.measure.learnability import RESIDUALS
 from gym_litmus.model.approx import ControlTask, validate_model
+from gym_litmus.model.sampling import W_SAMPLINGS
+from gym_litmus.pipeline.options import IDENTIFY_KINDS, SOLVERS, CheckOptions, ExecutionOptions, field_docs
 
 __all__ = ["main"]
 
@@ -61,6 +65,7 @@ DEFAULT_SCENARIOS = {
 #: What ``--quick`` sets where the user did not give a value.
 QUICK_N_TRAJECTORIES = 3
 QUICK_WORKERS = 1
+QUICK_KAPPA = {"batch_size": 4, "min_batches": 2, "max_batches": 2}
 QUICK_LABEL = "smoke test (--quick): tiny settings, not a verdict"
 
 #: Exit status after Ctrl-C: 128 + SIGINT, what a shell reports for a process it interrupted.
@@ -195,7 +200,88 @@ def _parser() -> argparse.ArgumentParser:
         "--html", type=Path, default=None, metavar="FILE", help="one self-contained HTML report of the whole run"
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--no-lockstep", action="store_true", help="collect the episodes one after another")
+    _add_option_flags(p)
     return p
+
+
+#: Options whose flags are written out above (their own defaults, help and --quick values).
+_WRITTEN_OUT = frozenset({"n_trajectories", "w_center", "w_quantile", "loop"})
+
+#: The choices of the string options (the rest take a number, a flag, or names).
+_CHOICES: dict[str, tuple[str, ...]] = {
+    "behaviour": ("mpc", "random"),
+    "identify": IDENTIFY_KINDS,
+    "w_sampling": W_SAMPLINGS,
+    "irreducible_sampling": W_SAMPLINGS,
+    "solver": SOLVERS,
+    "residuals": RESIDUALS,
+}
+
+
+def _add_option_flags(p: argparse.ArgumentParser) -> None:
+    """One flag per field of :class:`~gym_litmus.pipeline.options.CheckOptions`, from its declaration and docs.
+
+    Each defaults to ``None``, "the option's own default", so that only what the user
+    gave reaches :meth:`CheckOptions.of` (which validates it: a bad value is a usage error).
+    """
+    group = p.add_argument_group(
+        "test options", "every field of gym_litmus.CheckOptions; default: the CheckOptions() default"
+    )
+    defaults = CheckOptions()
+    for name, where in CheckOptions.flat_names().items():
+        if name in _WRITTEN_OUT:
+            continue
+        owner = getattr(defaults, where)
+        default = getattr(owner, name)
+        doc = field_docs(type(owner)).get(name, "")
+        text = doc.split(". ")[0].rstrip(".")
+        flag = "--" + name.replace("_", "-")
+        kw: dict[str, Any] = {"dest": f"option_{name}", "default": None}
+        if isinstance(default, bool):
+            group.add_argument(flag, action=argparse.BooleanOptionalAction, help=f"{text} (default {default})", **kw)
+            continue
+        if name == "calibrate_params":
+            kw.update(nargs="+", metavar="NAME")
+        elif name in _CHOICES:
+            kw.update(choices=_CHOICES[name])
+        elif isinstance(default, int):
+            kw.update(type=int, metavar="N")
+        elif isinstance(default, float):
+            kw.update(type=float, metavar="X")
+        group.add_argument(flag, help=f"{text} (default {default!r})", **kw)
+
+
+def options_from_args(args: argparse.Namespace) -> tuple[CheckOptions, ExecutionOptions]:
+    """The :class:`CheckOptions` and :class:`ExecutionOptions` the parsed flags ask for.
+
+    ``--quick`` fills in tiny settings where the user gave no value.
+
+    Raises:
+        LitmusError: A value the options refuse (the caller turns it into a usage error).
+    """
+    flat: dict[str, Any] = {
+        name: getattr(args, f"option_{name}")
+        for name in CheckOptions.flat_names()
+        if name not in _WRITTEN_OUT and getattr(args, f"option_{name}") is not None
+    }
+    n_trajectories = args.n_trajectories
+    if n_trajectories is None:
+        n_trajectories = QUICK_N_TRAJECTORIES if args.quick else 50
+    flat.update(n_trajectories=n_trajectories, w_center=args.w_center, w_quantile=args.w_quantile, loop=args.loop)
+    if args.quick:
+        for name, value in QUICK_KAPPA.items():
+            flat.setdefault(name, value)
+    workers = args.workers
+    if workers is None and args.quick:
+        workers = QUICK_WORKERS
+    execution = ExecutionOptions(
+        jit=False if args.no_jit else None,
+        n_workers=workers,
+        progress=False if args.no_progress else None,
+        lockstep=not args.no_lockstep,
+    )
+    return CheckOptions.of(**flat), execution
 
 
 def _check_writable_dir(parser: argparse.ArgumentParser, option: str, path: Path) -> None:
@@ -442,6 +528,10 @@ def main(argv: list[str] | None = None) -> int:
     """
     parser = _parser()
     args = parser.parse_args(argv)
+    try:
+        options_from_args(args)  # every option checked before any env is made
+    except LitmusError as e:
+        parser.error(str(e))
     # A module:Id id names the same env as Id once the module is imported, so it gets its defaults.
     scenarios = args.scenario or DEFAULT_SCENARIOS.get(args.env.rpartition(":")[2], (None,))
     # Every env is made now, so that a bad id or scenario is a usage error before hours of
@@ -529,25 +619,9 @@ def _run(
     """
     logging.basicConfig(format="  %(message)s")  # say so when the one-time C compile runs
     logging.getLogger("gym_litmus").setLevel(logging.INFO)
-    n_trajectories = args.n_trajectories
-    workers = args.workers
-    if n_trajectories is None:
-        n_trajectories = QUICK_N_TRAJECTORIES if args.quick else 50
-    if workers is None and args.quick:
-        workers = QUICK_WORKERS
-    options: dict[str, object] = {
-        "seed": args.seed,
-        "n_trajectories": n_trajectories,
-        "w_center": args.w_center,
-        "w_quantile": args.w_quantile,
-        "n_workers": workers,
-        "loop": args.loop,
-        "jit": False if args.no_jit else None,
-        "progress": False if args.no_progress else None,
-    }
+    check_options, execution = options_from_args(args)
+    options: dict[str, Any] = {"seed": args.seed, "options": check_options}
     if args.quick:
-        # Not options of the command, so there is no user value to keep.
-        options.update(batch_size=4, min_batches=2, max_batches=2)
         print(QUICK_LABEL, flush=True)
     if own is not None:
         options.update({k: v for k, v in own.items() if k in ("task", "state_fn", "reset_fn")})
@@ -559,8 +633,11 @@ def _run(
         if args.quick:
             task = model.task if own is None else own["task"]
             options["task"] = task.replace(n_steps=40)
-        if args.checkpoint is not None:
-            options["checkpoint"] = args.checkpoint / _file_stem(args.env, scenario)
+        options["execution"] = (
+            execution
+            if args.checkpoint is None
+            else dataclasses.replace(execution, checkpoint=args.checkpoint / _file_stem(args.env, scenario))
+        )
         label = args.env if scenario is None else f"{args.env} [{scenario}]"
         print(f"== {label}", flush=True)
         t0 = time.perf_counter()

@@ -12,6 +12,7 @@ Example:
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from typing import Any, Literal
 
@@ -19,9 +20,11 @@ import gymnasium as gym
 from stable_baselines3.common.callbacks import BaseCallback
 
 from gym_litmus.data.envspec import remake_env
+from gym_litmus.data.recording import model_fingerprint, space_identity
 from gym_litmus.errors import InvalidArgumentError, InvalidTypeError, TrainingAborted
 from gym_litmus.model.approx import ApproxModel
 from gym_litmus.pipeline.check import check
+from gym_litmus.pipeline.options import CheckOptions, ExecutionOptions
 from gym_litmus.report.litmus_report import LitmusReport
 
 __all__ = ["LitmusCallback"]
@@ -51,7 +54,15 @@ class LitmusCallback(BaseCallback):
         env_fn: Makes the env to test, instead of a copy of the training env.
         on_fail: ``"stop"`` (default) or ``"raise"``.
         verbose: SB3 verbosity; 1 prints the report when the test ran.
-        **check_options: Passed to :func:`gym_litmus.check` (``seed``, thresholds, ...).
+        verify_report: Refuse a ``report`` whose env (id, keyword arguments, spaces) or
+            model (fingerprint of ``f`` and ``g``) differs from the ones trained, or that
+            carries neither (written before reports had them): a verdict is about one env
+            and one model. ``False`` trusts the report as it is.
+        seed: The check's root seed.
+        options: What the check computes (:class:`~gym_litmus.pipeline.options.CheckOptions`).
+        execution: How it runs (:class:`~gym_litmus.pipeline.options.ExecutionOptions`).
+        **check_options: The flat keywords of :func:`gym_litmus.check` (deprecated there:
+            pass ``options`` and ``execution``).
 
     Attributes:
         report: The :class:`LitmusReport`, once training started.
@@ -67,6 +78,10 @@ class LitmusCallback(BaseCallback):
         env_fn: Callable[[], gym.Env[Any, Any]] | None = None,
         on_fail: Literal["stop", "raise"] = "stop",
         verbose: int = 0,
+        verify_report: bool = True,
+        seed: int = 0,
+        options: CheckOptions | None = None,
+        execution: ExecutionOptions | None = None,
         **check_options: Any,
     ) -> None:
         super().__init__(verbose)
@@ -81,9 +96,18 @@ class LitmusCallback(BaseCallback):
                 raise InvalidArgumentError(f"{reserved!r} is not a check option here; use approx_model/env_fn")
         self.approx_model = approx_model
         self.report = report
+        self.verify_report = bool(verify_report)
         self.env_fn = env_fn
         self.on_fail = on_fail
-        self.check_options = check_options
+        flat = [k for k in check_options if k in CheckOptions.flat_names() or k in ExecutionOptions.names()]
+        if flat:
+            warnings.warn(
+                f"LitmusCallback's flat check keywords are deprecated ({', '.join(flat)}); pass "
+                "options=CheckOptions.of(...) and execution=ExecutionOptions(...)",
+                DeprecationWarning,
+                stacklevel=2,
+            )
+        self.check_options: dict[str, Any] = {"seed": seed, "options": options, "execution": execution, **check_options}
         self.aborted = False
         self.abort_reason: str | None = None
         self.ran_check = False
@@ -103,17 +127,67 @@ class LitmusCallback(BaseCallback):
             raise InvalidArgumentError("approx_model is None and the env has no approx_model attribute")
         return model
 
+    def _check_report_is_of_this_training(self, report: LitmusReport) -> None:
+        """Refuse a report of another env or model than the ones trained (the gate would check nothing).
+
+        The training env is read through ``VecEnv`` (its spec and spaces), not stepped.
+
+        Raises:
+            InvalidArgumentError: What differs, or that the report carries no identity.
+        """
+        if report.env_identity is None and report.model_fingerprint is None:
+            raise InvalidArgumentError(
+                "report= carries no env or model identity (written before gym_litmus recorded them), so the gate "
+                "cannot tell whether it is a report of this training; run the check again (drop report=) or pass "
+                "verify_report=False"
+            )
+        problems = []
+        if report.env_identity is not None:
+            spec = self.training_env.get_attr("spec", indices=[0])[0]
+            kwargs = None if spec is None else {k: repr(v) for k, v in sorted((spec.kwargs or {}).items())}
+            trained = {
+                "id": None if spec is None else spec.id,
+                "observation_space": space_identity(self.training_env.observation_space),
+                "action_space": space_identity(self.training_env.action_space),
+            }
+            for key, value in trained.items():
+                if report.env_identity.get(key) != value:
+                    problems.append(f"env {key}: the report's {report.env_identity.get(key)!r}, trained {value!r}")
+            for key, value in (report.env_identity.get("kwargs") or {}).items():
+                if kwargs is not None and key in kwargs and kwargs[key] != value:  # a default on one side is no clash
+                    problems.append(f"env keyword {key}: the report's {value}, trained {kwargs[key]}")
+        if report.model_fingerprint is not None:
+            model = self.approx_model
+            if model is None:
+                try:  # through every wrapper to the env's own attribute (VecEnv.get_attr)
+                    model = self.training_env.get_attr("approx_model", indices=[0])[0]
+                except AttributeError:
+                    model = None
+            if model is None:
+                problems.append("model: the training env has no approx_model and none was given to compare")
+            elif model_fingerprint(model) != report.model_fingerprint:
+                problems.append("model: another f or g than the report's (their fingerprints differ)")
+        if problems:
+            raise InvalidArgumentError(
+                "report= is not a report of this training: " + "; ".join(problems) + ". A verdict is about one env "
+                "and one model: run the check on this env (drop report=), or pass the report of it"
+            )
+
     # --- SB3 hooks --------------------------------------------------------------------
     def _on_training_start(self) -> None:
         if self.report is None:
             env = self._test_env()
             try:
-                self.report = check(env, self._model_for(env), **self.check_options)
+                with warnings.catch_warnings():  # warned about once, above, where the caller wrote them
+                    warnings.filterwarnings("ignore", "check\\(\\)'s flat option keywords", DeprecationWarning)
+                    self.report = check(env, self._model_for(env), **self.check_options)
             finally:
                 env.close()
             self.ran_check = True
             if self.verbose >= 1:
                 print(self.report)
+        elif self.verify_report:
+            self._check_report_is_of_this_training(self.report)
         r = self.report
         self.logger.record("litmus/kappa", r.kappa)
         self.logger.record("litmus/rho", r.rho)

@@ -22,7 +22,7 @@ UNTIMED = frozenset({"timings", "median_solve_ms", "seconds", "versions"})
 
 #: Small settings: the default path (lockstep collection, compiled loops, the realisable split
 #: and the plant check), fewer episodes and batches so that four checks take seconds.
-SMALL = {"n_trajectories": 8, "max_batches": 3, "progress": False}
+SMALL = {"n_trajectories": 8, "max_batches": 3}
 
 CASES = ("cartpole-velocity-noise", "cartpole-constant-bias", "cartpole-state-noise", "pendulum-v1-torque-noise")
 
@@ -44,7 +44,14 @@ def report_dict(case: str) -> dict[str, Any]:
         model, state_fn = PendulumModel(), pendulum_angle
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # max_batches=3 does not converge: said in the report itself
-        report = gym_litmus.check(env, model, state_fn=state_fn, seed=0, **SMALL)
+        report = gym_litmus.check(
+            env,
+            model,
+            state_fn=state_fn,
+            seed=0,
+            options=gym_litmus.CheckOptions.of(**SMALL),
+            execution=gym_litmus.ExecutionOptions(progress=False),
+        )
     return _untimed(json.loads(report.to_json()))
 
 

@@ -150,7 +150,7 @@ def test_checkpoint_passes_one_path_per_env_and_scenario(calls: list[dict[str, A
     ckpt = tmp_path / "ckpt"
     assert cli.main(["--checkpoint", str(ckpt), "--scenario", "velocity-noise", "--scenario", "constant-bias"]) == 0
     assert ckpt.is_dir()
-    assert [c["checkpoint"] for c in calls] == [
+    assert [c["execution"].checkpoint for c in calls] == [
         ckpt / "gym_litmus_CartPole-v0_velocity-noise",
         ckpt / "gym_litmus_CartPole-v0_constant-bias",
     ]
@@ -172,8 +172,12 @@ def test_module_id_gets_the_env_defaults_and_safe_file_names(calls: list[dict[st
 def test_quick_changes_only_values_the_user_did_not_give(calls: list[dict[str, Any]]) -> None:
     assert cli.main(["--quick", "--scenario", "state-noise"]) == 0
     assert cli.main(["--quick", "--scenario", "state-noise", "--n-trajectories", "7", "--workers", "2"]) == 0
-    assert [(c["n_trajectories"], c["n_workers"]) for c in calls] == [(3, 1), (7, 2)]
-    assert all(c["task"].n_steps == 40 and c["max_batches"] == 2 for c in calls)
+    got = [(c["options"].collection.n_trajectories, c["execution"].n_workers) for c in calls]
+    assert got == [(3, 1), (7, 2)]
+    assert all(c["task"].n_steps == 40 and c["options"].kappa.max_batches == 2 for c in calls)
+    calls.clear()
+    assert cli.main(["--quick", "--scenario", "state-noise", "--max-batches", "5"]) == 0
+    assert calls[0]["options"].kappa.max_batches == 5  # given, so kept
     calls.clear()
     # without --quick: the three cart-pole checks on check()'s defaults, and no checkpoint keyword
     assert cli.main([]) == 0
@@ -182,8 +186,10 @@ def test_quick_changes_only_values_the_user_did_not_give(calls: list[dict[str, A
         ("gym_litmus/CartPole-v0", "state-noise"),
         ("gym_litmus/CartPole-v0", "constant-bias"),
     ]
-    assert all(c["n_trajectories"] == 50 and c["n_workers"] is None for c in calls)
-    assert not any("checkpoint" in c or "task" in c for c in calls)
+    assert all(
+        c["options"] == gym_litmus.CheckOptions() and c["execution"] == gym_litmus.ExecutionOptions() for c in calls
+    )
+    assert not any("task" in c for c in calls)
 
 
 def test_ctrl_c_prints_interrupted_and_exits_130(

@@ -146,7 +146,7 @@ def test_a_checkpoint_of_other_settings_is_refused(model, task, tmp_path):
 def test_a_finished_checkpoint_gives_the_same_report_without_collecting(model, task, tmp_path, monkeypatch):
     import importlib
 
-    check_module = importlib.import_module("gym_litmus.pipeline.check")  # not the function of that name
+    check_module = importlib.import_module("gym_litmus.pipeline.stages")  # the stage that collects
 
     ckpt = tmp_path / "ckpt"
     first = gym_litmus.check(make_env(), model, task=task, n_trajectories=3, checkpoint=ckpt, **QUICK)

@@ -125,7 +125,9 @@ def _append_to_first_coef_row(d: dict[str, Any]) -> None:
         pytest.param(_set("W", "lower", value=[1.0] * 4), r"^W: need finite lower <= upper", id="W-lower-above-upper"),
         pytest.param(_set("W", "lower", value=[0.0] * 3), r"^W: lower and upper must be 1-D of equal", id="W-lengths"),
         pytest.param(_pop("learnability", "rho"), r"^learnability\.rho: missing field", id="missing-nested"),
-        pytest.param(_pop("w_quantile"), r"^w_quantile: missing field", id="missing-with-a-default"),
+        pytest.param(_pop("w_conformance"), r"^w_conformance: missing field", id="missing-with-a-default"),
+        pytest.param(_pop("options", "w_quantile"), r"^options\.w_quantile: missing", id="missing-read-option"),
+        pytest.param(_set("options", "w_center", value=3), r"^options\.w_center: expected a string", id="option-type"),
         pytest.param(_set("knowledge", "kapa", value=0.1), r"^knowledge\.kapa: unknown field", id="unknown-nested"),
         pytest.param(_set("colour", value="red"), r"^colour: unknown field", id="unknown-top-level"),
         pytest.param(
@@ -157,8 +159,8 @@ def test_an_invalid_field_is_a_report_format_error_naming_it(
 def test_an_int_is_a_float_but_a_bool_is_not(report: LitmusReport) -> None:
     back = LitmusReport.from_dict(_edited(report, _set("w_conformance", value=1)))
     assert back.w_conformance == 1.0 and isinstance(back.w_conformance, float)
-    with pytest.raises(ReportFormatError, match=r"^kappa_threshold: expected a finite number, got True$"):
-        LitmusReport.from_dict(_edited(report, _set("kappa_threshold", value=True)))
+    with pytest.raises(ReportFormatError, match=r"^options\.kappa_threshold: expected a finite number, got True$"):
+        LitmusReport.from_dict(_edited(report, _set("options", "kappa_threshold", value=True)))
 
 
 def test_a_nan_literal_is_refused_naming_its_field(report: LitmusReport) -> None:
@@ -174,11 +176,12 @@ def test_a_nan_literal_is_refused_naming_its_field(report: LitmusReport) -> None
 def test_the_schema_is_written_and_checked(report: LitmusReport) -> None:
     from gym_litmus.report.findings import SCHEMA_VERSION
 
-    assert SCHEMA_VERSION == "gym_litmus.report/1" and report.to_dict()["schema"] == SCHEMA_VERSION
+    assert SCHEMA_VERSION == "gym_litmus.report/2" and report.to_dict()["schema"] == SCHEMA_VERSION
     with pytest.raises(
-        ReportFormatError, match=r"^schema: expected 'gym_litmus\.report/1', got 'gym_litmus\.report/2'"
+        ReportFormatError,
+        match=r"^schema: expected 'gym_litmus\.report/2' \(or 'gym_litmus\.report/1'\), got 'gym_litmus\.report/3'",
     ):
-        LitmusReport.from_dict(_edited(report, _set("schema", value="gym_litmus.report/2")))
+        LitmusReport.from_dict(_edited(report, _set("schema", value="gym_litmus.report/3")))
     with pytest.raises(ReportFormatError, match=r"^schema: missing"):
         LitmusReport.from_dict(_edited(report, _pop("schema")))
 
@@ -195,3 +198,19 @@ def test_text_that_is_not_json_or_not_an_object_is_a_report_format_error() -> No
         LitmusReport.from_json('{"schema": ')
     with pytest.raises(ReportFormatError, match=r"^report: expected an object"):
         LitmusReport.from_json("[1, 2]")
+
+
+def test_a_report_of_schema_1_still_loads_with_its_options_gathered(report: LitmusReport) -> None:
+    """/1 restated five options as fields; /2 keeps every option once, in ``options``."""
+    old = report.to_dict()
+    old["schema"] = "gym_litmus.report/1"
+    five = ("w_center", "w_quantile", "w_sampling", "irreducible_sampling", "kappa_threshold")
+    old.update({name: old["options"][name] for name in five})
+    del old["options"]
+    back = LitmusReport.from_dict(old)
+    assert isinstance(back, LitmusReport) and back.options == {name: report.options[name] for name in five}
+    assert (back.verdict, back.kappa_threshold, back.w_sampling) == (
+        report.verdict,
+        report.kappa_threshold,
+        report.w_sampling,
+    )

@@ -201,3 +201,27 @@ def test_cost_reward_gives_minus_the_stage_cost():
     obs, _ = wrapped.reset(seed=0)
     _, r, *_ = wrapped.step(np.array([20.0], np.float32))  # clipped to 10 N for the cost
     assert r == pytest.approx(-float(task.stage_cost(obs, np.array([10.0]))))
+
+
+def test_a_report_of_another_env_is_refused_before_any_step(passing_report):
+    """A cart-pole report saying rl-recommended must not let training run on another env."""
+    assert passing_report.passed and passing_report.env_identity["id"] == "gym_litmus/CartPole-v0"
+    model = PPO("MlpPolicy", make_vec_env("Pendulum-v1"), n_steps=16, batch_size=16, policy_kwargs=dict(TINY))
+    gate = LitmusCallback(None, report=passing_report)
+    with pytest.raises(gym_litmus.InvalidArgumentError, match="not a report of this training.*env id"):
+        model.learn(100, callback=gate)
+    assert model.num_timesteps == 0
+
+
+def test_a_report_of_another_model_or_scenario_is_refused(passing_report):
+    from gym_litmus_envs.cartpole import CartPoleModel
+
+    venv = make_vec_env("gym_litmus/CartPole-v0", env_kwargs={"scenario": "constant-bias"})
+    model = PPO("MlpPolicy", venv, n_steps=16, batch_size=16, policy_kwargs=dict(TINY))
+    with pytest.raises(gym_litmus.InvalidArgumentError, match="another f or g"):
+        model.learn(100, callback=LitmusCallback(CartPoleModel(m_pole=0.2), report=passing_report))
+    other = make_vec_env("gym_litmus/CartPole-v0", env_kwargs={"scenario": "state-noise"})
+    model = PPO("MlpPolicy", other, n_steps=16, batch_size=16, policy_kwargs=dict(TINY))
+    with pytest.raises(gym_litmus.InvalidArgumentError, match="env keyword scenario"):
+        model.learn(100, callback=LitmusCallback(None, report=passing_report))
+    assert model.num_timesteps == 0

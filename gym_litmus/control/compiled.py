@@ -41,6 +41,8 @@ import threading
 from collections import OrderedDict
 from collections.abc import Callable
 from concurrent.futures import Future
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -231,50 +233,111 @@ def _build_sqp_step(
     jit: bool,
 ) -> ca.Function:
     """:func:`sqp_step_function` without the cache (arguments validated there)."""
-    fns = prob.fns
-    nx, nu, nw, N, nz, ng, n_p = fns.nx, fns.nu, fns.nw, prob.horizon, prob.nz, prob.ng, prob.p.numel()
-    lbz, ubz = ca.DM(prob.lbz), ca.DM(prob.ubz)
+    qp = _qp_data(prob, tol, fast_qp=fast_qp, jit=jit)
+    iterate_syms = _Iterate.symbols(prob)
+    solve_qp = _general_qp(prob, qp, iterate_syms)
+    full_step, line_search = _line_search(prob, step_tol)
+    iterate, maybe_iterate = _iteration(iterate_syms, qp, solve_qp, full_step, line_search)
+    return _warm_or_cold_step(
+        prob,
+        iterate,
+        maybe_iterate,
+        iterations,
+        tol,
+        step_tol,
+        cold_iterations=cold_iterations,
+        extra_iterations=extra_iterations,
+        counts=counts,
+    )
+
+
+class _Iterate(NamedTuple):
+    """An SQP iterate's MX symbols: the inputs of the QP step and of the iteration.
+
+    Both use the same symbols, so that a serialised step writes each of them once.
+    """
+
+    z: ca.MX
+    p: ca.MX
+    lam_g: ca.MX
+    lam_x: ca.MX
+
+    @classmethod
+    def symbols(cls, prob: MPCProblem) -> _Iterate:
+        """Fresh symbols shaped for ``prob``."""
+        return cls(
+            ca.MX.sym("z", prob.nz),
+            ca.MX.sym("p", prob.p.numel()),
+            ca.MX.sym("lam_g", prob.ng),
+            ca.MX.sym("lam_x", prob.nz),
+        )
+
+
+# --- QP data at z and the Riccati fast path: one SX function (compiled with jit) ---
+
+
+@dataclass(frozen=True)
+class _QPData:
+    """The QP-data Function of :func:`_qp_data`, and what the general QP needs to know of it.
+
+    Attributes:
+        function: ``(z, p, lam_g, lam_x) -> (f, |g|_1, *step, use_fast, pivots, H, grad, g, A)``:
+            the cost and the l1 norm of the defects at ``z``; the fast path's ``step`` on the
+            active-set guess ``lam_x`` (``d, lam_g, lam_x`` and their :func:`_summaries`);
+            whether to take it; the sweep's pivots; and the QP's matrices.
+        n_step: Entries of ``step``.
+        fast: Whether there is a fast path (without one, ``step`` is a placeholder and
+            ``use_fast`` is 0).
+        hessian: The pattern of ``H`` and of ``H + mu I_u`` (the input diagonals included).
+        jacobian: The pattern of ``A``.
+        multiple_shooting: Whether the QP has the structure the Riccati sweeps need.
+    """
+
+    function: ca.Function
+    n_step: int
+    fast: bool
+    hessian: ca.Sparsity
+    jacobian: ca.Sparsity
+    multiple_shooting: bool
+
+    @property
+    def n_data(self) -> int:
+        """Outputs of :attr:`function` before the QP's matrices."""
+        return self.function.n_out() - 4
+
+    def matrices(self, z: ca.MX, p: ca.MX, lam_g: ca.MX) -> list[ca.MX]:
+        """The QP's ``H`` (with the input diagonals in its pattern), gradient, defects and Jacobian at ``z``."""
+        return self.function(z, p, lam_g, ca.MX.zeros(self.function.size1_in(3)))[self.n_data :]
+
+
+def _qp_data(prob: MPCProblem, tol: float, *, fast_qp: bool, jit: bool) -> _QPData:
+    """The QP's data at ``z`` and the Riccati fast path's step, as one SX Function.
+
+    The data are the exact Hessian of the Lagrangian, the cost's gradient, the defects and
+    their Jacobian, evaluated just inside the bounds (:func:`_inside_bounds`).
+
+    Args:
+        prob: The NLP.
+        tol: The largest relative KKT residual at which the fast path's step is taken.
+        fast_qp: Whether to build the fast path.
+        jit: Compile the Function to C (:func:`gym_litmus.control.jit.compile_function`).
+
+    Returns:
+        The Function and its layout.
+    """
+    nx, nu, N, nz, ng = prob.fns.nx, prob.fns.nu, prob.horizon, prob.nz, prob.ng
     z_sx, p_sx = prob.z, prob.p
     lam_g_sx, lam_x_sx = ca.SX.sym("lam_g", ng), ca.SX.sym("lam_x", nz)
     hess, _ = ca.hessian(prob.f + ca.dot(lam_g_sx, prob.g), z_sx)
     grad_sx, jac_sx = ca.gradient(prob.f, z_sx), ca.jacobian(prob.g, z_sx)
-    # The QP's data are evaluated with every variable on a bound moved inside by INSIDE (of
-    # its range): a model that clips its input (fmin/fmax) has a kink exactly at the bound,
-    # where CasADi's derivative is the two sides' average (half the input's effect), and the
-    # iterates sit exactly on the bounds they reach (the SQP would cycle between the two
-    # sides). Just inside, the derivative is the one-sided one that the feasible set sees;
-    # values move by round-off.
-    bounded = np.flatnonzero(np.isfinite(prob.lbz) | np.isfinite(prob.ubz))
-    z_eval = ca.SX(z_sx)
-    for i in bounded:
-        lo, hi = float(prob.lbz[i]), float(prob.ubz[i])
-        margin = INSIDE * (hi - lo if np.isfinite(lo) and np.isfinite(hi) else max(1.0, abs(lo), abs(hi)))
-        if np.isfinite(hi):
-            z_eval[i] = ca.if_else(z_sx[i] >= hi, hi - margin, z_eval[i])
-        if np.isfinite(lo):
-            z_eval[i] = ca.if_else(z_sx[i] <= lo, lo + margin, z_eval[i])
-    f_sx, g_sx, hess, grad_sx, jac_sx = ca.substitute([prob.f, prob.g, hess, grad_sx, jac_sx], [z_sx], [z_eval])
-
-    def summaries(
-        d: ca.SX | ca.MX, lam_a: ca.SX | ca.MX, lam_x: ca.SX | ca.MX, grad: ca.SX | ca.MX, residual: ca.SX | ca.MX
-    ) -> list[ca.SX | ca.MX]:
-        """What the line search and the convergence test need of a QP step: residual, grad'd, |lam|, |d|."""
-        ok = ca.logic_and(finite(d), ca.logic_and(finite(lam_a), finite(lam_x)))
-        # norm_inf skips NaN (fmax): a non-finite step must not look small
-        return [
-            ca.if_else(ok, residual, np.inf),
-            ca.dot(grad, d),
-            ca.norm_inf(lam_a),  # the dynamics multipliers: the bounds hold at every iterate
-            ca.if_else(ok, ca.norm_inf(d), np.inf),
-        ]
-
-    # --- QP data at z and the Riccati fast path: one SX function (compiled with jit) ---
+    exprs = [prob.f, prob.g, hess, grad_sx, jac_sx]
+    f_sx, g_sx, hess, grad_sx, jac_sx = ca.substitute(exprs, [z_sx], [_inside_bounds(prob)])
     fast = riccati_qp(prob, z_sx, lam_x_sx, hess, grad_sx, g_sx, jac_sx) if fast_qp else None
     if fast is not None:
         # relative to the terms of the inputs' stationarity: their gradient and the multipliers
         scale = ca.fmax(ca.norm_inf(grad_sx[nx * (N + 1) :]), ca.norm_inf(fast.lam_g))
         relative = fast.residual / (1 + scale)
-        fast_out = [fast.d, fast.lam_g, fast.lam_x, *summaries(fast.d, fast.lam_g, fast.lam_x, grad_sx, relative)]
+        fast_out = [fast.d, fast.lam_g, fast.lam_x, *_summaries(fast.d, fast.lam_g, fast.lam_x, grad_sx, relative)]
         # a result that lost accuracy (a near-singular pivot) goes to the general QP instead of being flagged
         use_fast = ca.logic_and(fast.verified, relative <= tol)
         pivots = fast.pivots
@@ -292,97 +355,156 @@ def _build_sqp_step(
         [f_sx, ca.sum1(ca.fabs(g_sx)), *fast_out, use_fast, pivots, *matrices],
         {"cse": True},
     )
-    n_data = qp_data.n_out() - len(matrices)
     if jit:
         qp_data = compile_function(qp_data)
+    structured = multiple_shooting(prob, hess, jac_sx)
+    return _QPData(qp_data, len(fast_out), fast is not None, wide, jac_sx.sparsity(), structured)
 
-    def qp_matrices(z: ca.MX, p: ca.MX, lam_g: ca.MX) -> list[ca.MX]:
-        """The QP's ``H`` (with the input diagonals in its pattern), gradient, defects and Jacobian at ``z``."""
-        return qp_data(z, p, lam_g, ca.MX.zeros(nz))[n_data:]
 
-    # --- the general QP, run only where the fast path is not ---
-    # (1) The fast path on updates of its failed guess (riccati.active_set_update); failing
-    # that, (2) qrqp where the QP is convex on the dynamics (no input shift is needed);
-    # where it is not, (3) qrqp on the QP convexified by the smallest sufficient shift,
-    # whose active set (the bounds its step reaches) starts the updates again on the exact
-    # QP, for the fast path to certify a strict local minimiser; failing that, (4) the
-    # convexified step. qrqp is not run on a nonconvex QP: it may stop anywhere, and in
-    # generated C a qrqp that fails fails the whole call.
-    Hs, As, mus = ca.SX.sym("H", wide), ca.SX.sym("A", jac_sx.sparsity()), ca.SX.sym("mu")
-    # One sweep's code, mapped over the shifts (the smallest sufficient one is taken).
-    # Without the multiple-shooting structure no shift is certified: qrqp gets the exact QP.
-    enough = shift_is_enough(prob, Hs, As, mus) if multiple_shooting(prob, hess, jac_sx) else mus == 0
-    shifts_ok = ca.Function("shift_is_enough", [Hs, As, mus], [enough], {"cse": True}).map(1 + len(SHIFTS))
-    u_diagonal = ca.DM(input_diagonal(prob), 1.0)
-    # The QP's own KKT conditions: primal (linearised constraints) and stationarity, so
-    # that a QP solver that stopped early (its iterate merely feasible) is caught too.
-    # MX (sparse products in a loop, small code): only a general QP's result needs them,
-    # the fast path's residual comes out of its sweep.
-    Hc, Ac = ca.MX.sym("H", wide), ca.MX.sym("A", jac_sx.sparsity())
-    gs, cs, ds = ca.MX.sym("grad", nz), ca.MX.sym("g", ng), ca.MX.sym("d", nz)
-    las, lxs = ca.MX.sym("lam_a", ng), ca.MX.sym("lam_x", nz)
-    stationarity = ca.norm_inf(ca.mtimes(Hc, ds) + gs + ca.mtimes(Ac.T, las) + lxs)
-    qp_res = ca.fmax(ca.norm_inf(cs + ca.mtimes(Ac, ds)), stationarity / (1 + ca.norm_inf(gs)))
-    qp_check = ca.Function("qp_check", [Hc, gs, Ac, cs, ds, las, lxs], summaries(ds, las, lxs, gs, qp_res))
-    qp_opts = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
-    qp_sparsity = {"h": wide, "a": jac_sx.sparsity()}
-    qp = ca.conic("qp", "qrqp", qp_sparsity, qp_opts)
+def _inside_bounds(prob: MPCProblem) -> ca.SX:
+    """``prob.z`` with every variable on a bound moved inside by INSIDE (of its range).
 
-    def qrqp(
-        solver: ca.Function, H: ca.MX, grad: ca.MX, A: ca.MX, g: ca.MX, z: ca.MX, lam_x: ca.MX, lam_g: ca.MX
-    ) -> list[ca.MX]:
-        sol = solver(h=H, g=grad, a=A, lba=-g, uba=-g, lbx=lbz - z, ubx=ubz - z, lam_x0=lam_x, lam_a0=lam_g)
-        return [sol["x"], sol["lam_a"], sol["lam_x"], *qp_check(H, grad, A, g, sol["x"], sol["lam_a"], sol["lam_x"])]
+    A model that clips its input (fmin/fmax) has a kink exactly at the bound, where
+    CasADi's derivative is the two sides' average (half the input's effect), and the
+    iterates sit exactly on the bounds they reach (the SQP would cycle between the two
+    sides). Just inside, the derivative is the one-sided one that the feasible set sees;
+    values move by round-off.
+    """
+    z_sx = prob.z
+    z_eval = ca.SX(z_sx)
+    for i in np.flatnonzero(np.isfinite(prob.lbz) | np.isfinite(prob.ubz)):
+        lo, hi = float(prob.lbz[i]), float(prob.ubz[i])
+        margin = INSIDE * (hi - lo if np.isfinite(lo) and np.isfinite(hi) else max(1.0, abs(lo), abs(hi)))
+        if np.isfinite(hi):
+            z_eval[i] = ca.if_else(z_sx[i] >= hi, hi - margin, z_eval[i])
+        if np.isfinite(lo):
+            z_eval[i] = ca.if_else(z_sx[i] <= lo, lo + margin, z_eval[i])
+    return z_eval
 
-    def function_of(name: str, values: list[ca.MX], body: Callable[..., list[ca.MX]]) -> ca.Function:
-        """``body`` as a Function of symbols shaped like ``values`` (a conditional's branch)."""
-        syms = [ca.MX.sym(f"{name}_{i}", v.sparsity()) for i, v in enumerate(values)]
-        return ca.Function(name, syms, body(*syms))
 
+def _summaries(
+    d: ca.SX | ca.MX, lam_a: ca.SX | ca.MX, lam_x: ca.SX | ca.MX, grad: ca.SX | ca.MX, residual: ca.SX | ca.MX
+) -> list[ca.SX | ca.MX]:
+    """What the line search and the convergence test need of a QP step: residual, grad'd, |lam|, |d|."""
+    ok = ca.logic_and(finite(d), ca.logic_and(finite(lam_a), finite(lam_x)))
+    # norm_inf skips NaN (fmax): a non-finite step must not look small
+    return [
+        ca.if_else(ok, residual, np.inf),
+        ca.dot(grad, d),
+        ca.norm_inf(lam_a),  # the dynamics multipliers: the bounds hold at every iterate
+        ca.if_else(ok, ca.norm_inf(d), np.inf),
+    ]
+
+
+# --- the general QP, run only where the fast path is not ---
+
+
+def _general_qp(prob: MPCProblem, qp: _QPData, iterate: _Iterate) -> ca.Function:
+    """The QP step, by the fast path's own result where it is taken, else by the general QP.
+
+    The general QP: (1) the fast path on updates of its failed guess
+    (riccati.active_set_update); failing that, (2) qrqp where the QP is convex on the
+    dynamics (no input shift is needed); where it is not, (3) qrqp on the QP convexified
+    by the smallest sufficient shift, whose active set (the bounds its step reaches)
+    starts the updates again on the exact QP, for the fast path to certify a strict local
+    minimiser; failing that, (4) the convexified step. qrqp is not run on a nonconvex QP:
+    it may stop anywhere, and in generated C a qrqp that fails fails the whole call.
+
+    Args:
+        prob: The NLP.
+        qp: The QP data and fast path (:func:`_qp_data`).
+        iterate: The iterate's symbols (the first inputs).
+
+    Returns:
+        A conditional ``(use_fast, z, p, lam_g, lam_x, *step, pivots) -> (d, lam_a, lam_x,
+        residual, grad'd, |lam_a|, |d|, kind)``: 1 takes the fast path's ``step`` (the
+        outputs of ``qp.function``), 0 runs the general QP; ``kind`` says how it was solved
+        (``QP_FAST`` .. ``QP_CONVEXIFIED``).
+    """
+    nu, N, nz = prob.fns.nu, prob.horizon, prob.nz
     zg, gg, dg, lg_ = (ca.SX.sym(n, nz) for n in ("z", "guess", "d", "lam_x"))
     pg = ca.SX.sym("pivots", nu * N)
     update_guess = ca.Function(
         "active_set_update", [zg, gg, dg, lg_, pg], [active_set_update(prob, zg, gg, dg, lg_, pg)]
     )
+    pdas = _fast_path_rounds(prob, qp, update_guess) if qp.fast else None
+    qp_at = _convex_or_convexified(prob, qp, pdas)
+    zi, pi, lgi, lxi = iterate
+    fast_in = [ca.MX.sym(f"fast_{i}", qp.function.size1_out(2 + i)) for i in range(qp.n_step)]  # dense
+    pivots_in = ca.MX.sym("pivots", nu * N)
+    qp_ins = [zi, pi, lgi, lxi, *fast_in, pivots_in]
+    if pdas is not None:
+        # First the fast path again, on the updates of its own failed guess (cheap, and where
+        # the active set moved by a few inputs, e.g. a bang-bang plan's switch, enough).
+        *step, found = pdas(zi, pi, lgi, update_guess(zi, lxi, fast_in[0], fast_in[2], pivots_in))
+        values = [zi, pi, lgi, lxi, *step]
+        general_out = _certified_or(
+            "updated", found, values, QP_UPDATED, lambda *v: qp_at(*v[:4], *qp.matrices(*v[:3])), qp.n_step
+        )
+    else:
+        general_out = qp_at(zi, pi, lgi, lxi, *qp.matrices(zi, pi, lgi))
+    general = ca.Function("general_qp", qp_ins, general_out)
+    take_fast = ca.Function("fast_qp", qp_ins, [*fast_in, QP_FAST])
+    return ca.Function.conditional("solve_qp", [general], take_fast)  # 0 -> general, 1 -> fast
 
-    def pdas_from(r: int) -> ca.Function:
-        """Guesses ``r..`` of the active-set updates: ``(z, p, lam_g, guess) -> (*step, certified)``."""
-        z, p, lam_g, guess = ca.MX.sym("z", nz), ca.MX.sym("p", n_p), ca.MX.sym("lam_g", ng), ca.MX.sym("guess", nz)
-        out = qp_data(z, p, lam_g, guess)
-        step, verified, pivots = out[2 : 2 + len(fast_out)], out[2 + len(fast_out)], out[3 + len(fast_out)]
-        update = update_guess(z, guess, step[0], step[2], pivots)
-        if r == ACTIVE_SET_ROUNDS - 1:
-            return ca.Function(f"pdas_{r}", [z, p, lam_g, guess], [*step, verified])
-        rest = pdas_from(r + 1)
-        values = [z, p, lam_g, update, *step]
-        go_on = function_of(f"pdas_go_on_{r}", values, lambda *v: rest(*v[:4]))
-        stop = function_of(f"pdas_stop_{r}", values, lambda *v: [*v[4:], 1])
-        then = ca.Function.conditional(f"pdas_then_{r}", [go_on], stop)  # 0 -> go on
-        return ca.Function(f"pdas_{r}", [z, p, lam_g, guess], then(verified, *values))
 
-    pdas = pdas_from(0) if fast is not None else None
+def _fast_path_rounds(prob: MPCProblem, qp: _QPData, update_guess: ca.Function, r: int = 0) -> ca.Function:
+    """Guesses ``r..`` of the active-set updates: ``(z, p, lam_g, guess) -> (*step, certified)``.
 
-    def certified_or(
-        name: str, found: ca.MX, values: list[ca.MX], kind: int, otherwise: Callable[..., list[ca.MX]]
-    ) -> list[ca.MX]:
-        """The certified step (the last of ``values``) and ``kind`` where ``found``, else ``otherwise(*values)``."""
-        n = len(fast_out)
-        certified = function_of(f"{name}_certified", values, lambda *v: [*v[-n:], kind])
-        return ca.Function.conditional(name, [function_of(f"{name}_not", values, otherwise)], certified)(found, *values)
+    Each round runs the fast path on its guess; where that does not certify its step, the
+    next round (a branch run only then) takes the guess's update, up to ACTIVE_SET_ROUNDS
+    in all. ``step`` is the last round's.
+    """
+    nz, ng, n_p = prob.nz, prob.ng, prob.p.numel()
+    z, p, lam_g, guess = ca.MX.sym("z", nz), ca.MX.sym("p", n_p), ca.MX.sym("lam_g", ng), ca.MX.sym("guess", nz)
+    out = qp.function(z, p, lam_g, guess)
+    step, verified, pivots = out[2 : 2 + qp.n_step], out[2 + qp.n_step], out[3 + qp.n_step]
+    update = update_guess(z, guess, step[0], step[2], pivots)
+    if r == ACTIVE_SET_ROUNDS - 1:
+        return ca.Function(f"pdas_{r}", [z, p, lam_g, guess], [*step, verified])
+    rest = _fast_path_rounds(prob, qp, update_guess, r + 1)
+    values = [z, p, lam_g, update, *step]
+    go_on = _function_of(f"pdas_go_on_{r}", values, lambda *v: rest(*v[:4]))
+    stop = _function_of(f"pdas_stop_{r}", values, lambda *v: [*v[4:], 1])
+    then = ca.Function.conditional(f"pdas_then_{r}", [go_on], stop)  # 0 -> go on
+    return ca.Function(f"pdas_{r}", [z, p, lam_g, guess], then(verified, *values))
+
+
+def _convex_or_convexified(prob: MPCProblem, qp: _QPData, pdas: ca.Function | None) -> Callable[..., list[ca.MX]]:
+    """Resorts (2) to (4) of :func:`_general_qp`, for a finite QP only.
+
+    Args:
+        prob: The NLP.
+        qp: The QP data (:func:`_qp_data`).
+        pdas: The fast path's active-set rounds (:func:`_fast_path_rounds`), or None
+            without a fast path (a nonconvex QP's step is then the convexified one).
+
+    Returns:
+        ``(z, p, lam_g, lam_x, H, grad, g, A) -> [d, lam_a, lam_x, *summaries, kind]`` on MX,
+        with the QP's matrices at ``z`` (:meth:`_QPData.matrices`).
+    """
+    nz, ng = prob.nz, prob.ng
+    lbz, ubz = ca.DM(prob.lbz), ca.DM(prob.ubz)
+    Hs, As, mus = ca.SX.sym("H", qp.hessian), ca.SX.sym("A", qp.jacobian), ca.SX.sym("mu")
+    # One sweep's code, mapped over the shifts (the smallest sufficient one is taken).
+    # Without the multiple-shooting structure no shift is certified: qrqp gets the exact QP.
+    enough = shift_is_enough(prob, Hs, As, mus) if qp.multiple_shooting else mus == 0
+    shifts_ok = ca.Function("shift_is_enough", [Hs, As, mus], [enough], {"cse": True}).map(1 + len(SHIFTS))
+    u_diagonal = ca.DM(input_diagonal(prob), 1.0)
+    qrqp = _qrqp(prob, qp)
 
     def nonconvex(
         H: ca.MX, H_conv: ca.MX, grad: ca.MX, A: ca.MX, g: ca.MX, z: ca.MX, p: ca.MX, lam_g: ca.MX, lam_x: ca.MX
     ) -> list[ca.MX]:
-        convexified = qrqp(qp, H_conv, grad, A, g, z, lam_x, lam_g)
+        convexified = qrqp(H_conv, grad, A, g, z, lam_x, lam_g)
         if pdas is None:
             return [*convexified, QP_CONVEXIFIED]
         # Its active set (a bound its step reaches is active) starts the updates on the exact QP.
         z_qp = z + convexified[0]
         guess = ca.if_else(z_qp >= ubz - BOUND_TOL, 1, ca.if_else(z_qp <= lbz + BOUND_TOL, -1, convexified[2]))
         *step, found = pdas(z, p, lam_g, guess)
-        return certified_or(
-            "hinted", found, [*convexified, *step], QP_HINTED, lambda *v: [*v[: len(step)], QP_CONVEXIFIED]
-        )
+        n = qp.n_step
+        return _certified_or("hinted", found, [*convexified, *step], QP_HINTED, lambda *v: [*v[:n], QP_CONVEXIFIED], n)
 
     def qp_at(
         z: ca.MX, p: ca.MX, lam_g: ca.MX, lam_x: ca.MX, H_exact: ca.MX, grad: ca.MX, g: ca.MX, A: ca.MX
@@ -396,8 +518,9 @@ def _build_sqp_step(
         data = [H_exact, grad, A, g, z, p, lam_g, lam_x]
         sane = ca.logic_and(ca.logic_and(finite(z), finite(H_exact)), ca.logic_and(finite(grad), finite(g)))
         nan = [np.nan * ca.DM.ones(nz), ca.DM.zeros(ng), ca.DM.zeros(nz), np.inf, 0, 0, np.inf, QP_CONVEX]
-        insane = function_of("non_finite_qp", data, lambda *_: nan)
-        return ca.Function.conditional("finite_or_not", [insane], function_of("finite_qp", data, solvable))(sane, *data)
+        insane = _function_of("non_finite_qp", data, lambda *_: nan)
+        finite_qp = _function_of("finite_qp", data, solvable)
+        return ca.Function.conditional("finite_or_not", [insane], finite_qp)(sane, *data)
 
     def solvable(
         H_exact: ca.MX, grad: ca.MX, A: ca.MX, g: ca.MX, z: ca.MX, p: ca.MX, lam_g: ca.MX, lam_x: ca.MX
@@ -409,81 +532,110 @@ def _build_sqp_step(
             mu = ca.if_else(enough[i], candidates[i], mu)
         H_conv = H_exact + mu * u_diagonal
         data = [H_exact, H_conv, grad, A, g, z, p, lam_g, lam_x]
-        convex = function_of(
-            "convex_qp", data, lambda H, _, gr, A, g, z, p, lg, lx: [*qrqp(qp, H, gr, A, g, z, lx, lg), QP_CONVEX]
+        convex = _function_of(
+            "convex_qp", data, lambda H, _, gr, A, g, z, p, lg, lx: [*qrqp(H, gr, A, g, z, lx, lg), QP_CONVEX]
         )
-        settle = ca.Function.conditional("convex_or_not", [convex], function_of("nonconvex_qp", data, nonconvex))
+        settle = ca.Function.conditional("convex_or_not", [convex], _function_of("nonconvex_qp", data, nonconvex))
         return settle(mu > 0, *data)
 
-    zi, pi, lgi, lxi = ca.MX.sym("z", nz), ca.MX.sym("p", n_p), ca.MX.sym("lam_g", ng), ca.MX.sym("lam_x", nz)
-    fast_in = [ca.MX.sym(f"fast_{i}", qp_data.size1_out(2 + i)) for i in range(len(fast_out))]  # dense
-    pivots_in = ca.MX.sym("pivots", nu * N)
-    qp_ins = [zi, pi, lgi, lxi, *fast_in, pivots_in]
-    if pdas is not None:
-        # First the fast path again, on the updates of its own failed guess (cheap, and where
-        # the active set moved by a few inputs, e.g. a bang-bang plan's switch, enough).
-        *step, found = pdas(zi, pi, lgi, update_guess(zi, lxi, fast_in[0], fast_in[2], pivots_in))
-        general_out = certified_or(
-            "updated", found, [zi, pi, lgi, lxi, *step], QP_UPDATED, lambda *v: qp_at(*v[:4], *qp_matrices(*v[:3]))
-        )
-    else:
-        general_out = qp_at(zi, pi, lgi, lxi, *qp_matrices(zi, pi, lgi))
-    general = ca.Function("general_qp", qp_ins, general_out)
-    take_fast = ca.Function("fast_qp", qp_ins, [*fast_in, QP_FAST])
-    solve_qp = ca.Function.conditional("solve_qp", [general], take_fast)  # 0 -> general, 1 -> fast
+    return qp_at
 
-    # --- the line search: the l1 merit f + rho |g|_1, or a filter's test (SX) ---
-    fg = ca.Function("fg", [z_sx, p_sx], [prob.f, prob.g])
 
-    def onto_bounds(v: ca.SX) -> ca.SX:
-        """``v`` with entries beyond a bound put on it (comparisons, not fmin/fmax: a NaN stays NaN)."""
-        out = ca.SX(v)
-        for i in bounded:
-            lo, hi = float(prob.lbz[i]), float(prob.ubz[i])
-            out[i] = ca.if_else(v[i] > hi, hi, ca.if_else(v[i] < lo, lo, v[i]))
-        return out
+def _qrqp(prob: MPCProblem, qp: _QPData) -> Callable[..., list[ca.MX]]:
+    """qrqp on a QP in ``qp``'s patterns, judged by the QP's own KKT conditions.
+
+    Returns:
+        ``(H, grad, A, g, z, lam_x, lam_g) -> [d, lam_a, lam_x, *summaries]`` on MX: the
+        step from ``z`` within the bounds, warm-started from the multipliers.
+    """
+    nz, ng = prob.nz, prob.ng
+    lbz, ubz = ca.DM(prob.lbz), ca.DM(prob.ubz)
+    # The QP's own KKT conditions: primal (linearised constraints) and stationarity, so
+    # that a QP solver that stopped early (its iterate merely feasible) is caught too.
+    # MX (sparse products in a loop, small code): only a general QP's result needs them,
+    # the fast path's residual comes out of its sweep.
+    Hc, Ac = ca.MX.sym("H", qp.hessian), ca.MX.sym("A", qp.jacobian)
+    gs, cs, ds = ca.MX.sym("grad", nz), ca.MX.sym("g", ng), ca.MX.sym("d", nz)
+    las, lxs = ca.MX.sym("lam_a", ng), ca.MX.sym("lam_x", nz)
+    stationarity = ca.norm_inf(ca.mtimes(Hc, ds) + gs + ca.mtimes(Ac.T, las) + lxs)
+    qp_res = ca.fmax(ca.norm_inf(cs + ca.mtimes(Ac, ds)), stationarity / (1 + ca.norm_inf(gs)))
+    qp_check = ca.Function("qp_check", [Hc, gs, Ac, cs, ds, las, lxs], _summaries(ds, las, lxs, gs, qp_res))
+    qp_opts = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
+    solver = ca.conic("qp", "qrqp", {"h": qp.hessian, "a": qp.jacobian}, qp_opts)
+
+    def qrqp(H: ca.MX, grad: ca.MX, A: ca.MX, g: ca.MX, z: ca.MX, lam_x: ca.MX, lam_g: ca.MX) -> list[ca.MX]:
+        sol = solver(h=H, g=grad, a=A, lba=-g, uba=-g, lbx=lbz - z, ubx=ubz - z, lam_x0=lam_x, lam_a0=lam_g)
+        return [sol["x"], sol["lam_a"], sol["lam_x"], *qp_check(H, grad, A, g, sol["x"], sol["lam_a"], sol["lam_x"])]
+
+    return qrqp
+
+
+def _function_of(name: str, values: list[ca.MX], body: Callable[..., list[ca.MX]]) -> ca.Function:
+    """``body`` as a Function of symbols shaped like ``values`` (a conditional's branch)."""
+    syms = [ca.MX.sym(f"{name}_{i}", v.sparsity()) for i, v in enumerate(values)]
+    return ca.Function(name, syms, body(*syms))
+
+
+def _certified_or(
+    name: str, found: ca.MX, values: list[ca.MX], kind: int, otherwise: Callable[..., list[ca.MX]], n_step: int
+) -> list[ca.MX]:
+    """Where ``found``, the step ending ``values`` (its last ``n_step``) and ``kind``; else ``otherwise(*values)``."""
+    certified = _function_of(f"{name}_certified", values, lambda *v: [*v[-n_step:], kind])
+    return ca.Function.conditional(name, [_function_of(f"{name}_not", values, otherwise)], certified)(found, *values)
+
+
+# --- the line search: the l1 merit f + rho |g|_1, or a filter's test (SX) ---
+
+
+class _TrialSymbols(NamedTuple):
+    """The SX symbols that the full step's test and the backtracking share (so a serialised step writes them once)."""
+
+    z: ca.SX  # the current point
+    d: ca.SX  # the QP's step
+    alpha: ca.SX  # a step length
+    f: ca.SX  # the cost at z
+    theta: ca.SX  # |defects|_1 at z
+    grad_d: ca.SX  # the cost's slope along d
+
+
+def _line_search(prob: MPCProblem, step_tol: float) -> tuple[ca.Function, ca.Function]:
+    """The full step's test, and the backtracking run only where it fails.
+
+    A step below ``step_tol`` is taken in full (converged: the merit's change is round-off
+    or second order).
+
+    Args:
+        prob: The NLP.
+        step_tol: See :func:`sqp_step_function`.
+
+    Returns:
+        ``full_step``: ``(z, d, p, f, theta, grad'd, |lam_a|, |d|, rho_prev) -> (z1, defect1,
+        rho, merit1, accepted)``, where ``f`` and ``theta`` are the cost and |defects|_1 at
+        ``z``, ``z1`` the full step's point (on its bounds) and ``defect1`` its largest
+        defect; ``rho`` is never lowered. ``line_search``: a conditional ``(accepted, z, d, p,
+        lam_g, lam_a, f, theta, grad'd, rho, merit1, z1, defect1) -> (z+, lam_g+, defect+,
+        halvings, failed)``: 1 takes the full step, 0 backtracks (:func:`_backtracking`).
+    """
+    nz, n_p = prob.nz, prob.p.numel()
+    fg = ca.Function("fg", [prob.z, prob.p], [prob.f, prob.g])
 
     def trial(z: ca.SX, d: ca.SX, p: ca.SX, alpha: ca.SX | float) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
         """The point ``z + alpha d`` (on its bounds), its cost, its |defects|_1 and largest defect."""
-        point = onto_bounds(z + alpha * d)
+        point = _onto_bounds(prob, z + alpha * d)
         f, c = fg(point, p)
         ok = finite(ca.vertcat(f, c))  # a NaN fails every comparison below, so it is never accepted
         return point, ca.if_else(ok, f, np.nan), ca.sum1(ca.fabs(c)), ca.if_else(ok, ca.norm_inf(c), np.inf)
 
-    def acceptable(
-        f: ca.SX, theta: ca.SX, alpha: float, f_0: ca.SX, theta_0: ca.SX, grad_d: ca.SX, rho: ca.SX
-    ) -> ca.SX:
-        """Whether the point at step length ``alpha`` (cost ``f``, defects ``theta``) is accepted.
-
-        Armijo on the l1 merit (its slope along ``d`` is ``grad'd - rho theta_0``, capped at
-        0: along a direction that is not one of descent, only a decrease counts), or the
-        tests of Waechter and Biegler's filter against the current point, within
-        ``theta_max``: along a descent direction of the cost with small defects, Armijo on
-        the cost; else a fraction less defect or cost. The filter takes the full step where
-        the defects grow at second order while the cost falls (Maratos: a large ``rho``
-        would reject it), and the next iteration removes them.
-        """
-        merit_0 = f_0 + rho * theta_0
-        slope = ca.fmin(grad_d - rho * theta_0, 0)
-        merit_ok = f + rho * theta <= merit_0 + ARMIJO * alpha * slope + 1e-12 * (1 + ca.fabs(merit_0))
-        cost_type = ca.logic_and(grad_d < 0, -grad_d > theta_0**1.1)
-        cost_ok = f <= f_0 + ARMIJO * alpha * grad_d + 1e-12 * (1 + ca.fabs(f_0))
-        either_ok = ca.logic_or(theta <= (1 - FILTER_MARGIN) * theta_0, f <= f_0 - FILTER_MARGIN * theta_0)
-        theta_max = ca.fmax(THETA_GROWTH * theta_0, THETA_FLOOR * ng)
-        filter_ok = ca.logic_and(theta <= theta_max, ca.if_else(cost_type, cost_ok, either_ok))
-        return ca.logic_or(merit_ok, filter_ok)
-
-    zs, ds, ps = ca.SX.sym("z", nz), ca.SX.sym("d", nz), ca.SX.sym("p", n_p)
-    lgs, las = ca.SX.sym("lam_g", ng), ca.SX.sym("lam_a", ng)
-    f0, theta0, grad_d, lam_max, d_max, rho_prev, rho_s, merit1 = (
-        ca.SX.sym(n) for n in ("f", "theta", "grad_d", "lam_max", "d_max", "rho_prev", "rho", "merit1")
+    shared = _TrialSymbols(
+        *(ca.SX.sym(n, nz) for n in ("z", "d")), *(ca.SX.sym(n) for n in ("alpha", "f", "theta", "grad_d"))
     )
+    zs, ds, alpha_s, f0, theta0, grad_d = shared
+    ps, lam_max, d_max, rho_prev = ca.SX.sym("p", n_p), ca.SX.sym("lam_max"), ca.SX.sym("d_max"), ca.SX.sym("rho_prev")
     # One trial point's terms; the full step's evaluation is also the convergence test's defect check.
-    alpha_s = ca.SX.sym("alpha")
     trial_terms = ca.Function("trial_terms", [zs, ds, ps, alpha_s], list(trial(zs, ds, ps, alpha_s)), {"cse": True})
     f1, theta1 = ca.SX.sym("f1"), ca.SX.sym("theta1")
     rho = ca.fmax(rho_prev, PENALTY_MARGIN * lam_max)
-    accept = ca.logic_or(acceptable(f1, theta1, 1.0, f0, theta0, grad_d, rho), d_max <= step_tol)
+    accept = ca.logic_or(_acceptable(f1, theta1, 1.0, f0, theta0, grad_d, rho, prob.ng), d_max <= step_tol)
     judge = ca.Function(
         "judge_full_step",
         [f1, theta1, f0, theta0, grad_d, lam_max, d_max, rho_prev],
@@ -493,19 +645,36 @@ def _build_sqp_step(
     full_ins += [ca.MX.sym(n) for n in ("f", "theta", "grad_d", "lam_max", "d_max", "rho_prev")]
     z1_m, f1_m, theta1_m, defect1_m = trial_terms(*full_ins[:3], 1.0)
     full_step = ca.Function("full_step", full_ins, [z1_m, defect1_m, *judge(f1_m, theta1_m, *full_ins[3:])])
-    # Backtracking, run only after a rejected full step: the longest of 1/2 .. 1/2**BACKTRACKS
-    # that is accepted; failing that, the one of lowest merit, the full step included (a
-    # comparison skips a NaN merit); failing that too, the shortest. The trial points are
-    # evaluated by one map of the model (one copy of its code, however many steps).
+    return full_step, _backtracking(prob, trial_terms, shared)
+
+
+def _backtracking(prob: MPCProblem, trial_terms: ca.Function, shared: _TrialSymbols) -> ca.Function:
+    """The line search's conditional: the full step as it is, or a shorter one (see :func:`_line_search`).
+
+    Backtracking, run only after a rejected full step: the longest of 1/2 .. 1/2**BACKTRACKS
+    that is accepted; failing that, the one of lowest merit, the full step included (a
+    comparison skips a NaN merit); failing that too, the shortest. The trial points are
+    evaluated by one map of the model (one copy of its code, however many steps). The
+    multipliers of the dynamics move with the step.
+
+    Args:
+        prob: The NLP.
+        trial_terms: ``(z, d, p, alpha) -> (point, f, |defects|_1, largest defect)`` of one trial point.
+        shared: The full step's symbols for the current point, the step and its terms.
+    """
+    nz, ng, n_p = prob.nz, prob.ng, prob.p.numel()
+    zs, ds, alpha_s, f0, theta0, grad_d = shared
+    lgs, las = ca.SX.sym("lam_g", ng), ca.SX.sym("lam_a", ng)
+    rho_s, merit1 = ca.SX.sym("rho"), ca.SX.sym("merit1")
     alphas = [0.5**i for i in range(1, BACKTRACKS + 1)]
-    point = onto_bounds(zs + alpha_s * ds)
+    point = _onto_bounds(prob, zs + alpha_s * ds)
     terms = trial_terms.map(BACKTRACKS)
     F_s, T_s, D_s = (ca.SX.sym(n, 1, BACKTRACKS) for n in ("f", "theta", "defect"))
     defect1_s = ca.SX.sym("defect1")
     trials = [(F_s[i], T_s[i], D_s[i]) for i in range(BACKTRACKS)]
     first, found = ca.SX(alphas[-1]), ca.SX(0)
     for (f_a, theta_a, _), a in reversed(list(zip(trials, alphas, strict=True))):
-        ok = acceptable(f_a, theta_a, a, f0, theta0, grad_d, rho_s)
+        ok = _acceptable(f_a, theta_a, a, f0, theta0, grad_d, rho_s, ng)
         first, found = ca.if_else(ok, a, first), ca.logic_or(found, ok)
     best, best_merit = ca.SX(alphas[-1]), ca.SX(np.inf)
     for merit, a in [(merit1, 1.0), *((f_a + rho_s * t_a, a) for (f_a, t_a, _), a in zip(trials, alphas, strict=True))]:
@@ -537,11 +706,68 @@ def _build_sqp_step(
         ls_ins,
         select(ls_ins[0], ls_ins[1], F_trials, T_trials, D_trials, ls_ins[11], *ls_ins[3:10]),
     )
-    line_search = ca.Function.conditional("line_search", [shorter], take_full)  # 0 -> backtrack
+    return ca.Function.conditional("line_search", [shorter], take_full)  # 0 -> backtrack
 
-    # --- one SQP iteration, and a do-nothing twin for the iterations after convergence ---
+
+def _onto_bounds(prob: MPCProblem, v: ca.SX) -> ca.SX:
+    """``v`` with entries beyond a bound put on it (comparisons, not fmin/fmax: a NaN stays NaN)."""
+    out = ca.SX(v)
+    for i in np.flatnonzero(np.isfinite(prob.lbz) | np.isfinite(prob.ubz)):
+        lo, hi = float(prob.lbz[i]), float(prob.ubz[i])
+        out[i] = ca.if_else(v[i] > hi, hi, ca.if_else(v[i] < lo, lo, v[i]))
+    return out
+
+
+def _acceptable(
+    f: ca.SX, theta: ca.SX, alpha: float, f_0: ca.SX, theta_0: ca.SX, grad_d: ca.SX, rho: ca.SX, ng: int
+) -> ca.SX:
+    """Whether the point at step length ``alpha`` (cost ``f``, defects ``theta``) is accepted.
+
+    Armijo on the l1 merit (its slope along ``d`` is ``grad'd - rho theta_0``, capped at
+    0: along a direction that is not one of descent, only a decrease counts), or the
+    tests of Waechter and Biegler's filter against the current point, within
+    ``theta_max``: along a descent direction of the cost with small defects, Armijo on
+    the cost; else a fraction less defect or cost. The filter takes the full step where
+    the defects grow at second order while the cost falls (Maratos: a large ``rho``
+    would reject it), and the next iteration removes them. ``ng`` (the number of
+    defects) scales the filter's floor.
+    """
+    merit_0 = f_0 + rho * theta_0
+    slope = ca.fmin(grad_d - rho * theta_0, 0)
+    merit_ok = f + rho * theta <= merit_0 + ARMIJO * alpha * slope + 1e-12 * (1 + ca.fabs(merit_0))
+    cost_type = ca.logic_and(grad_d < 0, -grad_d > theta_0**1.1)
+    cost_ok = f <= f_0 + ARMIJO * alpha * grad_d + 1e-12 * (1 + ca.fabs(f_0))
+    either_ok = ca.logic_or(theta <= (1 - FILTER_MARGIN) * theta_0, f <= f_0 - FILTER_MARGIN * theta_0)
+    theta_max = ca.fmax(THETA_GROWTH * theta_0, THETA_FLOOR * ng)
+    filter_ok = ca.logic_and(theta <= theta_max, ca.if_else(cost_type, cost_ok, either_ok))
+    return ca.logic_or(merit_ok, filter_ok)
+
+
+# --- one SQP iteration, and a do-nothing twin for the iterations after convergence ---
+
+
+def _iteration(
+    iterate: _Iterate, qp: _QPData, solve_qp: ca.Function, full_step: ca.Function, line_search: ca.Function
+) -> tuple[ca.Function, ca.Function]:
+    """One SQP iteration, and the conditional that runs it or skips it.
+
+    Args:
+        iterate: The iterate's symbols (the first inputs; :func:`_general_qp`'s too).
+        qp: The QP data and fast path (:func:`_qp_data`).
+        solve_qp: The QP step (:func:`_general_qp`).
+        full_step: The full step's test (:func:`_line_search`).
+        line_search: The line search's conditional (:func:`_line_search`).
+
+    Returns:
+        ``iterate``: ``(z, p, lam_g, lam_x, rho, last_step, last_defect, last_res) -> (z+,
+        lam_g+, lam_x+, rho+, step, defect, qp_res, qrqp_ran, updated, convexified,
+        halvings, ls_failed)``, where the last five are this iteration's counts. And
+        ``maybe_iterate``: the conditional ``(converged, *state)``, 0 runs ``iterate``, 1
+        passes the state through with zero counts.
+    """
+    zi, pi, lgi, lxi = iterate
     rho_i, last_step, last_defect, last_res = (ca.MX.sym(n) for n in ("rho", "last_step", "last_defect", "last_res"))
-    f_z, g_l1, *fast_vals, use_fast_z, pivots_z = qp_data(zi, pi, lgi, lxi)[:n_data]
+    f_z, g_l1, *fast_vals, use_fast_z, pivots_z = qp.function(zi, pi, lgi, lxi)[: qp.n_data]
     d, lam_a, lam_x, res, grad_d_z, lam_max_z, d_max_z, kind = solve_qp(
         use_fast_z, zi, pi, lgi, lxi, *fast_vals, pivots_z
     )
@@ -569,8 +795,34 @@ def _build_sqp_step(
     # So is the last QP's residual: the solution is judged by the QP that found it (an
     # earlier, inaccurate QP only cost an iteration; the line search guards the path).
     skip = ca.Function("skip", state, [zi, lgi, lxi, rho_i, last_step, last_defect, last_res, 0, 0, 0, 0, 0])
-    maybe_iterate = ca.Function.conditional("maybe_iterate", [iterate], skip)
+    return iterate, ca.Function.conditional("maybe_iterate", [iterate], skip)
 
+
+def _warm_or_cold_step(
+    prob: MPCProblem,
+    iterate: ca.Function,
+    maybe_iterate: ca.Function,
+    iterations: int,
+    tol: float,
+    step_tol: float,
+    *,
+    cold_iterations: int,
+    extra_iterations: int,
+    counts: bool,
+) -> ca.Function:
+    """The MPC step of :func:`sqp_step_function`: a warm and a cold solve, the SQP iterations unrolled.
+
+    Args:
+        prob: The NLP.
+        iterate: One SQP iteration (:func:`_iteration`).
+        maybe_iterate: The same, or a skip once converged (:func:`_iteration`).
+        iterations, tol, step_tol, cold_iterations, extra_iterations, counts: See
+            :func:`sqp_step_function`.
+
+    Returns:
+        ``sqp_step``, as :func:`sqp_step_function` describes it.
+    """
+    nx, nu, nw, N, nz, ng = prob.fns.nx, prob.fns.nu, prob.fns.nw, prob.horizon, prob.nz, prob.ng
     x, z_prev, w_window = ca.MX.sym("x", nx), ca.MX.sym("z", nz), ca.MX.sym("w_window", nw * N)
     lam_g_prev, lam_x_prev, cold = ca.MX.sym("lam_g", ng), ca.MX.sym("lam_x", nz), ca.MX.sym("cold")
     ins = [x, z_prev, lam_g_prev, lam_x_prev, w_window]

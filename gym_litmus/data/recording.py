@@ -52,6 +52,7 @@ __all__ = [
     "check_identity",
     "env_identity",
     "model_fingerprint",
+    "space_identity",
     "read_episodes",
     "write_episodes",
 ]
@@ -77,7 +78,8 @@ def model_fingerprint(model: ApproxModel) -> dict[str, Any]:
     return {"nx": fns.nx, "nu": fns.nu, "nw": fns.nw, "ny": fns.ny, "dt": float(model.dt), "sha256": digest}
 
 
-def _space(space: gym.Space[Any]) -> dict[str, Any]:
+def space_identity(space: gym.Space[Any]) -> dict[str, Any]:
+    """A space's repr and, for a Box, a hash of its bounds: equal for the same space."""
     out: dict[str, Any] = {"repr": str(space)}
     if isinstance(space, gym.spaces.Box):  # bounds are part of an env's identity, beyond their repr
         out["bounds_sha256"] = hashlib.sha256(
@@ -93,8 +95,8 @@ def env_identity(env: gym.Env[Any, Any]) -> dict[str, Any]:
     return {
         "id": None if spec is None else spec.id,
         "kwargs": kwargs,
-        "observation_space": _space(env.observation_space),
-        "action_space": _space(env.action_space),
+        "observation_space": space_identity(env.observation_space),
+        "action_space": space_identity(env.action_space),
     }
 
 

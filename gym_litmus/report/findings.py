@@ -3,7 +3,7 @@
 :class:`~gym_litmus.report.litmus_report.LitmusReport` is this with its views (words,
 figures, HTML); everything that reads or writes a report's data works on ``Findings``.
 
-JSON format (:data:`SCHEMA_VERSION` ``"gym_litmus.report/1"``)
+JSON format (:data:`SCHEMA_VERSION` ``"gym_litmus.report/2"``; ``/1`` files still load)
     :meth:`Findings.to_json` writes strict JSON (RFC 8259): an object with
     ``"schema"``, one member per field of the report (nested dataclasses as objects,
     tuples as arrays) and ``"summary"``, the derived headline figures (verdict, kappa,
@@ -64,7 +64,20 @@ VERDICTS: tuple[Verdict, ...] = (
 
 #: The format :meth:`Findings.to_dict` writes and :meth:`Findings.from_dict` reads.
 #: Bump it whenever a field is added, removed, renamed or changes meaning.
-SCHEMA_VERSION = "gym_litmus.report/1"
+SCHEMA_VERSION = "gym_litmus.report/2"
+
+#: Earlier formats that :meth:`Findings.from_dict` still reads. ``/1`` restated five options
+#: as fields of their own; ``/2`` keeps every option once, in ``options``.
+_SCHEMA_1 = "gym_litmus.report/1"
+
+#: The options a report reads itself (its verdict, words and figures), with their JSON types.
+_READ_OPTIONS: dict[str, type] = {
+    "w_center": str,
+    "w_quantile": float,
+    "w_sampling": str,
+    "irreducible_sampling": str,
+    "kappa_threshold": float,
+}
 
 #: The fields that may hold an infinity, as ``(dataclass, field name)`` (for a tuple, each
 #: element); every other float of a report must be finite, and none may be NaN (nothing
@@ -249,6 +262,37 @@ def _load_dataclass(cls: type, value: Any, path: str, extra: frozenset[str] = fr
         raise _fail(path, str(exc)) from exc
 
 
+def _from_schema_1(d: dict[str, Any]) -> dict[str, Any]:
+    """A ``/1`` report as ``/2``: its five option fields gathered into ``options`` (nested reports too)."""
+    out = dict(d)
+    defaults = {"w_quantile": 0.0, "w_sampling": "uniform", "irreducible_sampling": "empirical"}
+    options = {}
+    for name in _READ_OPTIONS:
+        if name in out:
+            options[name] = out.pop(name)
+        elif name in defaults:  # fields with a default in /1
+            options[name] = defaults[name]
+    out["options"] = options
+    if isinstance(out.get("calibrated"), dict):
+        out["calibrated"] = _from_schema_1(out["calibrated"])
+    return out
+
+
+def _check_options(report: Findings, path: str) -> None:
+    """The options the report reads itself are there, of their JSON type (and nested reports' too)."""
+    for name, kind in _READ_OPTIONS.items():
+        where = _join(_join(path, "options"), name)
+        if name not in report.options:
+            raise _fail(where, "missing")
+        value = report.options[name]
+        if kind is float:
+            _load_float(value, where, infinite_ok=False)
+        elif not isinstance(value, kind):
+            raise _fail(where, f"expected a string, got {_show(value)}")
+    if report.calibrated is not None:
+        _check_options(report.calibrated, _join(path, "calibrated"))
+
+
 def _check_lengths(report: Findings) -> None:
     """Tuples that describe the same components have the lengths the report's dimensions imply."""
     nw = len(report.W.lower)
@@ -367,13 +411,15 @@ class Findings:
         knowledge: Part 1, the knowledge advantage kappa with its interval and history.
         learnability: Part 2, rho with its permutation null, and the bias finding.
         W: The identified disturbance set.
-        w_center: How its centre was chosen (``"identified"`` or ``"zero"``).
+        options: Every option that decides the result, by its flat name, JSON-ready
+            (:meth:`gym_litmus.pipeline.options.CheckOptions.fingerprint`, the seed aside);
+            ``w_center``, ``w_quantile``, ``w_sampling``, ``irreducible_sampling`` and
+            ``kappa_threshold`` are read as attributes too.
         max_containment_violation: Largest distance of a measured ``w`` outside W.
         n_trajectories: Measured trajectories used.
         n_samples: Measured transitions used.
         initial_states_from_x0: Whether collected episodes started from X0 draws.
         collection_solver: MPC solver stats of the data-collection policy.
-        kappa_threshold: kappa below which model-based control is judged sufficient.
         timings: Wall seconds per phase (left out of equality: the same seed gives an
             equal report).
         seed: The root seed.
@@ -384,12 +430,9 @@ class Findings:
         sanity: Sanity figures of the data, W and the kappa loops
             (:class:`~gym_litmus.measure.sanity.Sanity`).
         reset_method: How episodes were started in X0 (:data:`~gym_litmus.data.reset.RESET_METHODS`).
-        w_quantile: Tail fraction trimmed from W (0: the paper's smallest box).
         w_conformance: Fraction of the measured transitions whose disturbance lies in W.
         w_concentration: How few transitions set each bound of the box
             (:class:`~gym_litmus.measure.identify.BoxConcentration`).
-        w_sampling: How the kappa loops drew w (:mod:`gym_litmus.model.sampling`).
-        irreducible_sampling: How the kappa_irreducible loops drew what the fit leaves.
         correction: The residual fit ``m_hat(x, u)`` (:mod:`gym_litmus.fit.correction`).
         learnable: ``kappa_learnable``: the learnt correction's gain on the model.
         irreducible: ``kappa_irreducible``: the paper's kappa on what the fit leaves.
@@ -404,6 +447,12 @@ class Findings:
             seeds; the verdict follows it.
         model_source: ``"given"``, or how the model was identified when ``check()`` got
             none (``"identified: linear least squares ..."``, :func:`gym_litmus.fit_model`).
+        model_fingerprint: The model's dimensions and a hash of its traced ``f`` and ``g``
+            (:func:`gym_litmus.data.recording.model_fingerprint`): the SB3 gate refuses a
+            report of another model.
+        env_identity: The env's id, keyword arguments and spaces
+            (:func:`gym_litmus.data.recording.env_identity`): the gate refuses a report of
+            another env.
         collection_mode: How the collected episodes ran: ``"lockstep"``, or ``"sequential: <why>"``
             (:attr:`gym_litmus.data.collect.CollectionSummary.mode`; the recording is the same
             either way, so it is left out of equality).
@@ -412,13 +461,12 @@ class Findings:
     knowledge: KnowledgeAdvantage
     learnability: Learnability
     W: DisturbanceSet
-    w_center: str
+    options: dict[str, Any]
     max_containment_violation: float
     n_trajectories: int
     n_samples: int
     initial_states_from_x0: bool
     collection_solver: SolverStats
-    kappa_threshold: float
     timings: dict[str, float] = field(compare=False)
     seed: int
     versions: dict[str, str]
@@ -427,11 +475,8 @@ class Findings:
     model_check: ModelCheck | None = None
     sanity: Sanity | None = None
     reset_method: str | None = None
-    w_quantile: float = 0.0
     w_conformance: float = 1.0
     w_concentration: BoxConcentration | None = None
-    w_sampling: str = "uniform"
-    irreducible_sampling: str = "empirical"
     correction: ResidualFit | None = None
     learnable: LearnableGain | None = None
     irreducible: KnowledgeAdvantage | None = None
@@ -440,7 +485,35 @@ class Findings:
     calibration: CalibrationSummary | None = None
     calibrated: Findings | None = None
     model_source: str = "given"
+    model_fingerprint: dict[str, Any] | None = None
+    env_identity: dict[str, Any] | None = None
     collection_mode: str | None = field(default=None, compare=False)
+
+    # --- the options it reads ---------------------------------------------------------
+    @property
+    def w_center(self) -> str:
+        """How W's centre was chosen (``"identified"`` or ``"zero"``)."""
+        return str(self.options["w_center"])
+
+    @property
+    def w_quantile(self) -> float:
+        """Tail fraction trimmed from W (0: the paper's smallest box)."""
+        return float(self.options["w_quantile"])
+
+    @property
+    def w_sampling(self) -> str:
+        """How the kappa loops drew w (:mod:`gym_litmus.model.sampling`)."""
+        return str(self.options["w_sampling"])
+
+    @property
+    def irreducible_sampling(self) -> str:
+        """How the kappa_irreducible loops drew what the fit leaves."""
+        return str(self.options["irreducible_sampling"])
+
+    @property
+    def kappa_threshold(self) -> float:
+        """kappa below which model-based control is judged sufficient."""
+        return float(self.options["kappa_threshold"])
 
     # --- headline numbers ---------------------------------------------------------
     @property
@@ -652,8 +725,10 @@ class Findings:
                 f"missing; expected {SCHEMA_VERSION!r} (a report written before gym_litmus wrote a schema is not "
                 "read: run the check again)",
             )
-        if schema != SCHEMA_VERSION:
-            raise _fail(_SCHEMA_KEY, f"expected {SCHEMA_VERSION!r}, got {_show(schema)}")
+        if schema == _SCHEMA_1:
+            d = _from_schema_1(d)
+        elif schema != SCHEMA_VERSION:
+            raise _fail(_SCHEMA_KEY, f"expected {SCHEMA_VERSION!r} (or {_SCHEMA_1!r}), got {_show(schema)}")
         summary = d.get(_SUMMARY_KEY)
         if summary is not None and not isinstance(summary, dict):
             raise _fail(_SUMMARY_KEY, f"expected an object, got {_show(summary)}")
@@ -662,6 +737,7 @@ class Findings:
             report = _load_dataclass(cls, d, "", extra=frozenset({_SCHEMA_KEY, _SUMMARY_KEY}))
         finally:
             _REPORT_CLASS.reset(token)
+        _check_options(report, "")
         _check_lengths(report)
         return typing.cast(_R, report)
 

@@ -1,0 +1,516 @@
+"""The stages of :func:`gym_litmus.check`, one function each, in the order of the paper's Sec. III.
+
+A :class:`Run` holds what every stage needs, built once: the wrapper and its model, the
+traced model functions, the task, the options, the phase seeds, the checkpoint store
+and whether C code runs. Each stage takes the run and the results it builds on and
+returns its own frozen result; :meth:`Run.timed` records its wall time under the name
+the report prints. ``check._run`` is then the sequence
+record -> identify -> kappa -> rho -> realisable -> sanity -> figures -> report.
+
+The stages do not warn: they return what they found (``ModelCheck.warnings``,
+``Sanity.warnings``) and the caller warns, so that a warning points at the user's call.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Iterator
+from concurrent.futures import Executor, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from importlib import metadata
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from gym_litmus.control.jit import resolve_jit
+from gym_litmus.data.checkpoint import Checkpoint, call_fingerprint
+from gym_litmus.data.collect import CollectionSummary, collect_trajectories
+from gym_litmus.data.recording import env_identity, model_fingerprint
+from gym_litmus.data.trajectory import Trajectory, Transitions, state_residuals
+from gym_litmus.data.wrapper import LitmusWrapper
+from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, NoDataError
+from gym_litmus.fit.correction import CorrectedModel, ResidualFit, fit_residual_model, process_share
+from gym_litmus.measure.identify import Identification, identify_disturbance_set
+from gym_litmus.measure.knowledge import KnowledgeAdvantage, knowledge_advantage
+from gym_litmus.measure.learnability import Learnability, learnability
+from gym_litmus.measure.preflight import ModelCheck, check_model
+from gym_litmus.measure.realisable import LearnableGain, PlantGain, learnable_gain, plant_gain
+from gym_litmus.measure.sanity import Sanity, assess_sanity
+from gym_litmus.model.approx import ApproxModel, ControlTask, ModelFunctions, validate_model
+from gym_litmus.model.disturbance import DisturbanceSet
+from gym_litmus.model.params import declared_params
+from gym_litmus.model.sampling import disturbance_sampler
+from gym_litmus.pipeline.options import Settings
+from gym_litmus.report.figure_data import FigureData, build_figure_data
+from gym_litmus.report.litmus_report import LitmusReport
+from gym_litmus.runtime.seeding import SEED_PHASES, phase_seed
+from gym_litmus.runtime.workers import executor_workers, own_pool
+
+__all__ = [
+    "MAX_LEARNABLE_SCENARIOS",
+    "Identified",
+    "Realised",
+    "Recorded",
+    "Run",
+    "figures",
+    "identify",
+    "knowledge",
+    "learnability_of",
+    "open_checkpoint",
+    "preflight",
+    "realisable",
+    "record",
+    "report",
+    "sanity",
+]
+
+#: Cap on the stepwise closed-loop scenarios of kappa_learnable (as many as kappa ran, up to this).
+MAX_LEARNABLE_SCENARIOS = 40
+
+#: The packages whose versions a report records.
+_VERSIONED = ("gym-litmus", "gymnasium", "casadi", "numpy", "scipy", "pandas")
+
+
+def _versions() -> dict[str, str]:
+    out = {}
+    for name in _VERSIONED:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+@dataclass
+class Run:
+    """One check's context: built once by :meth:`open`, read by every stage.
+
+    Attributes:
+        env: The env as the caller passed it (its ``spec`` names the report).
+        wrapper: The :class:`LitmusWrapper` that records into, and holds, the data.
+        model: The approximate model (the wrapper's).
+        fns: The model traced once (:class:`ModelFunctions`).
+        task: The control task.
+        true_model: The plant's true model, where the caller has one.
+        settings: Every option, per stage, how the check runs, and its seed.
+        jit: Whether compiled C code runs (``options.execution.jit`` resolved).
+        seeds: The phase seeds (:data:`~gym_litmus.runtime.seeding.SEED_PHASES`).
+        cleanup: Closes what the run opened (the checkpoint's lock).
+        store: The checkpoint, once :func:`open_checkpoint` opened one.
+        timings: Wall seconds per stage, under the names the report prints.
+    """
+
+    env: gym.Env[Any, Any]
+    wrapper: LitmusWrapper
+    model: ApproxModel
+    fns: ModelFunctions
+    task: ControlTask
+    true_model: ApproxModel | None
+    settings: Settings
+    jit: bool
+    seeds: dict[str, np.random.SeedSequence]
+    cleanup: contextlib.ExitStack
+    store: Checkpoint | None = None
+    timings: dict[str, float] = field(default_factory=dict)
+    started: float = field(default_factory=time.perf_counter)
+
+    @classmethod
+    def open(
+        cls,
+        env: gym.Env[Any, Any],
+        wrapper: LitmusWrapper,
+        task: ControlTask,
+        true_model: ApproxModel | None,
+        settings: Settings,
+        cleanup: contextlib.ExitStack,
+    ) -> Run:
+        """Check what can be checked before any work, then build the context.
+
+        Raises:
+            DimensionMismatchError: ``true_model`` has other dimensions than the model.
+            NoDataError: The episodes asked for cannot hold enough transitions.
+            InvalidArgumentError: The episodes asked for exceed what the wrapper keeps,
+                or ``calibrate_params`` names a parameter the model does not declare.
+        """
+        model = wrapper.model
+        task.check_dimensions(int(model.nx), int(model.nu))
+        if true_model is not None:
+            validate_model(true_model, "true_model")
+            if (int(true_model.nx), int(true_model.nu)) != (int(model.nx), int(model.nu)):
+                raise DimensionMismatchError(
+                    f"true_model has nx={true_model.nx}, nu={true_model.nu}; the model has nx={model.nx}, nu={model.nu}"
+                )
+        _check_data_budget(wrapper, task, settings)
+        mo = settings.model
+        if mo.calibrate:  # before any work: a model without parameters cannot be calibrated
+            declared = declared_params(model)
+            unknown = sorted(set(mo.calibrate_params or ()) - set(declared))
+            if unknown:
+                raise InvalidArgumentError(
+                    f"calibrate_params names {unknown}, which the model does not declare; it has {sorted(declared)}"
+                )
+        jit = resolve_jit(settings.execution.jit)
+        seeds = {phase: phase_seed(settings.seed, phase) for phase in SEED_PHASES}
+        return cls(env, wrapper, model, ModelFunctions(model), task, true_model, settings, jit, seeds, cleanup)
+
+    @contextlib.contextmanager
+    def timed(self, stage: str) -> Iterator[None]:
+        """Record the wall time of the ``with`` block as ``timings[stage]``."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings[stage] = time.perf_counter() - t0
+
+    @property
+    def executor(self) -> Executor | None:
+        return self.settings.execution.executor
+
+    def kappa(self, model: ApproxModel, W: Any, seed: np.random.SeedSequence, **extra: Any) -> KnowledgeAdvantage:
+        """:func:`knowledge_advantage` with this run's kappa options, in a pool of its own if none is given."""
+        ko, eo = self.settings.kappa, self.settings.execution
+        with own_pool(eo.executor, eo.workers) as pool:
+            return knowledge_advantage(
+                model,
+                W,
+                self.task,
+                seed=seed,
+                batch_size=ko.batch_size,
+                tol=ko.tol,
+                min_batches=ko.min_batches,
+                max_batches=ko.max_batches,
+                solver=ko.solver,  # type: ignore[arg-type]
+                loop=ko.loop,  # type: ignore[arg-type]
+                executor=pool,
+                progress=eo.progress,
+                **extra,
+            )
+
+
+def _check_data_budget(wrapper: LitmusWrapper, task: ControlTask, settings: Settings) -> None:
+    """Refuse, before collection, a call that cannot give enough transitions or would evict its own data."""
+    n_traj = settings.collection.n_trajectories
+    cap = wrapper.max_episodes
+    if cap is not None and n_traj > cap:
+        raise InvalidArgumentError(
+            f"n_trajectories={n_traj} is more than the LitmusWrapper keeps (max_episodes={cap}): collecting "
+            f"them would drop the oldest episodes, including any you recorded; raise max_episodes or lower "
+            "n_trajectories"
+        )
+    held = wrapper.trajectories[-n_traj:] if n_traj else []
+    possible = sum(len(t) for t in held) + max(0, n_traj - len(held)) * task.n_steps
+    need = settings.learnability.min_transitions
+    if possible < need:
+        raise NoDataError(
+            f"n_trajectories={n_traj} episodes of at most task.n_steps={task.n_steps} steps give at most {possible} "
+            f"transitions; the learnability test needs at least {need} (2 (rdc_features + 1)); "
+            "raise n_trajectories or the episode length"
+        )
+
+
+# --- the stages -----------------------------------------------------------------------
+
+
+def preflight(run: Run) -> ModelCheck:
+    """The model against the env, before any long work (:func:`~gym_litmus.measure.preflight.check_model`)."""
+    eo = run.settings.execution
+    with run.timed("check_model"):
+        run.wrapper._finish_episode(terminated=False, truncated=False)  # the pre-flight steps must not join one
+        return check_model(
+            run.wrapper,
+            run.model,
+            task=run.task,
+            residuals=run.settings.learnability.residuals,
+            # threads share the model; processes and Dask workers need it pickled
+            require_pickle=(eo.executor is not None and not isinstance(eo.executor, ThreadPoolExecutor))
+            or (eo.executor is None and eo.workers > 1),
+            seed=run.seeds["check_model"],
+            warn=False,
+        )
+
+
+def open_checkpoint(run: Run) -> None:
+    """Open the checkpoint directory, if any, and put the episodes it holds back into the wrapper."""
+    path = run.settings.execution.checkpoint_path
+    if path is None:
+        return
+    wrapper = run.wrapper
+    fingerprint = call_fingerprint(run.settings.fingerprint(), run.model, run.task, wrapper.env, run.jit)
+    store = Checkpoint(path, fingerprint, run.model, wrapper.env)
+    run.cleanup.callback(store.close)
+    run.store = store
+    restored = store.sync_episodes(list(wrapper.trajectories))
+    if len(restored) > len(wrapper.trajectories):
+        for t in restored[len(wrapper.trajectories) :]:
+            wrapper._keep(t)
+    indices = [t.info["collection_index"] for t in restored if t.info and "collection_index" in t.info]
+    wrapper.collection_index = max([wrapper.collection_index, *(i + 1 for i in indices)])
+
+
+@dataclass(frozen=True)
+class Recorded:
+    """The measured data a check uses: its episodes, how they were collected, and their transitions."""
+
+    trajectories: list[Trajectory]
+    summary: CollectionSummary
+    data: Transitions
+
+
+def record(run: Run) -> Recorded:
+    """Collect the episodes the wrapper lacks (:func:`~gym_litmus.data.collect.collect_trajectories`).
+
+    Raises:
+        NoDataError: The episodes hold fewer transitions than the learnability test needs.
+    """
+    co, eo, wrapper, store = run.settings.collection, run.settings.execution, run.wrapper, run.store
+    with run.timed("collect"):
+        missing = max(0, co.n_trajectories - len(wrapper.trajectories))
+        if missing:
+            collect_trajectories(
+                wrapper,
+                run.task,
+                missing,
+                seed=run.seeds["collect"],
+                behaviour=co.behaviour,  # type: ignore[arg-type]
+                exploration_noise=co.exploration_noise,
+                solver=run.settings.kappa.solver,  # type: ignore[arg-type]
+                jit=run.jit,
+                progress=eo.progress,
+                lockstep=eo.lockstep,
+                on_episode=None
+                if store is None
+                else (lambda t: store.save_episode(len(wrapper.trajectories) - 1 + wrapper.n_dropped, t)),
+            )
+    n = co.n_trajectories
+    trajectories = wrapper.trajectories[-n:] if n else []
+    data = Transitions.from_trajectories(trajectories)
+    need = run.settings.learnability.min_transitions
+    if len(data) < need:
+        raise NoDataError(
+            f"the {len(trajectories)} episodes hold {len(data)} transitions (episodes ended early); the learnability "
+            f"test needs at least {need} (2 (rdc_features + 1)); raise n_trajectories"
+        )
+    return Recorded(trajectories, CollectionSummary.of(trajectories), data)
+
+
+@dataclass(frozen=True)
+class Identified:
+    """The reachset-conformant box W, and how the kappa loops draw from it."""
+
+    identification: Identification
+    draws: Any  # a DisturbanceSet or a resampler (gym_litmus.model.sampling)
+
+
+def identify(run: Run, recorded: Recorded) -> Identified:
+    """W from the one-step residuals (:func:`~gym_litmus.measure.identify.identify_disturbance_set`)."""
+    io, ko = run.settings.identification, run.settings.kappa
+    with run.timed("identify"):
+        ident = identify_disturbance_set(
+            run.fns,
+            recorded.data,
+            center=io.w_center,  # type: ignore[arg-type]
+            quantile=io.w_quantile,
+        )
+    draws = disturbance_sampler(ident.W, ident.samples, recorded.data.episode, ko.w_sampling)  # type: ignore[arg-type]
+    return Identified(ident, draws)
+
+
+def knowledge(run: Run, identified: Identified) -> KnowledgeAdvantage:
+    """Part 1: kappa, nominal against oracle MPC on the model (:mod:`gym_litmus.measure.knowledge`)."""
+    store = run.store
+    with run.timed("kappa"):
+        return run.kappa(
+            run.model,
+            identified.draws,
+            run.seeds["kappa"],
+            jit=run.jit,
+            store=None if store is None else store.batches("kappa", identified.draws, run.settings.kappa.batch_size),
+        )
+
+
+def learnability_of(run: Run, recorded: Recorded) -> Learnability:
+    """Part 2: rho, the residuals' dependence on state and input (:mod:`gym_litmus.measure.learnability`)."""
+    lo = run.settings.learnability
+    with run.timed("rho"):
+        return learnability(
+            run.fns,
+            recorded.data,
+            seed=run.seeds["rho"],
+            rho_threshold=lo.rho_threshold,
+            bias_z=lo.bias_z,
+            deterministic_tol=lo.deterministic_tol,
+            n_permutations=lo.n_permutations,
+            k=lo.rdc_features,
+            s=lo.rdc_scale,
+            residuals=lo.residuals,  # type: ignore[arg-type]
+        )
+
+
+@dataclass(frozen=True)
+class Realised:
+    """What learning could realise: the correction, its gain on the model and on the plant, and what it leaves."""
+
+    correction: ResidualFit | None = None
+    learnable: LearnableGain | None = None
+    irreducible: KnowledgeAdvantage | None = None
+    plant: PlantGain | None = None
+
+
+def realisable(run: Run, recorded: Recorded, kappa: KnowledgeAdvantage) -> Realised:
+    """The learnt correction, kappa_learnable, kappa_irreducible and the plant check (beyond the paper)."""
+    ro, ko, io = run.settings.realisable, run.settings.kappa, run.settings.identification
+    if not ro.realisable:
+        return Realised()
+    fns, data, store = run.fns, recorded.data, run.store
+    with run.timed("realisable"):
+        correction = fit_residual_model(fns, data, seed=run.seeds["fit"])
+        # measurement noise is kept out of the plant: only the process part of e is drawn
+        share = process_share(correction)
+        leftovers = (state_residuals(fns, data) - correction.predict(data.x, data.u)) * share
+        corrected = CorrectedModel(run.model, correction, run.task)
+        ident_e = identify_disturbance_set(
+            ModelFunctions(corrected),
+            data,
+            center=io.w_center,  # type: ignore[arg-type]
+            quantile=io.w_quantile,
+        )
+        box_e = DisturbanceSet(tuple(np.asarray(ident_e.W.lower) * share), tuple(np.asarray(ident_e.W.upper) * share))
+        W_e = disturbance_sampler(box_e, ident_e.samples * share, data.episode, ro.irreducible_sampling)  # type: ignore[arg-type]
+        E = fns.disturbance_matrix
+        same = correction.null and ro.irreducible_sampling == ko.w_sampling and not any(correction.measurement_noise)
+        if same and E is not None and E.shape[0] == E.shape[1] and np.array_equal(E, np.eye(len(E))):
+            irreducible = kappa  # nothing learnt, w = the state residual: the same problem as kappa's
+        else:
+            irreducible = run.kappa(
+                corrected,
+                W_e,
+                run.seeds["irreducible"],
+                jit=False,
+                store=None if store is None else store.batches("irreducible", W_e, ko.batch_size),
+                name="kappa_irreducible",
+            )
+        eo = run.settings.execution
+        with own_pool(eo.executor, eo.workers) as pool:
+            learnable = learnable_gain(
+                run.model,
+                correction,
+                leftovers,
+                run.task,
+                n_scenarios=min(kappa.n_scenarios, MAX_LEARNABLE_SCENARIOS),
+                seed=run.seeds["learnable"],
+                solver=ko.solver,  # type: ignore[arg-type]
+                executor=pool,
+                n_chunks=executor_workers(pool),
+            )
+    plant = None
+    if ro.plant_check:
+        with run.timed("plant"):
+            plant = plant_gain(
+                run.wrapper.env,
+                run.wrapper.initial_state_setter,
+                run.model,
+                correction,
+                run.task,
+                n_episodes=ro.n_plant_episodes,
+                seed=run.seeds["plant"],
+                solver=ko.solver,  # type: ignore[arg-type]
+                jit=run.jit,
+                true_model=run.true_model,
+            )
+    return Realised(correction, learnable, irreducible, plant)
+
+
+def sanity(
+    run: Run, recorded: Recorded, identified: Identified, kappa: KnowledgeAdvantage, realised: Realised
+) -> Sanity:
+    """Whether the data, W and the kappa loops resemble the plant (:mod:`gym_litmus.measure.sanity`)."""
+    trajectories, plant, correction = recorded.trajectories, realised.plant, realised.correction
+    collected = [t for t in trajectories if t.info is not None and t.info.get("behaviour") == "mpc"]
+    return assess_sanity(
+        trajectories,
+        collected,
+        run.task,
+        identified.identification,
+        kappa.nominal_cost,
+        recorded.summary,
+        run.wrapper.env,
+        run.settings.collection.exploration_noise,
+        plant_cost_per_step=None if plant is None else plant.nominal_cost_per_step,
+        n_terminated=0 if plant is None else plant.n_terminated,
+        lag1=() if correction is None else correction.lag1,
+        measurement_noise=() if correction is None else correction.measurement_noise,
+    )
+
+
+def figures(
+    run: Run,
+    recorded: Recorded,
+    identified: Identified,
+    kappa: KnowledgeAdvantage,
+    rho: Learnability,
+    realised: Realised,
+) -> FigureData:
+    """What the figures need beyond the numbers: a sample of the data and a few replayed scenarios."""
+    with run.timed("figures"):
+        return build_figure_data(  # 0.1-0.3 s
+            run.model,
+            run.task,
+            identified.draws,
+            identified.identification,
+            recorded.data,
+            kappa,
+            rho,
+            realised.correction,
+            kappa_seed=run.seeds["kappa"],
+            sample_seed=run.seeds["figures"],
+            solver=run.settings.kappa.solver,  # type: ignore[arg-type]
+            jit=run.jit,
+        )
+
+
+def report(
+    run: Run,
+    model_check: ModelCheck,
+    recorded: Recorded,
+    identified: Identified,
+    kappa: KnowledgeAdvantage,
+    rho: Learnability,
+    realised: Realised,
+    sanity_found: Sanity,
+    figure_data: FigureData,
+) -> LitmusReport:
+    """Every stage's result in one :class:`LitmusReport`, with the verdict they imply."""
+    run.timings["total"] = time.perf_counter() - run.started
+    o, ident, summary = run.settings, identified.identification, recorded.summary
+    spec = getattr(run.env, "spec", None)
+    return LitmusReport(
+        knowledge=kappa,
+        learnability=rho,
+        W=ident.W,
+        options={k: v for k, v in o.fingerprint().items() if k != "seed"},
+        max_containment_violation=ident.max_violation,
+        n_trajectories=len(recorded.trajectories),
+        n_samples=len(recorded.data),
+        initial_states_from_x0=summary.initial_states_from_x0,
+        collection_solver=summary.solver,
+        timings=run.timings,
+        seed=int(o.seed),
+        versions=_versions(),
+        env_id=None if spec is None else spec.id,
+        jit=run.jit,
+        model_check=model_check,
+        sanity=sanity_found,
+        reset_method=summary.reset_method or model_check.reset_method,
+        collection_mode=summary.mode,
+        w_conformance=ident.conformance,
+        w_concentration=ident.concentration,
+        correction=realised.correction,
+        learnable=realised.learnable,
+        irreducible=realised.irreducible,
+        plant=realised.plant,
+        figures=figure_data,
+        model_fingerprint=model_fingerprint(run.model),
+        env_identity=env_identity(run.wrapper.env),
+    )
