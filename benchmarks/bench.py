@@ -261,7 +261,7 @@ def bench_check(n_workers: int) -> None:
     print(f"{'scenario':16s} " + " ".join(f"{c:>9s}" for c in cols))
     for scenario in ("velocity-noise", "state-noise", "constant-bias"):
         env = gym.make("gym_litmus/CartPole-v0", scenario=scenario)
-        r = gym_litmus.check(env, seed=0, n_workers=n_workers, progress=False)
+        r = gym_litmus.check(env, seed=0, execution=gym_litmus.ExecutionOptions(n_workers=n_workers, progress=False))
         t = r.timings
         phases = " ".join(f"{t[c]:9.2f}" for c in cols[:5])
         print(f"{scenario:16s} {phases} {r.n_scenarios:9d} {r.kappa:9.4f}")

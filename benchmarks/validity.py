@@ -347,7 +347,16 @@ def main() -> int:
         t0 = time.perf_counter()
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", gym_litmus.LitmusWarning)
-            report = gym_litmus.check(env, model, true_model=true_model, seed=0, progress=False, **options)
+            hooks = {k: options.pop(k) for k in ("state_fn", "reset_fn") if k in options}  # check()'s own
+            report = gym_litmus.check(
+                env,
+                model,
+                true_model=true_model,
+                seed=0,
+                options=gym_litmus.CheckOptions.of(**options),
+                execution=gym_litmus.ExecutionOptions(progress=False),
+                **hooks,
+            )
         truth = report.plant.true_gain
         rows.append((i, case, report, truth, time.perf_counter() - t0, len(caught)))
         agree = report.passed == (truth >= report.kappa_threshold)
