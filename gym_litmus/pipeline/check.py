@@ -214,7 +214,7 @@ def _identified_wrapper(
         progress=settings.execution.progress,
         lockstep=settings.execution.lockstep,
     )
-    identified = fit_model(recorder, settings.model.identify, dt=dt or 1.0, task=task, seed=ss_identify)  # type: ignore[arg-type]
+    identified = fit_model(recorder, settings.model.identify, dt=dt or 1.0, task=task, seed=ss_identify)
     wrapper = LitmusWrapper(env, identified, state_fn=state_fn, reset_fn=reset_fn)
     for trajectory in recorder.trajectories:
         wrapper._keep(trajectory)

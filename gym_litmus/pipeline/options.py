@@ -24,17 +24,18 @@ import math
 import numbers
 import os
 import re
-from collections.abc import Callable
 from concurrent.futures import Executor
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, get_args
+from typing import Any, Literal, get_args
 
-from gym_litmus.control.closed_loop import LOOPS
+from gym_litmus.control.closed_loop import LOOPS, Loop
 from gym_litmus.control.mpc import SolverName
+from gym_litmus.data.collect import Behaviour
 from gym_litmus.errors import InvalidArgumentError, InvalidTypeError
-from gym_litmus.measure.learnability import RESIDUALS
-from gym_litmus.model.sampling import W_SAMPLINGS
+from gym_litmus.measure.learnability import RESIDUALS, Residuals
+from gym_litmus.model.sampling import W_SAMPLINGS, WSampling
+from gym_litmus.type_aliases import WCenter
 
 __all__ = [
     "CheckOptions",
@@ -135,7 +136,7 @@ class ModelOptions:
 
     calibrate: bool = False
     calibrate_params: tuple[str, ...] | None = None
-    identify: str = "linear"
+    identify: Literal["linear", "quadratic"] = "linear"
 
     def __post_init__(self) -> None:
         _flag("calibrate", self.calibrate)
@@ -165,7 +166,7 @@ class CollectionOptions:
     """
 
     n_trajectories: int = 50
-    behaviour: str | Callable[..., Any] = "mpc"
+    behaviour: Behaviour = "mpc"
     exploration_noise: float = 0.1
 
     def __post_init__(self) -> None:
@@ -192,7 +193,7 @@ class IdentificationOptions:
             is reported (``report.w_conformance``).
     """
 
-    w_center: str = "identified"
+    w_center: WCenter = "identified"
     w_quantile: float = 0.0
 
     def __post_init__(self) -> None:
@@ -224,13 +225,13 @@ class KappaOptions:
             slightly) or ``"stepwise"`` (the MPC called from Python).
     """
 
-    w_sampling: str = "uniform"
+    w_sampling: WSampling = "uniform"
     batch_size: int = 10
     tol: float = 1e-3
     min_batches: int = 3
     max_batches: int = 50
-    solver: str = "compiled"
-    loop: str = "compiled"
+    solver: SolverName = "compiled"
+    loop: Loop = "compiled"
 
     def __post_init__(self) -> None:
         _choice("w_sampling", self.w_sampling, W_SAMPLINGS)
@@ -261,7 +262,7 @@ class LearnabilityOptions:
         rdc_scale: The RDC's projection scale s (1/6).
     """
 
-    residuals: str = "state"
+    residuals: Residuals = "state"
     rho_threshold: float = 0.1
     bias_z: float = 5.0
     deterministic_tol: float = 1e-6
@@ -309,7 +310,7 @@ class RealisableOptions:
     realisable: bool = True
     plant_check: bool = True
     n_plant_episodes: int = 20
-    irreducible_sampling: str = "empirical"
+    irreducible_sampling: WSampling = "empirical"
 
     def __post_init__(self) -> None:
         _flag("realisable", self.realisable)

@@ -181,8 +181,8 @@ class Run:
                 tol=ko.tol,
                 min_batches=ko.min_batches,
                 max_batches=ko.max_batches,
-                solver=ko.solver,  # type: ignore[arg-type]
-                loop=ko.loop,  # type: ignore[arg-type]
+                solver=ko.solver,
+                loop=ko.loop,
                 executor=pool,
                 progress=eo.progress,
                 **extra,
@@ -273,9 +273,9 @@ def record(run: Run) -> Recorded:
                 run.task,
                 missing,
                 seed=run.seeds["collect"],
-                behaviour=co.behaviour,  # type: ignore[arg-type]
+                behaviour=co.behaviour,
                 exploration_noise=co.exploration_noise,
-                solver=run.settings.kappa.solver,  # type: ignore[arg-type]
+                solver=run.settings.kappa.solver,
                 jit=run.jit,
                 progress=eo.progress,
                 lockstep=eo.lockstep,
@@ -310,10 +310,10 @@ def identify(run: Run, recorded: Recorded) -> Identified:
         ident = identify_disturbance_set(
             run.fns,
             recorded.data,
-            center=io.w_center,  # type: ignore[arg-type]
+            center=io.w_center,
             quantile=io.w_quantile,
         )
-    draws = disturbance_sampler(ident.W, ident.samples, recorded.data.episode, ko.w_sampling)  # type: ignore[arg-type]
+    draws = disturbance_sampler(ident.W, ident.samples, recorded.data.episode, ko.w_sampling)
     return Identified(ident, draws)
 
 
@@ -344,7 +344,7 @@ def learnability_of(run: Run, recorded: Recorded) -> Learnability:
             n_permutations=lo.n_permutations,
             k=lo.rdc_features,
             s=lo.rdc_scale,
-            residuals=lo.residuals,  # type: ignore[arg-type]
+            residuals=lo.residuals,
         )
 
 
@@ -373,11 +373,11 @@ def realisable(run: Run, recorded: Recorded, kappa: KnowledgeAdvantage) -> Reali
         ident_e = identify_disturbance_set(
             ModelFunctions(corrected),
             data,
-            center=io.w_center,  # type: ignore[arg-type]
+            center=io.w_center,
             quantile=io.w_quantile,
         )
         box_e = DisturbanceSet(tuple(np.asarray(ident_e.W.lower) * share), tuple(np.asarray(ident_e.W.upper) * share))
-        W_e = disturbance_sampler(box_e, ident_e.samples * share, data.episode, ro.irreducible_sampling)  # type: ignore[arg-type]
+        W_e = disturbance_sampler(box_e, ident_e.samples * share, data.episode, ro.irreducible_sampling)
         E = fns.disturbance_matrix
         same = correction.null and ro.irreducible_sampling == ko.w_sampling and not any(correction.measurement_noise)
         if same and E is not None and E.shape[0] == E.shape[1] and np.array_equal(E, np.eye(len(E))):
@@ -400,7 +400,7 @@ def realisable(run: Run, recorded: Recorded, kappa: KnowledgeAdvantage) -> Reali
                 run.task,
                 n_scenarios=min(kappa.n_scenarios, MAX_LEARNABLE_SCENARIOS),
                 seed=run.seeds["learnable"],
-                solver=ko.solver,  # type: ignore[arg-type]
+                solver=ko.solver,
                 executor=pool,
                 n_chunks=executor_workers(pool),
             )
@@ -415,7 +415,7 @@ def realisable(run: Run, recorded: Recorded, kappa: KnowledgeAdvantage) -> Reali
                 run.task,
                 n_episodes=ro.n_plant_episodes,
                 seed=run.seeds["plant"],
-                solver=ko.solver,  # type: ignore[arg-type]
+                solver=ko.solver,
                 jit=run.jit,
                 true_model=run.true_model,
             )
@@ -465,7 +465,7 @@ def figures(
             realised.correction,
             kappa_seed=run.seeds["kappa"],
             sample_seed=run.seeds["figures"],
-            solver=run.settings.kappa.solver,  # type: ignore[arg-type]
+            solver=run.settings.kappa.solver,
             jit=run.jit,
         )
 
