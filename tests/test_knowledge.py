@@ -45,7 +45,7 @@ def test_kappa_lies_in_unit_interval_and_grows_with_the_bias(cartpole_model, sho
 
 def test_kappa_batches_stop_on_convergence_or_at_the_cap(cartpole_model, short_cartpole_task):
     W = DisturbanceSet((0.0, -0.01, 0.0, 0.0), (0.0, 0.01, 0.0, 0.0))
-    with pytest.warns(RuntimeWarning, match="did not converge"):
+    with pytest.warns(RuntimeWarning, match="^kappa did not converge"):  # it named a loop variable (issue 23)
         capped = knowledge_advantage(
             cartpole_model, W, short_cartpole_task, seed=2, batch_size=2, tol=1e-12, min_batches=2, max_batches=3
         )

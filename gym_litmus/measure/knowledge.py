@@ -154,13 +154,13 @@ def knowledge_advantage(
     fns = ModelFunctions(model)
     if W.nw != fns.nw:
         raise InvalidArgumentError(f"W has dimension {W.nw} but model.nw is {fns.nw}")
-    for name, v, lo in (
+    for argument, v, lo in (
         ("batch_size", batch_size, 1),
         ("min_batches", min_batches, 1),
         ("max_batches", max_batches, 1),
     ):
         if not (isinstance(v, (int, np.integer)) and v >= lo):
-            raise InvalidArgumentError(f"{name} must be an int >= {lo}, got {v!r}")
+            raise InvalidArgumentError(f"{argument} must be an int >= {lo}, got {v!r}")
     if max_batches < min_batches:
         raise InvalidArgumentError(f"max_batches ({max_batches}) must be >= min_batches ({min_batches})")
     if not (np.isfinite(tol) and tol > 0):
