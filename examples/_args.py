@@ -22,27 +22,33 @@ def parse_args(cls: type[T]) -> T:
     return cls(**vars(parser.parse_args()))
 
 
-def quick_check_options(task, n_steps: int = 60) -> dict:
-    """Tiny settings for a smoke test of an example (``--quick``): not a real verdict."""
-    return {
-        "task": task.replace(n_steps=n_steps),
-        "n_trajectories": 3,
-        "batch_size": 3,
-        "min_batches": 2,
-        "max_batches": 2,
-        "n_workers": 1,
-    }
+#: Tiny settings for a smoke test of an example (``--quick``): not a real verdict.
+QUICK = {"n_trajectories": 3, "batch_size": 3, "min_batches": 2, "max_batches": 2}
 
 
-def gate_check_options(seed: int, quick: bool) -> dict:
-    """``check()`` options for the SB3-gate examples on the cart pole; tiny ones for ``--quick``."""
-    options: dict = {"seed": seed}
-    if quick:
-        import warnings
+def quick_check(task, options, n_steps: int = 60):
+    """``(task, options, execution)`` for a smoke test (``--quick``): short episodes, tiny settings, one worker."""
+    from gym_litmus import ExecutionOptions
 
-        import gymnasium as gym
+    return task.replace(n_steps=n_steps), options.replace(**QUICK), ExecutionOptions(n_workers=1)
 
-        task = gym.make("gym_litmus/CartPole-v0").unwrapped.approx_model.task.replace(n_steps=100, horizon=15)
-        options.update(quick_check_options(task, n_steps=100), n_trajectories=4, batch_size=4)
-        warnings.simplefilter("ignore", RuntimeWarning)  # two kappa batches do not converge
-    return options
+
+def gate_check(quick: bool):
+    """``(approx_model, options, execution)`` of ``LitmusCallback`` for the SB3-gate examples on the cart pole.
+
+    ``approx_model`` is ``None`` (the training env's own model) at full settings; with
+    ``--quick`` it is a copy of the cart pole's model with a shorter task, beside tiny options.
+    """
+    from gym_litmus import CheckOptions, ExecutionOptions
+
+    if not quick:
+        return None, CheckOptions(), ExecutionOptions()
+    import copy
+    import warnings
+
+    import gymnasium as gym
+
+    model = copy.copy(gym.make("gym_litmus/CartPole-v0").unwrapped.approx_model)
+    model.task, options, execution = quick_check(model.task.replace(horizon=15), CheckOptions(), n_steps=100)
+    warnings.simplefilter("ignore", RuntimeWarning)  # two kappa batches do not converge
+    return model, options.replace(n_trajectories=4, batch_size=4), execution

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
-from _args import parse_args, quick_check_options
+from _args import parse_args, quick_check
 
 import gym_litmus
 from gym_litmus.data.collect import collect_trajectories
@@ -60,13 +60,14 @@ if args.quick:
 
 # --- 1. the cart pole with a wrong pole mass ------------------------------------------------
 wrong = CartPoleModel(m_pole=args.m_pole)
-options = {"seed": args.seed, "n_trajectories": args.n_trajectories}
+task, execution = None, gym_litmus.ExecutionOptions()  # task None: each model's own
+options = gym_litmus.CheckOptions.of(n_trajectories=args.n_trajectories)
 if args.quick:
-    options.update(quick_check_options(wrong.task))
+    task, options, execution = quick_check(wrong.task, options)
 # The wrapper keeps the episodes check() collects, so that calibration uses the same data.
 recorder = gym_litmus.LitmusWrapper(gym.make("gym_litmus/CartPole-v0", scenario=args.scenario), wrong)
 t0 = time.perf_counter()
-before = gym_litmus.check(recorder, **options)
+before = gym_litmus.check(recorder, task=task, seed=args.seed, options=options, execution=execution)
 print(f"== cart pole ({args.scenario}), m_pole = {args.m_pole} (true {NOMINAL_PARAMS['m_pole']})\n{before}")
 print(f"  before calibration: {summary(before)}  [{time.perf_counter() - t0:.1f} s]\n")
 
@@ -78,7 +79,14 @@ print("  true: " + ", ".join(f"{k} = {v:g}" for k, v in NOMINAL_PARAMS.items()) 
 # m_pole = 0.13); CartPoleModel(**calibration.params) would recompute it. We use the model
 # calibrate() returns, as a user would.
 t0 = time.perf_counter()
-after = gym_litmus.check(gym.make("gym_litmus/CartPole-v0", scenario=args.scenario), calibration.model, **options)
+after = gym_litmus.check(
+    gym.make("gym_litmus/CartPole-v0", scenario=args.scenario),
+    calibration.model,
+    task=task,
+    seed=args.seed,
+    options=options,
+    execution=execution,
+)
 print(f"== cart pole, calibrated model\n{after}")
 print(f"  after calibration: {summary(after)}  [{time.perf_counter() - t0:.1f} s]")
 print(f"  before -> after: {before.verdict} -> {after.verdict}\n")
@@ -86,16 +94,20 @@ print(f"  before -> after: {before.verdict} -> {after.verdict}\n")
 (out / "cartpole_after.json").write_text(after.to_json())
 results = {"cartpole": {"calibration": calibration.to_dict(), "before": before.verdict, "after": after.verdict}}
 
-# --- 1b. the same in one call, on a grosser error: check(..., calibrate=True) ---------------
+# --- 1b. the same in one call, on a grosser error: options with calibrate=True -------------
 # A pole twice as heavy and 40 % too long. check() calibrates on the data it recorded and
 # runs the test again on the calibrated model; the verdict follows the second test.
 gross = CartPoleModel(m_pole=2 * NOMINAL_PARAMS["m_pole"], half_length=1.4 * NOMINAL_PARAMS["half_length"])
-gross_options = {**options, "task": options.get("task", gross.task)}
 t0 = time.perf_counter()
 both = gym_litmus.check(
-    gym.make("gym_litmus/CartPole-v0", scenario=args.scenario), gross, calibrate=True, **gross_options
+    gym.make("gym_litmus/CartPole-v0", scenario=args.scenario),
+    gross,
+    task=task,
+    seed=args.seed,
+    options=options.replace(calibrate=True),
+    execution=execution,
 )
-print(f"== cart pole, m_pole 0.2 and half_length 0.7, check(..., calibrate=True)  [{time.perf_counter() - t0:.1f} s]")
+print(f"== cart pole, m_pole 0.2 and half_length 0.7, calibrate=True  [{time.perf_counter() - t0:.1f} s]")
 print(f"  as given:   {summary(both)} (the verdict on the model as given: {both.uncalibrated_verdict})")
 print(f"  calibrated: {summary(both.calibrated)}")
 print(f"  why: {both.explanation}\n")

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
-from _args import parse_args, quick_check_options
+from _args import parse_args, quick_check
 
 import gym_litmus
 
@@ -39,11 +39,12 @@ Path(args.out).mkdir(parents=True, exist_ok=True)
 for scenario, paper in PAPER.items():
     env = gym.make("gym_litmus/CartPole-v0", scenario=scenario)
     model = env.unwrapped.approx_model
-    options = {"seed": args.seed, "n_trajectories": args.n_trajectories, "w_center": args.w_center}
+    task, execution = model.task, gym_litmus.ExecutionOptions()
+    options = gym_litmus.CheckOptions.of(n_trajectories=args.n_trajectories, w_center=args.w_center)
     if args.quick:
-        options.update(quick_check_options(model.task))
+        task, options, execution = quick_check(task, options)
         warnings.simplefilter("ignore", RuntimeWarning)  # two kappa batches do not converge
-    report = gym_litmus.check(env, model, **options)
+    report = gym_litmus.check(env, model, task=task, seed=args.seed, options=options, execution=execution)
     print(f"== {scenario}\n{report}")
     paper_rho = "-" if paper["rho"] is None else f"{paper['rho']:.3f}"
     print(

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
-from _args import parse_args, quick_check_options
+from _args import parse_args, quick_check
 
 import gym_litmus
 
@@ -38,17 +38,14 @@ model = env.unwrapped.approx_model
 # so the kappa loops run compiled, with the stepwise loops' kappa. The learnt-correction
 # loops and the plant check would run the MPC ~100 000 more times: this example keeps
 # to the paper's test (README, "Verdicts that hold").
-options = {
-    "seed": args.seed,
-    "n_trajectories": args.n_trajectories,
-    "loop": "compiled",
-    "realisable": False,
-    "plant_check": False,
-}
+task, execution = model.task, gym_litmus.ExecutionOptions()
+options = gym_litmus.CheckOptions.of(
+    n_trajectories=args.n_trajectories, loop="compiled", realisable=False, plant_check=False
+)
 if args.quick:
-    options.update(quick_check_options(model.task))
+    task, options, execution = quick_check(task, options)
     warnings.simplefilter("ignore", RuntimeWarning)  # two kappa batches do not converge
-report = gym_litmus.check(env, model, **options)
+report = gym_litmus.check(env, model, task=task, seed=args.seed, options=options, execution=execution)
 print(report)
 solver = report.knowledge.solver  # the kappa loops run compiled: nothing should need re-running
 print(f"  kappa loops: {solver.n_flagged} compiled steps flagged, {solver.n_rerun} scenarios re-run stepwise")

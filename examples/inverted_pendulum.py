@@ -30,7 +30,7 @@ import casadi as ca
 import gymnasium as gym
 import mujoco
 import numpy as np
-from _args import parse_args, quick_check_options
+from _args import parse_args, quick_check
 
 import gym_litmus
 
@@ -215,17 +215,18 @@ def main(args: Args) -> None:
     for name, model in runs.items():
         print(f"== {name} model: {model.ode}")
         print(gym_litmus.check_model(env, model))
-        options = {"seed": args.seed, "n_trajectories": args.n_trajectories}
+        task, execution = model.task, gym_litmus.ExecutionOptions()
+        options = gym_litmus.CheckOptions.of(n_trajectories=args.n_trajectories)
         if args.quick:
-            options.update(quick_check_options(model.task))
+            task, options, execution = quick_check(task, options)
             warnings.simplefilter("ignore", RuntimeWarning)  # two kappa batches do not converge
         t0 = time.perf_counter()
         # For the correct model, the sanity check may warn that the kappa loops cost ~10x less per
         # step than the real env: the env's episodes were collected with exploration noise, which
         # then dominates their cost; with exploration_noise=0 the two agree to ~10 %.
-        report = gym_litmus.check(env, model, **options)
+        report = gym_litmus.check(env, model, task=task, seed=args.seed, options=options, execution=execution)
         print(report)
-        n_steps = options.get("task", model.task).n_steps
+        n_steps = task.n_steps
         early = report.n_trajectories * n_steps - report.n_samples
         print(f"  episodes ended early (|theta| > 0.2): {'none' if early == 0 else f'{early} steps missing'}")
         print(f"  {plausibility(report, name)}")

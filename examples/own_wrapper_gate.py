@@ -21,7 +21,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch
-from _args import gate_check_options, parse_args
+from _args import gate_check, parse_args
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
 
@@ -56,7 +56,7 @@ class Args:
 if __name__ == "__main__":
     args = parse_args(Args)
     torch.set_num_threads(1)
-    check_options = gate_check_options(args.seed, args.quick)
+    gate_model, options, execution = gate_check(args.quick)  # gate_model None: the env's approx_model
     if args.quick:
         args.total_timesteps = 256
 
@@ -77,7 +77,7 @@ if __name__ == "__main__":
         )
         model = PPO("MlpPolicy", venv, n_steps=256, batch_size=256, seed=args.seed, device="cpu")
         # 2. the gate tests a rebuilt copy of this env, wrappers included
-        gate = LitmusCallback(None, **check_options)
+        gate = LitmusCallback(gate_model, seed=args.seed, options=options, execution=execution)
         model.learn(args.total_timesteps, callback=gate)
         r = gate.report
         status = (

@@ -35,7 +35,7 @@ import casadi as ca
 import gymnasium as gym
 import gymnasium_robotics
 import numpy as np
-from _args import parse_args, quick_check_options
+from _args import parse_args, quick_check
 
 import gym_litmus
 
@@ -108,12 +108,22 @@ def main(args: Args) -> gym_litmus.LitmusReport:
     model = PointMassModel()
     print(gym_litmus.check_model(env, model, state_fn=state_fn, reset_fn=reset_fn))
 
-    options = {"seed": args.seed, "n_trajectories": args.n_trajectories}
+    task, execution = model.task, gym_litmus.ExecutionOptions()
+    options = gym_litmus.CheckOptions.of(n_trajectories=args.n_trajectories)
     if args.quick:
-        options.update(quick_check_options(model.task))
+        task, options, execution = quick_check(task, options)
         warnings.simplefilter("ignore", RuntimeWarning)  # two kappa batches do not converge
     t0 = time.perf_counter()
-    report = gym_litmus.check(env, model, state_fn=state_fn, reset_fn=reset_fn, **options)
+    report = gym_litmus.check(
+        env,
+        model,
+        task=task,
+        state_fn=state_fn,
+        reset_fn=reset_fn,
+        seed=args.seed,
+        options=options,
+        execution=execution,
+    )
     print(f"{report}\n  wall time {time.perf_counter() - t0:.1f} s")
     # The error (gain 16 % low, damping 4x too high) is deterministic and proportional to u and v:
     # 100 Hz feedback corrects it every step and it vanishes at rest at the target, so a perfect

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
-from _args import parse_args, quick_check_options
+from _args import parse_args, quick_check
 
 import gym_litmus
 
@@ -37,11 +37,12 @@ Path(args.out).mkdir(parents=True, exist_ok=True)
 for scenario, paper in PAPER.items():
     env = gym.make("gym_litmus/Quadrotor2D-v0", scenario=scenario)
     model = env.unwrapped.approx_model
-    options = {"seed": args.seed, "n_trajectories": args.n_trajectories}
+    task, execution = model.task, gym_litmus.ExecutionOptions()
+    options = gym_litmus.CheckOptions.of(n_trajectories=args.n_trajectories)
     if args.quick:
-        options.update(quick_check_options(model.task))
+        task, options, execution = quick_check(task, options)
         warnings.simplefilter("ignore", RuntimeWarning)  # two kappa batches do not converge
-    report = gym_litmus.check(env, model, **options)
+    report = gym_litmus.check(env, model, task=task, seed=args.seed, options=options, execution=execution)
     print(f"== {scenario}\n{report}")
     solver = report.knowledge.solver  # the kappa loops run compiled: nothing should need re-running
     print(f"  kappa loops: {solver.n_flagged} compiled steps flagged, {solver.n_rerun} scenarios re-run stepwise")

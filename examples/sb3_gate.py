@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from _args import gate_check_options, parse_args
+from _args import gate_check, parse_args
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
 
@@ -32,7 +32,7 @@ class Args:
 
 args = parse_args(Args)
 torch.set_num_threads(1)
-check_options = gate_check_options(args.seed, args.quick)
+gate_model, options, execution = gate_check(args.quick)  # gate_model None: the env's approx_model
 if args.quick:
     args.total_timesteps = 256
 
@@ -42,7 +42,7 @@ for scenario in ("velocity-noise", "state-noise", "constant-bias"):
     venv = make_vec_env("gym_litmus/CartPole-v0", n_envs=args.n_envs, env_kwargs={"scenario": scenario}, seed=args.seed)
     model = PPO("MlpPolicy", venv, n_steps=256, batch_size=256, seed=args.seed, device="cpu")
     # 2. the gate: runs the litmus test on a copy of the training env when learn() starts
-    gate = LitmusCallback(None, **check_options)
+    gate = LitmusCallback(gate_model, seed=args.seed, options=options, execution=execution)
     model.learn(args.total_timesteps, callback=gate)
     # 3. learn() returns normally either way; the gate says whether it stopped training
     status = f"STOPPED after {model.num_timesteps} steps" if gate.aborted else f"trained {model.num_timesteps} steps"

@@ -142,7 +142,7 @@ def _quantile(text: str) -> float:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="gym-litmus", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="gym-litmus", description=__doc__.splitlines()[0].replace("``", ""))
     p.add_argument("--version", action="version", version=f"gym-litmus {_version()}")
     p.add_argument(
         "--env", default=DEFAULT_ENV, help=f"registered env id, or module:Id for a plugin (default {DEFAULT_ENV})"
@@ -235,7 +235,9 @@ def _add_option_flags(p: argparse.ArgumentParser) -> None:
         owner = getattr(defaults, where)
         default = getattr(owner, name)
         doc = field_docs(type(owner)).get(name, "")
-        text = doc.split(". ")[0].rstrip(".")
+        # the first sentence, as plain text: no reST markup, and % escaped (argparse formats help)
+        plain = re.sub(r":\w+:`~?([^`]+)`", r"\1", doc).replace("``", "")
+        text = re.split(r"\.\s+(?=[A-Z])", plain)[0].rstrip(".").replace("%", "%%")
         flag = "--" + name.replace("_", "-")
         kw: dict[str, Any] = {"dest": f"option_{name}", "default": None}
         if isinstance(default, bool):

@@ -114,3 +114,12 @@ def test_a_wrong_options_object_or_keyword_is_a_typed_error(double_integrator):
         warnings.simplefilter("ignore", DeprecationWarning)
         with pytest.raises(errors.InvalidArgumentError, match="unknown keyword.*'n_trajectory'"):
             gym_litmus.check(env, double_integrator, n_trajectory=6)
+
+
+def test_the_cli_help_lists_every_option_and_renders(capsys):
+    with pytest.raises(SystemExit) as done:
+        _parser().parse_args(["--help"])
+    assert done.value.code == 0
+    out = capsys.readouterr().out
+    missing = [n for n in CheckOptions.flat_names() if "--" + n.replace("_", "-") not in out]
+    assert not missing and ":func:" not in out and "``" not in out

@@ -129,6 +129,7 @@ class ClosedLoopRunner:
 #: ``"rti"`` (one SQP iteration per step: fastest, may bias J slightly) or
 #: ``"stepwise"`` (the :class:`MPC` from Python, sqpmethod with an IPOPT retry).
 Loop = Literal["compiled", "rti", "stepwise"]
+#: The ways the kappa closed loops may run (:data:`Loop`).
 LOOPS: tuple[str, ...] = ("compiled", "rti", "stepwise")
 
 

@@ -46,6 +46,7 @@ __all__ = [
 ColumnKind = Literal["zero", "constant", "random"]
 #: Which residuals the learnability test looks at.
 Residuals = Literal["state", "output"]
+#: The residuals the learnability test may look at (:data:`Residuals`).
 RESIDUALS: tuple[str, ...] = get_args(Residuals)
 
 
@@ -179,7 +180,7 @@ def learnability(
         data: Measured transitions.
         seed: Seed of the RDC features and the permutations.
         rho_threshold: Required excess ``rho - rho_null`` for a dependence to count.
-        bias_z: |t-statistic| above which a mean residual is a bias. 5 keeps false
+        bias_z: ``|t-statistic|`` above which a mean residual is a bias. 5 keeps false
             alarms below 1e-6 per component for independent residuals; residuals that
             are autocorrelated along a trajectory make it optimistic.
         deterministic_tol: A column whose standard deviation is below this times its

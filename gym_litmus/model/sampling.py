@@ -28,6 +28,7 @@ __all__ = ["WSampling", "W_SAMPLINGS", "ResampledDisturbances", "disturbance_sam
 
 #: How the kappa loops draw w.
 WSampling = Literal["uniform", "empirical", "block"]
+#: The ways the closed loops may draw w (:data:`WSampling`).
 W_SAMPLINGS: tuple[str, ...] = get_args(WSampling)
 
 

@@ -255,7 +255,7 @@ class LearnabilityOptions:
             ``"output"``, the paper's ``y - g(f(x, u, 0))`` on the flattened
             observation, for which ``g`` must reproduce the observation.
         rho_threshold: Required excess of rho over its permutation null.
-        bias_z: |t| above which a mean residual is a learnable bias.
+        bias_z: ``|t|`` above which a mean residual is a learnable bias.
         deterministic_tol: Relative spread below which a residual is deterministic.
         n_permutations: Permutations of the RDC's null.
         rdc_features: The RDC's random features k (20).

@@ -55,6 +55,7 @@ from gym_litmus.type_aliases import Verdict
 
 __all__ = ["Findings", "NON_FINITE_FIELDS", "SCHEMA_VERSION", "VERDICTS"]
 
+#: The verdicts a report can give, from "do not train" to "train".
 VERDICTS: tuple[Verdict, ...] = (
     "model-based-sufficient",
     "rl-unlikely-to-help",
