@@ -123,3 +123,17 @@ def test_the_cli_help_lists_every_option_and_renders(capsys):
     out = capsys.readouterr().out
     missing = [n for n in CheckOptions.flat_names() if "--" + n.replace("_", "-") not in out]
     assert not missing and ":func:" not in out and "``" not in out
+
+
+def test_the_sb3_gate_takes_the_same_objects_and_warns_only_about_flat_options():
+    pytest.importorskip("stable_baselines3")
+    from gym_litmus.sb3 import LitmusCallback
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)
+        gate = LitmusCallback(None, seed=3, options=CheckOptions.of(n_trajectories=4), task=None)
+    assert gate.check_options["options"].collection.n_trajectories == 4 and gate.check_options["seed"] == 3
+    with pytest.warns(
+        DeprecationWarning, match="LitmusCallback's flat check keywords are deprecated \\(n_trajectories"
+    ):
+        LitmusCallback(None, n_trajectories=4)
