@@ -219,6 +219,12 @@ _CHOICES: dict[str, tuple[str, ...]] = {
 }
 
 
+#: Help where the option's docstring speaks of what a command line cannot give.
+_CLI_HELP = {
+    "behaviour": "The policy that collects the measured trajectories: mpc (the nominal MPC plus noise) or random"
+}
+
+
 def _add_option_flags(p: argparse.ArgumentParser) -> None:
     """One flag per field of :class:`~gym_litmus.pipeline.options.CheckOptions`, from its declaration and docs.
 
@@ -239,6 +245,8 @@ def _add_option_flags(p: argparse.ArgumentParser) -> None:
         plain = re.sub(r":\w+:`~?([^`]+)`", r"\1", doc).replace("``", "")
         text = re.split(r"\.\s+(?=[A-Z])", plain)[0].rstrip(".").replace("%", "%%")
         flag = "--" + name.replace("_", "-")
+        text = _CLI_HELP.get(name, text)
+        shown = "" if default is None else f" (default {default!r})"
         kw: dict[str, Any] = {"dest": f"option_{name}", "default": None}
         if isinstance(default, bool):
             group.add_argument(flag, action=argparse.BooleanOptionalAction, help=f"{text} (default {default})", **kw)
@@ -251,7 +259,7 @@ def _add_option_flags(p: argparse.ArgumentParser) -> None:
             kw.update(type=int, metavar="N")
         elif isinstance(default, float):
             kw.update(type=float, metavar="X")
-        group.add_argument(flag, help=f"{text} (default {default!r})", **kw)
+        group.add_argument(flag, help=f"{text}{shown}", **kw)
 
 
 def options_from_args(args: argparse.Namespace) -> tuple[CheckOptions, ExecutionOptions]:

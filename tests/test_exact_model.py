@@ -65,3 +65,12 @@ def test_an_exact_model_with_process_noise_gives_w_zero_and_kappa_zero():
 def test_process_noise_refuses_a_model_that_has_a_disturbance_input():
     with pytest.raises(errors.InvalidModelError, match="nw = 2"):
         ProcessNoiseModel(DoubleIntegrator())
+
+
+def test_a_cost_reference_or_matrix_of_the_wrong_size_is_refused():
+    """CasADi broadcasts a 1-entry x_ref over every state: a cost about another target, silently."""
+    with pytest.raises(errors.DimensionMismatchError, match="x_ref has 1 entries but Q is 2x2"):
+        gym_litmus.QuadraticCost.from_arrays(np.diag([1.0, 100.0]), [[0.01]], x_ref=[-0.52])
+    task = DoubleIntegrator().task.replace(stage_cost=gym_litmus.QuadraticCost.from_arrays(np.eye(3), [[0.01]]))
+    with pytest.raises(errors.DimensionMismatchError, match=r"task\.stage_cost\.Q is 3x3, expected model\.nx = 2"):
+        task.check_dimensions(2, 1)

@@ -256,7 +256,7 @@ def check_model(
     picklable, why = _picklable(model, task)
     advice = (
         "define f (and any ODE, cost or output function) at module level instead of as a lambda or local "
-        "function, or pass n_workers=1 to run in this process"
+        "function, or pass execution=ExecutionOptions(n_workers=1) to run in this process"
     )
     if not picklable and require_pickle:
         raise InvalidModelError(

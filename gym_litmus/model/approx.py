@@ -233,6 +233,25 @@ class QuadraticCost:
 
         return cls(tuple(map(tuple, Q.tolist())), tuple(map(tuple, R.tolist())), tup(x_ref), tup(u_ref))
 
+    def __post_init__(self) -> None:
+        # A reference of the wrong length would be broadcast by CasADi: a cost about another target.
+        for ref, matrix, what in (("x_ref", "Q", "states"), ("u_ref", "R", "inputs")):
+            value, size = getattr(self, ref), len(getattr(self, matrix))
+            if value is not None and len(value) != size:
+                raise DimensionMismatchError(
+                    f"QuadraticCost.{ref} has {len(value)} entries but {matrix} is {size}x{size}: one per {what[:-1]}"
+                )
+
+    def check_dimensions(self, nx: int, nu: int, name: str = "task.stage_cost") -> None:
+        """Raise :class:`DimensionMismatchError` unless ``Q`` is ``nx x nx`` and ``R`` is ``nu x nu``."""
+        for matrix, size, what in (("Q", nx, "nx"), ("R", nu, "nu"))[: 1 if name.endswith("terminal_cost") else 2]:
+            rows = getattr(self, matrix)
+            if len(rows) != size or any(len(r) != size for r in rows):
+                raise DimensionMismatchError(
+                    f"{name}.{matrix} is {len(rows)}x{len(rows[0]) if rows else 0}, expected model.{what} = "
+                    f"{size} square"
+                )
+
     def __call__(self, x: Symbolic, u: Symbolic | None = None) -> Symbolic:
         """Evaluate; with ``u`` omitted only the state term (a terminal cost)."""
         dx = x if self.x_ref is None else x - ca.DM(self.x_ref)
@@ -331,6 +350,10 @@ class ControlTask:
             arr = self.array(name)
             if arr is not None and arr.shape != (size,):
                 raise DimensionMismatchError(f"task.{name} has {arr.size} entries, expected model.{what} = {size}")
+        for name in ("stage_cost", "terminal_cost"):
+            cost = getattr(self, name, None)
+            if isinstance(cost, QuadraticCost):  # a terminal cost uses only its state term
+                cost.check_dimensions(nx, nu, f"task.{name}")
 
     def stage_cost_function(self, nx: int, nu: int) -> ca.Function:
         """The stage cost as a CasADi Function ``l(x, u)`` (map it for batches)."""
