@@ -24,6 +24,10 @@ UNTIMED = frozenset({"timings", "median_solve_ms", "seconds", "versions"})
 #: and the plant check), fewer episodes and batches so that four checks take seconds.
 SMALL = {"n_trajectories": 8, "max_batches": 3}
 
+#: The packages whose arithmetic the reports depend on, recorded beside the golden files:
+#: the comparison guards moves of our own code, so another release of these skips it.
+PINNED = ("casadi", "numpy", "scipy", "gymnasium", "mujoco")
+
 CASES = ("cartpole-velocity-noise", "cartpole-constant-bias", "cartpole-state-noise", "pendulum-v1-torque-noise")
 
 
@@ -63,8 +67,22 @@ def _untimed(value: Any) -> Any:
     return value
 
 
+def versions() -> dict[str, str]:
+    """The installed versions of :data:`PINNED`."""
+    from importlib import metadata
+
+    out = {}
+    for name in PINNED:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
 if __name__ == "__main__":
     GOLDEN.mkdir(exist_ok=True)
+    (GOLDEN / "VERSIONS.json").write_text(json.dumps(versions(), indent=1, sort_keys=True) + "\n")
     for name in sys.argv[1:] or CASES:
         (GOLDEN / f"{name}.json").write_text(json.dumps(report_dict(name), indent=1, sort_keys=True) + "\n")
         print("wrote", GOLDEN / f"{name}.json")
