@@ -206,7 +206,8 @@ def test_a_report_of_schema_1_still_loads_with_its_options_gathered(report: Litm
     old["schema"] = "gym_litmus.report/1"
     five = ("w_center", "w_quantile", "w_sampling", "irreducible_sampling", "kappa_threshold")
     old.update({name: old["options"][name] for name in five})
-    del old["options"]
+    for added in ("options", "collection_mode", "model_fingerprint", "env_identity"):  # not in /1
+        del old[added]
     back = LitmusReport.from_dict(old)
     assert isinstance(back, LitmusReport) and back.options == {name: report.options[name] for name in five}
     assert (back.verdict, back.kappa_threshold, back.w_sampling) == (

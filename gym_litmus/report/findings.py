@@ -71,6 +71,9 @@ SCHEMA_VERSION = "gym_litmus.report/2"
 #: as fields of their own; ``/2`` keeps every option once, in ``options``.
 _SCHEMA_1 = "gym_litmus.report/1"
 
+#: Fields added with ``/2`` (all optional): a ``/1`` report loads with them ``None``.
+_ADDED_IN_2 = ("collection_mode", "model_fingerprint", "env_identity")
+
 #: The options a report reads itself (its verdict, words and figures), with their JSON types.
 _READ_OPTIONS: dict[str, type] = {
     "w_center": str,
@@ -274,6 +277,8 @@ def _from_schema_1(d: dict[str, Any]) -> dict[str, Any]:
         elif name in defaults:  # fields with a default in /1
             options[name] = defaults[name]
     out["options"] = options
+    for name in _ADDED_IN_2:  # fields added with /2, which a /1 file cannot hold
+        out.setdefault(name, None)
     if isinstance(out.get("calibrated"), dict):
         out["calibrated"] = _from_schema_1(out["calibrated"])
     return out
