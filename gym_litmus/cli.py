@@ -539,7 +539,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
     try:
-        options_from_args(args)  # every option checked before any env is made
+        settings = options_from_args(args)  # every option checked before any env is made
     except LitmusError as e:
         parser.error(str(e))
     # A module:Id id names the same env as Id once the module is imported, so it gets its defaults.
@@ -569,7 +569,7 @@ def main(argv: list[str] | None = None) -> int:
         ):
             if path is not None:
                 _check_writable_dir(parser, option, path)
-        return _run(args, scenarios, envs, own)
+        return _run(args, settings, scenarios, envs, own)
     except KeyboardInterrupt as interrupt:
         print("terminated" if isinstance(interrupt, Terminated) else "interrupted", file=sys.stderr)
         if args.checkpoint is not None:
@@ -611,6 +611,7 @@ def _write_figures(report: gym_litmus.LitmusReport, folder: Path, stem: str) -> 
 
 def _run(
     args: argparse.Namespace,
+    settings: tuple[CheckOptions, ExecutionOptions],
     scenarios: Sequence[str | None],
     envs: Sequence[gym.Env[Any, Any]],
     own: dict[str, Any] | None = None,
@@ -619,6 +620,7 @@ def _run(
 
     Args:
         args: The parsed, validated arguments.
+        settings: The options and the execution they ask for (:func:`options_from_args`).
         scenarios: The scenario of each env.
         envs: The envs, one per scenario.
         own: What the ``--model`` factory gave (model, task, state_fn, reset_fn), or None
@@ -629,7 +631,7 @@ def _run(
     """
     logging.basicConfig(format="  %(message)s")  # say so when the one-time C compile runs
     logging.getLogger("gym_litmus").setLevel(logging.INFO)
-    check_options, execution = options_from_args(args)
+    check_options, execution = settings
     options: dict[str, Any] = {"seed": args.seed, "options": check_options}
     if args.quick:
         print(QUICK_LABEL, flush=True)

@@ -20,7 +20,7 @@ import gymnasium as gym
 from stable_baselines3.common.callbacks import BaseCallback
 
 from gym_litmus.data.envspec import remake_env
-from gym_litmus.data.recording import model_fingerprint, space_identity
+from gym_litmus.data.recording import identity_of, model_fingerprint
 from gym_litmus.errors import InvalidArgumentError, InvalidTypeError, TrainingAborted
 from gym_litmus.model.approx import ApproxModel
 from gym_litmus.pipeline.check import check
@@ -143,13 +143,9 @@ class LitmusCallback(BaseCallback):
             )
         problems = []
         if report.env_identity is not None:
-            spec = self.training_env.get_attr("spec", indices=[0])[0]
-            kwargs = None if spec is None else {k: repr(v) for k, v in sorted((spec.kwargs or {}).items())}
-            trained = {
-                "id": None if spec is None else spec.id,
-                "observation_space": space_identity(self.training_env.observation_space),
-                "action_space": space_identity(self.training_env.action_space),
-            }
+            venv = self.training_env
+            trained = identity_of(venv.get_attr("spec", indices=[0])[0], venv.observation_space, venv.action_space)
+            kwargs = trained.pop("kwargs")
             for key, value in trained.items():
                 if report.env_identity.get(key) != value:
                     problems.append(f"env {key}: the report's {report.env_identity.get(key)!r}, trained {value!r}")

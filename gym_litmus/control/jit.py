@@ -69,6 +69,7 @@ from typing import TypeVar
 import casadi as ca
 
 from gym_litmus.errors import CompilationError, InvalidArgumentError, LitmusWarning
+from gym_litmus.model.approx import SYMBOLIC_LOCK
 from gym_litmus.runtime.progress import announce
 
 __all__ = ["cache_dir", "compile_function", "compile_in_background", "compiler", "resolve_jit", "stop_compiles"]
@@ -206,10 +207,8 @@ class _Job:
         _build(self.name, self.n_instructions, self.code, self.cc, self.folder, self.stem, again=again)
 
     def load(self) -> ca.Function:
-        from gym_litmus.model.approx import SYMBOLIC_LOCK  # a Function is made: not alongside another thread's
-
         try:
-            with SYMBOLIC_LOCK:
+            with SYMBOLIC_LOCK:  # a Function is made: not alongside another thread's
                 return ca.external(self.name, str(self.target))
         except RuntimeError as exc:  # e.g. a cache on a noexec mount
             raise CompilationError(
@@ -270,23 +269,20 @@ class _CompileQueue:
                 future.set_result(run())
             except BaseException as exc:  # noqa: B036  (the future carries it to whoever waits)
                 future.set_exception(exc)
-        while True:  # stopped: whatever is left is cancelled
-            try:
-                item = self._queue.get_nowait()
-            except queue.Empty:
-                return
-            if item is not None:
-                item[0].cancel()
+        self._cancel_queued()  # stopped: whatever is left is cancelled
 
-    def stop(self) -> None:
-        self._stopped.set()
-        _kill_running()
-        self._queue.put(None)
+    def _cancel_queued(self) -> None:
         with contextlib.suppress(queue.Empty):
             while True:
                 item = self._queue.get_nowait()
                 if item is not None:
                     item[0].cancel()
+
+    def stop(self) -> None:
+        self._stopped.set()
+        _kill_running()
+        self._cancel_queued()
+        self._queue.put(None)  # after the cancelling: it wakes an idle worker, which then ends
 
 
 _COMPILES: _CompileQueue | None = None

@@ -110,9 +110,9 @@ class CollectionSummary:
 
     @property
     def mode(self) -> str | None:
-        """How the episodes ran, in words (``None`` when nothing was collected)."""
-        if not self.n_collected:
-            return None
+        """How the episodes ran, in words (``None`` when nothing was collected, or its recording does not say)."""
+        if not self.n_collected or (not self.n_lockstep and self.sequential_because is None):
+            return None  # every sequential episode records why: none did, so they were recorded before this
         if self.n_lockstep == self.n_collected:
             return "lockstep"
         reason = f": {self.sequential_because}" if self.sequential_because else ""

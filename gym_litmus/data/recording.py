@@ -51,6 +51,7 @@ __all__ = [
     "atomic_write",
     "check_identity",
     "env_identity",
+    "identity_of",
     "model_fingerprint",
     "space_identity",
     "read_episodes",
@@ -90,13 +91,17 @@ def space_identity(space: gym.Space[Any]) -> dict[str, Any]:
 
 def env_identity(env: gym.Env[Any, Any]) -> dict[str, Any]:
     """The env's registered id and keyword arguments (where it has a spec) and its spaces."""
-    spec = getattr(env, "spec", None)
+    return identity_of(getattr(env, "spec", None), env.observation_space, env.action_space)
+
+
+def identity_of(spec: Any, observation_space: gym.Space[Any], action_space: gym.Space[Any]) -> dict[str, Any]:
+    """:func:`env_identity` from an env's parts (a ``VecEnv`` has them, but is no env)."""
     kwargs = None if spec is None else {k: repr(v) for k, v in sorted((spec.kwargs or {}).items())}
     return {
         "id": None if spec is None else spec.id,
         "kwargs": kwargs,
-        "observation_space": space_identity(env.observation_space),
-        "action_space": space_identity(env.action_space),
+        "observation_space": space_identity(observation_space),
+        "action_space": space_identity(action_space),
     }
 
 

@@ -242,9 +242,9 @@ class QuadraticCost:
                     f"QuadraticCost.{ref} has {len(value)} entries but {matrix} is {size}x{size}: one per {what[:-1]}"
                 )
 
-    def check_dimensions(self, nx: int, nu: int, name: str = "task.stage_cost") -> None:
-        """Raise :class:`DimensionMismatchError` unless ``Q`` is ``nx x nx`` and ``R`` is ``nu x nu``."""
-        for matrix, size, what in (("Q", nx, "nx"), ("R", nu, "nu"))[: 1 if name.endswith("terminal_cost") else 2]:
+    def check_dimensions(self, nx: int, nu: int, name: str = "task.stage_cost", *, inputs: bool = True) -> None:
+        """Raise :class:`DimensionMismatchError` unless ``Q`` is ``nx x nx`` and (``inputs``) ``R`` ``nu x nu``."""
+        for matrix, size, what in (("Q", nx, "nx"), ("R", nu, "nu"))[: 2 if inputs else 1]:
             rows = getattr(self, matrix)
             if len(rows) != size or any(len(r) != size for r in rows):
                 raise DimensionMismatchError(
@@ -353,7 +353,7 @@ class ControlTask:
         for name in ("stage_cost", "terminal_cost"):
             cost = getattr(self, name, None)
             if isinstance(cost, QuadraticCost):  # a terminal cost uses only its state term
-                cost.check_dimensions(nx, nu, f"task.{name}")
+                cost.check_dimensions(nx, nu, f"task.{name}", inputs=name == "stage_cost")
 
     def stage_cost_function(self, nx: int, nu: int) -> ca.Function:
         """The stage cost as a CasADi Function ``l(x, u)`` (map it for batches)."""
@@ -398,10 +398,15 @@ class ProcessNoiseModel(Model):
                 setattr(self, name, getattr(model, name))
 
     def f(self, x: Symbolic, u: Symbolic, w: Symbolic) -> Symbolic:
-        return self.model.f(x, u, ca.SX(0, 1) if isinstance(x, ca.SX) else ca.MX(0, 1)) + w
+        return self.model.f(x, u, _no_disturbance(x)) + w
 
     def g(self, x: Symbolic, u: Symbolic, w: Symbolic) -> Symbolic:
-        return self.model.g(x, u, ca.SX(0, 1) if isinstance(x, ca.SX) else ca.MX(0, 1))
+        return self.model.g(x, u, _no_disturbance(x))
+
+
+def _no_disturbance(x: Symbolic) -> Symbolic:
+    """The empty ``w`` of a model with ``nw = 0``, of ``x``'s symbolic kind."""
+    return ca.SX(0, 1) if isinstance(x, ca.SX) else ca.MX(0, 1)
 
 
 def validate_model(model: object, name: str = "model") -> ApproxModel:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import contextlib
 import time
 from collections.abc import Iterator
-from concurrent.futures import Executor, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from importlib import metadata
 from typing import Any
@@ -163,10 +163,6 @@ class Run:
             yield
         finally:
             self.timings[stage] = time.perf_counter() - t0
-
-    @property
-    def executor(self) -> Executor | None:
-        return self.settings.execution.executor
 
     def kappa(self, model: ApproxModel, W: Any, seed: np.random.SeedSequence, **extra: Any) -> KnowledgeAdvantage:
         """:func:`knowledge_advantage` with this run's kappa options, in a pool of its own if none is given."""
