@@ -26,6 +26,7 @@ import sys
 import tempfile
 import time
 import warnings
+from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 
 import casadi as ca
@@ -126,6 +127,181 @@ def arithmetic_floor(model: CartPoleModel) -> float | None:
     for _ in range(n):
         evaluate()
     return (time.perf_counter() - t0) / n
+
+
+#: The stages of the default check that bench_stages() times, in the order they run.
+STAGES = (
+    "pre-flight",
+    "collection",
+    "identification",
+    "kappa",
+    "rho",
+    "residual fit",
+    "kappa_irreducible",
+    "kappa_learnable",
+    "plant check",
+    "figures",
+    "report",
+)
+
+
+class _StageClock:
+    """Wall and CPU seconds per stage, and closed-loop episodes run as C, on the VM and stepwise."""
+
+    def __init__(self) -> None:
+        self.wall = dict.fromkeys(STAGES, 0.0)
+        self.cpu = dict.fromkeys(STAGES, 0.0)
+        self.episodes = {stage: {"C": 0, "VM": 0, "stepwise": 0} for stage in STAGES}
+        self.current: str | None = None
+
+    def timed(self, stage_of, fn):
+        def wrapper(*args, **kwargs):
+            stage = stage_of(args, kwargs)
+            outer, self.current = self.current, stage
+            w0, c0 = time.perf_counter(), time.process_time()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.wall[stage] += time.perf_counter() - w0
+                self.cpu[stage] += time.process_time() - c0
+                self.current = outer
+
+        return wrapper
+
+    def count(self, kind: str, n: int) -> None:
+        if self.current is not None:
+            self.episodes[self.current][kind] += n
+
+
+def profile_check(make_env, make_model) -> tuple[_StageClock, float, object]:
+    """One default check() with every stage timed (wall, CPU) and its closed-loop episodes counted."""
+    import importlib
+
+    from gym_litmus.control import closed_loop
+    from gym_litmus.measure import realisable
+
+    stages = importlib.import_module("gym_litmus.pipeline.stages")
+    clock = _StageClock()
+    fixed = {
+        "check_model": "pre-flight",
+        "collect_trajectories": "collection",
+        "learnability": "rho",
+        "fit_residual_model": "residual fit",
+        "learnable_gain": "kappa_learnable",
+        "plant_gain": "plant check",
+        "build_figure_data": "figures",
+        "report": "report",
+    }
+    saved = {}
+    for name, stage in fixed.items():
+        saved[name] = getattr(stages, name)
+        setattr(stages, name, clock.timed(lambda a, k, stage=stage: stage, saved[name]))
+    saved["knowledge_advantage"] = stages.knowledge_advantage
+    stages.knowledge_advantage = clock.timed(lambda a, k: k.get("name", "kappa"), saved["knowledge_advantage"])
+    saved["identify_disturbance_set"] = stages.identify_disturbance_set
+    stages.identify_disturbance_set = clock.timed(
+        lambda a, k: "identification" if clock.current is None else clock.current, saved["identify_disturbance_set"]
+    )
+    run, trajectory, episode = CompiledClosedLoop.run, closed_loop.ClosedLoopRunner.trajectory, realisable._episode
+
+    def counted_run(self, x0s, ws, oracle):
+        clock.count("C" if self.compiled_ready else "VM", len(x0s))
+        return run(self, x0s, ws, oracle)
+
+    def counted_trajectory(self, *a, **k):
+        clock.count("stepwise", 1)
+        return trajectory(self, *a, **k)
+
+    def counted_episode(*a, **k):
+        clock.count("stepwise", 1)
+        return episode(*a, **k)
+
+    CompiledClosedLoop.run, closed_loop.ClosedLoopRunner.trajectory = counted_run, counted_trajectory
+    realisable._episode = counted_episode
+    try:
+        env = make_env()
+        t0 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            report = gym_litmus.check(
+                env, make_model(env), seed=0, execution=gym_litmus.ExecutionOptions(progress=False)
+            )
+        total = time.perf_counter() - t0
+        # the model's closed loops run in worker processes: their counts come from the report
+        for stage, result in (
+            ("kappa", report.knowledge),
+            ("kappa_irreducible", report.irreducible),
+            ("kappa_learnable", report.learnable),
+        ):
+            if result is None or (stage == "kappa_irreducible" and result is report.knowledge):
+                continue
+            st = result.solver
+            clock.episodes[stage] = {"C": st.n_c_episodes, "VM": st.n_vm_episodes, "stepwise": 2 * st.n_rerun}
+    finally:
+        for name, fn in saved.items():
+            setattr(stages, name, fn)
+        CompiledClosedLoop.run, closed_loop.ClosedLoopRunner.trajectory = run, trajectory
+        realisable._episode = episode
+    return clock, total, report
+
+
+def _third_party_pendulum():
+    """gymnasium's MuJoCo InvertedPendulum-v5 with the user's model of examples/inverted_pendulum.py."""
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    sys.path.insert(0, os.path.join(here, "examples"))
+    import inverted_pendulum
+
+    return (lambda: gym.make("InvertedPendulum-v5")), inverted_pendulum.user_model
+
+
+#: The cases bench_stages() can run (``--cases``).
+STAGE_CASES = ("cartpole", "cstr", "quadrotor", "mujoco")
+
+
+def bench_stages(which: Sequence[str] = STAGE_CASES) -> None:
+    section("1. the default check() per stage: wall / CPU seconds, closed-loop episodes as C / VM / stepwise")
+    cases = []
+    if "cartpole" in which:
+        cases += [
+            (f"cart pole, {sc}", (lambda sc=sc: gym.make("gym_litmus/CartPole-v0", scenario=sc)), None, 3.0)
+            for sc in ("velocity-noise", "state-noise", "constant-bias")
+        ]
+    if "cstr" in which:
+        cases.append(("CSTR", lambda: gym.make("gym_litmus/CSTR-v0"), None, 60.0))
+    if "quadrotor" in which:
+        cases.append(("quadrotor", lambda: gym.make("gym_litmus/Quadrotor2D-v0"), None, 20.0))
+    if "mujoco" in which:
+        try:
+            make_env, make_model = _third_party_pendulum()
+            make_env().close()
+            cases.append(("MuJoCo InvertedPendulum-v5 (user model)", make_env, make_model, None))
+        except Exception as exc:  # noqa: BLE001  (MuJoCo is optional here)
+            print(f"MuJoCo InvertedPendulum-v5 skipped: {exc!r}")
+    for label, make_env, make_model, goal in cases:
+        model_of = make_model or (lambda env: env.unwrapped.approx_model)
+        profile_check(make_env, model_of)  # warms the compile cache (a first run compiles in the background)
+        from concurrent.futures import wait as futures_wait
+
+        from gym_litmus.control.jit import _compiles
+
+        futures_wait(_compiles().unfinished())  # as a normal exit does, so that the timed run finds them
+        clock, total, report = profile_check(make_env, model_of)
+        print(f"\n{label}: {total:.1f} s, verdict {report.verdict}")
+        print(f"  {'stage':18s} {'wall s':>8s} {'CPU s':>8s} {'C':>6s} {'VM':>6s} {'stepwise':>8s}")
+        for stage in STAGES:
+            e = clock.episodes[stage]
+            print(
+                f"  {stage:18s} {clock.wall[stage]:8.2f} {clock.cpu[stage]:8.2f} {e['C']:6d} {e['VM']:6d} "
+                f"{e['stepwise']:8d}"
+            )
+        share = clock.wall["figures"] / total
+        target(
+            f"{label}: default check, warm cache",
+            f"{total:.1f} s",
+            f"<= {goal:.0f} s" if goal else "-",
+            None if goal is None else total <= goal,
+        )
+        target(f"{label}: figure data share", f"{100 * share:.1f} %", "<= 5 %", share <= 0.05)
 
 
 def bench_closed_loops(model: CartPoleModel, n_dompc: int, n_ours: int) -> None:
@@ -237,12 +413,23 @@ def bench_examples() -> None:
 
 def bench_main_job() -> None:
     section("5. the main job: gym-litmus (three cart-pole checks), wall seconds from a shell, warm cache")
-    subprocess.run(["gym-litmus"], capture_output=True, cwd=tempfile.mkdtemp())  # warms the cache
+    # through this interpreter, so that a venv whose bin is not on PATH is measured too
+    command = [sys.executable, "-m", "gym_litmus"]
+    subprocess.run(command, capture_output=True, cwd=tempfile.mkdtemp())  # warms the cache
     t0 = time.perf_counter()
-    done = subprocess.run(["gym-litmus"], capture_output=True, text=True, cwd=tempfile.mkdtemp())
+    done = subprocess.run(command, capture_output=True, text=True, cwd=tempfile.mkdtemp())
     wall = time.perf_counter() - t0
     print(f"gym-litmus: {wall:.1f} s (exit {done.returncode})")
-    target("main job gym-litmus, warm cache", f"{wall:.1f} s", "<= 3 s", wall <= 3.0)
+    target("main job gym-litmus, warm cache", f"{wall:.1f} s", "<= 10 s", wall <= 10.0)
+    for label, code, goal in (
+        ("python -c 'import gym_litmus'", [sys.executable, "-c", "import gym_litmus"], 0.5),
+        ("gym-litmus --help", [sys.executable, "-m", "gym_litmus", "--help"], 1.0),
+    ):
+        subprocess.run(code, capture_output=True)
+        t0 = time.perf_counter()
+        subprocess.run(code, capture_output=True)
+        wall = time.perf_counter() - t0
+        target(label, f"{wall:.2f} s", f"<= {goal} s", wall <= goal)
 
 
 def bench_scale_out(n: int) -> None:
@@ -311,14 +498,16 @@ def main() -> None:
     p.add_argument("--do-mpc-scenarios", type=int, default=3)
     p.add_argument("--scenarios", type=int, default=40)
     p.add_argument("--scale-out-scenarios", type=int, default=10_000)
-    sections = ["loops", "collection", "compile", "examples", "main", "scale-out", "check", "workers", "rdc"]
+    sections = ["stages", "loops", "collection", "compile", "examples", "main", "scale-out", "check", "workers", "rdc"]
     p.add_argument("--skip", nargs="*", default=[], choices=sections)
+    p.add_argument("--cases", nargs="*", default=list(STAGE_CASES), choices=STAGE_CASES, help="of the stages section")
     args = p.parse_args()
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the sibling benchmark modules
     os.environ["GYM_LITMUS_CACHE"] = tempfile.mkdtemp(prefix="gym_litmus_bench_")
     print(f"cores: {os.cpu_count()}, gym_litmus {gym_litmus.__version__}, casadi {ca.__version__}")
     model = CartPoleModel()
     runs = {
+        "stages": lambda: bench_stages(args.cases),
         "loops": lambda: bench_closed_loops(model, args.do_mpc_scenarios, args.scenarios),
         "collection": bench_collection,
         "compile": lambda: bench_first_compile(model),

@@ -9,13 +9,10 @@ It does not import torch or stable-baselines3.
 
 from __future__ import annotations
 
+import importlib
+from typing import TYPE_CHECKING, Any
+
 import gym_litmus_envs  # noqa: F401  (registers the benchmark envs)
-from gym_litmus import plots  # noqa: F401  (the old path of gym_litmus.report.figures; no matplotlib until drawn)
-from gym_litmus.control.closed_loop import ScenarioResult, run_scenarios
-from gym_litmus.control.mpc import MPC, SolverStats
-from gym_litmus.data.reset import InitialStateSetter, ResetFn
-from gym_litmus.data.trajectory import Trajectory, Transitions
-from gym_litmus.data.wrapper import LitmusWrapper
 from gym_litmus.errors import (
     CheckpointError,
     CompilationError,
@@ -39,32 +36,40 @@ from gym_litmus.errors import (
     Terminated,
     TrainingAborted,
 )
-from gym_litmus.fit.calibration import Calibration, calibrate
-from gym_litmus.fit.sysid import IdentifiedModel, ModelFit, fit_model
-from gym_litmus.measure.identify import BoxConcentration, Identification, identify_disturbance_set
-from gym_litmus.measure.knowledge import KnowledgeAdvantage, knowledge_advantage
-from gym_litmus.measure.learnability import Learnability, learnability
-from gym_litmus.measure.preflight import ModelCheck, check_model
-from gym_litmus.measure.rdc import rdc, rdc_permutation_null
-from gym_litmus.measure.sanity import Sanity
-from gym_litmus.model.approx import (
-    ApproxModel,
-    ControlTask,
-    Model,
-    ModelFunctions,
-    ODEModel,
-    ProcessNoiseModel,
-    QuadraticCost,
-    discretize,
-    lqr_terminal_cost,
-)
-from gym_litmus.model.disturbance import DisturbanceSet
-from gym_litmus.model.params import with_params
-from gym_litmus.pipeline.check import check
-from gym_litmus.pipeline.options import CheckOptions, ExecutionOptions
-from gym_litmus.report.findings import VERDICTS
-from gym_litmus.report.litmus_report import LitmusReport
-from gym_litmus.validate import ValidationResult, validate
+
+if TYPE_CHECKING:  # the names below are imported on first use (PEP 562), so `import gym_litmus` stays light
+    from gym_litmus import plots  # noqa: F401
+    from gym_litmus.control.closed_loop import ScenarioResult, run_scenarios
+    from gym_litmus.control.mpc import MPC, SolverStats
+    from gym_litmus.data.reset import InitialStateSetter, ResetFn
+    from gym_litmus.data.trajectory import Trajectory, Transitions
+    from gym_litmus.data.wrapper import LitmusWrapper
+    from gym_litmus.fit.calibration import Calibration, calibrate
+    from gym_litmus.fit.sysid import IdentifiedModel, ModelFit, fit_model
+    from gym_litmus.measure.identify import BoxConcentration, Identification, identify_disturbance_set
+    from gym_litmus.measure.knowledge import KnowledgeAdvantage, knowledge_advantage
+    from gym_litmus.measure.learnability import Learnability, learnability
+    from gym_litmus.measure.preflight import ModelCheck, check_model
+    from gym_litmus.measure.rdc import rdc, rdc_permutation_null
+    from gym_litmus.measure.sanity import Sanity
+    from gym_litmus.model.approx import (
+        ApproxModel,
+        ControlTask,
+        Model,
+        ModelFunctions,
+        ODEModel,
+        ProcessNoiseModel,
+        QuadraticCost,
+        discretize,
+        lqr_terminal_cost,
+    )
+    from gym_litmus.model.disturbance import DisturbanceSet
+    from gym_litmus.model.params import with_params
+    from gym_litmus.pipeline.check import check
+    from gym_litmus.pipeline.options import CheckOptions, ExecutionOptions
+    from gym_litmus.report.findings import VERDICTS
+    from gym_litmus.report.litmus_report import LitmusReport
+    from gym_litmus.validate import ValidationResult, validate
 
 __version__ = "0.1.0"
 
@@ -135,3 +140,67 @@ __all__ = [
     "SolverError",
     "Terminated",
 ]
+
+#: Public name -> the module it comes from, imported when the name is first used.
+_LAZY: dict[str, str] = {
+    "ScenarioResult": "gym_litmus.control.closed_loop",
+    "run_scenarios": "gym_litmus.control.closed_loop",
+    "MPC": "gym_litmus.control.mpc",
+    "SolverStats": "gym_litmus.control.mpc",
+    "InitialStateSetter": "gym_litmus.data.reset",
+    "ResetFn": "gym_litmus.data.reset",
+    "Trajectory": "gym_litmus.data.trajectory",
+    "Transitions": "gym_litmus.data.trajectory",
+    "LitmusWrapper": "gym_litmus.data.wrapper",
+    "Calibration": "gym_litmus.fit.calibration",
+    "calibrate": "gym_litmus.fit.calibration",
+    "IdentifiedModel": "gym_litmus.fit.sysid",
+    "ModelFit": "gym_litmus.fit.sysid",
+    "fit_model": "gym_litmus.fit.sysid",
+    "BoxConcentration": "gym_litmus.measure.identify",
+    "Identification": "gym_litmus.measure.identify",
+    "identify_disturbance_set": "gym_litmus.measure.identify",
+    "KnowledgeAdvantage": "gym_litmus.measure.knowledge",
+    "knowledge_advantage": "gym_litmus.measure.knowledge",
+    "Learnability": "gym_litmus.measure.learnability",
+    "learnability": "gym_litmus.measure.learnability",
+    "ModelCheck": "gym_litmus.measure.preflight",
+    "check_model": "gym_litmus.measure.preflight",
+    "rdc": "gym_litmus.measure.rdc",
+    "rdc_permutation_null": "gym_litmus.measure.rdc",
+    "Sanity": "gym_litmus.measure.sanity",
+    "ApproxModel": "gym_litmus.model.approx",
+    "ControlTask": "gym_litmus.model.approx",
+    "Model": "gym_litmus.model.approx",
+    "ModelFunctions": "gym_litmus.model.approx",
+    "ODEModel": "gym_litmus.model.approx",
+    "ProcessNoiseModel": "gym_litmus.model.approx",
+    "QuadraticCost": "gym_litmus.model.approx",
+    "discretize": "gym_litmus.model.approx",
+    "lqr_terminal_cost": "gym_litmus.model.approx",
+    "DisturbanceSet": "gym_litmus.model.disturbance",
+    "with_params": "gym_litmus.model.params",
+    "check": "gym_litmus.pipeline.check",
+    "CheckOptions": "gym_litmus.pipeline.options",
+    "ExecutionOptions": "gym_litmus.pipeline.options",
+    "VERDICTS": "gym_litmus.report.findings",
+    "LitmusReport": "gym_litmus.report.litmus_report",
+    "ValidationResult": "gym_litmus.validate",
+    "validate": "gym_litmus.validate",
+}
+
+
+def __getattr__(name: str) -> Any:
+    """The public names, imported on first use: ``import gym_litmus`` loads no solver, pandas or scipy."""
+    if name == "plots":
+        return importlib.import_module("gym_litmus.plots")
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'gym_litmus' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value  # the next lookup is a plain attribute
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY) | {"plots"})

@@ -45,14 +45,11 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
-import pandas as pd
 
 import gym_litmus
 from gym_litmus.errors import LitmusError, Terminated
-from gym_litmus.measure.learnability import RESIDUALS
-from gym_litmus.model.approx import ControlTask, validate_model
-from gym_litmus.model.sampling import W_SAMPLINGS
 from gym_litmus.pipeline.options import IDENTIFY_KINDS, SOLVERS, CheckOptions, ExecutionOptions, field_docs
+from gym_litmus.type_aliases import RESIDUALS, W_SAMPLINGS
 
 __all__ = ["main"]
 
@@ -472,6 +469,8 @@ def _load_model(parser: argparse.ArgumentParser, spec: str, env: gym.Env[Any, An
     else:
         out = {"model": made}
     out = {k: v for k, v in out.items() if v is not None}
+    from gym_litmus.model.approx import ControlTask, validate_model  # here: --help needs no CasADi
+
     try:
         validate_model(out.get("model"))
     except LitmusError as e:
@@ -679,6 +678,8 @@ def _run(
                 f"error: cannot write {args.html}: {e.strerror or e} (the reports are printed above)", file=sys.stderr
             )
             html_ok = False
+    import pandas as pd  # here: --help and a usage error need no pandas
+
     table = pd.concat(rows, ignore_index=True)
     if args.quick:
         print(QUICK_LABEL)  # again above the table, the part of the output people read

@@ -17,8 +17,8 @@ import gymnasium as gym
 
 GOLDEN = Path(__file__).resolve().parent / "golden"
 
-#: Keys whose values are times or versions, not results.
-UNTIMED = frozenset({"timings", "median_solve_ms", "seconds", "versions"})
+#: Keys whose values are times, versions or where a loop ran (C or the VM), not results.
+UNTIMED = frozenset({"timings", "median_solve_ms", "seconds", "versions", "n_c_episodes", "n_vm_episodes"})
 
 #: Small settings: the default path (lockstep collection, compiled loops, the realisable split
 #: and the plant check), fewer episodes and batches so that four checks take seconds.

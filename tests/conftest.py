@@ -19,12 +19,23 @@ def pytest_configure(config: pytest.Config) -> None:
     # Compiled MPC code goes to a cache of this session, not the user's (workers and
     # example subprocesses inherit the variable).
     os.environ["GYM_LITMUS_CACHE"] = tempfile.mkdtemp(prefix="gym_litmus_jit_")
+    # nor does any exit wait to finish compiles for a next run (that cache is gone by then)
+    os.environ.setdefault("GYM_LITMUS_EXIT_COMPILE_WAIT", "0")
     try:  # two torch threads on two busy cores are up to 10x slower
         import torch
 
         torch.set_num_threads(1)
     except ImportError:
         pass
+
+
+@pytest.fixture(autouse=True)
+def _no_compiles_left_running():
+    """A test's queued compiles end with it: the next test does not wait behind them (one may still be running)."""
+    yield
+    from gym_litmus.control.jit import cancel_queued_compiles
+
+    cancel_queued_compiles()
 
 
 class DoubleIntegrator(Model):

@@ -136,3 +136,30 @@ def test_validate_shows_sb3s_own_progress_bar(monkeypatch: pytest.MonkeyPatch) -
     gym_litmus.validate(env, model, progress=True, **kwargs)
     gym_litmus.validate(env, model, progress=False, **kwargs)
     assert seen == [True, False]
+
+
+@pytest.mark.parametrize("progress", [None, False])
+def test_without_a_terminal_each_stage_writes_one_line(progress: bool | None) -> None:
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent(
+        f"""
+        import gymnasium as gym, gym_litmus
+        env = gym.make("gym_litmus/CartPole-v0", scenario="velocity-noise")
+        options = gym_litmus.CheckOptions.of(n_trajectories=8, max_batches=3, n_plant_episodes=2)
+        execution = gym_litmus.ExecutionOptions(n_workers=1, progress={progress!r})
+        gym_litmus.check(env, seed=0, options=options, execution=execution)
+        """
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    lines = [ln for ln in done.stderr.splitlines() if ln.startswith("gym_litmus: ") and " done in " in ln]
+    if progress is False:
+        assert lines == []
+    else:
+        stages = [ln.removeprefix("gym_litmus: ").split(" done in ")[0] for ln in lines]
+        assert stages[:3] == ["pre-flight", "collecting data", "identifying W"]
+        assert "kappa loops" in stages and "plant check" in stages and "figure data" in stages
+        assert all(ln.endswith(" s") for ln in lines)

@@ -17,7 +17,6 @@ import threading
 import time
 from concurrent.futures import Executor, Future
 from dataclasses import dataclass
-from typing import Literal
 
 import casadi as ca
 import numpy as np
@@ -27,7 +26,7 @@ from gym_litmus.control.mpc import MPC, SolverName, SolverStats
 from gym_litmus.errors import InvalidArgumentError, NegativeCostError, NonFiniteDataError
 from gym_litmus.model.approx import SYMBOLIC_LOCK, ApproxModel, ControlTask
 from gym_litmus.model.disturbance import DisturbanceSet
-from gym_litmus.type_aliases import Array
+from gym_litmus.type_aliases import LOOPS, Array, Loop
 
 __all__ = [
     "LOOPS",
@@ -125,14 +124,6 @@ class ClosedLoopRunner:
         return ScenarioResult(index, self.episode_cost(x0, w, oracle=False), self.episode_cost(x0, w, oracle=True))
 
 
-#: How the closed loops run: ``"compiled"`` (converged SQP in one CasADi call per batch),
-#: ``"rti"`` (one SQP iteration per step: fastest, may bias J slightly) or
-#: ``"stepwise"`` (the :class:`MPC` from Python, sqpmethod with an IPOPT retry).
-Loop = Literal["compiled", "rti", "stepwise"]
-#: The ways the kappa closed loops may run (:data:`Loop`).
-LOOPS: tuple[str, ...] = ("compiled", "rti", "stepwise")
-
-
 class _Runners:
     """The closed-loop machinery of one problem in this process, built on first use."""
 
@@ -144,16 +135,19 @@ class _Runners:
     @property
     def stepwise(self) -> ClosedLoopRunner:
         if self._stepwise is None:
+            # a model with a learnt correction changes with every data set: its C code would be compiled per fit
+            jit = self.jit and not hasattr(self.model, "parametric")
             with SYMBOLIC_LOCK:
-                self._stepwise = ClosedLoopRunner(self.model, self.task, self.solver, self.jit)
+                self._stepwise = ClosedLoopRunner(self.model, self.task, self.solver, jit)
         return self._stepwise
 
     def compiled(self, iterations: int) -> CompiledClosedLoop:
         if iterations not in self._compiled:
+            # a corrected model runs as its parametric twin, whose C code serves every fit
+            parametric = getattr(self.model, "parametric", None)
+            model = parametric() if callable(parametric) else self.model
             with SYMBOLIC_LOCK:
-                self._compiled[iterations] = CompiledClosedLoop(
-                    self.model, self.task, iterations=iterations, jit=self.jit
-                )
+                self._compiled[iterations] = CompiledClosedLoop(model, self.task, iterations=iterations, jit=self.jit)
         return self._compiled[iterations]
 
 
@@ -260,7 +254,9 @@ def _run_chunk(
     ws = np.stack([w for _, w in scenarios])
     t0 = time.perf_counter()
     J_nom, flags_nom, low_nom, general_nom = compiled.run(x0s, ws, oracle=False)
+    in_c = int(compiled.last_in_c)
     J_or, flags_or, low_or, general_or = compiled.run(x0s, ws, oracle=True)
+    in_c += int(compiled.last_in_c)
     per_step_ms = (time.perf_counter() - t0) * 1e3 / (2 * len(jobs) * task.n_steps)
     low = np.minimum(low_nom, low_or)
     if np.any(low < 0):
@@ -282,6 +278,8 @@ def _run_chunk(
         n_rerun=len(redo),
         n_general_qp=int(general_nom.sum() + general_or.sum()),
         median_solve_ms=per_step_ms,
+        n_c_episodes=in_c * len(jobs),
+        n_vm_episodes=(2 - in_c) * len(jobs),
     )
     if redo:  # counted in the report; the stepwise MPC is slower but retries with IPOPT
         again, stepwise_stats = _stepwise_chunk(runners.stepwise, W, redo)

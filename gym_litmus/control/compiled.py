@@ -47,7 +47,15 @@ from typing import NamedTuple
 import casadi as ca
 import numpy as np
 
-from gym_litmus.control.jit import cache_dir, compile_function, compile_in_background, compiler
+from gym_litmus.control.jit import (
+    cache_dir,
+    cached_library,
+    compile_function,
+    compile_in_background,
+    compile_later,
+    compiler,
+    source_key,
+)
 from gym_litmus.control.nlp import MPCProblem
 from gym_litmus.control.riccati import (
     SHIFTS,
@@ -62,7 +70,7 @@ from gym_litmus.errors import InvalidArgumentError
 from gym_litmus.model.approx import ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.type_aliases import Array
 
-__all__ = ["CompiledClosedLoop", "sqp_step_function"]
+__all__ = ["CompiledClosedLoop", "packed_step_key", "sqp_step_function"]
 
 
 def sqp_step_function(
@@ -169,6 +177,18 @@ def sqp_step_function(
         while len(_STEPS) > STEP_CACHE_SIZE:
             _STEPS.popitem(last=False)
     return step
+
+
+def packed_step_key(prob: MPCProblem) -> str:
+    """The key the C code of :class:`~gym_litmus.control.mpc.MPC`'s packed step is filed under.
+
+    It is :func:`sqp_step_function`'s key of its default step (the NLP, its bounds and
+    the options) with the source of the modules that build the step, so the cached C code
+    is found without building the step's graph.
+    """
+    options = (4, 1e-8, 1e-4, 20, 16, True, False, False)  # sqp_step_function's defaults, in its order
+    sources = source_key(*_GRAPH_MODULES, "gym_litmus.control.mpc")  # mpc.py packs the step
+    return hashlib.sha256((sources + _step_key(prob, options)).encode()).hexdigest()
 
 
 #: Built SQP steps kept per process (least recently used dropped first).
@@ -822,8 +842,8 @@ def _warm_or_cold_step(
     Returns:
         ``sqp_step``, as :func:`sqp_step_function` describes it.
     """
-    nx, nu, nw, N, nz, ng = prob.fns.nx, prob.fns.nu, prob.fns.nw, prob.horizon, prob.nz, prob.ng
-    x, z_prev, w_window = ca.MX.sym("x", nx), ca.MX.sym("z", nz), ca.MX.sym("w_window", nw * N)
+    nx, nu, N, nz, ng = prob.fns.nx, prob.fns.nu, prob.horizon, prob.nz, prob.ng
+    x, z_prev, w_window = ca.MX.sym("x", nx), ca.MX.sym("z", nz), ca.MX.sym("w_window", prob.n_window)
     lam_g_prev, lam_x_prev, cold = ca.MX.sym("lam_g", ng), ca.MX.sym("lam_x", nz), ca.MX.sym("cold")
     ins = [x, z_prev, lam_g_prev, lam_x_prev, w_window]
 
@@ -910,6 +930,15 @@ def _repeat(step: ca.Function, n: int, n_accum: int) -> ca.Function:
     return ca.Function("repeat", ins + per_step, acc)
 
 
+#: The modules whose code builds a closed loop's graph (part of the key its C code is filed under).
+_GRAPH_MODULES = (
+    "gym_litmus.control.compiled",
+    "gym_litmus.control.riccati",
+    "gym_litmus.control.nlp",
+    "gym_litmus.model.approx",
+)
+
+
 class CompiledClosedLoop:
     """Batches of nominal or oracle closed-loop episodes in one call, as generated C where possible.
 
@@ -935,6 +964,10 @@ class CompiledClosedLoop:
         plant: The plant the loops run on, if not ``model`` (the plans are ``model``'s).
             Its ``w`` is the scenario's; only the planning model's ``w`` is what the
             oracle knows.
+        compile_later: With ``jit`` and no C code in the cache, put the compile off
+            (:func:`~gym_litmus.control.jit.compile_later`: it starts with the next check
+            or at exit) instead of compiling now. ``None``: later where a model has shared
+            parameters (a learnt correction's loops, short on their first run), else now.
 
     Raises:
         CompilationError: With ``jit``, there is no C compiler or the cache cannot be
@@ -953,23 +986,72 @@ class CompiledClosedLoop:
         jit: bool = False,
         wait_for_compile: bool = False,
         plant: ApproxModel | None = None,
+        compile_later: bool | None = None,
     ) -> None:
         self.fns = fns = ModelFunctions(model)
-        plant_fns = fns if plant is None else ModelFunctions(plant)
+        self._plant_fns = plant_fns = fns if plant is None else ModelFunctions(plant)
         self.task = task
-        self.problem = prob = MPCProblem.build(fns, task)
+        self.problem = MPCProblem.build(fns, task)
         self.iterations = iterations
+        self._options = (iterations, tol, step_tol, cold_iterations)
+        # A model's shared parameters (a correction's fitted values) are inputs of the
+        # episode, filled in by run(): the graph, and its C code, do not depend on them.
+        self._plan_values = np.asarray(getattr(model, "shared_values", ()), dtype=float)
+        self._plant_values = np.asarray(getattr(plant if plant is not None else model, "shared_values", ()), float)
+        #: Disturbance entries the plans and the plant take per step (shared parameters not counted).
+        self.nw_plan, self.nw_plant = fns.nw - len(self._plan_values), plant_fns.nw - len(self._plant_values)
+        xs, us = ca.SX.sym("x", fns.nx), ca.SX.sym("u", fns.nu)
+        self._stage = ca.Function("l", [xs, us], [task.stage_cost(xs, us)])
+        self.jit, self.wait_for_compile = jit, wait_for_compile
+        shared = bool(len(self._plan_values) or len(self._plant_values))
+        self._later = shared if compile_later is None else compile_later
+        self._graph: ca.Function | None = None
+        self._compiled: Future[ca.Function] | None = None
+        self._compiled_pid = 0
+        self._batched: dict[tuple[bool, int], ca.Function] = {}
+        #: Episodes run on CasADi's virtual machine while the C code was being compiled.
+        self.n_vm_episodes = 0
+        #: Whether the episode's graph was built in this object (not needed when its C code was cached).
+        self.graph_built = False
+        #: Whether the last :meth:`run` ran as C (else on the virtual machine).
+        self.last_in_c = False
+        if jit:
+            self._request_compile()
+
+    def _graph_key(self) -> str:
+        """What the episode's graph is built from, hashed: the C code filed under it is found without building it.
+
+        The planning NLP and its bounds, the plant, the stage cost, the options, the episode
+        length, and the source of the modules that build the graph.
+        """
+        prob = self.problem
+        h = hashlib.sha256(source_key(*_GRAPH_MODULES).encode())
+        h.update(ca.Function("nlp", [prob.z, prob.p], [prob.f, prob.g]).serialize().encode())
+        for bounds in (prob.lbz, prob.ubz, prob.sx, prob.su):
+            h.update(np.ascontiguousarray(bounds, dtype=float).tobytes())
+        h.update(self._plant_fns.f.serialize().encode())
+        h.update(self._stage.serialize().encode())
+        h.update(repr((self._options, self.task.n_steps, prob.n_shared, self._plant_fns.nw)).encode())
+        return h.hexdigest()
+
+    @property
+    def _episode(self) -> ca.Function:
+        """The episode as a CasADi Function (on the virtual machine), built on first use."""
+        if self._graph is None:
+            self._graph = self._build_episode()
+            self.graph_built = True
+        return self._graph
+
+    def _build_episode(self) -> ca.Function:
+        fns, plant_fns, prob, task, stage = self.fns, self._plant_fns, self.problem, self.task, self._stage
+        iterations, tol, step_tol, cold_iterations = self._options
         # jit=False here: the QP data stays SX inside the graph, so the whole episode is generated as C below
         sqp_step = sqp_step_function(prob, iterations, tol, step_tol, cold_iterations=cold_iterations)
-        nx, nu, N, nz, ng = fns.nx, fns.nu, prob.horizon, prob.nz, prob.ng
-        #: Disturbance entries the plans and the plant take per step.
-        self.nw_plan, self.nw_plant = fns.nw, plant_fns.nw
-        xs, us = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
-        stage = ca.Function("l", [xs, us], [task.stage_cost(xs, us)])
+        nx, N, nz, ng = fns.nx, prob.horizon, prob.nz, prob.ng
 
         x, z, lam_g, lam_x = ca.MX.sym("x", nx), ca.MX.sym("z", nz), ca.MX.sym("lam_g", ng), ca.MX.sym("lam_x", nz)
         cost, flags, min_stage, general = ca.MX.sym("J"), ca.MX.sym("flags"), ca.MX.sym("min_l"), ca.MX.sym("n_qp")
-        w_window, w_now, cold = ca.MX.sym("w_window", fns.nw * N), ca.MX.sym("w", plant_fns.nw), ca.MX.sym("cold")
+        w_window, w_now, cold = ca.MX.sym("w_window", prob.n_window), ca.MX.sym("w", plant_fns.nw), ca.MX.sym("cold")
         u, z_next, lam_g_next, lam_x_next, ok, n_general = sqp_step(x, z, lam_g, lam_x, w_window, cold)
         ell = stage(x, u)
         step_ins = [x, z, lam_g, lam_x, cost, flags, min_stage, general, w_window, w_now, cold]
@@ -993,29 +1075,30 @@ class CompiledClosedLoop:
         flagged_steps = ca.Function("closed_loop_step_or_skip", step_ins, step(ca.fmin(flags, 1), *step_ins))
         loop = _repeat(flagged_steps, task.n_steps, 8)
         x0 = ca.MX.sym("x0", nx)
-        W_window = ca.MX.sym("W_window", fns.nw * N, task.n_steps)
-        W_now = ca.MX.sym("W_now", self.nw_plant, task.n_steps)
+        W_window = ca.MX.sym("W_window", prob.n_window, task.n_steps)
+        W_now = ca.MX.sym("W_now", plant_fns.nw, task.n_steps)
         z0 = ca.vertcat(ca.repmat(x0 / ca.DM(prob.sx), N + 1), ca.DM(prob.initial_guess(np.zeros(nx))[nx * (N + 1) :]))
         first = ca.DM(np.eye(1, task.n_steps))  # the first step starts cold
         out = loop(x0, z0, ca.DM.zeros(ng), ca.DM.zeros(nz), 0, 0, np.inf, 0, W_window, W_now, first)
-        self._episode = ca.Function(
+        return ca.Function(
             "closed_loop_episode",
             [x0, W_window, W_now],
             [out[4], out[5], out[6], out[7]],
             ["x0", "W_window", "W_now"],
             ["J", "flags", "min_stage_cost", "n_general_qp"],
         )
-        self.jit, self.wait_for_compile = jit, wait_for_compile
-        self._compiled: Future[ca.Function] | None = None
-        self._compiled_pid = 0
-        self._batched: dict[tuple[bool, int], ca.Function] = {}
-        #: Episodes run on CasADi's virtual machine while the C code was being compiled.
-        self.n_vm_episodes = 0
-        if jit:
-            self._request_compile()
 
-    def _request_compile(self) -> Future[ca.Function]:
-        self._compiled = compile_in_background(self._episode)
+    def _request_compile(self) -> Future[ca.Function] | None:
+        key = self._graph_key()
+        cached = cached_library("closed_loop_episode", key)
+        if cached is not None:  # no graph to build: the C code of the same graph is in the cache
+            self._compiled = Future()
+            self._compiled.set_result(cached)
+        elif self._later:
+            self._compiled = None
+            compile_later("closed_loop_episode", key, lambda: self._episode)
+        else:
+            self._compiled = compile_in_background(self._episode, key=key)
         self._compiled_pid = os.getpid()
         return self._compiled
 
@@ -1024,8 +1107,12 @@ class CompiledClosedLoop:
         if not self.jit:
             return False, self._episode
         compiled = self._compiled
-        if compiled is None or self._compiled_pid != os.getpid():
+        if self._compiled_pid != os.getpid():
             compiled = self._request_compile()  # a forked worker: the parent's compile thread does not run here
+        if compiled is not None and compiled.cancelled():  # stopped (stop_compiles): ask again
+            compiled = self._request_compile()
+        if compiled is None:  # put off (compile_later)
+            return False, self._episode
         if self.wait_for_compile or compiled.done():
             return True, compiled.result()  # raises the compile's CompilationError
         return False, self._episode
@@ -1033,16 +1120,22 @@ class CompiledClosedLoop:
     @property
     def compiled_ready(self) -> bool:
         """Whether the next batch runs the compiled C code."""
-        return self.jit and self._compiled is not None and self._compiled.done() and self._compiled_pid == os.getpid()
+        c = self._compiled
+        return self.jit and c is not None and c.done() and not c.cancelled() and self._compiled_pid == os.getpid()
 
     def _windows(self, w: Array, oracle: bool) -> tuple[Array, Array]:
-        """The horizon window each step plans with, and the plant's disturbance, for one episode."""
-        T, N = self.task.n_steps, self.problem.horizon
-        now = w[:T, : self.nw_plant].T
+        """The horizon window each step plans with, and the plant's disturbance, for one episode.
+
+        The models' shared parameters follow: the plans' after every window (the nominal
+        plan's included), the plant's after its ``w``.
+        """
+        T, N, nw = self.task.n_steps, self.problem.horizon, self.nw_plan
+        now = np.vstack([w[:T, : self.nw_plant].T, np.repeat(self._plant_values[:, None], T, axis=1)])
+        tail = np.repeat(self._plan_values[:, None], T, axis=1)
         if not oracle:
-            return np.zeros((self.nw_plan * N, T)), now
+            return np.vstack([np.zeros((nw * N, T)), tail]), now
         idx = np.arange(T)[:, None] + np.arange(N)[None, :]
-        return w[idx].reshape(T, N * self.nw_plan).T, now
+        return np.vstack([w[idx, :nw].reshape(T, N * nw).T, tail]), now
 
     def run(self, x0s: Array, ws: Array, oracle: bool) -> tuple[Array, Array, Array, Array]:
         """Episodes from ``x0s`` (B, nx) under ``ws`` (B, n_steps + N - 1, nw).
@@ -1060,6 +1153,7 @@ class CompiledClosedLoop:
                 f"an oracle plans with the plant's w: the plant takes {self.nw_plant} entries, the plans {self.nw_plan}"
             )
         in_c, episode = self._episode_function()
+        self.last_in_c = in_c
         if (in_c, B) not in self._batched:
             self._batched[in_c, B] = episode.map(B)
         if not in_c:
@@ -1074,6 +1168,7 @@ class CompiledClosedLoop:
             # A general QP solver that fails inside generated C fails the whole call, whatever
             # its error_on_fail; the virtual machine returns the same (flagged) results.
             self.n_vm_episodes += B
+            self.last_in_c = False
             out = self._episode.map(B)(*args)
         J, flags, min_l, general = (np.asarray(o, dtype=float).ravel() for o in out)
         return J, flags, min_l, general

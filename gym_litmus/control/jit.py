@@ -62,17 +62,31 @@ import threading
 import warnings
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future
+from concurrent.futures import wait as futures_wait
 from pathlib import Path
 from types import ModuleType
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import casadi as ca
+import numpy as np
 
 from gym_litmus.errors import CompilationError, InvalidArgumentError, LitmusWarning
 from gym_litmus.model.approx import SYMBOLIC_LOCK
 from gym_litmus.runtime.progress import announce
 
-__all__ = ["cache_dir", "compile_function", "compile_in_background", "compiler", "resolve_jit", "stop_compiles"]
+__all__ = [
+    "cached_library",
+    "cancel_queued_compiles",
+    "compile_later",
+    "start_later_compiles",
+    "source_key",
+    "cache_dir",
+    "compile_function",
+    "compile_in_background",
+    "compiler",
+    "resolve_jit",
+    "stop_compiles",
+]
 
 _log = logging.getLogger(__name__)
 
@@ -146,7 +160,29 @@ def compile_function(fn: ca.Function) -> ca.Function:
     return _Job(fn).build_and_load()
 
 
-def compile_in_background(fn: ca.Function) -> Future[ca.Function]:
+def cached_library(name: str, key: str) -> ca.Function | None:
+    """The library compiled under ``key`` (:func:`compile_in_background`'s ``key``), loaded, or ``None``.
+
+    It is loaded only if it passes the checks of any cached library (ownership, its
+    record's size and SHA-256); a caller that finds nothing builds its graph and compiles
+    it. With no C compiler or an untrusted cache it is ``None`` as well.
+    """
+    cc = compiler()
+    if cc is None:
+        return None
+    try:
+        job = _Job(None, name=name, key=_keyed(key, cc))
+        return job.load() if job.cached() else None
+    except CompilationError:
+        return None
+
+
+def _keyed(key: str, cc: str) -> str:
+    """The stem's hash of a library filed under a caller's ``key``: the compiler, flags and CasADi added."""
+    return "k" + hashlib.sha256("\0".join([key, cc, *FLAGS, ca.__version__]).encode()).hexdigest()[:19]
+
+
+def compile_in_background(fn: ca.Function, key: str | None = None) -> Future[ca.Function]:
     """``fn`` compiled to C as :func:`compile_function` does, without waiting for the compiler.
 
     A library already in the cache is loaded at once (the future is done on return);
@@ -156,11 +192,25 @@ def compile_in_background(fn: ca.Function) -> Future[ca.Function]:
     compiled with :data:`FLAGS` gives the virtual machine's results bit for bit, so a
     caller may switch to it whenever it is ready.
 
+    Args:
+        fn: The function; its name names the files in the cache.
+        key: File the library under this key instead of the hash of its code, so that
+            :func:`cached_library` finds it without the graph being built (building a
+            closed loop's graph costs more than loading its C code). The key must
+            determine the graph: whatever it is built from, the code that builds it
+            included (:func:`source_key`).
+
     Raises:
         CompilationError: At once if there is no C compiler or the cache cannot be read;
             a failing compile raises it from the future's ``result()``.
     """
-    job = _Job(fn)
+    if key is not None:
+        cc = compiler()
+        if cc is None:
+            raise CompilationError(f"no C compiler found (CC={os.environ.get('CC', 'cc')!r}); pass jit=False")
+        job = _Job(fn, key=_keyed(key, cc))
+    else:
+        job = _Job(fn)
     if job.cached():
         done: Future[ca.Function] = Future()
         with contextlib.suppress(CompilationError):  # a library that does not load is rebuilt below
@@ -168,6 +218,72 @@ def compile_in_background(fn: ca.Function) -> Future[ca.Function]:
             return done
     # the caller's progress scope decides whether the compile is announced
     return _compiles().submit(contextvars.copy_context().run, job.build_and_load)
+
+
+_SOURCE_KEYS: dict[tuple[str, ...], str] = {}
+
+
+def source_key(*modules: str) -> str:
+    """SHA-256 of the source of ``modules``: a keyed library is rebuilt when the code building its graph changes."""
+    if modules not in _SOURCE_KEYS:
+        import importlib
+
+        h = hashlib.sha256()
+        for name in modules:
+            path = getattr(importlib.import_module(name), "__file__", None)
+            h.update(name.encode() + b"\0" + (Path(path).read_bytes() if path else b"?"))
+        _SOURCE_KEYS[modules] = h.hexdigest()
+    return _SOURCE_KEYS[modules]
+
+
+#: Compiles put off until the C code can pay (see :func:`compile_later`): (key, name, build) per entry.
+_LATER: dict[str, tuple[str, Callable[[], ca.Function]]] = {}
+_LATER_LOCK = threading.Lock()
+_LATER_PID = [os.getpid()]
+
+
+def compile_later(name: str, key: str, build: Callable[[], ca.Function]) -> None:
+    """File the compile of ``build()`` (a function called ``name``) under ``key``, to start later.
+
+    For code whose first use is short (a learnt correction's loops on a fresh cache: a
+    check's few seconds on the virtual machine, against 10-20 s of compiling on a core the
+    check needs): compiling it while the check runs would slow the check, not speed it.
+    The compiles start at :func:`start_later_compiles`, which :func:`~gym_litmus.check` calls
+    when it starts (a notebook's next check) and a normal exit calls before its wait, so
+    that the next run finds the C code. ``build`` is called then, not now.
+    """
+    with _LATER_LOCK:
+        if _LATER_PID[0] != os.getpid():  # a forked worker: the parent's list is not its own
+            _LATER.clear()
+            _LATER_PID[0] = os.getpid()
+        _LATER.setdefault(key, (name, build))
+
+
+def start_later_compiles() -> int:
+    """Submit the compiles :func:`compile_later` put off (those not cached by now); returns how many."""
+    with _LATER_LOCK:
+        if _LATER_PID[0] != os.getpid():
+            _LATER.clear()
+            _LATER_PID[0] = os.getpid()
+        later = list(_LATER.items())
+        _LATER.clear()
+    n = 0
+    for key, (name, build) in later:
+        if cached_library(name, key) is not None:
+            continue
+        with contextlib.suppress(CompilationError):
+            with SYMBOLIC_LOCK:
+                fn = build()
+            compile_in_background(fn, key=key)
+            n += 1
+    return n
+
+
+def cancel_queued_compiles() -> None:
+    """Drop this process's compiles that have not started (the running one goes on); their futures are cancelled."""
+    compiles = _COMPILES
+    if compiles is not None and compiles.pid == os.getpid():
+        compiles._cancel_queued()
 
 
 def stop_compiles() -> None:
@@ -186,16 +302,21 @@ def stop_compiles() -> None:
 class _Job:
     """One function's generated code, its key in the cache, and the steps to build and load it."""
 
-    def __init__(self, fn: ca.Function) -> None:
+    def __init__(self, fn: ca.Function | None, *, name: str | None = None, key: str | None = None) -> None:
         cc = compiler()
         if cc is None:
             raise CompilationError(f"no C compiler found (CC={os.environ.get('CC', 'cc')!r}); pass jit=False")
-        self.name, self.cc = fn.name(), cc
-        self.n_instructions = fn.n_instructions()
-        gen = ca.CodeGenerator(f"{self.name}.c", {"with_header": False})
-        gen.add(fn)
-        self.code = gen.dump()
-        key = hashlib.sha256("\0".join([self.code, cc, *FLAGS, ca.__version__]).encode()).hexdigest()[:20]
+        self.cc = cc
+        if fn is None:  # a lookup by key only (cached_library): nothing to build
+            self.name, self.n_instructions, self.code = str(name), 0, ""
+        else:
+            self.name = fn.name()
+            self.n_instructions = fn.n_instructions()
+            gen = ca.CodeGenerator(f"{self.name}.c", {"with_header": False})
+            gen.add(fn)
+            self.code = gen.dump()
+        if key is None:
+            key = hashlib.sha256("\0".join([self.code, cc, *FLAGS, ca.__version__]).encode()).hexdigest()[:20]
         self.folder = _trusted_cache()
         self.stem = f"{self.name}_{key}"
         self.target = self.folder / f"{self.stem}.so"
@@ -247,11 +368,15 @@ class _CompileQueue:
             queue.SimpleQueue()
         )
         self._stopped = threading.Event()
+        self._lock = threading.Lock()
+        self._submitted: list[Future[Any]] = []
         self._thread = threading.Thread(target=self._work, name="gym-litmus-compile", daemon=True)
         self._thread.start()
 
     def submit(self, run: Callable[..., _T], *args: object) -> Future[_T]:
         future: Future[_T] = Future()
+        with self._lock:
+            self._submitted = [f for f in self._submitted if not f.done()] + [future]
         self._queue.put((future, lambda: run(*args)))  # type: ignore[arg-type]
         if self._stopped.is_set():
             future.cancel()
@@ -263,12 +388,16 @@ class _CompileQueue:
             if item is None or self._stopped.is_set():
                 break
             future, run = item
-            if not future.set_running_or_notify_cancel():
-                continue
-            try:
-                future.set_result(run())
-            except BaseException as exc:  # noqa: B036  (the future carries it to whoever waits)
-                future.set_exception(exc)
+            if future.set_running_or_notify_cancel():
+                try:
+                    future.set_result(run())
+                except BaseException as exc:  # noqa: B036  (the future carries it to whoever waits)
+                    future.set_exception(exc)
+            # The last reference to a loaded library may be this thread's (its closed loop is
+            # gone): its CasADi Function is then destroyed here, which must not overlap
+            # another thread's symbolic work (CasADi's registries are not thread-safe).
+            with SYMBOLIC_LOCK:
+                del item, future, run
         self._cancel_queued()  # stopped: whatever is left is cancelled
 
     def _cancel_queued(self) -> None:
@@ -277,6 +406,11 @@ class _CompileQueue:
                 item = self._queue.get_nowait()
                 if item is not None:
                     item[0].cancel()
+
+    def unfinished(self) -> list[Future[Any]]:
+        """The compiles submitted and not done yet (queued or running)."""
+        with self._lock:
+            return [f for f in self._submitted if not f.done()]
 
     def stop(self) -> None:
         self._stopped.set()
@@ -310,7 +444,53 @@ def _kill_running() -> None:
             proc.terminate()  # the supervisor kills the compiler's process group, then exits
 
 
-atexit.register(stop_compiles)
+#: Seconds a normal exit waits for this process's unfinished compiles, so that the next
+#: run finds their C code in the cache (0: do not wait). A check shorter than its compiles
+#: would otherwise leave them unfinished at every exit and never run its C code.
+EXIT_WAIT_VARIABLE = "GYM_LITMUS_EXIT_COMPILE_WAIT"
+#: The wait's default, seconds.
+DEFAULT_EXIT_WAIT = 60.0
+
+
+def _exit_wait() -> float:
+    raw = os.environ.get(EXIT_WAIT_VARIABLE, "")
+    try:
+        value = float(raw) if raw.strip() else DEFAULT_EXIT_WAIT
+    except ValueError:
+        return DEFAULT_EXIT_WAIT
+    return value if np.isfinite(value) and value > 0 else 0.0
+
+
+def _finish_then_stop() -> None:
+    """At exit: let unfinished compiles end (at most :func:`_exit_wait` seconds, announced), then stop the rest.
+
+    An exit on an uncaught exception (Ctrl-C included) does not wait, and Ctrl-C during
+    the wait ends it.
+    """
+    try:
+        wait = _exit_wait()
+        if wait <= 0 or getattr(sys, "last_type", None):
+            return
+        start_later_compiles()
+        compiles = _COMPILES
+        if compiles is None or compiles.pid != os.getpid():
+            return
+        unfinished = compiles.unfinished()
+        if unfinished:
+            print(
+                f"gym_litmus: finishing {len(unfinished)} C compile(s) for the next run (at most {wait:.0f} s; "
+                f"Ctrl-C skips them, {EXIT_WAIT_VARIABLE}=0 turns this wait off)",
+                file=sys.stderr,
+                flush=True,
+            )
+            futures_wait(unfinished, timeout=wait)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        stop_compiles()
+
+
+atexit.register(_finish_then_stop)
 
 #: Runs the compiler (argv[2:]) in a process group of its own and waits for it. Started by
 #: the process argv[1]: when that one dies (Linux: PR_SET_PDEATHSIG) or SIGTERM arrives,

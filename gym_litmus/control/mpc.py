@@ -17,13 +17,13 @@ from collections import OrderedDict
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass, field
-from typing import Any, Literal, NamedTuple, cast
+from typing import Any, NamedTuple, cast
 
 import casadi as ca
 import numpy as np
 
-from gym_litmus.control.compiled import sqp_step_function
-from gym_litmus.control.jit import compile_in_background, resolve_jit
+from gym_litmus.control.compiled import packed_step_key, sqp_step_function
+from gym_litmus.control.jit import cached_library, compile_in_background, compile_later, resolve_jit
 from gym_litmus.control.nlp import MPCProblem
 from gym_litmus.errors import (
     DimensionMismatchError,
@@ -38,12 +38,9 @@ from gym_litmus.errors import (
 from gym_litmus.model.approx import SYMBOLIC_LOCK, ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.model.diagnose import HINT, first_nonfinite
 from gym_litmus.model.fastcall import SwitchingCall
-from gym_litmus.type_aliases import Array, StateFn
+from gym_litmus.type_aliases import SOLVERS, Array, SolverName, StateFn
 
 __all__ = ["MPC", "BatchSolve", "SolverStats"]
-
-SolverName = Literal["compiled", "sqp", "ipopt"]
-SOLVERS: tuple[str, ...] = ("compiled", "sqp", "ipopt")
 
 
 @dataclass(frozen=True)
@@ -62,6 +59,10 @@ class SolverStats:
             verify, solved by the general QP solver instead (slower, same result).
         median_solve_ms: Median wall time of one solve, milliseconds (a timing, so it
             is left out of equality: the same seed gives equal stats).
+        n_c_episodes: Closed-loop episodes run whole as compiled C.
+        n_vm_episodes: Closed-loop episodes run whole on CasADi's virtual machine (while
+            their C code was being compiled, or without a compiler). Which of the two ran
+            an episode changes no result, so both are left out of equality.
     """
 
     n_solves: int = 0
@@ -71,13 +72,15 @@ class SolverStats:
     n_rerun: int = 0
     n_general_qp: int = 0
     median_solve_ms: float = field(default=0.0, compare=False)
+    n_c_episodes: int = field(default=0, compare=False)
+    n_vm_episodes: int = field(default=0, compare=False)
 
     @staticmethod
     def merge(stats: list[SolverStats]) -> SolverStats:
         """Combine stats of several runs (median weighted by solve count)."""
         n = sum(s.n_solves for s in stats)
         med = float(np.median(np.repeat([s.median_solve_ms for s in stats], [s.n_solves for s in stats]))) if n else 0.0
-        fields = ("n_retried", "n_failed", "n_flagged", "n_rerun", "n_general_qp")
+        fields = ("n_retried", "n_failed", "n_flagged", "n_rerun", "n_general_qp", "n_c_episodes", "n_vm_episodes")
         counts = {f: sum(getattr(s, f) for s in stats) for f in fields}
         return SolverStats(n, median_solve_ms=med, **counts)
 
@@ -85,30 +88,61 @@ class SolverStats:
 #: Packed steps (and their C compiles) kept per process, least recently used dropped first.
 _PACKED: OrderedDict[int, tuple[ca.Function, ca.Function, Future[ca.Function] | None]] = OrderedDict()
 _PACKED_LOCK = threading.Lock()
+#: Packed steps whose C code was loaded from the cache by key, per process.
+_LOADED: OrderedDict[str, Future[ca.Function]] = OrderedDict()
 
 
-def _packed_step(step: ca.Function, jit: bool) -> tuple[ca.Function, Future[ca.Function] | None]:
-    """``step`` with one packed input and output, and (with ``jit``) its C compile, once per step and process.
+def _packed_step(
+    prob: MPCProblem, jit: bool
+) -> tuple[ca.Function | Callable[[], ca.Function], Future[ca.Function] | None]:
+    """The MPC's step with one packed input and output, and (with ``jit``) its C compile, once per step and process.
 
     With ``jit`` the whole step is compiled to C in the background; until it is ready the
     same graph runs on CasADi's virtual machine, with the same results
-    (:class:`~gym_litmus.model.fastcall.SwitchingCall`). Generating the code to look it up in
-    the cache costs 0.1 s, so every MPC of a problem in a process shares one.
+    (:class:`~gym_litmus.model.fastcall.SwitchingCall`). Its C code is filed under
+    :func:`~gym_litmus.control.compiled.packed_step_key`, so a cached one is loaded without
+    building the step's graph (0.3-1 s); the graph is then built only if the C code fails
+    a call. Every MPC of a problem in a process shares one.
     """
+    key = packed_step_key(prob) if jit else None
+    if key is not None:
+        with _PACKED_LOCK:
+            done = _LOADED.get(key)
+        if done is None:
+            cached = cached_library("sqp_step_packed", key)
+            if cached is not None:
+                done = Future()
+                done.set_result(cached)
+                with _PACKED_LOCK:
+                    _LOADED[key] = done
+                    while len(_LOADED) > 8:
+                        _LOADED.popitem(last=False)
+        if done is not None:
+            return (lambda: _packed_graph(sqp_step_function(prob))), done
+        if prob.n_shared:  # a learnt correction's step: its compile waits for the next check or the exit
+            compile_later("sqp_step_packed", key, lambda: _packed_graph(sqp_step_function(prob)))
+            return _packed_graph(sqp_step_function(prob)), None
+    step = sqp_step_function(prob)
     with _PACKED_LOCK:
         hit = _PACKED.get(id(step))
         if hit is not None and hit[0] is step:  # the same object (ids of dropped ones are reused)
             _PACKED.move_to_end(id(step))
-            if hit[2] is not None or not jit:
+            stopped = hit[2] is not None and hit[2].cancelled()  # by stop_compiles: compile again
+            if (hit[2] is not None and not stopped) or not jit:
                 return hit[1], hit[2] if jit else None
-    ins = [ca.MX.sym(step.name_in(i), step.size_in(i)) for i in range(step.n_in())]
-    packed = ca.Function("sqp_step_packed", [ca.vertcat(*ins)], [ca.densify(ca.vertcat(*step(*ins)))])
-    compiled = compile_in_background(packed) if jit else None
+    packed = _packed_graph(step)
+    compiled = compile_in_background(packed, key=key) if jit else None
     with _PACKED_LOCK:
         _PACKED[id(step)] = (step, packed, compiled)
         while len(_PACKED) > 8:
             _PACKED.popitem(last=False)
     return packed, compiled
+
+
+def _packed_graph(step: ca.Function) -> ca.Function:
+    """``step`` with its inputs packed into one vector and its outputs into another."""
+    ins = [ca.MX.sym(step.name_in(i), step.size_in(i)) for i in range(step.n_in())]
+    return ca.Function("sqp_step_packed", [ca.vertcat(*ins)], [ca.densify(ca.vertcat(*step(*ins)))])
 
 
 class BatchSolve(NamedTuple):
@@ -203,6 +237,8 @@ class MPC:
         self.model, self.task, self.solver_name, self.state_fn = model, task, solver, state_fn
         self.jit = resolve_jit(jit) and solver == "compiled"
         self.horizon = int(task.horizon)
+        # a model's shared parameters (a correction's fitted values) follow every plan's w
+        self._shared = np.asarray(getattr(model, "shared_values", ()), dtype=float)
         self._build()
         self._warm: dict[int, Mapping[str, Array]] = {}
         self._times: list[float] = []
@@ -232,7 +268,7 @@ class MPC:
         self._compiled: SwitchingCall | None = None
         if self.solver_name == "compiled":
             # One packed input and output: each numpy <-> CasADi conversion costs more than the arithmetic.
-            packed, compiled = _packed_step(sqp_step_function(prob), self.jit)
+            packed, compiled = _packed_step(prob, self.jit)
             self._compiled = SwitchingCall(packed, compiled)
         self._lbz, self._ubz, self._sx, self._su = prob.lbz, prob.ubz, prob.sx, prob.su
         nu, nz, ng = self.fns.nu, prob.nz, prob.ng
@@ -279,7 +315,7 @@ class MPC:
                 plans with ``w = 0`` (nominal).
             slot: Warm-start slot, one per independent closed loop.
         """
-        nx, nw, N = self.fns.nx, self.fns.nw, self.horizon
+        nx, nw, N = self.fns.nx, self.fns.nw - len(self._shared), self.horizon
         x = np.asarray(x, dtype=float).ravel()
         if x.shape != (nx,):
             raise DimensionMismatchError(f"x has shape {x.shape}, expected ({nx},)")
@@ -292,6 +328,7 @@ class MPC:
             if w.shape != (N, nw):
                 raise DimensionMismatchError(f"w has shape {w.shape}, expected (horizon, nw) = ({N}, {nw})")
             w_flat = w.ravel()  # row k is w_k, matching vec(W) of the nw x N matrix
+        w_flat = np.concatenate([w_flat, self._shared]) if len(self._shared) else w_flat
         warm = self._warm.get(slot)
         z0, lam_x0, lam_g0 = self._start(x, warm)
         args = self._nlp_args(x, w_flat, z0, lam_x0, lam_g0)
@@ -387,7 +424,7 @@ class MPC:
         Returns:
             The inputs and what each lane cost (:class:`BatchSolve`).
         """
-        nx, nu, nw, N = self.fns.nx, self.fns.nu, self.fns.nw, self.horizon
+        nx, nu, nw, N = self.fns.nx, self.fns.nu, self.fns.nw - len(self._shared), self.horizon
         X = np.asarray(states, dtype=float)
         if X.ndim != 2 or X.shape[1] != nx:
             raise DimensionMismatchError(f"states has shape {X.shape}, expected (B, nx) = (B, {nx})")
@@ -408,12 +445,14 @@ class MPC:
             if W.shape != (B, N, nw):
                 raise DimensionMismatchError(f"w has shape {W.shape}, expected (B, horizon, nw) = ({B}, {N}, {nw})")
             W = W.reshape(B, N * nw)  # lane j's row is w[j].ravel(), as solve() flattens it
+        if len(self._shared):
+            W = np.hstack([W, np.repeat(self._shared[None, :], B, axis=0)])
         result = BatchSolve(
             np.full((B, nu), np.nan), np.zeros(B, int), np.zeros(B, int), np.zeros(B, int), np.zeros(B), [None] * B
         )
         if self._compiled is None or B == 0:
             for j, slot in enumerate(lanes):
-                w_j = None if w is None else W[j].reshape(N, nw)
+                w_j = None if w is None else W[j, : N * nw].reshape(N, nw)
                 self._solve_lane(result, j, functools.partial(self.solve, X[j], w_j, slot=slot))
         else:
             self._solve_compiled_batch(X, W, lanes, threads, result)
@@ -494,8 +533,9 @@ class MPC:
         # where the cold start evaluates (x, inputs at 0 clipped), then a rollout at the bounds' midpoint
         U = [np.clip(np.zeros(nu), u_lb, u_ub), u_lb, u_ub, (u_lb + u_ub) / 2]
         X, xk = [x, x, x], x
+        nw = self.fns.nw - len(self._shared)
         for k in range(N):
-            xk = self.fns.step(xk, U[3], w_flat[k * self.fns.nw : (k + 1) * self.fns.nw])
+            xk = self.fns.step(xk, U[3], np.concatenate([w_flat[k * nw : (k + 1) * nw], self._shared]))
             if not np.isfinite(xk).all():
                 break
             X.append(xk)

@@ -53,24 +53,29 @@ class MPCProblem:
     ubz: Array
     sx: Array
     su: Array
+    n_shared: int = 0
 
     @classmethod
     def build(cls, fns: ModelFunctions, task: ControlTask) -> MPCProblem:
         nx, nu, nw, N = fns.nx, fns.nu, fns.nw, int(task.horizon)
+        # a model's trailing ``shared_parameters`` entries of w are one value for the whole
+        # horizon (a correction's fitted values), so p carries them once, not N times
+        n_shared = int(getattr(fns.model, "shared_parameters", 0) or 0)
         sx_np = _magnitude(task.array("x0_lb"), task.array("x0_ub"))
         su_np = _magnitude(task.array("u_lb"), task.array("u_ub"))
         sx, su = ca.DM(sx_np), ca.DM(su_np)
         Xs = ca.SX.sym("X", nx, N + 1)
         Us = ca.SX.sym("U", nu, N)
         x0 = ca.SX.sym("x0", nx)
-        W = ca.SX.sym("W", nw, N)
+        W = ca.SX.sym("W", nw - n_shared, N)
+        theta = ca.SX.sym("theta", n_shared)
         X = [sx * Xs[:, k] for k in range(N + 1)]
         U = [su * Us[:, k] for k in range(N)]
         cost = 0
         cons = [(X[0] - x0) / sx]
         for k in range(N):
             cost += task.stage_cost(X[k], U[k])
-            cons.append((X[k + 1] - fns.f(X[k], U[k], W[:, k])) / sx)
+            cons.append((X[k + 1] - fns.f(X[k], U[k], ca.vertcat(W[:, k], theta))) / sx)
         if task.terminal_cost is not None:
             cost += task.terminal_cost(X[N])
         inf = np.inf
@@ -83,18 +88,24 @@ class MPCProblem:
             fns=fns,
             task=task,
             z=ca.vertcat(ca.vec(Xs), ca.vec(Us)),
-            p=ca.vertcat(x0, ca.vec(W)),
+            p=ca.vertcat(x0, ca.vec(W), theta),
             f=cost,
             g=ca.vertcat(*cons),
             lbz=np.concatenate([lbX, np.tile(task.array("u_lb") / su_np, N)]),
             ubz=np.concatenate([ubX, np.tile(task.array("u_ub") / su_np, N)]),
             sx=sx_np,
             su=su_np,
+            n_shared=n_shared,
         )
 
     @property
     def horizon(self) -> int:
         return int(self.task.horizon)
+
+    @property
+    def n_window(self) -> int:
+        """Entries of ``p`` after the initial state: ``vec(W)`` and the shared parameters."""
+        return int(self.p.numel()) - self.fns.nx
 
     @property
     def nz(self) -> int:

@@ -21,7 +21,7 @@ import copy
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -41,12 +41,18 @@ from gym_litmus.errors import (
 from gym_litmus.model.approx import ControlTask
 from gym_litmus.runtime.progress import progress_bar, progress_scope
 from gym_litmus.runtime.seeding import scenario_seed
-from gym_litmus.type_aliases import Array
+from gym_litmus.type_aliases import Array, Behaviour
 
-__all__ = ["Behaviour", "CollectionSummary", "MAX_LOCKSTEP", "collect_trajectories", "episode_seeds"]
+__all__ = [
+    "Behaviour",
+    "CollectionSummary",
+    "MAX_LOCKSTEP",
+    "collect_trajectories",
+    "env_copies",
+    "episode_seeds",
+    "mpc_threads",
+]
 
-#: ``"mpc"``, ``"random"``, or a callable ``policy(state, rng) -> action``.
-Behaviour = Literal["mpc", "random"] | Callable[[Array, np.random.Generator], Array]
 
 #: Most episodes one lockstep batch drives (``lockstep=True``): past a few dozen lanes
 #: the batched MPC call costs the same per lane, and each lane holds an env copy.
@@ -175,7 +181,7 @@ def _lockstep_size(lockstep: bool | int, n_episodes: int) -> int:
     return min(int(lockstep), int(n_episodes))
 
 
-def _mpc_threads() -> int:
+def mpc_threads() -> int:
     """Threads of a lockstep batch's MPC call: the CPUs this process may use, at most :data:`MAX_MPC_THREADS`."""
     try:
         n = len(os.sched_getaffinity(0))
@@ -184,7 +190,7 @@ def _mpc_threads() -> int:
     return max(1, min(n, MAX_MPC_THREADS))
 
 
-def _env_copies(env: LitmusWrapper, n: int, task: ControlTask) -> tuple[list[gym.Env[Any, Any]] | None, str | None]:
+def env_copies(env: LitmusWrapper, n: int, task: ControlTask) -> tuple[list[gym.Env[Any, Any]] | None, str | None]:
     """``n`` independent copies of the env ``env`` records, or ``None`` and why copies would not be faithful.
 
     A copy is ``copy.deepcopy`` of the env as it is now (its wrappers included), sharing
@@ -753,7 +759,7 @@ def collect_trajectories(
         mpc = MPC(env.model, task, solver=solver, jit=jit) if behaviour == "mpc" else None
     bar = progress_bar(n_episodes, "collecting", progress)
     run = _Collection(
-        env, task, seed, behaviour, exploration_noise, mpc, max_steps, on_episode, bar, threads=_mpc_threads()
+        env, task, seed, behaviour, exploration_noise, mpc, max_steps, on_episode, bar, threads=mpc_threads()
     )
     # A callable policy is called in the sequential loop's order; an episode of no steps records nothing.
     if not isinstance(behaviour, str):
@@ -769,7 +775,7 @@ def collect_trajectories(
         envs = None
         if run.sequential_because is None and size >= 2:
             # an env that cannot be copied (or copied apart) now will not be later
-            envs, run.sequential_because = _env_copies(env, size - 1, task)
+            envs, run.sequential_because = env_copies(env, size - 1, task)
         if envs is None:
             run.sequential_episode()
             remaining -= 1

@@ -34,6 +34,7 @@ __all__ = [
     "ResidualFit",
     "fit_residual_model",
     "CorrectedModel",
+    "ParametricCorrectedModel",
     "RIDGE_GRID",
     "MEASUREMENT_NOISE_LAG1",
     "MEASUREMENT_NOISE_MAX_R2",
@@ -292,3 +293,82 @@ class CorrectedModel:
 
     def __reduce__(self) -> tuple[type, tuple[ApproxModel, ResidualFit, ControlTask | None]]:
         return (CorrectedModel, (self.model, self.fit, self.task))
+
+    def parametric(self) -> ParametricCorrectedModel:
+        """The same model with the fit's values as run-time parameters (compiled once per model)."""
+        return ParametricCorrectedModel(self.model, self.fit, self.task)
+
+
+class ParametricCorrectedModel:
+    """:class:`CorrectedModel` with the fit's values as run-time parameters, for compiled closed loops.
+
+    The corrected model changes with every data set; compiled with its values folded in,
+    its closed loops would need a C compile (seconds) per data set. Here ``w`` is
+    ``[w_state, theta]``: the first ``nx`` entries are the additive disturbance, the
+    last :attr:`shared_parameters` the fit's standardisation, bump centres and width and
+    the coefficients of the states it corrects (:attr:`shared_values`), one value for
+    the whole horizon (:class:`~gym_litmus.control.nlp.MPCProblem` carries them once).
+    The graph depends only on the model, which states are corrected and which feature
+    groups (linear, pairwise products, bumps) have a nonzero coefficient, so its C code is
+    compiled once per model and kind of fit, and reused for every data set. It computes
+    ``m_hat`` with every feature of those groups (unused ones times a zero coefficient),
+    so it agrees with :class:`CorrectedModel` to round-off, not always bit for bit.
+
+    Args:
+        model: The approximate model.
+        fit: The residual fit (its values fill :attr:`shared_values`).
+        task: The control task (``model.task`` by default).
+    """
+
+    def __init__(self, model: ApproxModel, fit: ResidualFit, task: ControlTask | None = None) -> None:
+        self.model, self.fit = model, fit
+        self.nx, self.nu, self.dt = int(model.nx), int(model.nu), float(model.dt)
+        self.nz = nz = self.nx + self.nu
+        n_pairs, n_bumps = len(_pairs(nz)), len(fit.centres)
+        self.corrected = [j for j, learnt in enumerate(fit.learnt) if learnt]
+        coef = np.asarray(fit.coef, dtype=float).reshape(1 + nz + n_pairs + n_bumps, self.nx)[:, self.corrected]
+        # Feature groups (constant; linear; pairwise products; bumps) without a nonzero
+        # coefficient are left out of the graph: a bias is planned with as cheaply as f.
+        groups = {"linear": slice(1, 1 + nz), "pairs": slice(1 + nz, 1 + nz + n_pairs)}
+        groups["bumps"] = slice(1 + nz + n_pairs, 1 + nz + n_pairs + n_bumps)
+        #: The feature groups in the graph besides the constant.
+        self.groups = tuple(g for g, rows in groups.items() if np.any(coef[rows] != 0))
+        rows = [0, *(i for g in self.groups for i in range(groups[g].start, groups[g].stop))]
+        self.n_bumps = n_bumps if "bumps" in self.groups else 0
+        self.n_features = len(rows)
+        centres = np.asarray(fit.centres, dtype=float).reshape(n_bumps, nz)[: self.n_bumps]
+        #: The fit's values, in the order :meth:`f` reads them.
+        self.shared_values = np.concatenate(
+            [fit.z_mean, fit.z_scale, centres.ravel(), [2 * fit.width**2], coef[rows].ravel(order="F")]
+        )
+        #: Trailing entries of ``w`` that are the fit's values, not a disturbance.
+        self.shared_parameters = len(self.shared_values)
+        self.nw = self.nx + self.shared_parameters
+        self.angle_states = tuple(getattr(model, "angle_states", ()) or ())
+        self.task = getattr(model, "task", None) if task is None else task
+
+    def f(self, x: Symbolic, u: Symbolic, w: Symbolic) -> Symbolic:
+        nx, nz, nb = self.nx, self.nz, self.n_bumps
+        theta = w[nx:]
+        mean, scale = theta[:nz], theta[nz : 2 * nz]
+        at = 2 * nz + nb * nz
+        centres, two_h2 = theta[2 * nz : at], theta[at]
+        coef = ca.reshape(theta[at + 1 :], self.n_features, len(self.corrected))
+        z = (ca.vertcat(x, u) - mean) / scale
+        parts = [ca.DM.ones(1)]
+        if "linear" in self.groups:
+            parts.append(z)
+        if "pairs" in self.groups:
+            parts += [z[i] * z[j] for i, j in _pairs(nz)]
+        for k in range(nb):  # as _features_casadi, with the centres and width read from theta
+            d = z - centres[k * nz : (k + 1) * nz]
+            parts.append(ca.exp(-ca.dot(d, d) / two_h2))
+        m_hat = ca.mtimes(coef.T, ca.vertcat(*parts))
+        rows = [m_hat[self.corrected.index(j)] if j in self.corrected else 0 for j in range(nx)]
+        return ca.vertcat(self.model.f(x, u, ca.DM.zeros(int(self.model.nw)))) + ca.vertcat(*rows) + w[:nx]
+
+    def g(self, x: Symbolic, u: Symbolic, w: Symbolic) -> Symbolic:
+        return x
+
+    def __reduce__(self) -> tuple[type, tuple[ApproxModel, ResidualFit, ControlTask | None]]:
+        return (ParametricCorrectedModel, (self.model, self.fit, self.task))

@@ -12,6 +12,7 @@ from __future__ import annotations
 import warnings
 from concurrent.futures import Executor
 from dataclasses import dataclass
+from statistics import NormalDist
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -29,7 +30,7 @@ from gym_litmus.runtime.workers import executor_workers
 if TYPE_CHECKING:
     from gym_litmus.data.checkpoint import BatchStore
 
-__all__ = ["KnowledgeAdvantage", "knowledge_advantage"]
+__all__ = ["KnowledgeAdvantage", "knowledge_advantage", "decision_z"]
 
 
 @dataclass(frozen=True)
@@ -52,6 +53,9 @@ class KnowledgeAdvantage:
         solver: MPC solver counts over all closed loops.
         deltas: Each scenario's delta, in scenario order (kappa is their mean; the
             report's figures draw their histogram and the interval after each batch).
+        decided: Sampling stopped before convergence because the estimate was already
+            decided: its interval at :func:`decision_z` standard errors lay wholly on
+            one side of the threshold it was asked about (``converged`` is then False).
     """
 
     kappa: float
@@ -67,10 +71,16 @@ class KnowledgeAdvantage:
     oracle_cost: float
     solver: SolverStats
     deltas: tuple[float, ...] = ()
+    decided: bool = False
 
     @classmethod
     def from_results(
-        cls, results: list[ScenarioResult], history: list[float], converged: bool, solver: SolverStats
+        cls,
+        results: list[ScenarioResult],
+        history: list[float],
+        converged: bool,
+        solver: SolverStats,
+        decided: bool = False,
     ) -> KnowledgeAdvantage:
         deltas = np.array([r.delta for r in results])
         kappa = float(deltas.mean())
@@ -89,7 +99,25 @@ class KnowledgeAdvantage:
             oracle_cost=float(np.mean([r.oracle_cost for r in results])),
             solver=solver,
             deltas=tuple(float(d) for d in deltas),
+            decided=decided,
         )
+
+
+def decision_z(max_batches: int, alpha: float = 0.05) -> float:
+    """Standard errors an interval spans when an estimate may stop as soon as it excludes a threshold.
+
+    The test is repeated after every batch, so each look gets ``alpha / max_batches``
+    (a union bound over the looks): the chance that sampling ever stops on the wrong side
+    stays below ``alpha`` (two-sided). For 50 batches: 3.29 (a 99.9 % interval).
+    """
+    return NormalDist().inv_cdf(1.0 - alpha / (2.0 * max(int(max_batches), 1)))
+
+
+def _decided(results: list[ScenarioResult], threshold: float, z: float) -> bool:
+    deltas = np.array([r.delta for r in results])
+    half = z * float(deltas.std(ddof=1)) / np.sqrt(len(deltas))
+    mean = float(deltas.mean())
+    return bool(mean + half < threshold or mean - half > threshold)
 
 
 def _kappa_postfix(results: list[ScenarioResult]) -> str:
@@ -119,6 +147,7 @@ def knowledge_advantage(
     progress: bool | None = None,
     store: BatchStore | None = None,
     name: str = "kappa",
+    threshold: float | None = None,
 ) -> KnowledgeAdvantage:
     """Estimate the knowledge advantage of an oracle MPC over the nominal MPC.
 
@@ -147,6 +176,11 @@ def knowledge_advantage(
             a batch found there is not run again, a batch run is written there.
         name: What the progress bar and the convergence warning call this estimate
             (``check()`` runs a second one, ``"kappa_irreducible"``).
+        threshold: Stop early, after at least ``min_batches`` batches, once the estimate's
+            interval of :func:`decision_z` standard errors lies wholly below or above this
+            value (``decided`` in the result): a caller that only needs to know which side
+            of a threshold kappa is on gets the answer without converging. ``None`` (the
+            paper's test) samples until convergence.
     """
     task = getattr(model, "task", None) if task is None else task
     if not isinstance(task, ControlTask):
@@ -171,7 +205,8 @@ def knowledge_advantage(
     results: list[ScenarioResult] = []
     stats: list[SolverStats] = []
     history: list[float] = []
-    converged = False
+    converged = decided = False
+    z_decide = decision_z(max_batches)
     # No total: kappa usually converges long before max_batches, so a bar out of
     # max_batches would never fill; it counts scenarios and shows kappa with its interval.
     bar = progress_bar(None, name, progress, unit="scenario")
@@ -208,14 +243,17 @@ def knowledge_advantage(
             if b + 1 >= max(min_batches, 2) and abs(history[-1] - history[-2]) < tol:
                 converged = True
                 break
+            if threshold is not None and b + 1 >= max(min_batches, 2) and _decided(results, threshold, z_decide):
+                decided = True
+                break
     for rest in pending.values():
         rest.cancel()
     bar.close()
-    if not converged:
+    if not (converged or decided):
         warnings.warn(
             f"{name} did not converge to tol={tol} within max_batches={max_batches} "
             f"({len(results)} scenarios); the report says converged=False",
             RuntimeWarning,
             stacklevel=2,
         )
-    return KnowledgeAdvantage.from_results(results, history, converged, SolverStats.merge(stats))
+    return KnowledgeAdvantage.from_results(results, history, converged, SolverStats.merge(stats), decided)

@@ -25,7 +25,7 @@ before the RDC is trusted:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal, get_args
+from typing import Literal
 
 import numpy as np
 
@@ -33,7 +33,7 @@ from gym_litmus.data.trajectory import Transitions, output_residuals, state_resi
 from gym_litmus.errors import InvalidArgumentError
 from gym_litmus.measure.rdc import rdc, rdc_permutation_null
 from gym_litmus.model.approx import ModelFunctions
-from gym_litmus.type_aliases import Array
+from gym_litmus.type_aliases import RESIDUALS, Array, Residuals
 
 __all__ = [
     "RESIDUALS",
@@ -44,10 +44,6 @@ __all__ = [
 ]
 
 ColumnKind = Literal["zero", "constant", "random"]
-#: Which residuals the learnability test looks at.
-Residuals = Literal["state", "output"]
-#: The residuals the learnability test may look at (:data:`Residuals`).
-RESIDUALS: tuple[str, ...] = get_args(Residuals)
 
 
 @dataclass(frozen=True)

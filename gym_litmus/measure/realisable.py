@@ -126,10 +126,11 @@ def _learnable_scenario(
     return x0, leftovers[rng.integers(len(leftovers), size=task.n_steps)]
 
 
-def _compiled_loops(model: ApproxModel, corrected: CorrectedModel, task: ControlTask):
-    """The nominal and learnt closed loops on the corrected plant (virtual machine, see the module docstring)."""
+def _compiled_loops(model: ApproxModel, corrected: CorrectedModel, task: ControlTask, jit: bool):
+    """The nominal and learnt closed loops on the corrected plant (its parametric twin: see the module docstring)."""
+    twin = corrected.parametric()
     with SYMBOLIC_LOCK:  # this may run in a thread pool
-        return CompiledClosedLoop(model, task, plant=corrected), CompiledClosedLoop(corrected, task)
+        return CompiledClosedLoop(model, task, plant=twin, jit=jit), CompiledClosedLoop(twin, task, jit=jit)
 
 
 def _learnable_chunk(
@@ -140,6 +141,7 @@ def _learnable_chunk(
     indices: list[int],
     seed: np.random.SeedSequence,
     solver: SolverName,
+    jit: bool = False,
 ) -> tuple[list[tuple[int, float, float]], SolverStats]:
     """Scenarios ``indices`` of :func:`learnable_gain`: ``(index, J_nominal, J_learnt)`` each.
 
@@ -148,11 +150,12 @@ def _learnable_chunk(
     """
     if solver != "compiled":
         return _learnable_stepwise(model, fit, leftovers, task, indices, seed, solver)
-    nominal, learnt = _compiled_loops(model, CorrectedModel(model, fit, task), task)
+    nominal, learnt = _compiled_loops(model, CorrectedModel(model, fit, task), task, jit)
     scenarios = [_learnable_scenario(leftovers, task, seed, i) for i in indices]
     x0s, es = np.stack([x for x, _ in scenarios]), np.stack([e for _, e in scenarios])
     J_nom, flags_nom, low_nom, general_nom = nominal.run(x0s, es, oracle=False)
     J_learnt, flags_learnt, low_learnt, general_learnt = learnt.run(x0s, es, oracle=False)
+    in_c = int(nominal.last_in_c) + int(learnt.last_in_c)
     trusted = (flags_nom == 0) & (flags_learnt == 0) & np.isfinite(J_nom) & np.isfinite(J_learnt)
     if np.any(np.minimum(low_nom, low_learnt)[trusted] < 0):
         raise NegativeCostError("task.stage_cost must be >= 0, got a negative one in the learnt-correction loops")
@@ -163,6 +166,8 @@ def _learnable_chunk(
         n_flagged=int(flags_nom.sum() + flags_learnt.sum()),
         n_rerun=len(redo),
         n_general_qp=int(general_nom.sum() + general_learnt.sum()),
+        n_c_episodes=in_c * len(indices),
+        n_vm_episodes=(2 - in_c) * len(indices),
     )
     if redo:
         again, stepwise = _learnable_stepwise(model, fit, leftovers, task, redo, seed, "sqp")
@@ -216,6 +221,7 @@ def learnable_gain(
     solver: SolverName = "compiled",
     executor: Executor | None = None,
     n_chunks: int = 1,
+    jit: bool = False,
 ) -> LearnableGain:
     """``kappa_learnable``: what the learnt correction buys on the model (see the module docstring).
 
@@ -230,6 +236,8 @@ def learnable_gain(
         solver: Stepwise MPC solver.
         executor: Runs ``n_chunks`` chunks of scenarios; ``None`` runs them here.
         n_chunks: Chunks to split the scenarios into.
+        jit: Run the loops as C (compiled once per model and set of corrected states, in
+            the background while the virtual machine runs the same graph).
     """
     if not (isinstance(n_scenarios, (int, np.integer)) and n_scenarios >= 1):
         raise InvalidArgumentError(f"n_scenarios must be an int >= 1, got {n_scenarios!r}")
@@ -238,9 +246,13 @@ def learnable_gain(
     chunks = [c.tolist() for c in np.array_split(np.arange(int(n_scenarios)), max(1, n_chunks)) if len(c)]
     args = (model, fit, leftovers, task)
     if executor is None:
-        parts = [_learnable_chunk(*args, c, seed, solver) for c in chunks]
+        parts = [_learnable_chunk(*args, c, seed, solver, jit) for c in chunks]
     else:
-        futures = [executor.submit(_learnable_chunk, *args, c, seed, solver) for c in chunks]
+        futures = [executor.submit(_learnable_chunk, *args, c, seed, solver, jit) for c in chunks]
+        if jit and solver == "compiled":
+            # A worker's compile ends with its pool: this process, which outlives it, compiles
+            # the two loops (at once loaded where the cache has them), for the next check.
+            _compiled_loops(model, CorrectedModel(model, fit, task), task, jit)
         parts = [f.result() for f in futures]
     rows = sorted(r for part, _ in parts for r in part)
     j_nom, j_learnt = np.array([r[1] for r in rows]), np.array([r[2] for r in rows])
@@ -282,6 +294,54 @@ def _episode(
     return J, len(X), terminated, ok
 
 
+def _episodes_lockstep(
+    envs: list[gym.Env[Any, Any]],
+    setter: InitialStateSetter,
+    mpc: MPC,
+    x0s: Array,
+    env_seeds: list[int],
+    task: ControlTask,
+    cost: ca.Function,
+    threads: int,
+) -> list[tuple[float, int, bool, bool]]:
+    """:func:`_episode` for every initial state at once: env copy ``j`` runs episode ``j``.
+
+    Each step is one :meth:`~gym_litmus.control.mpc.MPC.solve_batch` call over the
+    episodes still running, lane ``j`` on warm-start slot ``j``: lane for lane the
+    arithmetic of :func:`_episode`'s solves, so the costs are the sequential ones.
+    """
+    n = len(envs)
+    lb, ub = task.array("u_lb"), task.array("u_ub")
+    mpc.reset()
+    obs, ok = [], []
+    for env, x0, s in zip(envs, x0s, env_seeds, strict=True):
+        o, _, from_x0 = setter.reset(env, x0, seed=s)
+        obs.append(o), ok.append(from_x0)
+    X: list[list[Array]] = [[] for _ in range(n)]
+    U: list[list[Array]] = [[] for _ in range(n)]
+    terminated = [False] * n
+    running = list(range(n))
+    for _ in range(task.n_steps):
+        if not running:
+            break
+        states = np.array([setter.to_state(obs[j]) for j in running])
+        u = np.clip(mpc.solve_batch(states, slots=running, threads=min(threads, len(running))).u, lb, ub)
+        still = []
+        for lane, j in enumerate(running):
+            X[j].append(states[lane]), U[j].append(u[lane])
+            obs[j], _, term, trunc, _ = envs[j].step(u[lane].astype(envs[j].action_space.dtype))
+            if term or trunc:
+                terminated[j] = bool(term)
+            else:
+                still.append(j)
+        running = still
+    out = []
+    for j in range(n):
+        J = float(np.sum(np.asarray(cost.map(len(X[j]))(np.array(X[j]).T, np.array(U[j]).T))))
+        out.append((J, len(X[j]), terminated[j], ok[j]))
+    return out
+
+
 def _paired_gain(j_ref: Array, j_new: Array, idx: np.ndarray) -> tuple[float, float, float]:
     """``1 - mean j_new / mean j_ref`` and its paired bootstrap 95 % interval (resampled rows ``idx``)."""
     gain = 0.0 if j_ref.mean() == 0 else float(1 - j_new.mean() / j_ref.mean())
@@ -303,6 +363,8 @@ def plant_gain(
     solver: SolverName = "compiled",
     jit: bool = False,
     true_model: ApproxModel | None = None,
+    envs: list[gym.Env[Any, Any]] | None = None,
+    threads: int = 1,
 ) -> PlantGain:
     """The learnt correction's gain on the real env (see the module docstring).
 
@@ -315,9 +377,15 @@ def plant_gain(
         n_episodes: Episodes per controller.
         seed: Seeds the initial states, the env seeds and the bootstrap.
         solver: Stepwise MPC solver.
-        jit: Compile the nominal MPC (its C code is the collection's, cached).
+        jit: Compile the MPCs (the nominal MPC's C code is the collection's; the learnt
+            one's is the parametric corrected model's, compiled once per model).
         true_model: The plant's true model, where known: its MPC runs in the same
             episodes, and its gain over the nominal MPC is reported as ``true_gain``.
+        envs: ``n_episodes`` independent copies of ``env``
+            (:func:`~gym_litmus.data.collect.env_copies`) to run each controller's episodes
+            in lockstep, one batched MPC call per step; ``None`` runs them one after
+            another on ``env``. Either way gives the same costs.
+        threads: Threads of the batched MPC call (the same arithmetic per lane on any number).
     """
     if not (isinstance(n_episodes, (int, np.integer)) and n_episodes >= 1):
         raise InvalidArgumentError(f"n_episodes must be an int >= 1, got {n_episodes!r}")
@@ -327,17 +395,23 @@ def plant_gain(
     )
     env_seeds = [int(s) for s in ss_env.generate_state(int(n_episodes))]
     nominal = MPC(model, task, solver=solver, jit=jit)
-    learnt = nominal if fit.null else MPC(CorrectedModel(model, fit, task), task, solver=solver, jit=False)
+    learnt = nominal if fit.null else MPC(CorrectedModel(model, fit, task).parametric(), task, solver=solver, jit=jit)
     controllers = [nominal, learnt] + ([] if true_model is None else [MPC(true_model, task, solver=solver, jit=jit)])
     cost = task.stage_cost_function(int(model.nx), int(model.nu))
     J = np.empty((int(n_episodes), len(controllers)))
     steps, n_term, from_x0 = 0, 0, 0
-    for i, (x0, s) in enumerate(zip(x0s, env_seeds, strict=True)):
-        for c, mpc in enumerate(controllers):
-            if c == 1 and fit.null:  # the same controller: the same episode
-                J[i, 1] = J[i, 0]
-                continue
-            J[i, c], n, term, ok = _episode(env, setter, mpc, x0, s, task, cost)
+    if envs is not None and len(envs) != int(n_episodes):
+        raise InvalidArgumentError(f"envs must hold n_episodes={n_episodes} env copies, got {len(envs)}")
+    for c, mpc in enumerate(controllers):
+        if c == 1 and fit.null:  # the same controller: the same episodes
+            J[:, 1] = J[:, 0]
+            continue
+        if envs is None:
+            episodes = [_episode(env, setter, mpc, x0, s, task, cost) for x0, s in zip(x0s, env_seeds, strict=True)]
+        else:
+            episodes = _episodes_lockstep(envs, setter, mpc, x0s, env_seeds, task, cost, threads)
+        for i, (J_i, n, term, ok) in enumerate(episodes):
+            J[i, c] = J_i
             n_term += int(term)
             if c == 0:
                 steps += n

@@ -8,6 +8,7 @@ MPC, the envs' stage cost, a model step) pay only for the arithmetic.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from concurrent.futures import Future
 from typing import Any
 
@@ -72,17 +73,22 @@ class SwitchingCall:
     Mapped versions (:meth:`mapped`) switch with it. Not thread-safe, as NumpyCall.
 
     Args:
-        fn: The function (dense inputs and outputs).
+        fn: The function (dense inputs and outputs), or a callable that builds it: with C
+            code already compiled, the graph is built only if the C code fails a call.
         compiled: Its compiled version, or ``None`` to stay on the virtual machine.
     """
 
     #: Mapped calls kept (least recently used dropped first): lanes that end early shrink a batch.
     MAPPED_KEPT = 8
 
-    def __init__(self, fn: ca.Function, compiled: Future[ca.Function] | None) -> None:
-        self.fn, self._future = fn, compiled
-        self._call = NumpyCall(fn)
+    def __init__(self, fn: ca.Function | Callable[[], ca.Function], compiled: Future[ca.Function] | None) -> None:
+        self._fn, self._future = fn, compiled
         self._in_c = False
+        if compiled is not None and compiled.done() and not compiled.cancelled() and compiled.exception() is None:
+            self._call = NumpyCall(compiled.result())
+            self._in_c = True
+        else:
+            self._call = NumpyCall(self.fn)
         self._mapped: dict[tuple[bool, int, int], SwitchingCall] = {}
         self._vm: NumpyCall | None = None
         self._owner: SwitchingCall = self
@@ -90,9 +96,19 @@ class SwitchingCall:
         self.n_vm_fallbacks = 0
 
     @property
+    def fn(self) -> ca.Function:
+        """The function on the virtual machine (built now if it was given as a builder)."""
+        if not isinstance(self._fn, ca.Function):
+            self._fn = self._fn()
+        return self._fn
+
+    @property
     def in_c(self) -> bool:
         """Whether calls now run the compiled C (checked, and switched to, here)."""
         if not self._in_c and self._future is not None and self._future.done():
+            if self._future.cancelled():  # stopped (at exit): stay on the virtual machine
+                self._future = None
+                return False
             self._call = NumpyCall(self._future.result())  # a failed compile raises its CompilationError
             self._in_c = True
         return self._in_c
@@ -127,7 +143,7 @@ class SwitchingCall:
             if self._in_c:
                 compiled = Future()
                 compiled.set_result(lanes(self._call.fn))
-            call = SwitchingCall(lanes(self.fn), compiled)
+            call = SwitchingCall(lambda: lanes(self.fn), compiled)
             call._owner = self
         self._mapped[key] = call  # most recently used last
         while len(self._mapped) > self.MAPPED_KEPT:

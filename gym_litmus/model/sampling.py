@@ -16,20 +16,14 @@ Either keeps the box W in the report; only the draws change.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal, get_args
 
 import numpy as np
 
 from gym_litmus.errors import InvalidArgumentError
 from gym_litmus.model.disturbance import DisturbanceSet
-from gym_litmus.type_aliases import Array
+from gym_litmus.type_aliases import W_SAMPLINGS, Array, WSampling
 
 __all__ = ["WSampling", "W_SAMPLINGS", "ResampledDisturbances", "disturbance_sampler"]
-
-#: How the kappa loops draw w.
-WSampling = Literal["uniform", "empirical", "block"]
-#: The ways the closed loops may draw w (:data:`WSampling`).
-W_SAMPLINGS: tuple[str, ...] = get_args(WSampling)
 
 
 @dataclass(frozen=True, eq=False)

@@ -11,14 +11,11 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import warnings
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
 
-from gym_litmus.data.collect import collect_trajectories
-from gym_litmus.data.reset import ResetFn
-from gym_litmus.data.wrapper import LitmusWrapper
 from gym_litmus.errors import (
     DimensionMismatchError,
     InvalidArgumentError,
@@ -26,16 +23,17 @@ from gym_litmus.errors import (
     InvalidTypeError,
     LitmusWarning,
 )
-from gym_litmus.fit.calibration import calibrate as calibrate_model
-from gym_litmus.fit.sysid import fit_model
-from gym_litmus.measure.preflight import env_dt, resolve_task
-from gym_litmus.model.approx import ApproxModel, ControlTask
-from gym_litmus.pipeline import stages
 from gym_litmus.pipeline.options import CheckOptions, ExecutionOptions, Settings
-from gym_litmus.report.litmus_report import LitmusReport
+from gym_litmus.runtime.blas import blas_threads
 from gym_litmus.runtime.seeding import phase_seed
 from gym_litmus.runtime.workers import sigterm_as_interrupt
 from gym_litmus.type_aliases import StateFn
+
+if TYPE_CHECKING:  # imported where used: the options and the CLI's --help need no solver
+    from gym_litmus.data.reset import ResetFn
+    from gym_litmus.data.wrapper import LitmusWrapper
+    from gym_litmus.model.approx import ApproxModel, ControlTask
+    from gym_litmus.report.litmus_report import LitmusReport
 
 __all__ = ["check"]
 
@@ -94,7 +92,14 @@ def check(
             that cannot be written.
     """
     settings = _settings(seed, options, execution, keywords)
-    with sigterm_as_interrupt(), contextlib.ExitStack() as cleanup:
+    # One BLAS thread: on a busy 2-core machine OpenBLAS's threads made a 6000 x 61 Gram
+    # matrix of the residual fit take 187 ms instead of 2 ms (the check's own matrices are
+    # small; its parallelism is its worker processes).
+    from gym_litmus.control.jit import start_later_compiles
+    from gym_litmus.data.wrapper import LitmusWrapper
+
+    start_later_compiles()  # those an earlier check in this process put off (a notebook's)
+    with sigterm_as_interrupt(), blas_threads(1), contextlib.ExitStack() as cleanup:
         source = "given"
         if not isinstance(env, gym.Env):
             raise InvalidTypeError(f"env must be a gymnasium.Env, got {type(env).__name__}")
@@ -190,6 +195,12 @@ def _identified_wrapper(
     settings: Settings,
 ) -> tuple[LitmusWrapper, str]:
     """No model: record episodes under random inputs and identify one (:func:`gym_litmus.fit_model`)."""
+    from gym_litmus.data.collect import collect_trajectories
+    from gym_litmus.data.wrapper import LitmusWrapper
+    from gym_litmus.fit.sysid import fit_model
+    from gym_litmus.measure.preflight import env_dt
+    from gym_litmus.model.approx import ControlTask
+
     if not isinstance(task, ControlTask):
         raise InvalidModelError(
             "model is None and the env has no approx_model: pass model=..., or task=ControlTask(...) (the cost, "
@@ -241,6 +252,9 @@ def _with_calibration(
     cleanup: contextlib.ExitStack,
 ) -> LitmusReport:
     """Calibrate the model's parameters on the data the test used, and run the test again on it."""
+    from gym_litmus.data.wrapper import LitmusWrapper
+    from gym_litmus.fit.calibration import calibrate as calibrate_model
+
     n = settings.collection.n_trajectories
     used = wrapper.trajectories[-n:]
     ss_calibrate = phase_seed(settings.seed, "calibrate")  # not the figures' child
@@ -269,6 +283,8 @@ def _with_calibration(
 def _resolve_wrapper(
     env: gym.Env[Any, Any], model: ApproxModel | None, state_fn: StateFn | None, reset_fn: ResetFn | None
 ) -> LitmusWrapper:
+    from gym_litmus.data.wrapper import LitmusWrapper
+
     for name, value in (("state_fn", state_fn), ("reset_fn", reset_fn)):
         if value is not None and not callable(value):
             raise InvalidTypeError(f"{name} must be callable or None, got {type(value).__name__}")
@@ -297,6 +313,9 @@ def _run(
     cleanup: contextlib.ExitStack,
 ) -> tuple[LitmusReport, LitmusWrapper]:
     """The test's stages in order (:mod:`gym_litmus.pipeline.stages`), on one model."""
+    from gym_litmus.measure.preflight import resolve_task
+    from gym_litmus.pipeline import stages
+
     wrapper = _resolve_wrapper(env, model, state_fn, reset_fn)
     run = stages.Run.open(env, wrapper, resolve_task(wrapper.model, task), true_model, settings, cleanup)
     model_check = stages.preflight(run)

@@ -29,13 +29,18 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal, get_args
 
-from gym_litmus.control.closed_loop import LOOPS, Loop
-from gym_litmus.control.mpc import SolverName
-from gym_litmus.data.collect import Behaviour
 from gym_litmus.errors import InvalidArgumentError, InvalidTypeError
-from gym_litmus.measure.learnability import RESIDUALS, Residuals
-from gym_litmus.model.sampling import W_SAMPLINGS, WSampling
-from gym_litmus.type_aliases import WCenter
+from gym_litmus.type_aliases import (
+    LOOPS,
+    RESIDUALS,
+    W_SAMPLINGS,
+    Behaviour,
+    Loop,
+    Residuals,
+    SolverName,
+    WCenter,
+    WSampling,
+)
 
 __all__ = [
     "CheckOptions",

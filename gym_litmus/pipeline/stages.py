@@ -26,7 +26,7 @@ import numpy as np
 
 from gym_litmus.control.jit import resolve_jit
 from gym_litmus.data.checkpoint import Checkpoint, call_fingerprint
-from gym_litmus.data.collect import CollectionSummary, collect_trajectories
+from gym_litmus.data.collect import CollectionSummary, collect_trajectories, env_copies, mpc_threads
 from gym_litmus.data.recording import env_identity, model_fingerprint
 from gym_litmus.data.trajectory import Trajectory, Transitions, state_residuals
 from gym_litmus.data.wrapper import LitmusWrapper
@@ -45,6 +45,7 @@ from gym_litmus.model.sampling import disturbance_sampler
 from gym_litmus.pipeline.options import Settings
 from gym_litmus.report.figure_data import FigureData, build_figure_data
 from gym_litmus.report.litmus_report import LitmusReport
+from gym_litmus.runtime.progress import stage_done
 from gym_litmus.runtime.seeding import SEED_PHASES, phase_seed
 from gym_litmus.runtime.workers import executor_workers, own_pool
 
@@ -68,6 +69,18 @@ __all__ = [
 
 #: Cap on the stepwise closed-loop scenarios of kappa_learnable (as many as kappa ran, up to this).
 MAX_LEARNABLE_SCENARIOS = 40
+
+#: What the stage lines (:func:`~gym_litmus.runtime.progress.stage_done`) call each timed stage.
+STAGE_WORDS = {
+    "check_model": "pre-flight",
+    "collect": "collecting data",
+    "identify": "identifying W",
+    "kappa": "kappa loops",
+    "rho": "learnability",
+    "realisable": "learnt correction (kappa_learnable, kappa_irreducible)",
+    "plant": "plant check",
+    "figures": "figure data",
+}
 
 #: The packages whose versions a report records.
 _VERSIONED = ("gym-litmus", "gymnasium", "casadi", "numpy", "scipy", "pandas")
@@ -157,12 +170,16 @@ class Run:
 
     @contextlib.contextmanager
     def timed(self, stage: str) -> Iterator[None]:
-        """Record the wall time of the ``with`` block as ``timings[stage]``."""
+        """Record the wall time of the ``with`` block as ``timings[stage]``, and say it (:func:`stage_done`)."""
         t0 = time.perf_counter()
+        failed = True
         try:
             yield
+            failed = False
         finally:
             self.timings[stage] = time.perf_counter() - t0
+            if not failed:
+                stage_done(STAGE_WORDS.get(stage, stage), self.timings[stage], self.settings.execution.progress)
 
     def kappa(self, model: ApproxModel, W: Any, seed: np.random.SeedSequence, **extra: Any) -> KnowledgeAdvantage:
         """:func:`knowledge_advantage` with this run's kappa options, in a pool of its own if none is given."""
@@ -383,9 +400,11 @@ def realisable(run: Run, recorded: Recorded, kappa: KnowledgeAdvantage) -> Reali
                 corrected,
                 W_e,
                 run.seeds["irreducible"],
-                jit=False,
+                jit=run.jit,
                 store=None if store is None else store.batches("irreducible", W_e, ko.batch_size),
                 name="kappa_irreducible",
+                # only its side of the threshold enters the verdict: stop once that is decided
+                threshold=run.settings.verdict.kappa_threshold,
             )
         eo = run.settings.execution
         with own_pool(eo.executor, eo.workers) as pool:
@@ -399,10 +418,14 @@ def realisable(run: Run, recorded: Recorded, kappa: KnowledgeAdvantage) -> Reali
                 solver=ko.solver,
                 executor=pool,
                 n_chunks=executor_workers(pool),
+                jit=run.jit,
             )
     plant = None
     if ro.plant_check:
         with run.timed("plant"):
+            envs = None
+            if run.settings.execution.lockstep:  # the collection's rule: copies that step apart, else one env
+                envs, _ = env_copies(run.wrapper, ro.n_plant_episodes, run.task)
             plant = plant_gain(
                 run.wrapper.env,
                 run.wrapper.initial_state_setter,
@@ -414,6 +437,8 @@ def realisable(run: Run, recorded: Recorded, kappa: KnowledgeAdvantage) -> Reali
                 solver=ko.solver,
                 jit=run.jit,
                 true_model=run.true_model,
+                envs=envs,
+                threads=mpc_threads(),
             )
     return Realised(correction, learnable, irreducible, plant)
 

@@ -245,7 +245,8 @@ def _replay(
         learnt = None
         if correction is not None and not correction.null:
             with SYMBOLIC_LOCK:  # built as the plant check builds it, so its SQP step is shared (compiled.py)
-                learnt = MPC(CorrectedModel(model, correction, task), task, solver=solver, jit=False)
+                twin = CorrectedModel(model, correction, task).parametric()
+                learnt = MPC(twin, task, solver=solver, jit=runner.mpc.jit)
         for i in range(min(n_traces, knowledge.n_scenarios)):
             x0, w = sample_scenario(scenario_seed(kappa_seed, i), task, draws)
             runs: list[tuple[Controller, bool, MPC | None]] = [("nominal", False, None), ("oracle", True, None)]

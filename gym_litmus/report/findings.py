@@ -19,6 +19,9 @@ JSON format (:data:`SCHEMA_VERSION` ``"gym_litmus.report/2"``; ``/1`` files stil
     own way), nesting deeper than :data:`MAX_JSON_DEPTH`, and checks every field against the
     dataclasses' type hints (see :meth:`Findings.from_dict`), raising
     :class:`~gym_litmus.errors.ReportFormatError` with the path of the offending field.
+    Every field must be present, except those added to ``/2`` later (:data:`ADDED_LATER`:
+    ``KnowledgeAdvantage.decided``, ``SolverStats.n_c_episodes`` and ``n_vm_episodes``),
+    which reports written before them lack; they load with their defaults.
 """
 
 from __future__ import annotations
@@ -247,6 +250,13 @@ def _load(tp: Any, value: Any, path: str, infinite_ok: bool = False) -> Any:
     raise ReportFormatError(f"{path}: no loader for the type hint {tp!r}")  # a field of a type added without one
 
 
+#: Fields added after schema /2 was first written, with defaults that say what older
+#: reports meant: a report without them loads with the default.
+ADDED_LATER = frozenset(
+    {(KnowledgeAdvantage, "decided"), (SolverStats, "n_c_episodes"), (SolverStats, "n_vm_episodes")}
+)
+
+
 def _load_dataclass(cls: type, value: Any, path: str, extra: frozenset[str] = frozenset()) -> Any:
     """An instance of dataclass ``cls`` from a dict with exactly its init fields (plus ``extra``, ignored)."""
     if not isinstance(value, dict):
@@ -256,10 +266,12 @@ def _load_dataclass(cls: type, value: Any, path: str, extra: frozenset[str] = fr
     unknown = [k for k in value if k not in names and k not in extra]
     if unknown:
         raise _fail(_join(path, str(unknown[0])), f"unknown field of {cls.__name__}")
-    missing = [name for name in names if name not in value]
+    # a field added within schema /2 may be missing from reports written before it: it takes its default
+    missing = [name for name in names if name not in value and (cls, name) not in ADDED_LATER]
     if missing:
         raise _fail(_join(path, missing[0]), f"missing field of {cls.__name__}")
-    kwargs = {name: _load(tp, value[name], _join(path, name), infinite_ok) for name, tp, infinite_ok in fields}
+    present = [(name, tp, infinite_ok) for name, tp, infinite_ok in fields if name in value]
+    kwargs = {name: _load(tp, value[name], _join(path, name), infinite_ok) for name, tp, infinite_ok in present}
     try:
         return cls(**kwargs)
     except (ValueError, TypeError) as exc:  # the dataclass's own checks (DisturbanceSet: lower <= upper)

@@ -186,6 +186,13 @@ def _kappa_lines(report: LitmusReport) -> list[str]:
             f"Left after learning (kappa_irreducible): {pct(irr.kappa)} ({_ci(irr.ci_low, irr.ci_high)}; "
             f"{irr.n_scenarios} episodes, {_sampling_words(report.irreducible_sampling)}): what foresight of the "
             "part no regression on state and input can predict would still be worth."
+            + (
+                f" Sampling stopped after {irr.n_scenarios} episodes, before converging, because the estimate's "
+                f"{_decision_pct(report)} interval already lay wholly on one side of the threshold "
+                f"{pct(report.kappa_threshold)}: more episodes would not change the verdict."
+                if irr.decided
+                else ""
+            )
         )
     if report.plant is not None:
         p = report.plant
@@ -205,6 +212,14 @@ def _kappa_lines(report: LitmusReport) -> list[str]:
     if report.paper_verdict != report.verdict:
         lines.append(f"The paper's test alone would say: {report.paper_verdict}.")
     return lines
+
+
+def _decision_pct(report: LitmusReport) -> str:
+    """The two-sided level of the early-stopping interval (:func:`~gym_litmus.measure.knowledge.decision_z`)."""
+    max_batches = report.options.get("max_batches") if isinstance(report.options, dict) else None
+    if not isinstance(max_batches, int) or max_batches < 1:
+        return "union-bound"
+    return f"{100 * (1 - 0.05 / max_batches):.4g} %"
 
 
 def _sampling_words(kind: str) -> str:
@@ -351,6 +366,14 @@ def _data_lines(report: LitmusReport) -> list[str]:
             "(same answer, slower)"
         )
     lines.append(mpc + ".")
+    stats = [report.knowledge.solver]
+    stats += [x.solver for x in (report.irreducible, report.learnable) if x is not None and x is not report.knowledge]
+    n_c, n_vm = sum(x.n_c_episodes for x in stats), sum(x.n_vm_episodes for x in stats)
+    if n_c + n_vm:
+        lines.append(
+            f"Closed loops on the model: {n_c} episodes ran as compiled C, {n_vm} on CasADi's virtual machine "
+            "(while their C code was compiled, once per machine; the same results either way)."
+        )
     t = report.timings
     parts = [f"{_TIMING_WORDS.get(name, name)} {sec:.1f} s" for name, sec in t.items() if name != "total"]
     if "total" in t:

@@ -1,6 +1,9 @@
 """Progress bars that stay silent when nobody is watching, and one-line announcements beside them.
 
 A bar is shown when ``enabled`` is True, or when it is None and stderr is a terminal.
+Where there is no terminal (a script's output sent to a file, a CI job), ``enabled=None``
+writes one line per finished stage instead (:func:`stage_done`), so a log shows the check
+moving; every stage is also an INFO record of the ``gym_litmus`` logger.
 :func:`announce` writes a line (the one-time C compile of :mod:`gym_litmus.control.jit`) where
 a bar would be shown: inside :func:`progress_scope` by that scope's setting, elsewhere
 when stderr is a terminal; not where logging already shows gym_litmus's INFO messages
@@ -16,7 +19,7 @@ import sys
 from collections.abc import Iterator
 from typing import Any
 
-__all__ = ["announce", "progress_bar", "progress_scope", "showing"]
+__all__ = ["announce", "progress_bar", "progress_scope", "showing", "stage_done"]
 
 # What the innermost progress_scope said: None outside any scope (then: a terminal decides).
 _SCOPE: contextvars.ContextVar[bool | None] = contextvars.ContextVar("gym_litmus_progress", default=None)
@@ -72,3 +75,19 @@ def announce(message: str) -> None:
     from tqdm.auto import tqdm
 
     tqdm.write(message, file=sys.stderr)
+
+
+def stage_done(stage: str, seconds: float, enabled: bool | None) -> None:
+    """Say that ``stage`` took ``seconds``: an INFO record, and a stderr line where no bar is shown.
+
+    The line (``gym_litmus: collecting data done in 0.5 s``) is written for ``enabled=None``
+    when stderr is not a terminal, unless logging already shows gym_litmus's INFO records
+    (the CLI's). ``enabled=False`` writes none.
+    """
+    log = logging.getLogger("gym_litmus")
+    log.info("%s done in %.1f s", stage, seconds)
+    if enabled is not None or showing(None) or sys.stderr is None:
+        return
+    if log.isEnabledFor(logging.INFO) and log.hasHandlers():
+        return
+    print(f"gym_litmus: {stage} done in {seconds:.1f} s", file=sys.stderr, flush=True)
