@@ -216,8 +216,14 @@ def profile_check(make_env, make_model) -> tuple[_StageClock, float, object]:
         clock.count("stepwise", 1)
         return episode(*a, **k)
 
+    lockstep = realisable._episodes_lockstep
+
+    def counted_lockstep(envs, *a, **k):
+        clock.count("stepwise", len(envs))  # the MPC from Python, batched over the episodes
+        return lockstep(envs, *a, **k)
+
     CompiledClosedLoop.run, closed_loop.ClosedLoopRunner.trajectory = counted_run, counted_trajectory
-    realisable._episode = counted_episode
+    realisable._episode, realisable._episodes_lockstep = counted_episode, counted_lockstep
     try:
         env = make_env()
         t0 = time.perf_counter()
@@ -241,7 +247,7 @@ def profile_check(make_env, make_model) -> tuple[_StageClock, float, object]:
         for name, fn in saved.items():
             setattr(stages, name, fn)
         CompiledClosedLoop.run, closed_loop.ClosedLoopRunner.trajectory = run, trajectory
-        realisable._episode = episode
+        realisable._episode, realisable._episodes_lockstep = episode, lockstep
     return clock, total, report
 
 
@@ -282,9 +288,10 @@ def bench_stages(which: Sequence[str] = STAGE_CASES) -> None:
         profile_check(make_env, model_of)  # warms the compile cache (a first run compiles in the background)
         from concurrent.futures import wait as futures_wait
 
-        from gym_litmus.control.jit import _compiles
+        from gym_litmus.control.jit import _compiles, start_later_compiles
 
-        futures_wait(_compiles().unfinished())  # as a normal exit does, so that the timed run finds them
+        start_later_compiles()  # as a normal exit does, so that the timed run finds the C code
+        futures_wait(_compiles().unfinished())
         clock, total, report = profile_check(make_env, model_of)
         print(f"\n{label}: {total:.1f} s, verdict {report.verdict}")
         print(f"  {'stage':18s} {'wall s':>8s} {'CPU s':>8s} {'C':>6s} {'VM':>6s} {'stepwise':>8s}")

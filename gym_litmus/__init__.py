@@ -10,6 +10,8 @@ It does not import torch or stable-baselines3.
 from __future__ import annotations
 
 import importlib
+import sys
+import types
 from typing import TYPE_CHECKING, Any
 
 import gym_litmus_envs  # noqa: F401  (registers the benchmark envs)
@@ -204,3 +206,22 @@ def __getattr__(name: str) -> Any:
 
 def __dir__() -> list[str]:
     return sorted(set(globals()) | set(_LAZY) | {"plots"})
+
+
+class _Package(types.ModuleType):
+    """``gym_litmus`` itself: ``gym_litmus.validate`` stays the function when its module is imported.
+
+    Importing a submodule binds it as an attribute of its package, and the module
+    ``gym_litmus.validate`` has the name of the function ``gym_litmus.validate``; imported
+    eagerly, the package used to bind the function after it. Lazily, this keeps the function.
+    """
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if isinstance(value, types.ModuleType) and name in _LAZY and _LAZY[name] == f"{__name__}.{name}":
+            if name in globals():  # the function is already here
+                return
+            value = getattr(value, name)
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package

@@ -269,13 +269,15 @@ def start_later_compiles() -> int:
         _LATER.clear()
     n = 0
     for key, (name, build) in later:
-        if cached_library(name, key) is not None:
-            continue
-        with contextlib.suppress(CompilationError):
+        try:
+            if cached_library(name, key) is not None:
+                continue
             with SYMBOLIC_LOCK:
                 fn = build()
             compile_in_background(fn, key=key)
             n += 1
+        except Exception as exc:  # noqa: BLE001  (speed only: the code runs on the VM instead)
+            _log.warning("the put-off compile of %s was not started: %r", name, exc)
     return n
 
 

@@ -15,13 +15,14 @@ leaves, ``e``, stays unknown. Two figures price what learning buys:
   disturbance can bias.
 
 The model closed loops run as :class:`~gym_litmus.control.compiled.CompiledClosedLoop` (one
-batched call per chunk; a flagged episode is re-run with the stepwise MPC and counted,
-as kappa's are). The corrected model changes with every data set, so they run on
-CasADi's virtual machine rather than compiled C: its compile (seconds) would cost more
-than it saves. Tried and measured: a correction family whose fit values are run-time
-parameters compiles once per model, but all its features (unused ones included) make
-its C code no faster than the virtual machine on the constant-folded corrected model,
-and the compile took 30 s.
+batched call per chunk; a flagged episode is re-run with the stepwise MPC on the folded
+corrected model and counted, as kappa's are). The corrected model changes with every
+data set, so the loops, and the plant check's learnt MPC, plan with its parametric twin
+(:class:`~gym_litmus.fit.correction.ParametricCorrectedModel`): the fit's values are
+run-time parameters, so its C code is compiled once per model and kind of fit (put off
+to the next check or the exit on a fresh cache) and serves every later data set. The
+plant check runs each controller's episodes in lockstep on copies of the env where the
+collection could (one batched MPC call per step), with the same costs.
 """
 
 from __future__ import annotations
@@ -236,8 +237,9 @@ def learnable_gain(
         solver: Stepwise MPC solver.
         executor: Runs ``n_chunks`` chunks of scenarios; ``None`` runs them here.
         n_chunks: Chunks to split the scenarios into.
-        jit: Run the loops as C (compiled once per model and set of corrected states, in
-            the background while the virtual machine runs the same graph).
+        jit: Run the loops as C (compiled once per model and kind of fit; on a fresh
+            cache the compile is put off and this call runs the same graph on CasADi's
+            virtual machine).
     """
     if not (isinstance(n_scenarios, (int, np.integer)) and n_scenarios >= 1):
         raise InvalidArgumentError(f"n_scenarios must be an int >= 1, got {n_scenarios!r}")

@@ -466,7 +466,8 @@ class ExecutionOptions:
         lockstep: Collect the episodes as a batch, one batched MPC call per step for all
             (:func:`~gym_litmus.data.collect.collect_trajectories`): the same
             transitions as one after another. ``True`` batches them all, an int caps the
-            batch, ``False`` collects one at a time.
+            batch, ``False`` collects one at a time. The plant check's episodes run
+            together likewise (unless ``False`` or 1), with the same costs.
     """
 
     jit: bool | None = None

@@ -423,8 +423,10 @@ def realisable(run: Run, recorded: Recorded, kappa: KnowledgeAdvantage) -> Reali
     plant = None
     if ro.plant_check:
         with run.timed("plant"):
-            envs = None
-            if run.settings.execution.lockstep:  # the collection's rule: copies that step apart, else one env
+            envs, lockstep = None, run.settings.execution.lockstep
+            # lockstep=True (or an int of 2 or more) runs the episodes together, on copies of the
+            # env where the collection would (copies that step apart), else one after another
+            if lockstep is True or (lockstep is not False and int(lockstep) >= 2):
                 envs, _ = env_copies(run.wrapper, ro.n_plant_episodes, run.task)
             plant = plant_gain(
                 run.wrapper.env,
