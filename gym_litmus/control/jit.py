@@ -50,6 +50,7 @@ import contextvars
 import hashlib
 import json
 import logging
+import math
 import os
 import queue
 import shutil
@@ -60,6 +61,7 @@ import sys
 import tempfile
 import threading
 import warnings
+import weakref
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future
 from concurrent.futures import wait as futures_wait
@@ -68,7 +70,6 @@ from types import ModuleType
 from typing import Any, TypeVar
 
 import casadi as ca
-import numpy as np
 
 from gym_litmus.errors import CompilationError, InvalidArgumentError, LitmusWarning
 from gym_litmus.model.approx import SYMBOLIC_LOCK
@@ -371,14 +372,15 @@ class _CompileQueue:
         )
         self._stopped = threading.Event()
         self._lock = threading.Lock()
-        self._submitted: list[Future[Any]] = []
+        # weak: only the exit's wait reads it, and a finished future must die where its owner drops it
+        self._submitted: weakref.WeakSet[Future[Any]] = weakref.WeakSet()
         self._thread = threading.Thread(target=self._work, name="gym-litmus-compile", daemon=True)
         self._thread.start()
 
     def submit(self, run: Callable[..., _T], *args: object) -> Future[_T]:
         future: Future[_T] = Future()
         with self._lock:
-            self._submitted = [f for f in self._submitted if not f.done()] + [future]
+            self._submitted.add(future)
         self._queue.put((future, lambda: run(*args)))  # type: ignore[arg-type]
         if self._stopped.is_set():
             future.cancel()
@@ -460,7 +462,7 @@ def _exit_wait() -> float:
         value = float(raw) if raw.strip() else DEFAULT_EXIT_WAIT
     except ValueError:
         return DEFAULT_EXIT_WAIT
-    return value if np.isfinite(value) and value > 0 else 0.0
+    return value if math.isfinite(value) and value > 0 else 0.0
 
 
 def _finish_then_stop() -> None:
