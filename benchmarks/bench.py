@@ -202,7 +202,7 @@ def profile_check(make_env, make_model) -> tuple[_StageClock, float, object]:
     stages.identify_disturbance_set = clock.timed(
         lambda a, k: "identification" if clock.current is None else clock.current, saved["identify_disturbance_set"]
     )
-    run, trajectory, episode = CompiledClosedLoop.run, closed_loop.ClosedLoopRunner.trajectory, realisable._episode
+    run, trajectory = CompiledClosedLoop.run, closed_loop.ClosedLoopRunner.trajectory
 
     def counted_run(self, x0s, ws, oracle):
         clock.count("C" if self.compiled_ready else "VM", len(x0s))
@@ -212,10 +212,6 @@ def profile_check(make_env, make_model) -> tuple[_StageClock, float, object]:
         clock.count("stepwise", 1)
         return trajectory(self, *a, **k)
 
-    def counted_episode(*a, **k):
-        clock.count("stepwise", 1)
-        return episode(*a, **k)
-
     lockstep = realisable._episodes_lockstep
 
     def counted_lockstep(envs, *a, **k):
@@ -223,7 +219,7 @@ def profile_check(make_env, make_model) -> tuple[_StageClock, float, object]:
         return lockstep(envs, *a, **k)
 
     CompiledClosedLoop.run, closed_loop.ClosedLoopRunner.trajectory = counted_run, counted_trajectory
-    realisable._episode, realisable._episodes_lockstep = counted_episode, counted_lockstep
+    realisable._episodes_lockstep = counted_lockstep
     try:
         env = make_env()
         t0 = time.perf_counter()
@@ -247,7 +243,7 @@ def profile_check(make_env, make_model) -> tuple[_StageClock, float, object]:
         for name, fn in saved.items():
             setattr(stages, name, fn)
         CompiledClosedLoop.run, closed_loop.ClosedLoopRunner.trajectory = run, trajectory
-        realisable._episode, realisable._episodes_lockstep = episode, lockstep
+        realisable._episodes_lockstep = lockstep
     return clock, total, report
 
 

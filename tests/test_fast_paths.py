@@ -245,6 +245,7 @@ def test_a_learnt_correction_compiles_after_its_first_check(double_integrator, f
 
     cache = tmp_path / "cache"
     monkeypatch.setenv("GYM_LITMUS_CACHE", str(cache))
+    monkeypatch.setattr(jit, "_LATER", {})  # only this test's put-off compiles (earlier checks leave theirs)
     task = double_integrator.task
     twin = CorrectedModel(double_integrator, _fit(fns, _smooth, seed=3)).parametric()
     first = CompiledClosedLoop(twin, task, plant=twin, jit=True)

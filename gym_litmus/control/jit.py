@@ -461,8 +461,15 @@ def _exit_wait() -> float:
     try:
         value = float(raw) if raw.strip() else DEFAULT_EXIT_WAIT
     except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value >= 0):  # at exit an error would help no one: say it, wait the default
+        print(
+            f"gym_litmus: {EXIT_WAIT_VARIABLE}={raw!r} is not a number of seconds >= 0; waiting the default "
+            f"{DEFAULT_EXIT_WAIT:.0f} s",
+            file=sys.stderr,
+        )
         return DEFAULT_EXIT_WAIT
-    return value if math.isfinite(value) and value > 0 else 0.0
+    return value
 
 
 def _finish_then_stop() -> None:

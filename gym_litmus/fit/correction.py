@@ -51,6 +51,8 @@ MEASUREMENT_NOISE_LAG1 = -0.3
 #: never n_{k+1}. A fit that predicts more is learning a real effect (a parameter error
 #: driven by an exploration input can also have a negative lag-1 autocorrelation).
 MEASUREMENT_NOISE_MAX_R2 = 0.5
+#: The feature groups after the constant, in the order of the features.
+FEATURE_GROUPS = ("linear", "pairs", "bumps")
 #: Ridge weights tried, relative to the number of samples.
 RIDGE_GRID = tuple(float(v) for v in np.logspace(-8, 2, 11))
 
@@ -119,7 +121,7 @@ class ResidualFit:
         used = np.flatnonzero(np.any(coef != 0, axis=1))
         if len(used) == 0:
             return ca.DM.zeros(self.nx)
-        phi = _features_casadi(z, np.asarray(self.centres), self.width)
+        phi = _features_casadi(z, [ca.DM(c) for c in self.centres], 2 * self.width**2)
         return ca.mtimes(ca.DM(coef[used]).T, ca.vertcat(*[phi[int(i)] for i in used]))
 
     def predict(self, X: Array, U: Array) -> Array:
@@ -141,12 +143,23 @@ def _features(Z: Array, centres: Array, width: float) -> Array:
     return np.hstack(cols)
 
 
-def _features_casadi(z: Symbolic, centres: Array, width: float) -> Symbolic:
+def _features_casadi(
+    z: Symbolic, centres: list[Symbolic], two_h2: Symbolic, groups: tuple[str, ...] = FEATURE_GROUPS
+) -> Symbolic:
+    """The features of :func:`_features` as a CasADi column: the constant, then ``groups`` in order.
+
+    ``centres`` and ``two_h2`` (``2 h^2``) may be numbers or symbols (the parametric twin's).
+    """
     nz = z.shape[0]
-    parts = [ca.DM.ones(1), z] + [z[i] * z[j] for i, j in _pairs(nz)]
-    for c in centres:
-        d = z - ca.DM(c)
-        parts.append(ca.exp(-ca.dot(d, d) / (2 * width**2)))
+    parts = [ca.DM.ones(1)]
+    if "linear" in groups:
+        parts.append(z)
+    if "pairs" in groups:
+        parts += [z[i] * z[j] for i, j in _pairs(nz)]
+    if "bumps" in groups:
+        for c in centres:
+            d = z - c
+            parts.append(ca.exp(-ca.dot(d, d) / two_h2))
     return ca.vertcat(*parts)
 
 
@@ -355,15 +368,8 @@ class ParametricCorrectedModel:
         centres, two_h2 = theta[2 * nz : at], theta[at]
         coef = ca.reshape(theta[at + 1 :], self.n_features, len(self.corrected))
         z = (ca.vertcat(x, u) - mean) / scale
-        parts = [ca.DM.ones(1)]
-        if "linear" in self.groups:
-            parts.append(z)
-        if "pairs" in self.groups:
-            parts += [z[i] * z[j] for i, j in _pairs(nz)]
-        for k in range(nb):  # as _features_casadi, with the centres and width read from theta
-            d = z - centres[k * nz : (k + 1) * nz]
-            parts.append(ca.exp(-ca.dot(d, d) / two_h2))
-        m_hat = ca.mtimes(coef.T, ca.vertcat(*parts))
+        phi = _features_casadi(z, [centres[k * nz : (k + 1) * nz] for k in range(nb)], two_h2, self.groups)
+        m_hat = ca.mtimes(coef.T, phi)
         rows = [m_hat[self.corrected.index(j)] if j in self.corrected else 0 for j in range(nx)]
         return ca.vertcat(self.model.f(x, u, ca.DM.zeros(int(self.model.nw)))) + ca.vertcat(*rows) + w[:nx]
 

@@ -271,31 +271,6 @@ def learnable_gain(
     )
 
 
-def _episode(
-    env: gym.Env[Any, Any],
-    setter: InitialStateSetter,
-    mpc: MPC,
-    x0: Array,
-    env_seed: int,
-    task: ControlTask,
-    cost: ca.Function,
-) -> tuple[float, int, bool, bool]:
-    obs, _, ok = setter.reset(env, x0, seed=env_seed)
-    mpc.reset()
-    lb, ub = task.array("u_lb"), task.array("u_ub")
-    X, U, terminated = [], [], False
-    for _ in range(task.n_steps):
-        x = setter.to_state(obs)
-        u = np.clip(mpc.solve(x), lb, ub)
-        X.append(x), U.append(u)
-        obs, _, term, trunc, _ = env.step(u.astype(env.action_space.dtype))
-        if term or trunc:
-            terminated = bool(term)
-            break
-    J = float(np.sum(np.asarray(cost.map(len(X))(np.array(X).T, np.array(U).T))))
-    return J, len(X), terminated, ok
-
-
 def _episodes_lockstep(
     envs: list[gym.Env[Any, Any]],
     setter: InitialStateSetter,
@@ -306,11 +281,12 @@ def _episodes_lockstep(
     cost: ca.Function,
     threads: int,
 ) -> list[tuple[float, int, bool, bool]]:
-    """:func:`_episode` for every initial state at once: env copy ``j`` runs episode ``j``.
+    """Episodes of ``mpc`` from ``x0s``, env ``j`` running episode ``j``: ``(J, steps, terminated, from_x0)`` each.
 
     Each step is one :meth:`~gym_litmus.control.mpc.MPC.solve_batch` call over the
     episodes still running, lane ``j`` on warm-start slot ``j``: lane for lane the
-    arithmetic of :func:`_episode`'s solves, so the costs are the sequential ones.
+    arithmetic of a solve one at a time, so any number of envs gives the same costs (one
+    env per call runs the episodes one after another).
     """
     n = len(envs)
     lb, ub = task.array("u_lb"), task.array("u_ub")
@@ -408,8 +384,11 @@ def plant_gain(
         if c == 1 and fit.null:  # the same controller: the same episodes
             J[:, 1] = J[:, 0]
             continue
-        if envs is None:
-            episodes = [_episode(env, setter, mpc, x0, s, task, cost) for x0, s in zip(x0s, env_seeds, strict=True)]
+        if envs is None:  # one after another, on the env itself
+            episodes = [
+                _episodes_lockstep([env], setter, mpc, x0s[i : i + 1], env_seeds[i : i + 1], task, cost, 1)[0]
+                for i in range(len(x0s))
+            ]
         else:
             episodes = _episodes_lockstep(envs, setter, mpc, x0s, env_seeds, task, cost, threads)
         for i, (J_i, n, term, ok) in enumerate(episodes):
