@@ -59,7 +59,8 @@ def test_the_parametric_twin_is_the_corrected_model(double_integrator, fns, effe
     fit = _fit(fns, effect)
     corrected = CorrectedModel(double_integrator, fit)
     twin = corrected.parametric()
-    assert twin.groups == (() if effect is _bias else ("linear", "pairs", "bumps"))
+    # the smooth effect may also take hinges, where they help on held-out episodes
+    assert twin.groups == () if effect is _bias else {"linear", "pairs", "bumps"} <= set(twin.groups)
     folded, param = ModelFunctions(corrected), ModelFunctions(twin)
     rng = np.random.default_rng(2)
     x, u, w = rng.normal(size=(50, 2)), rng.normal(size=(50, 1)), rng.normal(size=(50, 2)) * 1e-3

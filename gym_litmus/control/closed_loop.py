@@ -22,6 +22,7 @@ import casadi as ca
 import numpy as np
 
 from gym_litmus.control.compiled import CompiledClosedLoop
+from gym_litmus.control.lost import NO_BOUND, RunningCost, cap_costs
 from gym_litmus.control.mpc import MPC, SolverName, SolverStats
 from gym_litmus.errors import InvalidArgumentError, NegativeCostError, NonFiniteDataError
 from gym_litmus.model.approx import SYMBOLIC_LOCK, ApproxModel, ControlTask
@@ -75,13 +76,16 @@ class ClosedLoopRunner:
         self.mpc = MPC(model, task, solver=solver, jit=jit)
         self.fns = self.mpc.fns
         x, u = ca.SX.sym("x", self.fns.nx), ca.SX.sym("u", self.fns.nu)
-        self._cost = ca.Function("l", [x, u], [task.stage_cost(x, u)]).map(task.n_steps)
+        self._stage = ca.Function("l", [x, u], [task.stage_cost(x, u)])
+        self._cost = self._stage.map(task.n_steps)
 
-    def episode_cost(self, x0: Array, w: Array, oracle: bool) -> float:
+    def episode_cost(self, x0: Array, w: Array, oracle: bool, cost_bound: float = NO_BOUND) -> float:
         """``J`` of one closed-loop episode from ``x0`` under the disturbance sequence ``w``."""
-        return self.trajectory(x0, w, oracle)[2]
+        return self.trajectory(x0, w, oracle, cost_bound=cost_bound)[2]
 
-    def trajectory(self, x0: Array, w: Array, oracle: bool, mpc: MPC | None = None) -> tuple[Array, Array, float]:
+    def trajectory(
+        self, x0: Array, w: Array, oracle: bool, mpc: MPC | None = None, cost_bound: float = NO_BOUND
+    ) -> tuple[Array, Array, float]:
         """One closed-loop episode from ``x0`` under ``w``: its states, inputs and ``J``.
 
         Args:
@@ -90,13 +94,17 @@ class ClosedLoopRunner:
             oracle: Plan with the true future ``w`` (else with ``w = 0``).
             mpc: The controller, if not this runner's MPC (e.g. one that plans with a
                 learnt correction); the plant is always this runner's model with ``w``.
+            cost_bound: Stop the episode once its cost passes this bound or its state
+                stops being finite, and report the bound as its cost (a lost loop,
+                :mod:`gym_litmus.control.lost`); ``inf`` (default) raises instead.
 
         Returns:
             ``(X, U, J)``: the state before each step ``(n_steps, nx)``, the input applied
-            ``(n_steps, nu)``, and the episode's cost.
+            ``(n_steps, nu)``, and the episode's cost. A lost episode's ``X`` and ``U``
+            end at the step it was lost, and ``J`` is ``cost_bound``.
 
         Raises:
-            NonFiniteDataError: The closed loop diverged.
+            NonFiniteDataError: The closed loop diverged, and ``cost_bound`` is ``inf``.
             NegativeCostError: A stage cost was negative.
         """
         mpc = self.mpc if mpc is None else mpc
@@ -104,24 +112,43 @@ class ClosedLoopRunner:
         X = np.empty((n, self.fns.nx))
         U = np.empty((n, self.fns.nu))
         x = x0
+        running = RunningCost(self._stage, cost_bound)
         mpc.reset(0)
         for k in range(n):
-            u = mpc.solve(x, w[k : k + N] if oracle else None, slot=0)
+            if running.state_lost(x):
+                X, U = X[:k], U[:k]
+                break
+            u = running.solve(lambda: mpc.solve(x, w[k : k + N] if oracle else None, slot=0))  # noqa: B023
+            if u is None:  # no plan from here: lost
+                X, U = X[:k], U[:k]
+                break
             X[k], U[k] = x, u
+            if running.add(x, u):
+                X, U = X[: k + 1], U[: k + 1]
+                break
             x = self.fns.step(x, u, w[k])
         if not np.isfinite(X).all():
             raise NonFiniteDataError(f"closed loop diverged to a non-finite state from x0 = {x0.tolist()}")
-        costs = np.asarray(self._cost(X.T, U.T)).ravel()
+        if len(X) == 0:
+            costs = np.zeros(0)
+        else:
+            costs = np.asarray((self._cost if len(X) == n else self._stage.map(len(X)))(X.T, U.T)).ravel()
         if np.any(costs < 0):
             k = int(np.argmin(costs))
             raise NegativeCostError(
                 f"task.stage_cost must be >= 0, got {costs[k]!r} at x = {X[k].tolist()}, u = {U[k].tolist()}"
             )
-        return X, U, float(costs.sum())
+        return X, U, running.capped(float(costs.sum()))
 
-    def run(self, index: int, seed: np.random.SeedSequence, W: DisturbanceSet) -> ScenarioResult:
+    def run(
+        self, index: int, seed: np.random.SeedSequence, W: DisturbanceSet, cost_bound: float = NO_BOUND
+    ) -> ScenarioResult:
         x0, w = sample_scenario(seed, self.task, W)
-        return ScenarioResult(index, self.episode_cost(x0, w, oracle=False), self.episode_cost(x0, w, oracle=True))
+        return ScenarioResult(
+            index,
+            self.episode_cost(x0, w, oracle=False, cost_bound=cost_bound),
+            self.episode_cost(x0, w, oracle=True, cost_bound=cost_bound),
+        )
 
 
 class _Runners:
@@ -224,9 +251,14 @@ def compile_here(model: ApproxModel, task: ControlTask, solver: SolverName, loop
         _runners((model, task, solver, jit)).compiled(1 if loop == "rti" else 4)
 
 
-def _stepwise_chunk(runner: ClosedLoopRunner, W: DisturbanceSet, jobs: list[tuple[int, np.random.SeedSequence]]):
+def _stepwise_chunk(
+    runner: ClosedLoopRunner,
+    W: DisturbanceSet,
+    jobs: list[tuple[int, np.random.SeedSequence]],
+    cost_bound: float = NO_BOUND,
+):
     before = runner.mpc.stats()
-    results = [runner.run(i, s, W) for i, s in jobs]
+    results = [runner.run(i, s, W, cost_bound) for i, s in jobs]
     after = runner.mpc.stats()
     stats = SolverStats(
         after.n_solves - before.n_solves,
@@ -243,11 +275,12 @@ def _run_chunk(
     loop: Loop,
     W: DisturbanceSet,
     jobs: list[tuple[int, np.random.SeedSequence]],
+    cost_bound: float = NO_BOUND,
 ) -> tuple[list[ScenarioResult], SolverStats]:
     runners = _runners(problem)
     task = runners.task
     if loop == "stepwise":
-        return _stepwise_chunk(runners.stepwise, W, jobs)
+        return _stepwise_chunk(runners.stepwise, W, jobs, cost_bound)
     compiled = runners.compiled(1 if loop == "rti" else 4)
     scenarios = [sample_scenario(seed, task, W) for _, seed in jobs]
     x0s = np.stack([x0 for x0, _ in scenarios])
@@ -259,6 +292,9 @@ def _run_chunk(
     in_c += int(compiled.last_in_c)
     per_step_ms = (time.perf_counter() - t0) * 1e3 / (2 * len(jobs) * task.n_steps)
     low = np.minimum(low_nom, low_or)
+    # a flagged or non-finite episode is re-run stepwise below; a finite one past the bound is lost here
+    finite = np.isfinite(J_nom) & np.isfinite(J_or)
+    J_nom, J_or = cap_costs(J_nom, cost_bound)[0], cap_costs(J_or, cost_bound)[0]
     if np.any(low < 0):
         i = int(np.argmin(low))
         raise NegativeCostError(
@@ -267,7 +303,7 @@ def _run_chunk(
     results: list[ScenarioResult] = []
     redo: list[tuple[int, np.random.SeedSequence]] = []
     for k, (index, seed) in enumerate(jobs):
-        trusted = flags_nom[k] == 0 and flags_or[k] == 0 and np.isfinite(J_nom[k]) and np.isfinite(J_or[k])
+        trusted = flags_nom[k] == 0 and flags_or[k] == 0 and finite[k]
         if trusted:
             results.append(ScenarioResult(index, float(J_nom[k]), float(J_or[k])))
         else:
@@ -282,7 +318,7 @@ def _run_chunk(
         n_vm_episodes=(2 - in_c) * len(jobs),
     )
     if redo:  # counted in the report; the stepwise MPC is slower but retries with IPOPT
-        again, stepwise_stats = _stepwise_chunk(runners.stepwise, W, redo)
+        again, stepwise_stats = _stepwise_chunk(runners.stepwise, W, redo, cost_bound)
         results = sorted(results + again, key=lambda r: r.index)
         stats = SolverStats.merge([stats, stepwise_stats])
     return results, stats
@@ -303,12 +339,13 @@ class PendingScenarios:
         jit: bool = False,
         executor: Executor | None = None,
         n_chunks: int = 1,
+        cost_bound: float = NO_BOUND,
     ) -> None:
         if loop not in LOOPS:
             raise InvalidArgumentError(f"loop must be one of {LOOPS}, got {loop!r}")
         if executor is None:
             self._done: tuple[list[ScenarioResult], SolverStats] | None = _run_chunk(
-                (model, task, solver, jit), loop, W, jobs
+                (model, task, solver, jit), loop, W, jobs, cost_bound
             )
             self._futures: list[Future] = []
             return
@@ -316,7 +353,7 @@ class PendingScenarios:
         chunks = [jobs[i : i + size] for i in range(0, len(jobs), size)]
         self._done = None
         problem = _pack((model, task, solver, jit))
-        self._futures = [executor.submit(_run_chunk, problem, loop, W, chunk) for chunk in chunks]
+        self._futures = [executor.submit(_run_chunk, problem, loop, W, chunk, cost_bound) for chunk in chunks]
 
     def result(self) -> tuple[list[ScenarioResult], SolverStats]:
         """Results in the order of the jobs, and the merged solver stats."""
@@ -342,12 +379,23 @@ def run_scenarios(
     jit: bool = False,
     executor: Executor | None = None,
     n_chunks: int = 1,
+    cost_bound: float = NO_BOUND,
 ) -> tuple[list[ScenarioResult], SolverStats]:
     """Run the scenarios ``jobs`` (index, seed), here or in ``n_chunks`` pieces on an executor.
 
     Every scenario's outcome depends only on its seed, so results are identical whatever
-    the executor and chunking; they come back in the order of ``jobs``.
+    the executor and chunking; they come back in the order of ``jobs``. A loop whose cost
+    passes ``cost_bound`` is lost: its cost is the bound (:mod:`gym_litmus.control.lost`).
     """
     return PendingScenarios(
-        model, task, W, jobs, solver=solver, loop=loop, jit=jit, executor=executor, n_chunks=n_chunks
+        model,
+        task,
+        W,
+        jobs,
+        solver=solver,
+        loop=loop,
+        jit=jit,
+        executor=executor,
+        n_chunks=n_chunks,
+        cost_bound=cost_bound,
     ).result()

@@ -541,7 +541,7 @@ class MPC:
             X.append(xk)
         UU = np.array(U[:3] + [U[3]] * (len(X) - 3))
         with SYMBOLIC_LOCK:  # builds derivative Functions; the MPC may run in a thread pool
-            found = first_nonfinite(self.fns, self.task, np.array(X), UU)
+            found = first_nonfinite(self.fns, self.task, np.array(X), UU, self._shared)
         if found is not None:
             return NonFiniteModelError(f"the MPC's first solve failed because {found}; {HINT}")
         status = self._ipopt.stats().get("return_status", "?")

@@ -6,11 +6,25 @@ standardised by the data:
 
 - a constant, the linear terms and every pairwise product ``z_i z_j`` (i <= j);
 - Gaussian bumps ``exp(-|z - c|^2 / (2 h^2))`` at ``n_bumps`` centres drawn from the
-  data (seeded), with ``h`` the median distance between centres.
+  data (seeded), with ``h`` the median distance between centres;
+- where they help, hinges ``max(0, z_j - q)`` at the quartiles ``q`` of each ``z_j``,
+  rounded over :data:`HINGE_WIDTH` standard deviations (a softplus, so that the MPC's
+  Newton steps see a smooth model): kinks in ``x`` and ``u`` (a deadzone, an actuator
+  stronger one way than the other, a contact) that smooth features fit poorly.
 
-The ridge weight is chosen by cross-validation over episodes (whole episodes are held
-out, so that the autocorrelation of a trajectory cannot leak into the score), and the
-cross-validated R^2 of every state is reported. A state whose R^2 is not positive gets
+The ridge weight, and whether the hinges are used, are chosen by cross-validation over
+episodes (whole episodes are held out, so that the autocorrelation of a trajectory
+cannot leak into the score), and the cross-validated R^2 of every state is reported.
+
+The correction stays where the data are: each ``z_j`` is tapered to the range the data
+cover before the features are taken (:func:`taper`: itself inside the range, then bending
+smoothly to a constant at most :data:`TAPER_MARGIN` standard deviations beyond it), so
+``m_hat`` is bounded by construction and, far outside the data's box, constant.
+Polynomials and hinges grow without bound; untapered, an MPC that plans with them is drawn
+to where they promise most, which is where nothing was measured, and a closed loop on
+``f + m_hat`` can run away there. The taper is once differentiable: a hard clip (a kink
+in the model's Jacobian at the box's face) made the MPC's solvers fail outright on a
+cart pole whose plans leave the box. A state whose R^2 is not positive gets
 no correction: nothing about it was learnt. The fit is written with CasADi, so an MPC
 can plan with ``f + m_hat`` (:class:`CorrectedModel`).
 
@@ -40,6 +54,10 @@ __all__ = [
     "MEASUREMENT_NOISE_MAX_R2",
     "lag1_autocorrelation",
     "process_share",
+    "taper",
+    "TAPER_MARGIN",
+    "HINGE_QUANTILES",
+    "HINGE_WIDTH",
 ]
 
 #: Lag-1 autocorrelation of the leftovers at or below which a state counts as measured with
@@ -52,7 +70,30 @@ MEASUREMENT_NOISE_LAG1 = -0.3
 #: driven by an exploration input can also have a negative lag-1 autocorrelation).
 MEASUREMENT_NOISE_MAX_R2 = 0.5
 #: The feature groups after the constant, in the order of the features.
-FEATURE_GROUPS = ("linear", "pairs", "bumps")
+FEATURE_GROUPS = ("linear", "pairs", "bumps", "hinges")
+#: Where the hinge features bend, as quantiles of each standardised input.
+HINGE_QUANTILES = (0.25, 0.5, 0.75)
+#: Over how many standard deviations of its input a hinge is rounded (a softplus).
+HINGE_WIDTH = 0.1
+#: How far beyond the data's range (in standard deviations of each input) the taper
+#: flattens out (:func:`taper`).
+TAPER_MARGIN = 1.0
+
+
+def taper(z, low, high, margin: float = TAPER_MARGIN):  # noqa: ANN001, ANN201 - numpy or CasADi alike
+    """``z`` inside ``[low, high]``; beyond, a smooth bend to a constant ``margin`` past the bound.
+
+    ``low + margin (exp((z - low) / margin) - 1)`` below ``low`` and its mirror image above
+    ``high``: continuous with a continuous first derivative (1 at the bounds), and bounded
+    by ``[low - margin, high + margin]``. Works on numpy arrays and CasADi expressions.
+    """
+    lib = ca if isinstance(z, (ca.SX, ca.MX, ca.DM)) else np
+    lo_part = lib.fmin(z - low, 0) if lib is ca else np.minimum(z - low, 0)
+    hi_part = lib.fmax(z - high, 0) if lib is ca else np.maximum(z - high, 0)
+    inside = z - lo_part - hi_part
+    return inside + margin * (lib.exp(lo_part / margin) - 1) - margin * (lib.exp(-hi_part / margin) - 1)
+
+
 #: Ridge weights tried, relative to the number of samples.
 RIDGE_GRID = tuple(float(v) for v in np.logspace(-8, 2, 11))
 
@@ -76,6 +117,13 @@ class ResidualFit:
         leftover_std: Standard deviation of what the fit leaves, per state.
         lag1: Lag-1 autocorrelation of what the fit leaves, per state (within episodes):
             about -1/2 for measurement noise, 0 for process noise.
+        measured: Per state, whether it was judged measured with noise.
+        z_low: Lower end of the data's range of standardised ``[x, u]``: the features
+            are taken at ``z`` tapered to ``[z_low, z_high]`` (:func:`taper`; ``()``: not
+            tapered, as fits made before the taper were).
+        z_high: Upper end of that range.
+        knots: Per input ``z_j``, where its hinges bend (standardised), ``(nx + nu,
+            len(HINGE_QUANTILES))``; ``()`` when the cross-validation chose no hinges.
     """
 
     nx: int
@@ -92,6 +140,9 @@ class ResidualFit:
     leftover_std: tuple[float, ...]
     lag1: tuple[float, ...] = ()
     measured: tuple[bool, ...] = ()
+    z_low: tuple[float, ...] = ()
+    z_high: tuple[float, ...] = ()
+    knots: tuple[tuple[float, ...], ...] = ()
 
     @property
     def measurement_noise(self) -> tuple[bool, ...]:
@@ -114,41 +165,70 @@ class ResidualFit:
         """Per state: whether a correction was kept (cross-validated R^2 > 0)."""
         return tuple(bool(np.any(np.asarray(self.coef)[:, j] != 0)) for j in range(self.nx))
 
+    @property
+    def knot_array(self) -> Array:
+        """:attr:`knots` as an array ``(nx + nu, n_knots)`` (no columns without hinges)."""
+        return np.asarray(self.knots, dtype=float).reshape(self.nx + self.nu, -1)
+
     def casadi(self, x: Symbolic, u: Symbolic) -> Symbolic:
         """``m_hat(x, u)`` as a CasADi expression (column of length ``nx``), without unused features."""
         z = (ca.vertcat(x, u) - ca.DM(self.z_mean)) / ca.DM(self.z_scale)
+        if self.z_low:
+            z = taper(z, ca.DM(self.z_low), ca.DM(self.z_high))
         coef = np.asarray(self.coef)
         used = np.flatnonzero(np.any(coef != 0, axis=1))
         if len(used) == 0:
             return ca.DM.zeros(self.nx)
-        phi = _features_casadi(z, [ca.DM(c) for c in self.centres], 2 * self.width**2)
+        groups = FEATURE_GROUPS if self.knots else FEATURE_GROUPS[:-1]
+        phi = _features_casadi(z, [ca.DM(c) for c in self.centres], 2 * self.width**2, groups, ca.DM(self.knot_array))
         return ca.mtimes(ca.DM(coef[used]).T, ca.vertcat(*[phi[int(i)] for i in used]))
 
     def predict(self, X: Array, U: Array) -> Array:
         """Numeric ``m_hat`` for rows of ``X``, ``U``; shape ``(n, nx)``."""
         Z = (np.hstack([X, U]) - np.asarray(self.z_mean)) / np.asarray(self.z_scale)
-        return _features(Z, np.asarray(self.centres), self.width) @ np.asarray(self.coef)
+        if self.z_low:
+            Z = taper(Z, np.asarray(self.z_low), np.asarray(self.z_high))
+        return _features(Z, np.asarray(self.centres), self.width, self.knot_array) @ np.asarray(self.coef)
 
 
 def _pairs(nz: int) -> list[tuple[int, int]]:
     return [(i, j) for i in range(nz) for j in range(i, nz)]
 
 
-def _features(Z: Array, centres: Array, width: float) -> Array:
+def _hinge(a, width: float = HINGE_WIDTH):  # noqa: ANN001, ANN202 - numpy or CasADi alike
+    """``max(0, a)`` rounded over ``width``: ``width log(1 + exp(a / width))``, without overflow."""
+    if isinstance(a, (ca.SX, ca.MX, ca.DM)):
+        return ca.fmax(a, 0) + width * ca.log1p(ca.exp(-ca.fabs(a) / width))
+    return width * np.logaddexp(0.0, a / width)
+
+
+def _hinges(Z: Array, knots: Array) -> Array:
+    """The hinge at each knot ``q`` of each input ``j``, ``max(0, z_j - q)`` rounded, input by input."""
+    return _hinge(Z[:, :, None] - knots[None, :, :]).reshape(len(Z), -1)
+
+
+def _features(Z: Array, centres: Array, width: float, knots: Array | None = None) -> Array:
     n, nz = Z.shape
     cols = [np.ones((n, 1)), Z] + [(Z[:, i] * Z[:, j])[:, None] for i, j in _pairs(nz)]
     if len(centres):
         d2 = ((Z[:, None, :] - centres[None, :, :]) ** 2).sum(axis=2)
         cols.append(np.exp(-d2 / (2 * width**2)))
+    if knots is not None and knots.size:
+        cols.append(_hinges(Z, knots))
     return np.hstack(cols)
 
 
 def _features_casadi(
-    z: Symbolic, centres: list[Symbolic], two_h2: Symbolic, groups: tuple[str, ...] = FEATURE_GROUPS
+    z: Symbolic,
+    centres: list[Symbolic],
+    two_h2: Symbolic,
+    groups: tuple[str, ...] = FEATURE_GROUPS,
+    knots: Symbolic | None = None,
 ) -> Symbolic:
     """The features of :func:`_features` as a CasADi column: the constant, then ``groups`` in order.
 
-    ``centres`` and ``two_h2`` (``2 h^2``) may be numbers or symbols (the parametric twin's).
+    ``centres``, ``two_h2`` (``2 h^2``) and ``knots`` (``(nz, n_knots)``) may be numbers
+    or symbols (the parametric twin's).
     """
     nz = z.shape[0]
     parts = [ca.DM.ones(1)]
@@ -160,6 +240,8 @@ def _features_casadi(
         for c in centres:
             d = z - c
             parts.append(ca.exp(-ca.dot(d, d) / two_h2))
+    if "hinges" in groups and knots is not None:
+        parts += [_hinge(z[j] - knots[j, q]) for j in range(nz) for q in range(knots.shape[1])]
     return ca.vertcat(*parts)
 
 
@@ -208,17 +290,14 @@ def fit_residual_model(
     r_std = R.std(axis=0)
     Rs = R / np.where(r_std > 0, r_std, 1.0)  # each state weighs the same in the choice of ridge
     folds = episode_folds(data.episode, n_folds)
-    best: tuple[float, float, Array] = (-np.inf, RIDGE_GRID[0], np.zeros(R.shape[1]))
-    for lam in RIDGE_GRID:
-        pred = np.empty_like(Rs)
-        for held in folds:
-            pred[held] = Phi[held] @ _ridge(Phi[~held], Rs[~held], lam)
-        sse = ((Rs - pred) ** 2).sum(axis=0)
-        sst = ((Rs - Rs.mean(axis=0)) ** 2).sum(axis=0)
-        r2 = np.where(sst > 0, 1 - sse / np.where(sst > 0, sst, 1.0), 0.0)
-        if float(r2.sum()) > best[0]:
-            best = (float(r2.sum()), lam, r2)
-    _, lam, r2 = best
+    score, lam, r2 = _cross_validate(Phi, Rs, folds)
+    knots = np.quantile(Z, HINGE_QUANTILES, axis=0).T
+    with_hinges = np.hstack([Phi, _hinges(Z, knots)])
+    score_h, lam_h, r2_h = _cross_validate(with_hinges, Rs, folds)
+    if score_h > score:  # kinks that the smooth features miss, on held-out episodes
+        Phi, lam, r2 = with_hinges, lam_h, r2_h
+    else:
+        knots = np.zeros((Z.shape[1], 0))
     coef = _ridge(Phi, R, lam)
     # A constant residual (sst = 0) is learnt exactly by the intercept alone; a state whose
     # held-out R^2 is not positive was not learnt at all.
@@ -259,7 +338,25 @@ def fit_residual_model(
         leftover_std=tuple(float(v) for v in leftover.std(axis=0)),
         lag1=tuple(float(v) for v in lag1),
         measured=tuple(bool(v) for v in measured),
+        z_low=tuple(float(v) for v in Z.min(axis=0)),
+        z_high=tuple(float(v) for v in Z.max(axis=0)),
+        knots=tuple(tuple(float(v) for v in row) for row in knots) if knots.size else (),
     )
+
+
+def _cross_validate(Phi: Array, Rs: Array, folds: list[np.ndarray]) -> tuple[float, float, Array]:
+    """The best ridge weight of :data:`RIDGE_GRID` over ``folds``: ``(sum of R^2, weight, R^2 per state)``."""
+    best: tuple[float, float, Array] = (-np.inf, RIDGE_GRID[0], np.zeros(Rs.shape[1]))
+    sst = ((Rs - Rs.mean(axis=0)) ** 2).sum(axis=0)
+    for lam in RIDGE_GRID:
+        pred = np.empty_like(Rs)
+        for held in folds:
+            pred[held] = Phi[held] @ _ridge(Phi[~held], Rs[~held], lam)
+        sse = ((Rs - pred) ** 2).sum(axis=0)
+        r2 = np.where(sst > 0, 1 - sse / np.where(sst > 0, sst, 1.0), 0.0)
+        if float(r2.sum()) > best[0]:
+            best = (float(r2.sum()), lam, r2)
+    return best
 
 
 def lag1_autocorrelation(e: Array, episode: np.ndarray) -> Array:
@@ -318,11 +415,11 @@ class ParametricCorrectedModel:
     The corrected model changes with every data set; compiled with its values folded in,
     its closed loops would need a C compile (seconds) per data set. Here ``w`` is
     ``[w_state, theta]``: the first ``nx`` entries are the additive disturbance, the
-    last :attr:`shared_parameters` the fit's standardisation, bump centres and width and
-    the coefficients of the states it corrects (:attr:`shared_values`), one value for
+    last :attr:`shared_parameters` the fit's standardisation and range, bump centres and
+    width, hinge knots and the coefficients of the states it corrects (:attr:`shared_values`), one value for
     the whole horizon (:class:`~gym_litmus.control.nlp.MPCProblem` carries them once).
     The graph depends only on the model, which states are corrected and which feature
-    groups (linear, pairwise products, bumps) have a nonzero coefficient, so its C code is
+    groups (linear, pairwise products, bumps, hinges) have a nonzero coefficient, so its C code is
     compiled once per model and kind of fit, and reused for every data set. It computes
     ``m_hat`` with every feature of those groups (unused ones times a zero coefficient),
     so it agrees with :class:`CorrectedModel` to round-off, not always bit for bit.
@@ -338,21 +435,37 @@ class ParametricCorrectedModel:
         self.nx, self.nu, self.dt = int(model.nx), int(model.nu), float(model.dt)
         self.nz = nz = self.nx + self.nu
         n_pairs, n_bumps = len(_pairs(nz)), len(fit.centres)
+        knots = fit.knot_array
+        n_hinges = knots.size
         self.corrected = [j for j, learnt in enumerate(fit.learnt) if learnt]
-        coef = np.asarray(fit.coef, dtype=float).reshape(1 + nz + n_pairs + n_bumps, self.nx)[:, self.corrected]
-        # Feature groups (constant; linear; pairwise products; bumps) without a nonzero
-        # coefficient are left out of the graph: a bias is planned with as cheaply as f.
-        groups = {"linear": slice(1, 1 + nz), "pairs": slice(1 + nz, 1 + nz + n_pairs)}
-        groups["bumps"] = slice(1 + nz + n_pairs, 1 + nz + n_pairs + n_bumps)
+        n_rows = 1 + nz + n_pairs + n_bumps + n_hinges
+        coef = np.asarray(fit.coef, dtype=float).reshape(n_rows, self.nx)[:, self.corrected]
+        # Feature groups (constant; linear; pairwise products; bumps; hinges) without a
+        # nonzero coefficient are left out of the graph: a bias is planned with as cheaply as f.
+        at = np.cumsum([1, nz, n_pairs, n_bumps, n_hinges])
+        groups = {g: slice(int(at[i]), int(at[i + 1])) for i, g in enumerate(FEATURE_GROUPS)}
         #: The feature groups in the graph besides the constant.
         self.groups = tuple(g for g, rows in groups.items() if np.any(coef[rows] != 0))
         rows = [0, *(i for g in self.groups for i in range(groups[g].start, groups[g].stop))]
         self.n_bumps = n_bumps if "bumps" in self.groups else 0
+        #: Knots per input of the hinges in the graph (0 without them).
+        self.n_knots = knots.shape[1] if "hinges" in self.groups else 0
+        #: Whether ``z`` is tapered to the data's range (fits made before the taper are not).
+        self.clipped = bool(fit.z_low)
         self.n_features = len(rows)
         centres = np.asarray(fit.centres, dtype=float).reshape(n_bumps, nz)[: self.n_bumps]
+        box = [fit.z_low, fit.z_high] if self.clipped else []
         #: The fit's values, in the order :meth:`f` reads them.
         self.shared_values = np.concatenate(
-            [fit.z_mean, fit.z_scale, centres.ravel(), [2 * fit.width**2], coef[rows].ravel(order="F")]
+            [
+                fit.z_mean,
+                fit.z_scale,
+                *box,
+                centres.ravel(),
+                [2 * fit.width**2],
+                knots[:, : self.n_knots].ravel(),
+                coef[rows].ravel(order="F"),
+            ]
         )
         #: Trailing entries of ``w`` that are the fit's values, not a disturbance.
         self.shared_parameters = len(self.shared_values)
@@ -361,14 +474,20 @@ class ParametricCorrectedModel:
         self.task = getattr(model, "task", None) if task is None else task
 
     def f(self, x: Symbolic, u: Symbolic, w: Symbolic) -> Symbolic:
-        nx, nz, nb = self.nx, self.nz, self.n_bumps
+        nx, nz, nb, nk = self.nx, self.nz, self.n_bumps, self.n_knots
         theta = w[nx:]
         mean, scale = theta[:nz], theta[nz : 2 * nz]
-        at = 2 * nz + nb * nz
-        centres, two_h2 = theta[2 * nz : at], theta[at]
-        coef = ca.reshape(theta[at + 1 :], self.n_features, len(self.corrected))
+        at = 2 * nz
         z = (ca.vertcat(x, u) - mean) / scale
-        phi = _features_casadi(z, [centres[k * nz : (k + 1) * nz] for k in range(nb)], two_h2, self.groups)
+        if self.clipped:
+            z = taper(z, theta[at : at + nz], theta[at + nz : at + 2 * nz])
+            at += 2 * nz
+        centres, two_h2 = theta[at : at + nb * nz], theta[at + nb * nz]
+        at += nb * nz + 1
+        knots = ca.reshape(theta[at : at + nz * nk], nk, nz).T if nk else None
+        at += nz * nk
+        coef = ca.reshape(theta[at:], self.n_features, len(self.corrected))
+        phi = _features_casadi(z, [centres[k * nz : (k + 1) * nz] for k in range(nb)], two_h2, self.groups, knots)
         m_hat = ca.mtimes(coef.T, phi)
         rows = [m_hat[self.corrected.index(j)] if j in self.corrected else 0 for j in range(nx)]
         return ca.vertcat(self.model.f(x, u, ca.DM.zeros(int(self.model.nw)))) + ca.vertcat(*rows) + w[:nx]

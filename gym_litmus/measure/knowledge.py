@@ -9,6 +9,7 @@ of the seed, so kappa is the same whatever the executor or worker count.
 
 from __future__ import annotations
 
+import math
 import warnings
 from concurrent.futures import Executor
 from dataclasses import dataclass
@@ -19,6 +20,7 @@ import numpy as np
 
 from gym_litmus.control.closed_loop import Loop, PendingScenarios, ScenarioResult, compile_here
 from gym_litmus.control.jit import resolve_jit
+from gym_litmus.control.lost import NO_BOUND
 from gym_litmus.control.mpc import SolverName, SolverStats
 from gym_litmus.errors import InvalidArgumentError, InvalidModelError
 from gym_litmus.model.approx import ApproxModel, ControlTask, ModelFunctions
@@ -56,6 +58,10 @@ class KnowledgeAdvantage:
         decided: Sampling stopped before convergence because the estimate was already
             decided: its interval at :func:`decision_z` standard errors lay wholly on
             one side of the threshold it was asked about (``converged`` is then False).
+        cost_bound: The episode cost past which a loop was lost (stopped, and costed at
+            the bound: :mod:`gym_litmus.control.lost`); ``None`` without one.
+        n_lost_nominal: Scenarios whose nominal loop was lost.
+        n_lost_oracle: Scenarios whose oracle loop was lost.
     """
 
     kappa: float
@@ -72,6 +78,9 @@ class KnowledgeAdvantage:
     solver: SolverStats
     deltas: tuple[float, ...] = ()
     decided: bool = False
+    cost_bound: float | None = None
+    n_lost_nominal: int = 0
+    n_lost_oracle: int = 0
 
     @classmethod
     def from_results(
@@ -81,8 +90,10 @@ class KnowledgeAdvantage:
         converged: bool,
         solver: SolverStats,
         decided: bool = False,
+        cost_bound: float = NO_BOUND,
     ) -> KnowledgeAdvantage:
         deltas = np.array([r.delta for r in results])
+        bounded = math.isfinite(cost_bound)
         kappa = float(deltas.mean())
         se = float(deltas.std(ddof=1) / np.sqrt(len(deltas))) if len(deltas) > 1 else float("inf")
         return cls(
@@ -100,6 +111,9 @@ class KnowledgeAdvantage:
             solver=solver,
             deltas=tuple(float(d) for d in deltas),
             decided=decided,
+            cost_bound=float(cost_bound) if bounded else None,
+            n_lost_nominal=sum(r.nominal_cost >= cost_bound for r in results) if bounded else 0,
+            n_lost_oracle=sum(r.oracle_cost >= cost_bound for r in results) if bounded else 0,
         )
 
 
@@ -148,6 +162,7 @@ def knowledge_advantage(
     store: BatchStore | None = None,
     name: str = "kappa",
     threshold: float | None = None,
+    cost_bound: float = NO_BOUND,
 ) -> KnowledgeAdvantage:
     """Estimate the knowledge advantage of an oracle MPC over the nominal MPC.
 
@@ -181,6 +196,9 @@ def knowledge_advantage(
             value (``decided`` in the result): a caller that only needs to know which side
             of a threshold kappa is on gets the answer without converging. ``None`` (the
             paper's test) samples until convergence.
+        cost_bound: A loop whose cost passes it is lost: stopped, costed at the bound and
+            counted (:mod:`gym_litmus.control.lost`); ``inf`` (default) lets a diverging
+            loop raise :class:`~gym_litmus.errors.NonFiniteDataError`.
     """
     task = getattr(model, "task", None) if task is None else task
     if not isinstance(task, ControlTask):
@@ -214,7 +232,16 @@ def knowledge_advantage(
     def submit(b: int) -> PendingScenarios:
         jobs = [(i, scenario_seed(root, i)) for i in range(b * batch_size, (b + 1) * batch_size)]
         return PendingScenarios(
-            model, task, W, jobs, solver=solver, loop=loop, jit=jit, executor=executor, n_chunks=n_chunks
+            model,
+            task,
+            W,
+            jobs,
+            solver=solver,
+            loop=loop,
+            jit=jit,
+            executor=executor,
+            n_chunks=n_chunks,
+            cost_bound=cost_bound,
         )
 
     # With an executor the next batch is already running while this one is judged, so
@@ -256,4 +283,4 @@ def knowledge_advantage(
             RuntimeWarning,
             stacklevel=2,
         )
-    return KnowledgeAdvantage.from_results(results, history, converged, SolverStats.merge(stats), decided)
+    return KnowledgeAdvantage.from_results(results, history, converged, SolverStats.merge(stats), decided, cost_bound)

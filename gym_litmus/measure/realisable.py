@@ -27,6 +27,7 @@ collection could (one batched MPC call per step), with the same costs.
 
 from __future__ import annotations
 
+import functools
 from concurrent.futures import Executor
 from dataclasses import dataclass
 from typing import Any
@@ -36,6 +37,7 @@ import gymnasium as gym
 import numpy as np
 
 from gym_litmus.control.compiled import CompiledClosedLoop
+from gym_litmus.control.lost import NO_BOUND, RunningCost, cap_costs
 from gym_litmus.control.mpc import MPC, SolverName, SolverStats
 from gym_litmus.data.reset import InitialStateSetter
 from gym_litmus.errors import InvalidArgumentError, NegativeCostError, NonFiniteDataError
@@ -63,6 +65,10 @@ class LearnableGain:
         nominal_cost: Mean J of the nominal MPC (None when no scenario ran).
         learnt_cost: Mean J of the MPC with the learnt correction (None likewise).
         solver: Solver counts over both loops.
+        cost_bound: The episode cost past which a loop was lost (stopped there, and
+            costed at the bound: :mod:`gym_litmus.control.lost`); ``None`` without one.
+        n_lost_nominal: Scenarios whose nominal loop was lost.
+        n_lost_learnt: Scenarios whose learnt-correction loop was lost.
     """
 
     kappa: float
@@ -72,6 +78,9 @@ class LearnableGain:
     nominal_cost: float | None
     learnt_cost: float | None
     solver: SolverStats
+    cost_bound: float | None = None
+    n_lost_nominal: int = 0
+    n_lost_learnt: int = 0
 
 
 @dataclass(frozen=True)
@@ -94,6 +103,10 @@ class PlantGain:
             when one was given (the ground truth of what any model knowledge is worth).
         true_ci_low: Its bootstrap interval's 2.5 % point.
         true_ci_high: Its 97.5 % point.
+        cost_bound: The episode cost past which an episode was lost (stopped there, and
+            costed at the bound: :mod:`gym_litmus.control.lost`); ``None`` without one.
+        n_lost_nominal: Episodes of the nominal MPC that were lost.
+        n_lost_learnt: Episodes of the MPC with the learnt correction that were lost.
     """
 
     gain: float
@@ -109,6 +122,9 @@ class PlantGain:
     true_gain: float | None = None
     true_ci_low: float | None = None
     true_ci_high: float | None = None
+    cost_bound: float | None = None
+    n_lost_nominal: int = 0
+    n_lost_learnt: int = 0
 
 
 def _normal_ci(deltas: Array) -> tuple[float, float]:
@@ -143,14 +159,16 @@ def _learnable_chunk(
     seed: np.random.SeedSequence,
     solver: SolverName,
     jit: bool = False,
+    cost_bound: float = NO_BOUND,
 ) -> tuple[list[tuple[int, float, float]], SolverStats]:
     """Scenarios ``indices`` of :func:`learnable_gain`: ``(index, J_nominal, J_learnt)`` each.
 
     With ``solver="compiled"`` both loops run compiled, and the scenarios either loop
-    flagged are re-run stepwise (counted as ``n_rerun``).
+    flagged (or left non-finite) are re-run stepwise (counted as ``n_rerun``). A loop
+    whose cost passes ``cost_bound`` is lost, costed at the bound.
     """
     if solver != "compiled":
-        return _learnable_stepwise(model, fit, leftovers, task, indices, seed, solver)
+        return _learnable_stepwise(model, fit, leftovers, task, indices, seed, solver, cost_bound)
     nominal, learnt = _compiled_loops(model, CorrectedModel(model, fit, task), task, jit)
     scenarios = [_learnable_scenario(leftovers, task, seed, i) for i in indices]
     x0s, es = np.stack([x for x, _ in scenarios]), np.stack([e for _, e in scenarios])
@@ -158,6 +176,7 @@ def _learnable_chunk(
     J_learnt, flags_learnt, low_learnt, general_learnt = learnt.run(x0s, es, oracle=False)
     in_c = int(nominal.last_in_c) + int(learnt.last_in_c)
     trusted = (flags_nom == 0) & (flags_learnt == 0) & np.isfinite(J_nom) & np.isfinite(J_learnt)
+    J_nom, J_learnt = cap_costs(J_nom, cost_bound)[0], cap_costs(J_learnt, cost_bound)[0]
     if np.any(np.minimum(low_nom, low_learnt)[trusted] < 0):
         raise NegativeCostError("task.stage_cost must be >= 0, got a negative one in the learnt-correction loops")
     rows = [(i, float(J_nom[k]), float(J_learnt[k])) for k, i in enumerate(indices) if trusted[k]]
@@ -171,7 +190,7 @@ def _learnable_chunk(
         n_vm_episodes=(2 - in_c) * len(indices),
     )
     if redo:
-        again, stepwise = _learnable_stepwise(model, fit, leftovers, task, redo, seed, "sqp")
+        again, stepwise = _learnable_stepwise(model, fit, leftovers, task, redo, seed, "sqp", cost_bound)
         rows, stats = sorted(rows + again), SolverStats.merge([stats, stepwise])
     return rows, stats
 
@@ -184,6 +203,7 @@ def _learnable_stepwise(
     indices: list[int],
     seed: np.random.SeedSequence,
     solver: SolverName,
+    cost_bound: float = NO_BOUND,
 ) -> tuple[list[tuple[int, float, float]], SolverStats]:
     """Scenarios ``indices`` of :func:`learnable_gain` with the stepwise MPC."""
     with SYMBOLIC_LOCK:  # this may run in a thread pool
@@ -191,7 +211,7 @@ def _learnable_stepwise(
         plant = ModelFunctions(corrected)
         nominal = MPC(model, task, solver=solver, jit=False)
         learnt = MPC(corrected, task, solver=solver, jit=False)
-        cost = task.stage_cost_function(plant.nx, plant.nu).map(task.n_steps)
+        stage = task.stage_cost_function(plant.nx, plant.nu)
     out = []
     for i in indices:
         x0, e = _learnable_scenario(leftovers, task, seed, i)
@@ -199,14 +219,25 @@ def _learnable_stepwise(
         for mpc in (nominal, learnt):
             mpc.reset()
             X, U = np.empty((task.n_steps, plant.nx)), np.empty((task.n_steps, plant.nu))
-            x = x0
+            x, n = x0, task.n_steps
+            running = RunningCost(stage, cost_bound)
             for k in range(task.n_steps):
-                u = mpc.solve(x)
+                if running.state_lost(x):
+                    n = k
+                    break
+                u = running.solve(lambda: mpc.solve(x))  # noqa: B023
+                if u is None:  # no plan from here: lost
+                    n = k
+                    break
                 X[k], U[k] = x, u
+                if running.add(x, u):
+                    n = k + 1
+                    break
                 x = plant.step(x, u, e[k])
-            if not np.isfinite(X).all():
+            if not np.isfinite(X[:n]).all():
                 raise NonFiniteDataError(f"a closed loop on the corrected model diverged from x0 = {x0.tolist()}")
-            costs.append(float(np.sum(np.asarray(cost(X.T, U.T)))))
+            J = float(np.sum(np.asarray(stage.map(n)(X[:n].T, U[:n].T)))) if n else 0.0
+            costs.append(running.capped(J))
         out.append((i, costs[0], costs[1]))
     return out, SolverStats.merge([nominal.stats(), learnt.stats()])
 
@@ -223,6 +254,7 @@ def learnable_gain(
     executor: Executor | None = None,
     n_chunks: int = 1,
     jit: bool = False,
+    cost_bound: float = NO_BOUND,
 ) -> LearnableGain:
     """``kappa_learnable``: what the learnt correction buys on the model (see the module docstring).
 
@@ -240,6 +272,8 @@ def learnable_gain(
         jit: Run the loops as C (compiled once per model and kind of fit; on a fresh
             cache the compile is put off and this call runs the same graph on CasADi's
             virtual machine).
+        cost_bound: A loop whose cost passes it is lost: stopped, costed at the bound and
+            counted (:mod:`gym_litmus.control.lost`); ``inf`` (default) raises instead.
     """
     if not (isinstance(n_scenarios, (int, np.integer)) and n_scenarios >= 1):
         raise InvalidArgumentError(f"n_scenarios must be an int >= 1, got {n_scenarios!r}")
@@ -248,9 +282,9 @@ def learnable_gain(
     chunks = [c.tolist() for c in np.array_split(np.arange(int(n_scenarios)), max(1, n_chunks)) if len(c)]
     args = (model, fit, leftovers, task)
     if executor is None:
-        parts = [_learnable_chunk(*args, c, seed, solver, jit) for c in chunks]
+        parts = [_learnable_chunk(*args, c, seed, solver, jit, cost_bound) for c in chunks]
     else:
-        futures = [executor.submit(_learnable_chunk, *args, c, seed, solver, jit) for c in chunks]
+        futures = [executor.submit(_learnable_chunk, *args, c, seed, solver, jit, cost_bound) for c in chunks]
         if jit and solver == "compiled":
             # A worker's compile ends with its pool: this process, which outlives it, compiles
             # the two loops (at once loaded where the cache has them), for the next check.
@@ -268,6 +302,9 @@ def learnable_gain(
         float(j_nom.mean()),
         float(j_learnt.mean()),
         SolverStats.merge([st for _, st in parts]),
+        cost_bound=float(cost_bound) if np.isfinite(cost_bound) else None,
+        n_lost_nominal=int(np.sum(j_nom >= cost_bound)),
+        n_lost_learnt=int(np.sum(j_learnt >= cost_bound)),
     )
 
 
@@ -280,13 +317,16 @@ def _episodes_lockstep(
     task: ControlTask,
     cost: ca.Function,
     threads: int,
-) -> list[tuple[float, int, bool, bool]]:
-    """Episodes of ``mpc`` from ``x0s``, env ``j`` running episode ``j``: ``(J, steps, terminated, from_x0)`` each.
+    cost_bound: float = NO_BOUND,
+) -> list[tuple[float, int, bool, bool, bool]]:
+    """Episodes of ``mpc`` from ``x0s``, env ``j`` running episode ``j``: ``(J, steps, terminated, from_x0, lost)``.
 
     Each step is one :meth:`~gym_litmus.control.mpc.MPC.solve_batch` call over the
     episodes still running, lane ``j`` on warm-start slot ``j``: lane for lane the
     arithmetic of a solve one at a time, so any number of envs gives the same costs (one
-    env per call runs the episodes one after another).
+    env per call runs the episodes one after another). An episode whose cost passes
+    ``cost_bound``, or whose state stops being finite, is lost: it stops there and costs
+    the bound.
     """
     n = len(envs)
     lb, ub = task.array("u_lb"), task.array("u_ub")
@@ -298,15 +338,25 @@ def _episodes_lockstep(
     X: list[list[Array]] = [[] for _ in range(n)]
     U: list[list[Array]] = [[] for _ in range(n)]
     terminated = [False] * n
+    running_cost = [RunningCost(cost, cost_bound) for _ in range(n)]
     running = list(range(n))
     for _ in range(task.n_steps):
+        states = {j: np.asarray(setter.to_state(obs[j]), dtype=float) for j in running}
+        running = [j for j in running if not running_cost[j].state_lost(states[j])]
         if not running:
             break
-        states = np.array([setter.to_state(obs[j]) for j in running])
-        u = np.clip(mpc.solve_batch(states, slots=running, threads=min(threads, len(running))).u, lb, ub)
+        batch = np.array([states[j] for j in running])
+        solved = mpc.solve_batch(batch, slots=running, threads=min(threads, len(running)), raise_errors=False)
+        u = np.clip(solved.u, lb, ub)
         still = []
         for lane, j in enumerate(running):
-            X[j].append(states[lane]), U[j].append(u[lane])
+            error = solved.errors[lane]
+            if error is not None:  # no plan from here: lost where there is a bound
+                running_cost[j].solve(functools.partial(_reraise, error))
+                continue
+            X[j].append(batch[lane]), U[j].append(u[lane])
+            if running_cost[j].add(batch[lane], u[lane]):
+                continue
             obs[j], _, term, trunc, _ = envs[j].step(u[lane].astype(envs[j].action_space.dtype))
             if term or trunc:
                 terminated[j] = bool(term)
@@ -315,9 +365,13 @@ def _episodes_lockstep(
         running = still
     out = []
     for j in range(n):
-        J = float(np.sum(np.asarray(cost.map(len(X[j]))(np.array(X[j]).T, np.array(U[j]).T))))
-        out.append((J, len(X[j]), terminated[j], ok[j]))
+        J = float(np.sum(np.asarray(cost.map(len(X[j]))(np.array(X[j]).T, np.array(U[j]).T)))) if X[j] else 0.0
+        out.append((running_cost[j].capped(J), len(X[j]), terminated[j], ok[j], running_cost[j].lost))
     return out
+
+
+def _reraise(error: BaseException) -> Array:
+    raise error
 
 
 def _paired_gain(j_ref: Array, j_new: Array, idx: np.ndarray) -> tuple[float, float, float]:
@@ -343,6 +397,7 @@ def plant_gain(
     true_model: ApproxModel | None = None,
     envs: list[gym.Env[Any, Any]] | None = None,
     threads: int = 1,
+    cost_bound: float = NO_BOUND,
 ) -> PlantGain:
     """The learnt correction's gain on the real env (see the module docstring).
 
@@ -364,6 +419,8 @@ def plant_gain(
             in lockstep, one batched MPC call per step; ``None`` runs them one after
             another on ``env``. Either way gives the same costs.
         threads: Threads of the batched MPC call (the same arithmetic per lane on any number).
+        cost_bound: An episode whose cost passes it (or whose state stops being finite)
+            is lost: stopped, costed at the bound and counted (:mod:`gym_litmus.control.lost`).
     """
     if not (isinstance(n_episodes, (int, np.integer)) and n_episodes >= 1):
         raise InvalidArgumentError(f"n_episodes must be an int >= 1, got {n_episodes!r}")
@@ -378,21 +435,24 @@ def plant_gain(
     cost = task.stage_cost_function(int(model.nx), int(model.nu))
     J = np.empty((int(n_episodes), len(controllers)))
     steps, n_term, from_x0 = 0, 0, 0
+    lost = np.zeros(J.shape, dtype=bool)
     if envs is not None and len(envs) != int(n_episodes):
         raise InvalidArgumentError(f"envs must hold n_episodes={n_episodes} env copies, got {len(envs)}")
     for c, mpc in enumerate(controllers):
         if c == 1 and fit.null:  # the same controller: the same episodes
-            J[:, 1] = J[:, 0]
+            J[:, 1], lost[:, 1] = J[:, 0], lost[:, 0]
             continue
         if envs is None:  # one after another, on the env itself
             episodes = [
-                _episodes_lockstep([env], setter, mpc, x0s[i : i + 1], env_seeds[i : i + 1], task, cost, 1)[0]
+                _episodes_lockstep([env], setter, mpc, x0s[i : i + 1], env_seeds[i : i + 1], task, cost, 1, cost_bound)[
+                    0
+                ]
                 for i in range(len(x0s))
             ]
         else:
-            episodes = _episodes_lockstep(envs, setter, mpc, x0s, env_seeds, task, cost, threads)
-        for i, (J_i, n, term, ok) in enumerate(episodes):
-            J[i, c] = J_i
+            episodes = _episodes_lockstep(envs, setter, mpc, x0s, env_seeds, task, cost, threads, cost_bound)
+        for i, (J_i, n, term, ok, lost_i) in enumerate(episodes):
+            J[i, c], lost[i, c] = J_i, lost_i
             n_term += int(term)
             if c == 0:
                 steps += n
@@ -415,4 +475,7 @@ def plant_gain(
         true_gain=None if true is None else true[0],
         true_ci_low=None if true is None else true[1],
         true_ci_high=None if true is None else true[2],
+        cost_bound=float(cost_bound) if np.isfinite(cost_bound) else None,
+        n_lost_nominal=int(lost[:, 0].sum()),
+        n_lost_learnt=int(lost[:, 1].sum()),
     )

@@ -20,7 +20,7 @@ from gym_litmus.data.trajectory import Trajectory
 from gym_litmus.measure.identify import Identification
 from gym_litmus.model.approx import ControlTask
 
-__all__ = ["Sanity", "assess_sanity", "WIDENING_LIMIT", "COST_RATIO_LIMIT"]
+__all__ = ["Sanity", "assess_sanity", "WIDENING_LIMIT", "COST_RATIO_LIMIT", "DISTRUST_RATIO"]
 
 #: A W component whose box the 0.1 % most extreme transitions widen by more than this
 #: factor is reported as set by outliers (uniform noise: 1.0, Gaussian on 1e4 samples: 1.3).
@@ -31,6 +31,10 @@ WIDENING_LIMIT = 2.0
 COST_RATIO_LIMIT = 10.0
 #: Against the plant check's noise-free nominal cost the loops must agree within this factor.
 PLANT_RATIO_LIMIT = 2.0
+#: Beyond this factor from the plant check's noise-free nominal cost (either way), or with
+#: most of their nominal loops lost, the kappa loops do not represent the plant: the
+#: verdict follows the gains measured on the plant alone (``Sanity.loops_distrusted``).
+DISTRUST_RATIO = COST_RATIO_LIMIT
 
 
 @dataclass(frozen=True)
@@ -48,6 +52,11 @@ class Sanity:
         warnings: Every doubt, in words.
         checked_cost_per_step: Mean stage cost per step of the nominal MPC on the real
             env in the plant check (no exploration noise), ``None`` without one.
+        loops_distrusted: The kappa loops do not represent the plant: with the plant
+            check, their nominal MPC's cost per step is more than :data:`DISTRUST_RATIO`
+            times off the plant check's (either way), or more than half of their nominal
+            loops were lost. The verdict then follows the gains measured on the plant
+            alone, and the paper's kappa is reported as not meaningful here.
     """
 
     n_initial_outside_x0: int
@@ -56,6 +65,16 @@ class Sanity:
     model_cost_per_step: float
     warnings: tuple[str, ...]
     checked_cost_per_step: float | None = None
+    loops_distrusted: bool = False
+
+    @property
+    def loops_ratio(self) -> float | None:
+        """The kappa loops' nominal cost per step over the plant's: against the plant check's
+        where there is one (noise-free, the same X0), else against the collection's."""
+        ref = self.checked_cost_per_step if self.checked_cost_per_step is not None else self.plant_cost_per_step
+        if ref is None or ref <= 0 or self.model_cost_per_step <= 0:
+            return None
+        return self.model_cost_per_step / ref
 
     @property
     def cost_ratio(self) -> float | None:
@@ -100,6 +119,10 @@ def assess_sanity(
     n_terminated: int = 0,
     lag1: Sequence[float] = (),
     measurement_noise: Sequence[bool] = (),
+    n_lost_nominal: int = 0,
+    n_scenarios: int = 0,
+    cost_bound: float | None = None,
+    lost_cost_factor: float = 100.0,
 ) -> Sanity:
     """Compute the sanity figures and their warnings.
 
@@ -120,6 +143,10 @@ def assess_sanity(
             (:func:`gym_litmus.fit.correction.lag1_autocorrelation`).
         measurement_noise: Per state, whether the fit judged it measured with noise
             (:attr:`gym_litmus.fit.correction.ResidualFit.measurement_noise`).
+        n_lost_nominal: kappa's nominal loops that were lost (:mod:`gym_litmus.control.lost`).
+        n_scenarios: kappa's scenarios.
+        cost_bound: The bound they passed.
+        lost_cost_factor: The factor the bound was made with.
     """
     doubts: list[str] = []
     n_out, dist = _outside_x0(used, task, observation_dtype(env))
@@ -145,17 +172,13 @@ def assess_sanity(
                 )
     plant = _plant_cost_per_step(collected_by_mpc, task)
     model = float(nominal_cost) / task.n_steps
-    if plant is not None and plant > 0 and model > 0:
-        ratio = model / plant
-        too_low = ratio < 1 / COST_RATIO_LIMIT and exploration_noise == 0
-        if ratio > COST_RATIO_LIMIT or too_low:
-            doubts.append(
-                f"the kappa loops' nominal MPC costs {model:.4g} per step on the model with w drawn from W, but "
-                f"{plant:.4g} per step on the real env ({ratio:.3g}x): the sampled disturbances do not represent the "
-                "plant, so kappa may not either (an outlier-set W, or uncertainty that is not i.i.d. noise)"
-            )
+    distrusted = False
+    # One warning for one cause, with one ratio: against the plant check's noise-free cost
+    # where there is one (the same MPC from the same X0; only the disturbance differs), else
+    # against the collection's, which its exploration noise raises.
     if plant_cost_per_step is not None and plant_cost_per_step > 0 and model > 0:
         ratio = model / plant_cost_per_step
+        distrusted = not (1 / DISTRUST_RATIO <= ratio <= DISTRUST_RATIO)
         if not (1 / PLANT_RATIO_LIMIT <= ratio <= PLANT_RATIO_LIMIT):
             culprit = ""
             if conc is not None and conc.std and ratio > 1:
@@ -172,7 +195,25 @@ def assess_sanity(
                 f"the kappa loops' nominal MPC costs {model:.4g} per step on the model, {ratio:.3g}x the "
                 f"{plant_cost_per_step:.4g} it costs on the real env from the same X0 (plant check){culprit}: "
                 "the paper's kappa prices disturbances the plant does not have (or lacks ones it has)"
+                + ("; the verdict follows the gains measured on the real env alone" if distrusted else "")
             )
+    elif plant is not None and plant > 0 and model > 0:
+        ratio = model / plant
+        too_low = ratio < 1 / COST_RATIO_LIMIT and exploration_noise == 0
+        if ratio > COST_RATIO_LIMIT or too_low:
+            doubts.append(
+                f"the kappa loops' nominal MPC costs {model:.4g} per step on the model with w drawn from W, but "
+                f"{plant:.4g} per step on the real env ({ratio:.3g}x): the sampled disturbances do not represent the "
+                "plant, so kappa may not either (an outlier-set W, or uncertainty that is not i.i.d. noise)"
+            )
+    if n_lost_nominal:
+        doubts.append(
+            f"{_count(n_lost_nominal, 'nominal kappa loop')} of {n_scenarios} left the region the data describe "
+            f"(cost past {cost_bound:.4g}, {lost_cost_factor:g}x the costliest recorded step per step) and were "
+            "stopped there, costed at that bound"
+        )
+        if plant_cost_per_step is not None and 2 * n_lost_nominal > n_scenarios:
+            distrusted = True
     noisy = [j for j, flagged in enumerate(measurement_noise) if flagged]
     if noisy:
         doubts.append(
@@ -187,4 +228,8 @@ def assess_sanity(
             f"{n_terminated} plant-check episodes ended early (terminated): their J sums fewer steps, so the "
             "plant gain compares controllers that did not run equally long"
         )
-    return Sanity(n_out, dist, plant, model, tuple(doubts), plant_cost_per_step)
+    return Sanity(n_out, dist, plant, model, tuple(doubts), plant_cost_per_step, distrusted)
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}" + ("" if n == 1 else "s")

@@ -51,15 +51,29 @@ def _derivative_functions(fns: ModelFunctions, task: ControlTask) -> list[tuple[
     return out
 
 
-def first_nonfinite(fns: ModelFunctions, task: ControlTask, X: Array, U: Array) -> str | None:
+def first_nonfinite(
+    fns: ModelFunctions, task: ControlTask, X: Array, U: Array, shared: Array | None = None
+) -> str | None:
     """The first of f, g, the costs and their derivatives that is not finite at a row of (X, U).
+
+    Args:
+        fns: The model's functions.
+        task: The control task (its costs).
+        X: States, one per row.
+        U: Inputs, one per row.
+        shared: Values of the model's trailing ``shared_parameters`` entries of ``w`` (a
+            learnt correction's fit), which are not a disturbance: they are evaluated at
+            these values, the disturbance at 0.
 
     Returns:
         A sentence naming the function, the point and the value, or ``None`` when all are finite.
     """
     X, U = np.atleast_2d(X), np.atleast_2d(U)
+    W = np.zeros((fns.nw, X.shape[0]))
+    if shared is not None and len(shared):
+        W[fns.nw - len(shared) :] = np.asarray(shared, dtype=float)[:, None]
     for name, fn in _derivative_functions(fns, task):
-        values = np.asarray(fn.map(X.shape[0])(X.T, U.T, np.zeros((fns.nw, X.shape[0]))))
+        values = np.asarray(fn.map(X.shape[0])(X.T, U.T, W))
         bad = ~np.isfinite(values).all(axis=0)
         if bad.any():
             i = int(np.argmax(bad))

@@ -228,6 +228,11 @@ class KappaOptions:
         loop: How the closed loops run: ``"compiled"`` (converged SQP, one CasADi call
             per batch), ``"rti"`` (one SQP iteration per step: fastest, may bias J
             slightly) or ``"stepwise"`` (the MPC called from Python).
+        lost_cost_factor: A closed loop of any stage (kappa, the learnt correction's,
+            the plant check, the figures) whose cost passes this many times ``n_steps``
+            times the costliest recorded step is lost: stopped, costed at that bound and
+            counted in the report, so that a diverging loop cannot end the check
+            (:mod:`gym_litmus.control.lost`). Loops that stay near the data never reach it.
     """
 
     w_sampling: WSampling = "uniform"
@@ -237,6 +242,7 @@ class KappaOptions:
     max_batches: int = 50
     solver: SolverName = "compiled"
     loop: Loop = "compiled"
+    lost_cost_factor: float = 100.0
 
     def __post_init__(self) -> None:
         _choice("w_sampling", self.w_sampling, W_SAMPLINGS)
@@ -248,6 +254,7 @@ class KappaOptions:
             raise InvalidArgumentError(f"max_batches ({self.max_batches}) must be >= min_batches ({self.min_batches})")
         _choice("solver", self.solver, SOLVERS)
         _choice("loop", self.loop, LOOPS)
+        _number("lost_cost_factor", self.lost_cost_factor, 1.0, open_low=True)
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,7 @@ import gymnasium as gym
 import numpy as np
 
 from gym_litmus.control.jit import resolve_jit
+from gym_litmus.control.lost import NO_BOUND, episode_cost_bound
 from gym_litmus.data.checkpoint import Checkpoint, call_fingerprint
 from gym_litmus.data.collect import CollectionSummary, collect_trajectories, env_copies, mpc_threads
 from gym_litmus.data.recording import env_identity, model_fingerprint
@@ -113,6 +114,8 @@ class Run:
         cleanup: Closes what the run opened (the checkpoint's lock).
         store: The checkpoint, once :func:`open_checkpoint` opened one.
         timings: Wall seconds per stage, under the names the report prints.
+        cost_bound: The episode cost past which a closed loop is lost, set by
+            :func:`record` from the recorded steps (:mod:`gym_litmus.control.lost`).
     """
 
     env: gym.Env[Any, Any]
@@ -128,6 +131,7 @@ class Run:
     store: Checkpoint | None = None
     timings: dict[str, float] = field(default_factory=dict)
     started: float = field(default_factory=time.perf_counter)
+    cost_bound: float = NO_BOUND
 
     @classmethod
     def open(
@@ -198,6 +202,7 @@ class Run:
                 loop=ko.loop,
                 executor=pool,
                 progress=eo.progress,
+                cost_bound=self.cost_bound,
                 **extra,
             )
 
@@ -305,6 +310,7 @@ def record(run: Run) -> Recorded:
             f"the {len(trajectories)} episodes hold {len(data)} transitions (episodes ended early); the learnability "
             f"test needs at least {need} (2 (rdc_features + 1)); raise n_trajectories"
         )
+    run.cost_bound = episode_cost_bound(run.task, data.x, data.u, run.settings.kappa.lost_cost_factor)
     return Recorded(trajectories, CollectionSummary.of(trajectories), data)
 
 
@@ -419,6 +425,7 @@ def realisable(run: Run, recorded: Recorded, kappa: KnowledgeAdvantage) -> Reali
                 executor=pool,
                 n_chunks=executor_workers(pool),
                 jit=run.jit,
+                cost_bound=run.cost_bound,
             )
     plant = None
     if ro.plant_check:
@@ -441,6 +448,7 @@ def realisable(run: Run, recorded: Recorded, kappa: KnowledgeAdvantage) -> Reali
                 true_model=run.true_model,
                 envs=envs,
                 threads=mpc_threads(),
+                cost_bound=run.cost_bound,
             )
     return Realised(correction, learnable, irreducible, plant)
 
@@ -464,6 +472,10 @@ def sanity(
         n_terminated=0 if plant is None else plant.n_terminated,
         lag1=() if correction is None else correction.lag1,
         measurement_noise=() if correction is None else correction.measurement_noise,
+        n_lost_nominal=kappa.n_lost_nominal,
+        n_scenarios=kappa.n_scenarios,
+        cost_bound=kappa.cost_bound,
+        lost_cost_factor=run.settings.kappa.lost_cost_factor,
     )
 
 
@@ -490,6 +502,7 @@ def figures(
             sample_seed=run.seeds["figures"],
             solver=run.settings.kappa.solver,
             jit=run.jit,
+            cost_bound=run.cost_bound,
         )
 
 

@@ -26,6 +26,7 @@ from typing import Literal
 import numpy as np
 
 from gym_litmus.control.closed_loop import ClosedLoopRunner, sample_scenario
+from gym_litmus.control.lost import NO_BOUND
 from gym_litmus.control.mpc import MPC, SolverName
 from gym_litmus.data.trajectory import Transitions, output_residuals, state_residuals
 from gym_litmus.errors import DimensionMismatchError, LitmusError
@@ -238,6 +239,7 @@ def _replay(
     runner: ClosedLoopRunner,
     solver: SolverName,
     n_traces: int,
+    cost_bound: float,
 ) -> tuple[list[ClosedLoopTrace], str]:
     """The closed loops of kappa's first scenarios, and why some are missing (empty if none)."""
     traces: list[ClosedLoopTrace] = []
@@ -253,7 +255,7 @@ def _replay(
             if learnt is not None and i < N_LEARNT_TRACES:
                 runs.append(("learnt", False, learnt))
             for name, oracle, mpc in runs:
-                X, U, J = runner.trajectory(x0, w, oracle, mpc)
+                X, U, J = runner.trajectory(x0, w, oracle, mpc, cost_bound)
                 traces.append(ClosedLoopTrace(i, name, _rows(X), _rows(U), J))
     except LitmusError as exc:  # a figure must not cost the report: say what is missing and why
         return traces, f"the replay of the closed loops stopped: {exc}"
@@ -276,6 +278,7 @@ def build_figure_data(
     jit: bool = False,
     max_points: int = MAX_POINTS,
     n_traces: int = N_TRACES,
+    cost_bound: float = NO_BOUND,
 ) -> FigureData:
     """The :class:`FigureData` of a finished check (see the module docstring).
 
@@ -294,6 +297,8 @@ def build_figure_data(
         jit: Whether the MPC's QP data runs as compiled C (the check's).
         max_points: Most transitions sampled.
         n_traces: kappa scenarios to replay.
+        cost_bound: A replayed loop whose cost passes it is lost: its trace ends there
+            (:mod:`gym_litmus.control.lost`).
 
     Returns:
         The figure data. A replay that fails (a solver or non-finite error) does not
@@ -326,7 +331,7 @@ def build_figure_data(
         w=_rows(w[rows]),
         r=_rows(r[rows]),
     )
-    traces, note = _replay(model, task, draws, knowledge, correction, kappa_seed, runner, solver, n_traces)
+    traces, note = _replay(model, task, draws, knowledge, correction, kappa_seed, runner, solver, n_traces, cost_bound)
     x_lb, x_ub = task.array("x_lb"), task.array("x_ub")
     w_names, w_units = _disturbance_names(fns.disturbance_matrix, w.shape[1], names)
     return FigureData(

@@ -20,8 +20,9 @@ JSON format (:data:`SCHEMA_VERSION` ``"gym_litmus.report/2"``; ``/1`` files stil
     dataclasses' type hints (see :meth:`Findings.from_dict`), raising
     :class:`~gym_litmus.errors.ReportFormatError` with the path of the offending field.
     Every field must be present, except those added to ``/2`` later (:data:`ADDED_LATER`:
-    ``KnowledgeAdvantage.decided``, ``SolverStats.n_c_episodes`` and ``n_vm_episodes``),
-    which reports written before them lack; they load with their defaults.
+    ``KnowledgeAdvantage.decided``, ``SolverStats.n_c_episodes`` and ``n_vm_episodes``, the
+    lost-loop counts and bounds), which reports written before them lack; they load with
+    their defaults.
 """
 
 from __future__ import annotations
@@ -253,7 +254,26 @@ def _load(tp: Any, value: Any, path: str, infinite_ok: bool = False) -> Any:
 #: Fields added after schema /2 was first written, with defaults that say what older
 #: reports meant: a report without them loads with the default.
 ADDED_LATER = frozenset(
-    {(KnowledgeAdvantage, "decided"), (SolverStats, "n_c_episodes"), (SolverStats, "n_vm_episodes")}
+    {
+        (KnowledgeAdvantage, "decided"),
+        (SolverStats, "n_c_episodes"),
+        (SolverStats, "n_vm_episodes"),
+        # lost loops (gym_litmus.control.lost): older reports ran without a bound
+        (KnowledgeAdvantage, "cost_bound"),
+        (KnowledgeAdvantage, "n_lost_nominal"),
+        (KnowledgeAdvantage, "n_lost_oracle"),
+        (LearnableGain, "cost_bound"),
+        (LearnableGain, "n_lost_nominal"),
+        (LearnableGain, "n_lost_learnt"),
+        (PlantGain, "cost_bound"),
+        (PlantGain, "n_lost_nominal"),
+        (PlantGain, "n_lost_learnt"),
+        (Sanity, "loops_distrusted"),
+        # the correction's taper and hinges (gym_litmus.fit.correction): older fits had neither
+        (ResidualFit, "z_low"),
+        (ResidualFit, "z_high"),
+        (ResidualFit, "knots"),
+    }
 )
 
 
@@ -333,11 +353,17 @@ def _check_lengths(report: Findings) -> None:
     if report.correction is not None:
         fit = report.correction
         nz = fit.nx + fit.nu
-        # the features of correction._features: 1, z, the products z_i z_j (i <= j), one bump per centre
-        n_features = 1 + nz + nz * (nz + 1) // 2 + len(fit.centres)
+        # the features of correction._features: 1, z, the products z_i z_j (i <= j), one bump per
+        # centre, one hinge per knot of each input
+        n_knots = len(fit.knots[0]) if fit.knots else 0
+        n_features = 1 + nz + nz * (nz + 1) // 2 + len(fit.centres) + nz * n_knots
         need += [
             ("correction.z_mean", len(fit.z_mean), (nz,)),
             ("correction.z_scale", len(fit.z_scale), (nz,)),
+            ("correction.z_low", len(fit.z_low), (0, nz)),
+            ("correction.z_high", len(fit.z_high), (len(fit.z_low),)),
+            ("correction.knots", len(fit.knots), (0, nz)),
+            *((f"correction.knots[{i}]", len(k), (n_knots,)) for i, k in enumerate(fit.knots)),
             *((f"correction.centres[{i}]", len(c), (nz,)) for i, c in enumerate(fit.centres)),
             ("correction.coef", len(fit.coef), (n_features,)),
             *((f"correction.coef[{i}]", len(row), (fit.nx,)) for i, row in enumerate(fit.coef)),
@@ -607,6 +633,11 @@ class Findings:
         the future would pay, but what is left after learning cannot be learnt. Otherwise
         ``"model-based-sufficient"``.
 
+        Where the kappa loops do not represent the plant (:attr:`loops_distrusted`), the
+        verdict follows the gain measured on the plant alone: ``"rl-recommended"`` when it
+        reaches the threshold, else ``"model-based-sufficient"`` (kappa_irreducible comes
+        from the same distrusted loops, so it cannot make ``"rl-unlikely-to-help"``).
+
         With a calibration (``check(..., calibrate=True)``) the test on the calibrated
         model decides; when it says ``"model-based-sufficient"`` and the model as given
         did not, the verdict is ``"model-based-sufficient-after-calibration"``: fit the
@@ -628,9 +659,29 @@ class Findings:
             return self.paper_verdict
         if realisable >= self.kappa_threshold:
             return "rl-recommended"
+        if self.loops_distrusted:
+            return "model-based-sufficient"
         if self.irreducible.kappa >= self.kappa_threshold:
             return "rl-unlikely-to-help"
         return "model-based-sufficient"
+
+    @property
+    def loops_distrusted(self) -> bool:
+        """The kappa loops do not represent the plant, and the plant check ran: the verdict follows the plant.
+
+        See :attr:`gym_litmus.measure.sanity.Sanity.loops_distrusted`.
+        """
+        return self.plant is not None and self.sanity is not None and self.sanity.loops_distrusted
+
+    @property
+    def learnt_lost(self) -> str:
+        """Where the learnt correction lost the system (its loops passed the cost bound), in words; "" if nowhere."""
+        parts = []
+        if self.learnable is not None and self.learnable.n_lost_learnt > self.learnable.n_lost_nominal:
+            parts.append(f"{self.learnable.n_lost_learnt} of {self.learnable.n_scenarios} loops on the model")
+        if self.plant is not None and self.plant.n_lost_learnt > self.plant.n_lost_nominal:
+            parts.append(f"{self.plant.n_lost_learnt} of {self.plant.n_episodes} episodes on the real env")
+        return " and ".join(parts)
 
     @property
     def explanation(self) -> str:
@@ -656,10 +707,26 @@ class Findings:
                 "kappa); the verdict is the paper's."
             )
         where = "on the real env" if self.plant is not None else "on the model"
-        learnt = f"a correction learnt from the recorded data cuts the cost by {_pct(self.realisable_gain)} {where}" + (
+        gain = self.realisable_gain
+        change = f"cuts the cost by {_pct(gain)}" if gain >= 0 else f"raises the cost by {_pct(-gain)}"
+        learnt = f"a correction learnt from the recorded data {change} {where}" + (
             f" (95 % CI {_pct(self.plant.ci_low)} to {_pct(self.plant.ci_high)})" if self.plant is not None else ""
         )
         paper = f"the paper's kappa, which prices perfect knowledge of i.i.d. draws from W, is {_pct(self.kappa)}"
+        lost = self.learnt_lost
+        if lost:
+            learnt += (
+                f"; the learnt correction lost the system in {lost} (their cost passed the bound of a loop gone "
+                "where the data never were), so it realises no gain there"
+            )
+        if self.loops_distrusted:
+            ratio = self.sanity.loops_ratio if self.sanity is not None else None
+            off = f" (their nominal MPC costs {ratio:.3g}x what it costs on the real env)" if ratio is not None else ""
+            return (
+                f"The verdict follows what was measured on the real env: {learnt}. The kappa loops do not represent "
+                f"this plant{off}, so the paper's kappa ({_pct(self.kappa)}) and kappa_irreducible are not "
+                "meaningful here."
+            )
         if self.paper_verdict != self.verdict:
             return (
                 f"The verdict follows what learning can realise: {learnt}, while {paper}; believe the measured "

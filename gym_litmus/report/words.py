@@ -108,12 +108,19 @@ def opening(report: LitmusReport) -> str:
             "Nothing in the model's error could be learnt from the state and input"
             if nothing
             else f"A correction learnt from the recorded data cuts the cost by {pct(gain)} {where}{ci}"
+            if gain >= 0
+            else f"A correction learnt from the recorded data raises the cost by {pct(-gain)} {where}{ci}"
         )
+        lost = report.learnt_lost
+        if lost and not nothing:
+            learnt += f", because it loses the system in {lost} (their cost passed the bound of a runaway loop)"
         if verdict == "rl-recommended":
             body = (
                 f"{learnt}: above the {threshold} threshold, so learning from state and input data pays here "
                 "(an RL agent, or an MPC with a learnt model)."
             )
+        elif report.loops_distrusted:
+            body = f"{learnt}: below the {threshold} threshold, not enough to justify training RL."
         elif verdict == "rl-unlikely-to-help":
             body = (
                 f"{learnt}; an MPC that knew the future of what is left would cut the cost by {pct(irr)}, above the "
@@ -126,7 +133,12 @@ def opening(report: LitmusReport) -> str:
                 f"cost by only {pct(irr)}: below the {threshold} threshold, not enough to justify training RL."
             )
     out = f"{head} {body}"
-    if not k.converged:
+    if report.loops_distrusted:
+        out += (
+            f" The paper's kappa ({pct(k.kappa)}) is not meaningful here: its simulated loops do not represent this "
+            "plant (see the warnings), so the verdict rests on the gain measured on the real env."
+        )
+    if not k.converged and not report.loops_distrusted:
         out += (
             f" Provisional: kappa had not settled after {k.n_scenarios} scenarios (the batch limit was reached), "
             "so rerun with more batches before acting on it."

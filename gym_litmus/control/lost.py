@@ -1,0 +1,126 @@
+"""When a closed loop counts as lost, and what it then costs.
+
+A closed loop can leave the region its controller's model describes: a learnt
+correction extrapolated outside the data, an oracle that plans with a disturbance the
+model cannot absorb, a plant that diverges. Left alone it ends in an overflow, and a
+check that has worked for minutes ends in a traceback. Every stage therefore runs its
+loops under one bound on the episode cost:
+
+- a loop is **lost** when its running cost passes the bound, its state stops being
+  finite (an overflow: a cost that is not a number passes every bound), or its MPC finds
+  no plan at all from where the loop has gone (a first solve that every solver failed,
+  with no earlier plan to fall back on: :class:`~gym_litmus.errors.SolverError`);
+- a lost loop is stopped there, and its cost is the bound. Stage costs are ``>= 0``, so
+  a loop whose whole cost passes the bound passes it at some step, whichever way it ran
+  (compiled C, CasADi's virtual machine or stepwise): the cost is the same;
+- every stage counts its lost loops, per controller, and the report says how many.
+
+The bound is :func:`episode_cost_bound`: ``factor`` times ``n_steps`` times the highest
+stage cost of any recorded step. A controller that costs on average ``factor`` times
+the worst step the data hold, at every step, is somewhere the data never went; the
+default factor (100, ``KappaOptions.lost_cost_factor``) leaves every closed loop that
+stays near the data untouched.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from gym_litmus.errors import InvalidArgumentError, SolverError
+from gym_litmus.model.approx import ControlTask
+from gym_litmus.type_aliases import Array
+
+__all__ = ["NO_BOUND", "episode_cost_bound", "cap_costs", "RunningCost"]
+
+#: No bound: a non-finite loop raises as before (for direct calls of the loops).
+NO_BOUND = math.inf
+
+
+def episode_cost_bound(task: ControlTask, X: Array, U: Array, factor: float) -> float:
+    """``factor * n_steps * max_k l(x_k, u_k)`` over the recorded steps ``X``, ``U``.
+
+    Args:
+        task: The control task (its stage cost and episode length).
+        X: Recorded states, ``(n, nx)``.
+        U: The inputs applied at them, ``(n, nu)``.
+        factor: The multiple of the worst recorded step a loop may cost per step.
+
+    Returns:
+        The bound; where every recorded step costs 0 (or none was recorded), ``factor *
+        n_steps`` in the cost's own units, so that a loop is still bounded.
+
+    Raises:
+        InvalidArgumentError: ``factor`` is not a finite number > 1.
+    """
+    if not (isinstance(factor, (int, float)) and math.isfinite(factor) and factor > 1):
+        raise InvalidArgumentError(f"factor must be a finite number > 1, got {factor!r}")
+    X, U = np.asarray(X, dtype=float), np.asarray(U, dtype=float)
+    worst = 0.0
+    if len(X):
+        costs = np.asarray(task.stage_cost_function(X.shape[1], U.shape[1]).map(len(X))(X.T, U.T)).ravel()
+        finite = costs[np.isfinite(costs)]
+        worst = float(finite.max()) if len(finite) else 0.0
+    return float(factor) * task.n_steps * (worst if worst > 0 else 1.0)
+
+
+def cap_costs(J: Array, bound: float) -> tuple[Array, Array]:
+    """Episode costs ``J`` with the lost ones set to ``bound``, and which were lost.
+
+    A cost that is not finite, or passes ``bound``, is lost; with ``bound = inf`` only
+    non-finite ones are, and they stay non-finite (the caller raises).
+    """
+    J = np.asarray(J, dtype=float)
+    lost = ~np.isfinite(J) | (J > bound)
+    return np.where(lost & math.isfinite(bound), bound, J), lost
+
+
+class RunningCost:
+    """The cost of one stepwise closed loop so far, and whether it is lost.
+
+    Args:
+        stage_cost: ``l(x, u)`` as a callable on one state and input (a CasADi function).
+        bound: The episode's bound (:func:`episode_cost_bound`); ``inf`` for none.
+    """
+
+    def __init__(self, stage_cost, bound: float) -> None:  # noqa: ANN001 - a CasADi function
+        self._l, self.bound = stage_cost, float(bound)
+        self.total, self.lost = 0.0, False
+
+    @property
+    def bounded(self) -> bool:
+        """Whether there is a bound (without one, a diverging loop raises)."""
+        return math.isfinite(self.bound)
+
+    def solve(self, solve: Callable[[], Array]) -> Array | None:
+        """``solve()``, or None, marking the loop lost, where the MPC found no plan (:class:`SolverError`).
+
+        Without a bound the error propagates.
+        """
+        try:
+            return solve()
+        except SolverError:
+            if not self.bounded:
+                raise
+            self.lost = True
+            return None
+
+    def state_lost(self, x: Array) -> bool:
+        """Whether the state ``x`` has stopped being finite (an overflow); marks the loop lost."""
+        if math.isfinite(self.bound) and not np.isfinite(x).all():
+            self.lost = True
+        return self.lost
+
+    def add(self, x: Array, u: Array) -> bool:
+        """Add the step ``(x, u)``; True once the running cost passes the bound (the loop is lost)."""
+        if math.isfinite(self.bound):
+            c = float(self._l(x, u))
+            self.total += c if math.isfinite(c) else math.inf
+            self.lost = self.lost or not self.total <= self.bound
+        return self.lost
+
+    def capped(self, J: float) -> float:
+        """The episode's cost: ``bound`` when lost, else ``J``."""
+        return self.bound if self.lost else J
