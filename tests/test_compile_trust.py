@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import signal
 import subprocess
@@ -189,25 +190,31 @@ def test_auto_jit_runs_on_the_virtual_machine_when_the_cache_cannot_load(cache, 
 
 # --- a compile does not outlive its process ---
 
-#: Starts a compile that takes a minute in the background, says "started" once the compiler
-#: runs, then sleeps in the main thread (as a check waits on the VM).
-_SLOW = f"""
+#: Submits two compiles that take a minute each, to run in the background one after the other.
+_TWO_SLOW_COMPILES = f"""
 import sys, time, types
 sys.modules["gym_litmus"] = types.ModuleType("gym_litmus")
 sys.modules["gym_litmus"].__path__ = [{_PACKAGE}]
 import casadi as ca
-from gym_litmus.control.jit import compile_in_background
+from gym_litmus.control import jit
 x = ca.SX.sym("x", 20)
 y = x
 for i in range(600):
     y = ca.sin(y * 1.0001 + i) * y[::-1] + ca.cos(y)
-first = compile_in_background(ca.Function("slow_first", [x], [y]))
-queued = compile_in_background(ca.Function("slow_second", [x], [y + 1]))
+first = jit.compile_in_background(ca.Function("slow_first", [x], [y]))
+queued = jit.compile_in_background(ca.Function("slow_second", [x], [y + 1]))
+"""
+
+#: The compiles, "started" once submitted, then a sleep in the main thread (as a check waits on the VM).
+_SLOW = (
+    _TWO_SLOW_COMPILES
+    + """
 print("started", flush=True)
 from gym_litmus.runtime.workers import sigterm_as_interrupt
 with sigterm_as_interrupt():  # as check() runs: SIGTERM ends it as Ctrl-C does, then the interpreter exits
     time.sleep(600)
 """
+)
 
 
 def _compilers_in(cache: Path) -> list[int]:
@@ -249,3 +256,37 @@ def test_a_stopped_process_leaves_no_compiler_running(cache, sig):
         proc.kill()
         proc.wait()
     assert not list(cache.glob("*.so"))  # neither the running nor the queued compile finished
+
+
+#: The compiles, then a normal end once the compiler runs: a short script whose compiles
+#: it no longer needs.
+_SHORT_SCRIPT = (
+    _TWO_SLOW_COMPILES
+    + """
+while not jit._RUNNING:  # the supervisor has started the compiler
+    time.sleep(0.02)
+print("compiling", flush=True)
+"""
+)
+
+
+@pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="needs /proc")
+def test_a_normal_exit_kills_the_compiler_and_the_next_run_compiles_again(cache, monkeypatch):
+    monkeypatch.delenv("GYM_LITMUS_EXIT_COMPILE_WAIT")  # the default, as a user's script has it
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _SHORT_SCRIPT], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        assert proc.stdout.readline().strip() == "compiling"
+        _, err = proc.communicate(timeout=60)  # a guard against a hang: the compile alone takes longer
+        assert proc.returncode == 0, err
+        assert "finishing" not in err and "exited without waiting for 2 unfinished C compiles" in err
+        assert _wait_for(lambda: not _compilers_in(cache), 5), f"left running: {_compilers_in(cache)}"
+    finally:
+        proc.kill()
+        proc.wait()
+    assert not list(cache.glob("*.so")) and not list(cache.glob("*.json"))  # nothing half-written in place
+    # the next run compiles again in the same cache; the killed compile's build folder is swept
+    assert _child("after_exit", {"GYM_LITMUS_CACHE": str(cache)})["value"] == pytest.approx(math.sin(2.0) * 2.0)
+    assert [p.name.split("_")[0] for p in cache.glob("*.so")] == ["after"]
+    assert not [p for p in cache.iterdir() if p.name.startswith("build-")]

@@ -6,8 +6,8 @@
 - C code filed under a key of its graph is found without building the graph, and only
   code that passes the cache's trust rules is loaded.
 - kappa_irreducible stops once its side of the threshold is decided, and says so.
-- ``import gym_litmus`` loads no solver; a normal exit finishes the compiles a later run
-  needs.
+- ``import gym_litmus`` loads no solver; a normal exit stops unfinished compiles (it
+  finishes them for a later run only when ``GYM_LITMUS_EXIT_COMPILE_WAIT`` asks).
 """
 
 from __future__ import annotations
@@ -189,11 +189,10 @@ def test_importing_the_package_loads_no_solver_and_every_name_is_there():
     assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr
 
 
-@pytest.mark.parametrize("wait", ["60", "0"])
-def test_a_normal_exit_finishes_the_compiles_a_later_run_needs(tmp_path, wait):
+@pytest.mark.parametrize("wait", ["60", "0", None], ids=["wait 60", "wait 0", "default"])
+def test_a_normal_exit_waits_for_unfinished_compiles_only_when_asked(tmp_path, wait):
     cache = tmp_path / "cache"
-    done = _run(
-        """
+    code = """
         import casadi as ca
         from gym_litmus.control.jit import compile_in_background
         x = ca.SX.sym("x", 40)
@@ -201,16 +200,36 @@ def test_a_normal_exit_finishes_the_compiles_a_later_run_needs(tmp_path, wait):
         for _ in range(60):  # big enough that the compile outlives this script
             y = ca.sin(y) * ca.cos(y) + ca.sqrt(ca.fabs(y) + 1)
         compile_in_background(ca.Function("exit_probe", [x], [y]))
-        """,
-        GYM_LITMUS_CACHE=str(cache),
-        GYM_LITMUS_EXIT_COMPILE_WAIT=wait,
+        """
+    env = {k: v for k, v in os.environ.items() if k != jit.EXIT_WAIT_VARIABLE}
+    if wait is not None:
+        env[jit.EXIT_WAIT_VARIABLE] = wait
+    done = subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(code)],
+        capture_output=True,
+        text=True,
+        env={**env, "GYM_LITMUS_CACHE": str(cache)},
+        timeout=300,
     )
     assert done.returncode == 0, done.stderr
     libraries = list(cache.glob("exit_probe_*.so"))
-    if wait == "0":
-        assert libraries == []  # stopped at exit, as before
-    else:
-        assert len(libraries) == 1 and "finishing 1 C compile" in done.stderr
+    if wait == "60":  # the opt-in: the next run finds the C code
+        assert len(libraries) == 1 and "finishing 1 C compile for the next run" in done.stderr
+    else:  # stopped at exit, and said so with the opt-in
+        assert libraries == [] and "finishing" not in done.stderr
+        assert "exited without waiting for 1 unfinished C compile" in done.stderr
+        assert f"{jit.EXIT_WAIT_VARIABLE}=60" in done.stderr
+
+
+def test_wait_at_exit_takes_seconds_only(monkeypatch):
+    monkeypatch.setattr(jit, "_EXIT_DEFAULT", [jit.DEFAULT_EXIT_WAIT])
+    for bad in (-1.0, float("nan"), float("inf"), True, "60"):
+        with pytest.raises(gym_litmus.InvalidArgumentError, match="seconds must be a finite number >= 0"):
+            jit.wait_at_exit(bad)
+    assert jit._EXIT_DEFAULT == [0.0]
+    jit.wait_at_exit(5)
+    monkeypatch.setenv(jit.EXIT_WAIT_VARIABLE, "soon")
+    assert jit._exit_wait() == 5.0  # a bad variable: said on stderr, and the default waited
 
 
 def test_the_plant_check_in_lockstep_gives_the_sequential_costs():
@@ -252,7 +271,7 @@ def test_a_learnt_correction_compiles_after_its_first_check(double_integrator, f
     x0s, ws = _scenarios(task, 2)
     J_vm = first.run(x0s, ws, oracle=False)[0]
     assert not first.last_in_c and not list(cache.glob("closed_loop_episode_*.so"))  # nothing compiled meanwhile
-    assert jit.start_later_compiles() == 1  # what the next check, or a normal exit, starts
+    assert jit.start_later_compiles() == 1  # what the next check, or an exit that waits, starts
     wait(jit._compiles().unfinished())
     later = CompiledClosedLoop(twin, task, plant=twin, jit=True)
     assert later.compiled_ready and not later.graph_built

@@ -32,9 +32,15 @@ removed by the next compile.
 
 **Stopping.** The compiler runs under a small supervisor process that dies with this
 one (``PR_SET_PDEATHSIG`` on Linux) and then kills the compiler's whole process group,
-so a SIGKILL leaves no ``cc``/``cc1`` behind; at interpreter exit (after Ctrl-C or
-SIGTERM) queued compiles are cancelled and the running one is killed, without waiting
-for it.
+so a SIGKILL leaves no ``cc``/``cc1`` behind. At interpreter exit, a normal one included,
+queued compiles are cancelled and the running one is killed, without waiting for it: a
+script does not wait for C code it will not run. A killed compile leaves nothing that
+loads (the library is written in its build folder and moved into place whole, with its
+record after it), and the next run that needs the code compiles it again; one line on
+stderr says how many were left. ``GYM_LITMUS_EXIT_COMPILE_WAIT=<seconds>`` (or
+:func:`wait_at_exit`, which the ``gym-litmus`` command calls) opts in to an exit that
+waits (at most that long, announced) for them and for the put-off ones
+(:func:`compile_later`), so that the next run finds their C code.
 
 Whether code was compiled is the caller's choice (``jit=True/False``) or, with
 ``jit=None``, whether a C compiler is on the ``PATH`` and a small probe function compiles
@@ -74,6 +80,7 @@ import casadi as ca
 from gym_litmus.errors import CompilationError, InvalidArgumentError, LitmusWarning
 from gym_litmus.model.approx import SYMBOLIC_LOCK
 from gym_litmus.runtime.progress import announce
+from gym_litmus.runtime.wording import counted
 
 __all__ = [
     "cached_library",
@@ -87,6 +94,7 @@ __all__ = [
     "compiler",
     "resolve_jit",
     "stop_compiles",
+    "wait_at_exit",
 ]
 
 _log = logging.getLogger(__name__)
@@ -250,8 +258,9 @@ def compile_later(name: str, key: str, build: Callable[[], ca.Function]) -> None
     check's few seconds on the virtual machine, against 10-20 s of compiling on a core the
     check needs): compiling it while the check runs would slow the check, not speed it.
     The compiles start at :func:`start_later_compiles`, which :func:`~gym_litmus.check` calls
-    when it starts (a notebook's next check) and a normal exit calls before its wait, so
-    that the next run finds the C code. ``build`` is called then, not now.
+    when it starts (a notebook's next check, the CLI's next scenario) and an exit that waits
+    (``GYM_LITMUS_EXIT_COMPILE_WAIT``) calls before its wait, so that the next run finds the
+    C code; an exit that does not wait drops them. ``build`` is called then, not now.
     """
     with _LATER_LOCK:
         if _LATER_PID[0] != os.getpid():  # a forked worker: the parent's list is not its own
@@ -289,17 +298,23 @@ def cancel_queued_compiles() -> None:
         compiles._cancel_queued()
 
 
-def stop_compiles() -> None:
+def stop_compiles() -> int:
     """Cancel this process's queued compiles and kill the running one (called at exit).
 
     Their futures raise :class:`concurrent.futures.CancelledError` or
     :class:`~gym_litmus.errors.CompilationError`; later compiles start a new queue.
+
+    Returns:
+        How many compiles were stopped before they finished (queued or running).
     """
     global _COMPILES
     with _COMPILES_LOCK:
         compiles, _COMPILES = _COMPILES, None
-    if compiles is not None and compiles.pid == os.getpid():
-        compiles.stop()
+    if compiles is None or compiles.pid != os.getpid():
+        return 0
+    unfinished = len(compiles.unfinished())
+    compiles.stop()
+    return unfinished
 
 
 class _Job:
@@ -429,6 +444,8 @@ _COMPILES_LOCK = threading.Lock()
 #: The compiler supervisors running now (see :func:`_run_compiler`).
 _RUNNING: set[subprocess.Popen[str]] = set()
 _RUNNING_LOCK = threading.Lock()
+#: Set at interpreter exit: no compiler starts after it (see :func:`_finish_then_stop`).
+_EXITING = threading.Event()
 
 
 def _compiles() -> _CompileQueue:
@@ -448,49 +465,82 @@ def _kill_running() -> None:
             proc.terminate()  # the supervisor kills the compiler's process group, then exits
 
 
-#: Seconds a normal exit waits for this process's unfinished compiles, so that the next
-#: run finds their C code in the cache (0: do not wait). A check shorter than its compiles
-#: would otherwise leave them unfinished at every exit and never run its C code.
+#: Seconds a normal exit waits for this process's unfinished and put-off compiles, so that
+#: the next run finds their C code in the cache (0, the default: do not wait). An opt-in
+#: for a short job run again and again: one shorter than its compiles stops them at every
+#: exit and never runs its C code (it runs on CasADi's virtual machine, same results).
 EXIT_WAIT_VARIABLE = "GYM_LITMUS_EXIT_COMPILE_WAIT"
-#: The wait's default, seconds.
-DEFAULT_EXIT_WAIT = 60.0
+#: The wait's default, seconds: none, so that a script does not wait for C code it will not run.
+DEFAULT_EXIT_WAIT = 0.0
+#: The wait the exit's message suggests, seconds.
+SUGGESTED_EXIT_WAIT = 60
+#: This process's default wait, as :func:`wait_at_exit` set it (the ``gym-litmus`` command).
+_EXIT_DEFAULT = [DEFAULT_EXIT_WAIT]
+
+
+def wait_at_exit(seconds: float) -> None:
+    """Make a normal exit of this process wait up to ``seconds`` for its compiles, unless the variable says otherwise.
+
+    For a job that is run again and again and whose next run should find its C code
+    (the ``gym-litmus`` command's main job); ``GYM_LITMUS_EXIT_COMPILE_WAIT`` still wins.
+    Worker processes keep the default (no wait).
+
+    Raises:
+        InvalidArgumentError: ``seconds`` is not a finite number >= 0.
+    """
+    if (
+        isinstance(seconds, bool)
+        or not isinstance(seconds, (int, float))
+        or not (math.isfinite(seconds) and seconds >= 0)
+    ):
+        raise InvalidArgumentError(f"seconds must be a finite number >= 0, got {seconds!r}")
+    _EXIT_DEFAULT[0] = float(seconds)
 
 
 def _exit_wait() -> float:
+    default = _EXIT_DEFAULT[0]
     raw = os.environ.get(EXIT_WAIT_VARIABLE, "")
     try:
-        value = float(raw) if raw.strip() else DEFAULT_EXIT_WAIT
+        value = float(raw) if raw.strip() else default
     except ValueError:
         value = math.nan
     if not (math.isfinite(value) and value >= 0):  # at exit an error would help no one: say it, wait the default
         print(
-            f"gym_litmus: {EXIT_WAIT_VARIABLE}={raw!r} is not a number of seconds >= 0; waiting the default "
-            f"{DEFAULT_EXIT_WAIT:.0f} s",
+            f"gym_litmus: {EXIT_WAIT_VARIABLE}={raw!r} is not a number of seconds >= 0; using the default "
+            f"({default:g} s)",
             file=sys.stderr,
         )
-        return DEFAULT_EXIT_WAIT
+        return default
     return value
 
 
 def _finish_then_stop() -> None:
-    """At exit: let unfinished compiles end (at most :func:`_exit_wait` seconds, announced), then stop the rest.
+    """At exit: stop this process's compiles, after waiting for them where :func:`_exit_wait` asks.
 
-    An exit on an uncaught exception (Ctrl-C included) does not wait, and Ctrl-C during
-    the wait ends it.
+    By default nothing waits: queued and put-off compiles are dropped, the running one is
+    killed, and one line on stderr says how many were left (from the main process only:
+    a pool worker's compiles end with its pool). With a wait, the put-off compiles start
+    and the exit waits at most that long, announced; an exit on an uncaught exception
+    (Ctrl-C included) does not wait, and Ctrl-C during the wait ends it.
     """
+    with _LATER_LOCK:
+        put_off = len(_LATER) if _LATER_PID[0] == os.getpid() else 0
+    wait, waited = 0.0, False
     try:
         wait = _exit_wait()
         if wait <= 0 or getattr(sys, "last_type", None):
             return
+        waited = True
         start_later_compiles()
+        put_off = 0
         compiles = _COMPILES
         if compiles is None or compiles.pid != os.getpid():
             return
         unfinished = compiles.unfinished()
         if unfinished:
             print(
-                f"gym_litmus: finishing {len(unfinished)} C compile(s) for the next run (at most {wait:.0f} s; "
-                f"Ctrl-C skips them, {EXIT_WAIT_VARIABLE}=0 turns this wait off)",
+                f"gym_litmus: finishing {counted(len(unfinished), 'C compile')} for the next run (at most "
+                f"{wait:.0f} s; Ctrl-C skips them, {EXIT_WAIT_VARIABLE}=0 turns this wait off)",
                 file=sys.stderr,
                 flush=True,
             )
@@ -498,7 +548,29 @@ def _finish_then_stop() -> None:
     except KeyboardInterrupt:
         pass
     finally:
-        stop_compiles()
+        with _RUNNING_LOCK:
+            _EXITING.set()  # no compiler starts after this: one would outlive the wait for it
+        left = stop_compiles() + put_off
+        if left and _main_process():
+            what = counted(left, "unfinished C compile")
+            if waited:
+                told = f"stopped {what} after the wait (a later run compiles again what it needs)"
+            elif wait > 0:
+                told = f"exited on an error without waiting for {what} (a later run compiles again what it needs)"
+            else:
+                told = (
+                    f"exited without waiting for {what} (a later run compiles again what it needs; "
+                    f"{EXIT_WAIT_VARIABLE}={SUGGESTED_EXIT_WAIT} makes an exit wait up to {SUGGESTED_EXIT_WAIT} s, "
+                    "so that the next run finds the C code)"
+                )
+            print(f"gym_litmus: {told}", file=sys.stderr, flush=True)
+
+
+def _main_process() -> bool:
+    """Whether this is not a worker process of ``multiprocessing`` (whose compiles end with its pool)."""
+    import multiprocessing
+
+    return multiprocessing.parent_process() is None
 
 
 atexit.register(_finish_then_stop)
@@ -527,7 +599,14 @@ if sys.platform.startswith("linux"):
         pass
 if os.getppid() != parent:
     stop()
-child = subprocess.Popen(sys.argv[2:], start_new_session=True)
+# SIGTERM waits until child is set: arriving inside Popen, it would leave the compiler running
+signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
+child = subprocess.Popen(
+    sys.argv[2:],
+    start_new_session=True,
+    preexec_fn=lambda: signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM}),
+)
+signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
 sys.exit(child.wait())
 """
 
@@ -541,8 +620,10 @@ def _run_compiler(argv: list[str]) -> subprocess.CompletedProcess[str]:
     if os.name != "posix":  # no process groups to kill: a plain child
         return subprocess.run(argv, capture_output=True, text=True)
     cmd = [sys.executable, "-I", "-S", "-c", _SUPERVISOR, str(os.getpid()), *argv]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    with _RUNNING_LOCK:
+    with _RUNNING_LOCK:  # started and listed at once: the exit's kill sees every supervisor that runs
+        if _EXITING.is_set():
+            raise CompilationError("the C compiler was not started (the interpreter is exiting)")
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         _RUNNING.add(proc)
     try:
         out, err = proc.communicate()
