@@ -37,6 +37,7 @@ from gym_litmus.errors import (
     SolverError,
     Terminated,
     TrainingAborted,
+    UnsupportedActionSpaceError,
 )
 
 if TYPE_CHECKING:  # the names below are imported on first use (PEP 562), so `import gym_litmus` stays light
@@ -125,6 +126,7 @@ __all__ = [
     "InvalidArgumentError",
     "InvalidModelError",
     "DimensionMismatchError",
+    "UnsupportedActionSpaceError",
     "NonFiniteDataError",
     "NegativeCostError",
     "NoDataError",

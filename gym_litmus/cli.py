@@ -22,11 +22,15 @@ and where it was raised). As with ``python -m``, the current folder is importabl
 ``--model idp:factory`` finds ``./idp.py``.
 During a run, an error of the package (:class:`~gym_litmus.errors.LitmusError`) prints
 ``error: <message>`` and exits 1; Ctrl-C prints ``interrupted`` and exits 130, SIGTERM ``terminated``, 143.
+A warning prints ``warning: <message>`` on stderr (not Python's ``file:line: Category: ...``
+with a line of gym_litmus's source), and ``--quick`` says once, first, that its result is
+no verdict.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import importlib
 import importlib.metadata
@@ -40,14 +44,15 @@ import sys
 import tempfile
 import time
 import traceback
-from collections.abc import Callable, Sequence
+import warnings
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 
 import gym_litmus
-from gym_litmus.errors import LitmusError, Terminated
+from gym_litmus.errors import LitmusError, Terminated, UnsupportedActionSpaceError
 from gym_litmus.pipeline.options import IDENTIFY_KINDS, SOLVERS, CheckOptions, ExecutionOptions, field_docs
 from gym_litmus.type_aliases import RESIDUALS, W_SAMPLINGS
 
@@ -65,7 +70,12 @@ QUICK_WORKERS = 1
 QUICK_KAPPA = {"batch_size": 4, "min_batches": 2, "max_batches": 2}
 QUICK_LABEL = "smoke test (--quick): tiny settings, not a verdict"
 
-#: Exit status after Ctrl-C: 128 + SIGINT, what a shell reports for a process it interrupted.
+#: Seconds the command's exit waits, at most and announced, for the C compiles its next run
+#: needs (``gym_litmus.control.jit.wait_at_exit``); not with ``--quick``, a smoke test whose
+#: 40-step episodes compile loops a real run does not use. ``GYM_LITMUS_EXIT_COMPILE_WAIT``
+#: overrides it.
+EXIT_COMPILE_WAIT = 60
+
 #: The columns of the summary table printed after the checks.
 SUMMARY_COLUMNS = (
     "scenario",
@@ -81,6 +91,7 @@ SUMMARY_COLUMNS = (
     "n_scenarios",
     "seconds",
 )
+#: Exit status after Ctrl-C: 128 + SIGINT, what a shell reports for a process it interrupted.
 EXIT_INTERRUPTED = 130
 EXIT_TERMINATED = 128 + 15  # SIGTERM, as a shell reports it
 
@@ -328,7 +339,8 @@ def _make_env(
         need_model: Whether the env must bring its model (``approx_model``): without ``--model``.
 
     Returns:
-        The env.
+        The env. One whose actions are not a ``Box`` is a usage error saying so, before
+        any ``--model`` is asked for or imported.
     """
     try:
         env = gym.make(env_id) if scenario is None else gym.make(env_id, scenario=scenario)
@@ -341,6 +353,13 @@ def _make_env(
         parser.error(f"argument {option}: cannot make {env_id} with scenario={scenario!r}: {e}")
     except Exception as e:  # the env's constructor (a plugin's code) failed in any other way
         parser.error(f"argument --env: cannot make {env_id} with scenario={scenario!r}: {_describe(e)}")
+    from gym_litmus.data.spaces import require_box_actions  # here: --help needs no CasADi
+
+    try:
+        require_box_actions(env)
+    except UnsupportedActionSpaceError as e:
+        env.close()
+        parser.error(f"argument --env: {env_id} cannot be tested: {e}")
     if need_model and getattr(env.unwrapped, "approx_model", None) is None:
         env.close()
         parser.error(
@@ -410,7 +429,34 @@ def _import_user_module(parser: argparse.ArgumentParser, option: str, module_nam
             parser.error(f"argument --env: {e} (ModuleNotFoundError), the module of {what}; {where}")
         parser.error(f"argument {option}: cannot import {module_name!r}: {e} (ModuleNotFoundError); {where}")
     except Exception as e:  # raises on import, a syntax error, ...
-        parser.error(f"argument {option}: cannot import {module_name!r}, the module of {what}: {_describe(e)}")
+        parser.error(
+            f"argument {option}: cannot import {module_name!r}, the module of {what}: {_describe(e)}; fix the "
+            f"module there (python -c 'import {module_name}' in this folder shows the whole traceback)"
+        )
+
+
+#: The most names :func:`_callables` lists.
+MAX_LISTED = 10
+
+
+def _callables(owner: Any, module_name: str) -> str:
+    """What ``owner`` (a module or class of ``module_name``) offers as a factory, in words for an error.
+
+    Its public callables defined in ``module_name`` itself (not imported into it), at
+    most :data:`MAX_LISTED`.
+    """
+    try:
+        found = sorted(
+            name
+            for name, value in vars(owner).items()
+            if not name.startswith("_") and callable(value) and getattr(value, "__module__", module_name) == module_name
+        )
+    except TypeError:  # an object without __dict__
+        found = []
+    if not found:
+        return "give the name of a function there that returns the model (MODULE:FACTORY)"
+    shown = ", ".join(found[:MAX_LISTED]) + (", ..." if len(found) > MAX_LISTED else "")
+    return f"pass one of the callables it defines: {shown}"
 
 
 #: What a ``--model`` factory may return besides the model.
@@ -438,7 +484,9 @@ def _load_model(parser: argparse.ArgumentParser, spec: str, env: gym.Env[Any, An
         try:
             target = getattr(target, part)
         except AttributeError:
-            parser.error(f"argument --model: {module_name!r} has no attribute {attr!r}")
+            parser.error(
+                f"argument --model: {module_name!r} has no attribute {attr!r}; {_callables(target, module_name)}"
+            )
         except Exception as e:  # a module __getattr__ or a class property that raises
             parser.error(f"argument --model: getting {attr!r} from {module_name!r} raised {_describe(e)}")
     if not callable(target):
@@ -453,7 +501,10 @@ def _load_model(parser: argparse.ArgumentParser, spec: str, env: gym.Env[Any, An
     try:
         made = target(env) if takes_env else target()
     except Exception as e:  # any failure of the user's factory is a usage error naming it, not a traceback
-        parser.error(f"argument --model: {spec} raised {_describe(e)}")
+        parser.error(
+            f"argument --model: {spec} raised {_describe(e)}; fix the factory there (calling it in Python shows "
+            "the whole traceback)"
+        )
     if isinstance(made, dict):
         unknown = sorted(set(made) - set(_FACTORY_KEYS))
         if unknown or "model" not in made:
@@ -537,6 +588,36 @@ def main(argv: list[str] | None = None) -> int:
     """
     parser = _parser()
     args = parser.parse_args(argv)
+    with _warnings_as_lines():
+        return _main(parser, args)
+
+
+@contextlib.contextmanager
+def _warnings_as_lines() -> Iterator[None]:
+    """Within the block, print each warning shown as one ``warning: <message>`` line on stderr.
+
+    Python's own format names a file and line of gym_litmus and repeats that source line,
+    which tells a user of the command nothing. Filters apply as before (a warning ignored
+    stays ignored); the previous ``warnings.showwarning`` is back after the block.
+    """
+
+    def show(
+        message: Warning | str,
+        category: type[Warning],
+        filename: str,
+        lineno: int,
+        file: Any = None,
+        line: str | None = None,
+    ) -> None:
+        print(f"warning: {message}", file=sys.stderr if file is None else file, flush=True)
+
+    with warnings.catch_warnings():
+        warnings.showwarning = show
+        yield
+
+
+def _main(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    """:func:`main` after the parse: make the envs, load the model, check the output folders, run."""
     try:
         settings = options_from_args(args)  # every option checked before any env is made
     except LitmusError as e:
@@ -630,10 +711,14 @@ def _run(
     """
     logging.basicConfig(format="  %(message)s")  # say so when the one-time C compile runs
     logging.getLogger("gym_litmus").setLevel(logging.INFO)
+    if not args.quick:  # the main job is run again: its next run should find its C code
+        from gym_litmus.control.jit import wait_at_exit
+
+        wait_at_exit(EXIT_COMPILE_WAIT)
     check_options, execution = settings
     options: dict[str, Any] = {"seed": args.seed, "options": check_options}
     if args.quick:
-        print(QUICK_LABEL, flush=True)
+        print(QUICK_LABEL, flush=True)  # once, first: every report and the table below are no verdict
     if own is not None:
         options.update({k: v for k, v in own.items() if k in ("task", "state_fn", "reset_fn")})
     json_ok = plot_ok = True
@@ -653,8 +738,6 @@ def _run(
         print(f"== {label}", flush=True)
         t0 = time.perf_counter()
         report = gym_litmus.check(env, model, **options)  # type: ignore[arg-type]
-        if args.quick:
-            print(QUICK_LABEL)  # before each report: what follows reads as a verdict, and is none
         print(report)
         print(f"  wall            {time.perf_counter() - t0:.1f}s\n", flush=True)
         frame = report.to_frame()
@@ -681,10 +764,10 @@ def _run(
     import pandas as pd  # here: --help and a usage error need no pandas
 
     table = pd.concat(rows, ignore_index=True)
-    if args.quick:
-        print(QUICK_LABEL)  # again above the table, the part of the output people read
+    # an env without scenarios has none to show: no column of None
+    columns = [c for c in SUMMARY_COLUMNS if c != "scenario" or any(s is not None for s in scenarios)]
     with pd.option_context("display.width", 160, "display.max_columns", 20, "display.precision", 4):
-        print(table[list(SUMMARY_COLUMNS)].to_string(index=False))
+        print(table[columns].to_string(index=False))
     if args.json is not None and json_ok:
         summary = json.dumps(table.to_dict(orient="records"), indent=2, default=str)
         json_ok = _write(args.json / "summary.json", summary)

@@ -10,6 +10,7 @@ from __future__ import annotations
 __all__ = [
     "LitmusError",
     "DimensionMismatchError",
+    "UnsupportedActionSpaceError",
     "NonFiniteDataError",
     "NegativeCostError",
     "NoDataError",
@@ -50,6 +51,16 @@ class InvalidModelError(LitmusError, TypeError):
 
 class DimensionMismatchError(LitmusError, ValueError):
     """Two objects disagree on a dimension (model versus env, state versus input, ...)."""
+
+
+class UnsupportedActionSpaceError(DimensionMismatchError):
+    """The env's action space is not a continuous ``Box`` (``Discrete``, ``MultiDiscrete``, ...).
+
+    The MPC optimises over a continuous input ``u``, so gym_litmus drives Box actions
+    only; the message says what to do instead. A :class:`DimensionMismatchError`, which
+    gym_litmus raised for such a space before this type existed, so code catching that
+    still catches it.
+    """
 
 
 class NonFiniteDataError(LitmusError, ValueError):

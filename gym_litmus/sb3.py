@@ -54,10 +54,10 @@ class LitmusCallback(BaseCallback):
         env_fn: Makes the env to test, instead of a copy of the training env.
         on_fail: ``"stop"`` (default) or ``"raise"``.
         verbose: SB3 verbosity; 1 prints the report when the test ran.
-        verify_report: Refuse a ``report`` whose env (id, keyword arguments, spaces) or
-            model (fingerprint of ``f`` and ``g``) differs from the ones trained, or that
-            carries neither (written before reports had them): a verdict is about one env
-            and one model. ``False`` trusts the report as it is.
+        verify_report: Refuse a ``report`` whose env (id, keyword arguments, observation
+            and action spaces) or model (fingerprint of ``f`` and ``g``) differs from the
+            ones trained, or that lacks either (written before reports had them): a
+            verdict is about one env and one model. ``False`` trusts the report as it is.
         seed: The check's root seed.
         options: What the check computes (:class:`~gym_litmus.pipeline.options.CheckOptions`).
         execution: How it runs (:class:`~gym_litmus.pipeline.options.ExecutionOptions`).
@@ -135,11 +135,16 @@ class LitmusCallback(BaseCallback):
         Raises:
             InvalidArgumentError: What differs, or that the report carries no identity.
         """
-        if report.env_identity is None and report.model_fingerprint is None:
+        missing = [
+            what
+            for what, value in (("env identity", report.env_identity), ("model fingerprint", report.model_fingerprint))
+            if value is None
+        ]
+        if missing:
             raise InvalidArgumentError(
-                "report= carries no env or model identity (written before gym_litmus recorded them), so the gate "
-                "cannot tell whether it is a report of this training; run the check again (drop report=) or pass "
-                "verify_report=False"
+                f"report= carries no {' and no '.join(missing)} (written before gym_litmus recorded them, or "
+                "removed), so the gate cannot tell whether it is a report of this training; run the check again "
+                "(drop report=) or pass verify_report=False"
             )
         problems = []
         if report.env_identity is not None:

@@ -5,6 +5,7 @@ the wrong coordinates, encoding-dependent verdicts, models that do not pickle, w
 dropped by the gate, envs that ignore initial states, outlier-set W, no pre-flight.
 """
 
+import json
 import warnings
 from concurrent.futures import ProcessPoolExecutor
 
@@ -283,6 +284,33 @@ def test_check_model_reports_a_good_model_quickly():
     assert "ModelCheck" in str(check)
 
 
+def test_check_model_speaks_of_the_models_own_state_names_and_counts_in_words():
+    import dataclasses
+
+    check = gym_litmus.check_model(cartpole("velocity-noise"), CartPoleModel())
+    assert check.state_names == ("x", "v", "theta", "omega")
+    line = next(line for line in str(check).splitlines() if "one-step RMS" in line)
+    assert line.split()[1:3] == ["RMS", "x"] and ", v " in line and ", omega " in line and "x0" not in line
+    assert line.endswith("over 20 real transitions")
+    one = str(dataclasses.replace(check, n_transitions=1))
+    assert "over 1 real transition\n" in one + "\n" and "1 real transitions" not in one
+    older = str(dataclasses.replace(check, state_names=()))  # a report written before the names were kept
+    assert "one-step RMS    x0 " in older and ", x3 " in older
+
+
+def test_a_report_without_the_model_checks_state_names_loads():
+    from _golden import GOLDEN
+
+    from gym_litmus.measure.preflight import ModelCheck
+    from gym_litmus.report import findings
+
+    written = json.loads((GOLDEN / "cartpole-velocity-noise.json").read_text())["model_check"]
+    written["seconds"] = 0.0  # a timing, left out of the golden files
+    written.pop("state_names", None)  # (the golden files hold it since it exists)
+    loaded = findings._load(ModelCheck, written, "model_check")
+    assert loaded.state_names == () and "one-step RMS    x0 " in str(loaded)
+
+
 def test_check_model_finds_dimension_errors():
     model = CartPoleModel()
     with pytest.raises(DimensionMismatchError, match="state_fn"):
@@ -290,7 +318,24 @@ def test_check_model_finds_dimension_errors():
     with pytest.raises(DimensionMismatchError, match="x0_lb"):
         gym_litmus.check_model(cartpole(), model, task=model.task.replace(x0_lb=(0.0,) * 3, x0_ub=(0.1,) * 3))
     with pytest.raises(DimensionMismatchError, match="action_space"):
-        gym_litmus.check_model(gym.make("CartPole-v1"), model)  # a Discrete action space
+        gym_litmus.check_model(gym.make("CartPole-v1"), model)  # a Discrete action space (see below)
+
+
+@pytest.mark.parametrize(
+    ("env_id", "advice"), [("CartPole-v1", "gym_litmus/CartPole-v0"), ("MountainCar-v0", "MountainCarContinuous-v0")]
+)
+def test_a_discrete_action_space_says_why_it_is_refused_and_what_to_do(env_id, advice):
+    model = CartPoleModel()
+    env = gym.make(env_id)
+    for attempt in (lambda: gym_litmus.check_model(env, model), lambda: gym_litmus.LitmusWrapper(env, model)):
+        with pytest.raises(gym_litmus.UnsupportedActionSpaceError) as info:
+            attempt()
+        text = str(info.value)
+        assert text.startswith(f"env.action_space is {env.action_space}: gym_litmus supports continuous (Box) inputs")
+        assert "optimises over a continuous input u" in text  # why
+        assert advice in text and "gymnasium.ActionWrapper" in text  # what to do
+    with pytest.raises(gym_litmus.UnsupportedActionSpaceError, match="continuous .Box. inputs only"):
+        gym_litmus.check(env, task=model.task)  # no model: refused before recording under random inputs
 
 
 def test_check_model_names_non_finite_model_and_cost():
@@ -384,7 +429,7 @@ def test_check_model_flags_a_model_on_which_the_input_has_no_effect():
         gym_litmus.lqr_terminal_cost(InputIgnored(), np.eye(4), np.eye(1))
     with pytest.warns(LitmusWarning) as record:
         gym_litmus.check_model(cartpole("none"), InputIgnored())
-    assert any("less than 3/4 of the change of x1" in str(r.message) for r in record)
+    assert any("less than 3/4 of the change of v right" in str(r.message) for r in record)  # the model's name of x1
 
 
 def test_a_disturbance_that_cannot_reach_every_state_fails_in_the_pre_flight():

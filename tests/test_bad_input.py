@@ -150,6 +150,50 @@ def test_the_gym_litmus_script_imports_from_the_current_folder_and_reports_a_rai
     assert "Traceback" not in result.stderr
 
 
+#: The worktree these tests run, first on the path of a child process: the ``gym-litmus``
+#: script imports this package then, not an installed one elsewhere.
+_SOURCE = str(Path(gym_litmus.__file__).resolve().parents[1])
+
+
+def _launchers() -> list[list[str]]:
+    launchers = [[sys.executable, "-m", "gym_litmus"]]
+    script = shutil.which("gym-litmus", path=str(Path(sys.executable).parent))
+    if script is not None:  # its sys.path starts with its own folder, not the current one
+        launchers.append([script])
+    return launchers
+
+
+@pytest.mark.parametrize("launcher", _launchers(), ids=lambda argv: Path(argv[-1]).name)
+def test_both_commands_import_a_model_file_from_the_current_folder_and_say_what_to_do(
+    tmp_path: Path, launcher: list[str]
+) -> None:
+    _write(tmp_path, "user_cwd_model", "def factory():\n    raise RuntimeError('found in the current folder')\n")
+    env = {**os.environ, "PYTHONPATH": _SOURCE}
+    argv = [*launcher, "--env", "Pendulum-v1", "--model"]
+    found = subprocess.run(
+        [*argv, "user_cwd_model:factory"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120
+    )
+    assert found.returncode == 2, found.stderr
+    assert "argument --model: user_cwd_model:factory raised RuntimeError: found in the current folder" in found.stderr
+    assert "fix the factory there" in found.stderr and "Traceback" not in found.stderr
+    missing = subprocess.run(
+        [*argv, "user_cwd_nowhere:factory"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120
+    )
+    assert missing.returncode == 2, missing.stderr
+    # where it looked, and what to do
+    assert f"which holds the current folder {tmp_path}: run gym-litmus in the folder that holds" in missing.stderr
+    assert "user_cwd_nowhere.py" in missing.stderr and "PYTHONPATH" in missing.stderr
+
+
+def test_a_model_attribute_that_is_not_there_lists_the_callables_there(
+    calls: list[dict[str, Any]], capsys: pytest.CaptureFixture[str], user_dir: Path
+) -> None:
+    _write(user_dir, "user_attr", "import math\n\ndef pendulum():\n    pass\n\nclass Maker:\n    pass\n")
+    err = _usage_error(capsys, ["--env", "Pendulum-v1", "--model", "user_attr:pendulm"])
+    assert "'user_attr' has no attribute 'pendulm'; pass one of the callables it defines: Maker, pendulum" in err
+    assert not calls
+
+
 # --- names reach matplotlib as plain text ---------------------------------------------------
 class DollarNames(CartPoleModel):
     """The cart pole with names and units that are broken mathtext."""

@@ -71,7 +71,10 @@ def _usage_error(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:
         (["--w-quantile", "nan"], "argument --w-quantile: must be a number in [0, 0.5), got 'nan'"),
         (["--env", "Nope-v0"], "argument --env: Environment `Nope` doesn't exist"),
         (["--env", "no_such_module:Nope-v0"], "argument --env: No module named 'no_such_module'"),
-        (["--env", "CartPole-v1"], "argument --env: CartPole-v1 has no approx_model attribute"),
+        # a Discrete action space is refused for what it is, before any model is asked for or imported
+        (["--env", "CartPole-v1"], "argument --env: CartPole-v1 cannot be tested: env.action_space is Discrete(2): "),
+        (["--env", "CartPole-v1", "--model", "no_such_module_xyz:f"], "supports continuous (Box) inputs only"),
+        (["--env", "MountainCar-v0"], "What to do: use a continuous version of the env (here: MountainCarContinuous"),
         # --quick must not paper over a bad value the user gave
         (["--quick", "--workers", "0"], "argument --workers: must be an int >= 1, got '0'"),
         (["--quick", "--n-trajectories", "0"], "argument --n-trajectories: must be an int >= 1, got '0'"),
@@ -221,8 +224,7 @@ def test_quick_run_is_labelled_a_smoke_test_and_writes_json(capsys: pytest.Captu
     assert cli.main(argv) == 0
     out = capsys.readouterr().out
     label = "smoke test (--quick): tiny settings, not a verdict"
-    assert out.startswith(label)
-    assert out.index(label) < out.index("LitmusReport for gym_litmus/CartPole-v0")
+    assert out.startswith(label) and out.count(label) == 1
     saved = json.loads((tmp_path / "gym_litmus_CartPole-v0_velocity-noise.json").read_text())
     report = gym_litmus.LitmusReport.from_dict(saved)
     assert report.n_trajectories == 3
@@ -235,3 +237,56 @@ def test_python_m_gym_litmus_version() -> None:
         [sys.executable, "-m", "gym_litmus", "--version"], capture_output=True, text=True, check=True, timeout=60
     )
     assert result.stdout.strip() == f"gym-litmus {importlib.metadata.version('gym-litmus')}"
+
+
+def test_quick_is_announced_once_first(calls: list[dict[str, Any]], capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["--quick", "--scenario", "state-noise", "--scenario", "constant-bias"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(cli.QUICK_LABEL + "\n") and out.count(cli.QUICK_LABEL) == 1, out
+    assert len(calls) == 2
+
+
+def test_the_table_of_an_env_without_scenarios_has_no_scenario_column(
+    calls: list[dict[str, Any]], capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert cli.main(["--env", "Pendulum-v1", "--model", "_cli_model:pendulum", "--no-progress"]) == 0
+    header = capsys.readouterr().out.splitlines()[-2]
+    assert header.split()[0] == "verdict" and "None" not in header, header
+    assert cli.main(["--scenario", "state-noise"]) == 0  # an env with scenarios keeps the column
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[-2].split()[0] == "scenario" and lines[-1].split()[0] == "state-noise"
+
+
+def test_warnings_print_as_warning_lines_without_a_source_line(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import warnings
+
+    def check(*args: Any, **kwargs: Any) -> FakeReport:
+        warnings.warn("the kappa loops' nominal MPC costs 10x the plant's", gym_litmus.LitmusWarning, stacklevel=2)
+        warnings.warn("kappa did not converge to tol=0.001", RuntimeWarning, stacklevel=2)
+        return FakeReport()
+
+    monkeypatch.setattr(gym_litmus, "check", check)
+    before = warnings.showwarning
+    assert cli.main(["--scenario", "state-noise", "--no-progress"]) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert "warning: the kappa loops' nominal MPC costs 10x the plant's" in err
+    assert "warning: kappa did not converge to tol=0.001" in err
+    assert not [line for line in err if "Warning:" in line or ".py:" in line or "gym_litmus.check(" in line], err
+    assert warnings.showwarning is before  # only the command's run prints them so
+
+
+def test_the_main_job_waits_at_exit_for_its_compiles_and_quick_does_not(
+    calls: list[dict[str, Any]], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from gym_litmus.control import jit
+
+    monkeypatch.setattr(jit, "_EXIT_DEFAULT", [jit.DEFAULT_EXIT_WAIT])
+    monkeypatch.delenv(jit.EXIT_WAIT_VARIABLE, raising=False)
+    assert cli.main(["--quick", "--scenario", "state-noise"]) == 0
+    assert jit._exit_wait() == 0.0  # a smoke test: no wait, as any script
+    assert cli.main(["--scenario", "state-noise"]) == 0
+    assert jit._exit_wait() == cli.EXIT_COMPILE_WAIT == 60  # the job that is run again
+    monkeypatch.setenv(jit.EXIT_WAIT_VARIABLE, "0")
+    assert jit._exit_wait() == 0.0  # the variable wins

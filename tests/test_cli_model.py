@@ -28,8 +28,7 @@ def test_own_model_on_a_classic_control_env_writes_figures_and_html(
     assert cli.main([*argv, "--plot", str(figs), "--html", str(page)]) == 0
     out = capsys.readouterr().out
     label = cli.QUICK_LABEL
-    first = out.index("LitmusReport for Pendulum-v1")
-    assert label in out[:first].splitlines()[-1]  # the label right before the report
+    assert out.startswith(label + "\n") and out.count(label) == 1  # said once, first (not before each report)
     assert "theta" in out and "rad/s" in out  # the model's names and units
     assert sorted(p.name for p in figs.iterdir()) == [f"Pendulum-v1_{kind}.png" for kind in sorted(PLOT_KINDS)]
     text = page.read_text(encoding="utf-8")

@@ -315,7 +315,7 @@ class EndsEarly(gym.Wrapper):
 def test_episodes_that_end_early_give_a_no_data_error_with_the_minimum(model):
     env = EndsEarly(gym.make("gym_litmus/CartPole-v0", scenario="velocity-noise"), after=5)
     wrapper = LitmusWrapper(env, model)
-    with pytest.raises(errors.NoDataError, match=r"hold 15 transitions.*at least 42"):
+    with pytest.raises(errors.NoDataError, match=r"3 episodes hold only 15 transitions.*at least 42"):
         gym_litmus.check(wrapper, task=model.task.replace(n_steps=20), n_trajectories=3, **QUICK)
     assert len(wrapper.trajectories) == 3  # the recorded episodes stay for a second call with more
 

@@ -58,6 +58,25 @@ def test_kappa_batches_stop_on_convergence_or_at_the_cap(cartpole_model, short_c
     assert loose.history[0] == capped.history[0]
 
 
+def test_the_second_estimate_is_named_in_its_bar_and_its_warning(cartpole_model, short_cartpole_task, capsys):
+    """check() runs kappa_irreducible through the same function: what it prints must say which estimate."""
+    W = DisturbanceSet((0.0, -0.01, 0.0, 0.0), (0.0, 0.01, 0.0, 0.0))
+    with pytest.warns(RuntimeWarning, match="^kappa_irreducible did not converge to tol=1e-12 within max_batches=2"):
+        knowledge_advantage(
+            cartpole_model,
+            W,
+            short_cartpole_task,
+            seed=2,
+            batch_size=1,
+            tol=1e-12,
+            min_batches=2,
+            max_batches=2,
+            progress=True,
+            name="kappa_irreducible",
+        )
+    assert "kappa_irreducible" in capsys.readouterr().err  # the bar's label
+
+
 def test_kappa_is_identical_serial_and_in_a_process_pool(double_integrator):
     W = DisturbanceSet((-0.02, -0.05), (0.02, 0.05))
     kw = dict(seed=7, batch_size=3, min_batches=2, max_batches=2)

@@ -308,3 +308,27 @@ def test_numbers_that_round_to_zero_print_without_a_sign() -> None:
     assert (pct(-1e-5), pct(0.1234), pct(-0.02)) == ("0 %", "12.3 %", "-2.0 %")
     assert (fixed(-0.001), fixed(-0.02), fixed(0.999)) == ("0.00", "-0.02", "1.00")
     assert fmt(float("inf")) == "infinite"
+
+
+def test_residual_rows_say_in_words_whether_the_error_varies_and_has_a_bias(either: LitmusReport) -> None:
+    from gym_litmus.measure.learnability import ResidualColumn
+    from gym_litmus.report.figures import residual_label
+
+    panels = np.array(_panels(either.plot("residuals"))).reshape(4, 5)
+    labels = [panels[i, 0].get_ylabel() for i in range(4)]
+    assert not any("random" in label for label in labels), labels  # the test's word for "varies"
+    columns = either.learnability.columns
+    assert [label.splitlines()[-1] for label in labels] == [f"({residual_label(c)})" for c in columns]
+    assert labels[3].endswith("a bias)")  # omega's constant bias, the only one
+    assert not any(label.endswith("a bias)") for label in labels[:3]), labels
+    cases = [("zero", False), ("constant", False), ("constant", True), ("random", False), ("random", True)]
+    words = [residual_label(ResidualColumn(0, kind, 0.1, 0.0, None, biased)) for kind, biased in cases]
+    assert words == [
+        "exact: no error",
+        "constant, negligible",
+        "constant: a bias",
+        "varies, no bias",
+        "varies, with a bias",
+    ]
+    with pytest.raises(InvalidArgumentError, match="column.kind must be .* got 'noise'"):
+        residual_label(ResidualColumn(0, "noise", 0.1, 0.2, None, False))  # type: ignore[arg-type]

@@ -225,3 +225,42 @@ def test_a_report_of_another_model_or_scenario_is_refused(passing_report):
     with pytest.raises(gym_litmus.InvalidArgumentError, match="env keyword scenario"):
         model.learn(100, callback=LitmusCallback(None, report=passing_report))
     assert model.num_timesteps == 0
+
+
+def test_a_cartpole_report_is_refused_in_front_of_the_quadrotor(passing_report):
+    """Another env of the package with a model of its own: its id and spaces differ, and so does its model."""
+    venv = DummyVecEnv([lambda: gym.make("gym_litmus/Quadrotor2D-v0")])  # make_vec_env asks for rgb_array renders
+    model = PPO("MlpPolicy", venv, n_steps=16, batch_size=16, policy_kwargs=dict(TINY))
+    with pytest.raises(gym_litmus.InvalidArgumentError, match="env id.*env observation_space.*another f or g"):
+        model.learn(100, callback=LitmusCallback(None, report=passing_report))
+    assert model.num_timesteps == 0
+
+
+def test_a_report_of_the_same_env_with_other_actions_is_refused(passing_report):
+    """Same id and keywords, but a wrapper rescales the actions: the spaces tell it apart."""
+    venv = make_vec_env(
+        "gym_litmus/CartPole-v0",
+        env_kwargs={"scenario": "constant-bias"},
+        wrapper_class=lambda env: gym.wrappers.RescaleAction(env, -1.0, 1.0),
+    )
+    model = PPO("MlpPolicy", venv, n_steps=16, batch_size=16, policy_kwargs=dict(TINY))
+    with pytest.raises(gym_litmus.InvalidArgumentError, match="env action_space") as info:
+        model.learn(100, callback=LitmusCallback(None, report=passing_report))
+    assert "env id" not in str(info.value) and "observation_space" not in str(info.value)
+    assert model.num_timesteps == 0
+
+
+@pytest.mark.parametrize("dropped", ["env_identity", "model_fingerprint"])
+def test_a_report_without_its_env_or_model_identity_is_refused(passing_report, dropped):
+    import dataclasses
+
+    report = dataclasses.replace(passing_report, **{dropped: None})
+    venv = make_vec_env("gym_litmus/CartPole-v0", env_kwargs={"scenario": "constant-bias"})
+    model = PPO("MlpPolicy", venv, n_steps=16, batch_size=16, policy_kwargs=dict(TINY))
+    what = dropped.replace("_", " ")
+    with pytest.raises(gym_litmus.InvalidArgumentError, match=f"carries no {what}"):
+        model.learn(100, callback=LitmusCallback(None, report=report))
+    assert model.num_timesteps == 0
+    trusted = LitmusCallback(None, report=report, verify_report=False)  # the caller's word
+    model.learn(16, callback=trusted)
+    assert not trusted.aborted and model.num_timesteps >= 16

@@ -13,6 +13,7 @@ import pandas as pd
 
 from gym_litmus.data.recording import check_identity, read_episodes, write_episodes
 from gym_litmus.data.reset import InitialStateSetter, ResetFn
+from gym_litmus.data.spaces import require_box_actions
 from gym_litmus.data.trajectory import Trajectory, Transitions, trajectories_to_frame
 from gym_litmus.errors import (
     CheckpointError,
@@ -118,6 +119,7 @@ class LitmusWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructor
         self._rewards: list[float] = []
 
     def _check_spaces(self) -> None:
+        require_box_actions(self.env)
         act = self.env.action_space
         if not isinstance(act, gym.spaces.Box) or act.shape != (self.model.nu,):
             raise DimensionMismatchError(

@@ -21,6 +21,7 @@ import gymnasium as gym
 import numpy as np
 
 from gym_litmus.data.reset import InitialStateSetter, ResetFn, make_to_state
+from gym_litmus.data.spaces import require_box_actions
 from gym_litmus.errors import (
     ConformanceError,
     DimensionMismatchError,
@@ -34,6 +35,7 @@ from gym_litmus.errors import (
 from gym_litmus.model.approx import ApproxModel, ControlTask, ModelFunctions, validate_model
 from gym_litmus.model.diagnose import HINT, first_nonfinite
 from gym_litmus.model.names import variable_names
+from gym_litmus.runtime.wording import counted
 from gym_litmus.type_aliases import Array, StateFn
 
 __all__ = ["ModelCheck", "check_model", "resolve_task"]
@@ -68,6 +70,8 @@ class ModelCheck:
             ``tau``), else None.
         warnings: Every doubt, in words.
         seconds: Wall time of the check (left out of equality).
+        state_names: The model's names of its states (``model.state_names``, else ``x0,
+            x1, ...``), which :meth:`__str__` prints; empty in a report written before it.
     """
 
     nx: int
@@ -84,17 +88,19 @@ class ModelCheck:
     env_dt: float | None
     warnings: tuple[str, ...]
     seconds: float = field(compare=False)
+    state_names: tuple[str, ...] = ()
 
     def __str__(self) -> str:
+        names = self.state_names or tuple(f"x{j}" for j in range(len(self.prediction_rms)))
         pred = ", ".join(
-            f"x{j} {e:.3g} (step {s:.3g})"
-            for j, (e, s) in enumerate(zip(self.prediction_rms, self.step_rms, strict=True))
+            f"{name} {e:.3g} (step {s:.3g})"
+            for name, e, s in zip(names, self.prediction_rms, self.step_rms, strict=True)
         )
         lines = [
             f"ModelCheck: nx={self.nx}, nu={self.nu}, nw={self.nw}, ny={self.ny}, observation size {self.obs_dim}",
             f"  initial states  {self.reset_method} ({'honoured' if self.honours_initial_state else 'NOT honoured'})",
             f"  picklable       {self.picklable}",
-            f"  one-step RMS    {pred}  over {self.n_transitions} real transitions",
+            f"  one-step RMS    {pred}  over {counted(self.n_transitions, 'real transition')}",
         ]
         lines += [f"  WARNING         {w}" for w in self.warnings]
         return "\n".join(lines)
@@ -171,8 +177,8 @@ def _check_conformance(fns: ModelFunctions, X: Array, U: Array, X_next: Array) -
     if err > tol:
         raise ConformanceError(
             f"no disturbance w explains the env's transitions: max |f(x, u, w) - x_next| = {err:.3g} with the best w "
-            f"(tolerance {tol:.3g}) on {len(X)} real transitions; w must be able to reach every state, for instance "
-            "an additive w on all of them (nw = nx, disturbance_matrix = numpy.eye(nx))"
+            f"(tolerance {tol:.3g}) on {counted(len(X), 'real transition')}; w must be able to reach every state, "
+            "for instance an additive w on all of them (nw = nx, disturbance_matrix = numpy.eye(nx))"
         )
 
 
@@ -247,7 +253,7 @@ def check_model(
     task = resolve_task(model, task)
     fns = ModelFunctions(model)
     task.check_dimensions(fns.nx, fns.nu)
-    variable_names(model)  # state_names, input_names and units: one per component, before any work
+    names = variable_names(model)  # state_names, input_names and units: one per component, before any work
     ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
     ss_fns, ss_env = ss.spawn(2)
     _check_functions(fns, task, np.random.default_rng(ss_fns))
@@ -268,6 +274,7 @@ def check_model(
             f"the model or its task does not pickle ({why}): check() with worker processes will fail; {advice}"
         )
 
+    require_box_actions(env)
     act = env.action_space
     if not isinstance(act, gym.spaces.Box) or act.shape != (fns.nu,):
         raise DimensionMismatchError(f"env.action_space must be a Box of shape (model.nu,) = ({fns.nu},), got {act}")
@@ -304,12 +311,13 @@ def check_model(
         raise InvalidArgumentError(f"state_fn raised on the env's observation {obs!r}: {exc!r}") from exc
     if state.shape != (fns.nx,):
         raise DimensionMismatchError(
-            f"the model state of an observation has {state.size} entries, expected model.nx = {fns.nx}"
+            f"the model state of an observation has {counted(state.size, 'entry', 'entries')}, expected model.nx = "
+            f"{fns.nx}"
             + ("; pass state_fn to map the observation to the state" if state_fn is None else "; check state_fn")
         )
     if residuals == "output" and obs_dim != fns.ny:
         raise DimensionMismatchError(
-            f"residuals='output' needs model.g to reproduce the observation: g returns {fns.ny} values, the "
+            f"residuals='output' needs model.g to reproduce the observation: g returns {counted(fns.ny, 'value')}, the "
             f"(flattened) observation has {obs_dim}; write g accordingly or use residuals='state'"
         )
     if not honoured:
@@ -343,7 +351,8 @@ def check_model(
     scale = np.maximum(np.max(np.abs(Xn), axis=0), 1e-12)
     for j in np.flatnonzero((pred_rms > PREDICTION_LIMIT * step_rms) & (step_rms > 1e-6 * scale)):
         doubts.append(
-            f"model.f gets less than 3/4 of the change of x{j} right on {len(Xa)} real transitions under random "
+            f"model.f gets less than 3/4 of the change of {names.states[j]} right on "
+            f"{counted(len(Xa), 'real transition')} under random "
             f"inputs (RMS error {pred_rms[j]:.3g} against an RMS change of {step_rms[j]:.3g} per step): check dt, "
             "units, the sign and effect of u, and the order of state_fn's output (or the env is that noisy)"
         )
@@ -351,8 +360,8 @@ def check_model(
     limit = getattr(getattr(env, "spec", None), "max_episode_steps", None)
     if isinstance(limit, int) and limit < task.n_steps:
         doubts.append(
-            f"the env truncates episodes at {limit} steps, fewer than task.n_steps = {task.n_steps}: recorded "
-            "episodes will be shorter than the kappa loops' episodes"
+            f"the env truncates episodes at {counted(limit, 'step')}, fewer than task.n_steps = {task.n_steps}: "
+            "recorded episodes will be shorter than the kappa loops' episodes"
         )
     if warn:
         for msg in doubts:
@@ -372,4 +381,5 @@ def check_model(
         env_dt=step_dt,
         warnings=tuple(doubts),
         seconds=time.perf_counter() - t0,
+        state_names=names.states,
     )

@@ -19,6 +19,7 @@ from gym_litmus.data.reset import observation_dtype, state_tolerance
 from gym_litmus.data.trajectory import Trajectory
 from gym_litmus.measure.identify import Identification
 from gym_litmus.model.approx import ControlTask
+from gym_litmus.runtime.wording import counted
 
 __all__ = ["Sanity", "assess_sanity", "WIDENING_LIMIT", "COST_RATIO_LIMIT"]
 
@@ -65,6 +66,11 @@ class Sanity:
         return self.model_cost_per_step / self.plant_cost_per_step
 
 
+def _name(names: Sequence[str], j: int) -> str:
+    """What to call state ``j``: its name in ``names``, else ``x<j>``."""
+    return names[j] if j < len(names) else f"x{j}"
+
+
 def _outside_x0(trajectories: Sequence[Trajectory], task: ControlTask, dtype: np.dtype[Any]) -> tuple[int, float]:
     lb, ub = task.array("x0_lb"), task.array("x0_ub")
     n, worst = 0, 0.0
@@ -100,6 +106,7 @@ def assess_sanity(
     n_terminated: int = 0,
     lag1: Sequence[float] = (),
     measurement_noise: Sequence[bool] = (),
+    state_names: Sequence[str] = (),
 ) -> Sanity:
     """Compute the sanity figures and their warnings.
 
@@ -120,6 +127,8 @@ def assess_sanity(
             (:func:`gym_litmus.fit.correction.lag1_autocorrelation`).
         measurement_noise: Per state, whether the fit judged it measured with noise
             (:attr:`gym_litmus.fit.correction.ResidualFit.measurement_noise`).
+        state_names: What the warnings call each state (the model's ``state_names``);
+            ``x0, x1, ...`` where empty.
     """
     doubts: list[str] = []
     n_out, dist = _outside_x0(used, task, observation_dtype(env))
@@ -130,7 +139,8 @@ def assess_sanity(
             else "recorded episodes started there"
         )
         doubts.append(
-            f"{n_out} of {len(used)} trajectories start outside X0 (up to {dist:.3g} from it), where the kappa "
+            f"{n_out} of {counted(len(used), 'trajectory', 'trajectories')} {'starts' if n_out == 1 else 'start'} "
+            f"outside X0 (up to {dist:.3g} from it), where the kappa "
             f"loops never start: {how}"
         )
     conc = ident.concentration
@@ -177,14 +187,14 @@ def assess_sanity(
     if noisy:
         doubts.append(
             "the residuals of "
-            + ", ".join(f"x{j} (lag-1 autocorrelation {lag1[j]:.2f})" for j in noisy)
+            + ", ".join(f"{_name(state_names, j)} (lag-1 autocorrelation {lag1[j]:.2f})" for j in noisy)
             + " have the signature of measurement noise (-0.5; process noise gives 0): their learnt correction "
             "is dropped and only their process part is drawn in the kappa_irreducible loops; the paper's kappa "
             "still treats all of it as process noise"
         )
     if n_terminated:
         doubts.append(
-            f"{n_terminated} plant-check episodes ended early (terminated): their J sums fewer steps, so the "
-            "plant gain compares controllers that did not run equally long"
+            f"{counted(n_terminated, 'plant-check episode')} ended early (terminated): their J sums fewer steps, so "
+            "the plant gain compares controllers that did not run equally long"
         )
     return Sanity(n_out, dist, plant, model, tuple(doubts), plant_cost_per_step)

@@ -17,7 +17,6 @@ import gymnasium as gym
 import numpy as np
 
 from gym_litmus.errors import (
-    DimensionMismatchError,
     InvalidArgumentError,
     InvalidModelError,
     InvalidTypeError,
@@ -26,6 +25,7 @@ from gym_litmus.errors import (
 from gym_litmus.pipeline.options import CheckOptions, ExecutionOptions, Settings
 from gym_litmus.runtime.blas import blas_threads
 from gym_litmus.runtime.seeding import phase_seed
+from gym_litmus.runtime.wording import counted
 from gym_litmus.runtime.workers import sigterm_as_interrupt
 from gym_litmus.type_aliases import StateFn
 
@@ -196,6 +196,7 @@ def _identified_wrapper(
 ) -> tuple[LitmusWrapper, str]:
     """No model: record episodes under random inputs and identify one (:func:`gym_litmus.fit_model`)."""
     from gym_litmus.data.collect import collect_trajectories
+    from gym_litmus.data.spaces import require_box_actions
     from gym_litmus.data.wrapper import LitmusWrapper
     from gym_litmus.fit.sysid import fit_model
     from gym_litmus.measure.preflight import env_dt
@@ -209,9 +210,8 @@ def _identified_wrapper(
     obs = env.observation_space
     if state_fn is None and not isinstance(obs, gym.spaces.Box):
         raise InvalidArgumentError(f"env.observation_space {obs} is not a Box; pass state_fn to map it to a state")
+    require_box_actions(env)
     act = env.action_space
-    if not isinstance(act, gym.spaces.Box):
-        raise DimensionMismatchError(f"env.action_space must be a Box to identify a model, got {act}")
     nx, nu = len(task.x0_lb), int(np.prod(act.shape))
     dt = env_dt(env)
     recorder = LitmusWrapper(env, _Recorder(nx, nu, dt or 1.0), state_fn=state_fn, reset_fn=reset_fn)
@@ -232,8 +232,8 @@ def _identified_wrapper(
     wrapper.collection_index = recorder.collection_index
     fit = identified.fit
     source = (
-        f"identified: {settings.model.identify} least squares on {fit.n_transitions} transitions under random "
-        f"inputs (spectral radius {fit.spectral_radius:.3g}, {'stable' if fit.stable else 'NOT stable'})"
+        f"identified: {settings.model.identify} least squares on {counted(fit.n_transitions, 'transition')} under "
+        f"random inputs (spectral radius {fit.spectral_radius:.3g}, {'stable' if fit.stable else 'NOT stable'})"
     )
     warnings.warn(
         f"no model was given: the test runs on a model {source}; its verdict is about that model",

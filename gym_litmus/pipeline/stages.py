@@ -40,6 +40,7 @@ from gym_litmus.measure.realisable import LearnableGain, PlantGain, learnable_ga
 from gym_litmus.measure.sanity import Sanity, assess_sanity
 from gym_litmus.model.approx import ApproxModel, ControlTask, ModelFunctions, validate_model
 from gym_litmus.model.disturbance import DisturbanceSet
+from gym_litmus.model.names import variable_names
 from gym_litmus.model.params import declared_params
 from gym_litmus.model.sampling import disturbance_sampler
 from gym_litmus.pipeline.options import Settings
@@ -47,6 +48,7 @@ from gym_litmus.report.figure_data import FigureData, build_figure_data
 from gym_litmus.report.litmus_report import LitmusReport
 from gym_litmus.runtime.progress import stage_done
 from gym_litmus.runtime.seeding import SEED_PHASES, phase_seed
+from gym_litmus.runtime.wording import counted
 from gym_litmus.runtime.workers import executor_workers, own_pool
 
 __all__ = [
@@ -217,8 +219,8 @@ def _check_data_budget(wrapper: LitmusWrapper, task: ControlTask, settings: Sett
     need = settings.learnability.min_transitions
     if possible < need:
         raise NoDataError(
-            f"n_trajectories={n_traj} episodes of at most task.n_steps={task.n_steps} steps give at most {possible} "
-            f"transitions; the learnability test needs at least {need} (2 (rdc_features + 1)); "
+            f"n_trajectories={n_traj} and task.n_steps={task.n_steps} give at most {counted(possible, 'transition')}; "
+            f"the learnability test needs at least {need} (2 (rdc_features + 1)); "
             "raise n_trajectories or the episode length"
         )
 
@@ -302,8 +304,9 @@ def record(run: Run) -> Recorded:
     need = run.settings.learnability.min_transitions
     if len(data) < need:
         raise NoDataError(
-            f"the {len(trajectories)} episodes hold {len(data)} transitions (episodes ended early); the learnability "
-            f"test needs at least {need} (2 (rdc_features + 1)); raise n_trajectories"
+            f"{counted(len(trajectories), 'episode')} {'holds' if len(trajectories) == 1 else 'hold'} only "
+            f"{counted(len(data), 'transition')} (episodes ended early); the learnability test needs at least "
+            f"{need} (2 (rdc_features + 1)); raise n_trajectories"
         )
     return Recorded(trajectories, CollectionSummary.of(trajectories), data)
 
@@ -464,6 +467,7 @@ def sanity(
         n_terminated=0 if plant is None else plant.n_terminated,
         lag1=() if correction is None else correction.lag1,
         measurement_noise=() if correction is None else correction.measurement_noise,
+        state_names=variable_names(run.model).states,
     )
 
 

@@ -37,10 +37,11 @@ if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
+    from gym_litmus.measure.learnability import ResidualColumn
     from gym_litmus.report.figure_data import FigureData
     from gym_litmus.report.findings import Findings as LitmusReport
 
-__all__ = ["PLOT_KINDS", "plot", "png"]
+__all__ = ["PLOT_KINDS", "RESIDUAL_LABELS", "plot", "png", "residual_label"]
 
 #: The figures :func:`plot` draws.
 PLOT_KINDS: tuple[str, ...] = ("closed_loops", "kappa", "disturbances", "residuals")
@@ -305,6 +306,31 @@ def _short(v: float) -> str:
     return "0" if float(text) == 0 else text
 
 
+#: What a residual row's label says of its column, by (kind, biased): the learnability
+#: test's ``"zero"``, ``"constant"`` and ``"random"`` (varies) in words a reader knows.
+RESIDUAL_LABELS: dict[tuple[str, bool], str] = {
+    ("zero", False): "exact: no error",
+    ("constant", False): "constant, negligible",
+    ("constant", True): "constant: a bias",
+    ("random", False): "varies, no bias",
+    ("random", True): "varies, with a bias",
+}
+
+
+def residual_label(column: ResidualColumn) -> str:
+    """The residual figure's words for ``column``: whether its error varies and whether it has a bias.
+
+    Raises:
+        InvalidArgumentError: ``column.kind`` is not one the learnability test gives.
+    """
+    label = RESIDUAL_LABELS.get((column.kind, bool(column.biased)))
+    if label is None:
+        raise InvalidArgumentError(
+            f"column.kind must be 'zero', 'constant' or 'random', got {column.kind!r} (biased={column.biased})"
+        )
+    return label
+
+
 def _residuals(report: LitmusReport, ax: Axes | None) -> Figure:
     fd = _figure_data(report)
     lr = report.learnability
@@ -329,7 +355,7 @@ def _residuals(report: LitmusReport, ax: Axes | None) -> Figure:
             a.tick_params(labelsize=7)
             if i == nr - 1:
                 a.set_xlabel(coords[j], fontsize=8, **PLAIN_TEXT)
-        kind = "" if column is None else f"\n({column.kind}{', bias' if column.biased else ''})"
+        kind = "" if column is None else f"\n({residual_label(column)})"
         axes[i, 0].set_ylabel(f"error on {fd.residual_names[i]}{kind}", fontsize=8, **PLAIN_TEXT)
     cut = []
     if len(fd.residual_names) > nr:

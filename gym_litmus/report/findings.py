@@ -20,8 +20,9 @@ JSON format (:data:`SCHEMA_VERSION` ``"gym_litmus.report/2"``; ``/1`` files stil
     dataclasses' type hints (see :meth:`Findings.from_dict`), raising
     :class:`~gym_litmus.errors.ReportFormatError` with the path of the offending field.
     Every field must be present, except those added to ``/2`` later (:data:`ADDED_LATER`:
-    ``KnowledgeAdvantage.decided``, ``SolverStats.n_c_episodes`` and ``n_vm_episodes``),
-    which reports written before them lack; they load with their defaults.
+    ``KnowledgeAdvantage.decided``, ``SolverStats.n_c_episodes`` and ``n_vm_episodes``,
+    ``ModelCheck.state_names``), which reports written before them lack; they load with
+    their defaults.
 """
 
 from __future__ import annotations
@@ -253,7 +254,12 @@ def _load(tp: Any, value: Any, path: str, infinite_ok: bool = False) -> Any:
 #: Fields added after schema /2 was first written, with defaults that say what older
 #: reports meant: a report without them loads with the default.
 ADDED_LATER = frozenset(
-    {(KnowledgeAdvantage, "decided"), (SolverStats, "n_c_episodes"), (SolverStats, "n_vm_episodes")}
+    {
+        (KnowledgeAdvantage, "decided"),
+        (SolverStats, "n_c_episodes"),
+        (SolverStats, "n_vm_episodes"),
+        (ModelCheck, "state_names"),
+    }
 )
 
 
@@ -329,6 +335,7 @@ def _check_lengths(report: Findings) -> None:
             ("model_check.nw", m.nw, (nw,)),
             ("model_check.prediction_rms", len(m.prediction_rms), (m.nx,)),
             ("model_check.step_rms", len(m.step_rms), (m.nx,)),
+            ("model_check.state_names", len(m.state_names), (0, m.nx)),
         ]
     if report.correction is not None:
         fit = report.correction

@@ -14,6 +14,7 @@ import textwrap
 from typing import TYPE_CHECKING
 
 from gym_litmus.report.format import fixed, fmt, pct
+from gym_litmus.runtime.wording import counted
 
 if TYPE_CHECKING:
     from gym_litmus.measure.learnability import ResidualColumn
@@ -128,8 +129,8 @@ def opening(report: LitmusReport) -> str:
     out = f"{head} {body}"
     if not k.converged:
         out += (
-            f" Provisional: kappa had not settled after {k.n_scenarios} scenarios (the batch limit was reached), "
-            "so rerun with more batches before acting on it."
+            f" Provisional: kappa had not settled after {counted(k.n_scenarios, 'scenario')} (the batch limit was "
+            "reached), so rerun with more batches before acting on it."
         )
     return out
 
@@ -139,21 +140,21 @@ def _kappa_lines(report: LitmusReport) -> list[str]:
     n_batches = len(k.history)
     batch = k.n_scenarios // max(1, n_batches)
     settled = (
-        f"kappa settled after {n_batches} batches of {batch} scenarios"
+        f"kappa settled after {counted(n_batches, 'batch', 'batches')} of {counted(batch, 'scenario')}"
         if k.converged
-        else f"kappa did NOT settle within {n_batches} batches of {batch} scenarios"
+        else f"kappa did NOT settle within {counted(n_batches, 'batch', 'batches')} of {counted(batch, 'scenario')}"
     )
     worse = (
         "foresight never cost more"
         if k.n_negative == 0
-        else f"in {k.n_negative} scenarios foresight cost more (an MPC is not optimal for the whole episode)"
+        else f"in {counted(k.n_negative, 'scenario')} foresight cost more (an MPC is not optimal for the whole episode)"
     )
     lines = [
         f"Perfect foresight (the paper's kappa): {pct(k.kappa)} ({_ci(k.ci_low, k.ci_high)}; threshold "
-        f"{pct(report.kappa_threshold, 0)}). Over {k.n_scenarios} simulated episodes on the model, with disturbances "
-        f"drawn {_sampling_words(report.w_sampling)}, an MPC told every future disturbance cost {fmt(k.oracle_cost)} "
-        f"on average and the nominal MPC, which plans with no disturbance, {fmt(k.nominal_cost)}. {settled}; "
-        f"{worse}."
+        f"{pct(report.kappa_threshold, 0)}). Over {counted(k.n_scenarios, 'simulated episode')} on the model, with "
+        f"disturbances drawn {_sampling_words(report.w_sampling)}, an MPC told every future disturbance cost "
+        f"{fmt(k.oracle_cost)} on average and the nominal MPC, which plans with no disturbance, "
+        f"{fmt(k.nominal_cost)}. {settled}; {worse}."
     ]
     if report.learnable is not None and report.correction is not None:
         fit, lg = report.correction, report.learnable
@@ -175,20 +176,19 @@ def _kappa_lines(report: LitmusReport) -> list[str]:
         else:
             lines.append(
                 f"Learnt correction, on the model: {pct(lg.kappa)} ({_ci(lg.ci_low, lg.ci_high)}; "
-                f"{lg.n_scenarios} episodes). A regression of the one-step error on state and input predicts it on "
-                f"held-out episodes with R^2 {r2 or '1 (a constant)'} (1 = all of it); an MPC that plans with it costs "
-                "that much less "
-                "than the nominal MPC."
+                f"{counted(lg.n_scenarios, 'episode')}). A regression of the one-step error on state and input "
+                f"predicts it on held-out episodes with R^2 {r2 or '1 (a constant)'} (1 = all of it); an MPC that "
+                "plans with it costs that much less than the nominal MPC."
             )
     if report.irreducible is not None:
         irr = report.irreducible
         lines.append(
             f"Left after learning (kappa_irreducible): {pct(irr.kappa)} ({_ci(irr.ci_low, irr.ci_high)}; "
-            f"{irr.n_scenarios} episodes, {_sampling_words(report.irreducible_sampling)}): what foresight of the "
-            "part no regression on state and input can predict would still be worth."
+            f"{counted(irr.n_scenarios, 'episode')}, {_sampling_words(report.irreducible_sampling)}): what "
+            "foresight of the part no regression on state and input can predict would still be worth."
             + (
-                f" Sampling stopped after {irr.n_scenarios} episodes, before converging, because the estimate's "
-                f"{_decision_pct(report)} interval already lay wholly on one side of the threshold "
+                f" Sampling stopped after {counted(irr.n_scenarios, 'episode')}, before converging, because the "
+                f"estimate's {_decision_pct(report)} interval already lay wholly on one side of the threshold "
                 f"{pct(report.kappa_threshold)}: more episodes would not change the verdict."
                 if irr.decided
                 else ""
@@ -198,11 +198,11 @@ def _kappa_lines(report: LitmusReport) -> list[str]:
         p = report.plant
         line = (
             f"On the real env (plant check): the MPC with the learnt correction costs {pct(p.gain)} less "
-            f"({_ci(p.ci_low, p.ci_high)}; {p.n_episodes} episodes each, from the same initial states and env seeds: "
-            f"J {fmt(p.learnt_cost)} against {fmt(p.nominal_cost)} for the nominal MPC)"
+            f"({_ci(p.ci_low, p.ci_high)}; {counted(p.n_episodes, 'episode')} each, from the same initial states "
+            f"and env seeds: J {fmt(p.learnt_cost)} against {fmt(p.nominal_cost)} for the nominal MPC)"
         )
         if p.n_terminated:
-            line += f"; the env ended {p.n_terminated} episodes early"
+            line += f"; the env ended {counted(p.n_terminated, 'episode')} early"
         if p.true_gain is not None:
             line += f". An MPC with the plant's true model gains {pct(p.true_gain)}"
             if p.true_ci_low is not None and p.true_ci_high is not None:
@@ -285,7 +285,7 @@ def _learnability_lines(report: LitmusReport) -> list[str]:
     names = _error_names(report)
     state_names = report.names
     units = [_unit(state_names, i) if lr.residuals == "state" else "" for i in range(len(lr.columns))]
-    lines.append(f"One-step prediction error {what}, per component, on {lr.n_samples} transitions:")
+    lines.append(f"One-step prediction error {what}, per component, on {counted(lr.n_samples, 'transition')}:")
     lines += [f"  {names[c.index]}: {_column_words(c, units[c.index])}" for c in lr.columns]
     if lr.learnable:
         learnable = "yes" + (" (a bias)" if lr.bias_detected else "") + (" (a dependence)" if lr.dependent else "")
@@ -331,7 +331,7 @@ def _w_lines(report: LitmusReport) -> list[str]:
             line = f"  {w_names[j]}: from {fmt(lo)} to {fmt(hi)}{unit}"
             if conc is not None:
                 at = (conc.n_at_lower[j], conc.n_at_upper[j])
-                line += f"; {at[0]} transitions within 1 % of the lower bound, {at[1]} of the upper"
+                line += f"; {counted(at[0], 'transition')} within 1 % of the lower bound, {at[1]} of the upper"
                 widening = conc.tail_widening[j]
                 if math.isfinite(widening) and widening > 1.05:
                     line += f"; the 0.1 % most extreme transitions widen it {fmt(widening, 2)}-fold"
@@ -345,8 +345,8 @@ def _data_lines(report: LitmusReport) -> list[str]:
     started = "all started in their X0 draw" if report.initial_states_from_x0 else "NOT all started in their X0 draw"
     reset = _RESET_WORDS.get(report.reset_method or "", report.reset_method or "unknown")
     lines = [
-        f"Data: {report.n_trajectories} episodes, {report.n_samples} transitions; {started} (initial states set "
-        f"{reset})."
+        f"Data: {counted(report.n_trajectories, 'episode')}, {counted(report.n_samples, 'transition')}; {started} "
+        f"(initial states set {reset})."
     ]
     if report.collection_mode is not None and report.collection_mode != "lockstep":
         lines.append(f"Collection ran {report.collection_mode}.")
@@ -354,12 +354,15 @@ def _data_lines(report: LitmusReport) -> list[str]:
         lines.append(f"Model: none was given; the test ran on a model {report.model_source}.")
     s = report.knowledge.solver
     mpc = (
-        f"MPC: {s.n_solves} solves in the kappa loops, median {fmt(s.median_solve_ms, 2)} ms each"
+        f"MPC: {counted(s.n_solves, 'solve')} in the kappa loops, median {fmt(s.median_solve_ms, 2)} ms each"
         f" ({'compiled C' if report.jit else 'CasADi virtual machine'}); {s.n_retried} needed a fallback solver and "
         f"{s.n_failed} failed (then the previous plan was applied)"
     )
     if s.n_rerun:
-        mpc += f"; {s.n_rerun} scenarios were rerun stepwise after a compiled step was flagged"
+        mpc += (
+            f"; {counted(s.n_rerun, 'scenario')} {'was' if s.n_rerun == 1 else 'were'} rerun stepwise after a compiled "
+            "step was flagged"
+        )
     if s.n_general_qp:
         mpc += (
             f"; {s.n_general_qp} QPs could not take the fast Riccati path and went to the general QP solver "
@@ -371,8 +374,8 @@ def _data_lines(report: LitmusReport) -> list[str]:
     n_c, n_vm = sum(x.n_c_episodes for x in stats), sum(x.n_vm_episodes for x in stats)
     if n_c + n_vm:
         lines.append(
-            f"Closed loops on the model: {n_c} episodes ran as compiled C, {n_vm} on CasADi's virtual machine "
-            "(while their C code was compiled, once per machine; the same results either way)."
+            f"Closed loops on the model: {counted(n_c, 'episode')} ran as compiled C, {n_vm} on CasADi's virtual "
+            "machine (while their C code was compiled, once per machine; the same results either way)."
         )
     t = report.timings
     parts = [f"{_TIMING_WORDS.get(name, name)} {sec:.1f} s" for name, sec in t.items() if name != "total"]
@@ -392,7 +395,7 @@ def sections(report: LitmusReport) -> list[tuple[str, list[str]]]:
     if report.calibration is not None:
         c = report.calibration
         lines = [
-            f"Fitted to {c.n_transitions} recorded transitions by least squares on the one-step error: "
+            f"Fitted to {counted(c.n_transitions, 'recorded transition')} by least squares on the one-step error: "
             f"{c.describe()}" + ("" if c.converged else " (the fit did NOT converge)") + "."
         ]
         names = report.names.states
