@@ -286,7 +286,7 @@ def bench_stages(which: Sequence[str] = STAGE_CASES) -> None:
 
         from gym_litmus.control.jit import _compiles, start_later_compiles
 
-        start_later_compiles()  # as a normal exit does, so that the timed run finds the C code
+        start_later_compiles()  # as an exit that waits does (the CLI's), so that the timed run finds the C code
         futures_wait(_compiles().unfinished())
         clock, total, report = profile_check(make_env, model_of)
         print(f"\n{label}: {total:.1f} s, verdict {report.verdict}")
