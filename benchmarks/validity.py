@@ -90,6 +90,33 @@ class SensorNoise(gym.ObservationWrapper):
         return obs + self.env.unwrapped.np_random.normal(0.0, self.std, size=np.shape(obs))
 
 
+class Deadzone(gym.ActionWrapper):
+    """Commands below ``DEADZONE`` newtons give no force; above, the deadzone is subtracted."""
+
+    def action(self, action):
+        a = np.asarray(action, np.float32)
+        return (a - np.clip(a, -DEADZONE, DEADZONE)).astype(np.float32)
+
+
+class Asymmetric(gym.ActionWrapper):
+    """Negative commands give half the force; positive ones all of it."""
+
+    def action(self, action):
+        a = np.asarray(action, np.float32)
+        return np.where(a < 0, ASYMMETRY * a, a).astype(np.float32)
+
+
+DEADZONE, ASYMMETRY, WALL = 1.0, 0.5, 0.35  # N, share of a negative command, m (cart position)
+
+
+def wall(x, rng):
+    """An inelastic wall at ``WALL`` metres: the cart stops there and bounces back at 30 % speed."""
+    x = x.copy()
+    if x[0] > WALL:
+        x[0], x[1] = WALL, -0.3 * x[1]
+    return x
+
+
 FRICTION = 0.5  # 1/s, viscous, on the cart and the pole
 
 
@@ -116,6 +143,29 @@ class CartPoleVariant(CartPoleModel):
 
     def __reduce__(self):
         return (CartPoleVariant, self.variant)
+
+
+class NonsmoothCartPole(CartPoleModel):
+    """The cart pole with the plant's deadzone, asymmetric actuator or wall, exactly (nonsmooth)."""
+
+    def __init__(self, kind):
+        self.kind = "none"
+        super().__init__()  # the terminal cost from the smooth model: a deadzone has no gradient at 0
+        self.kind = kind
+
+    def f(self, x, u, w):
+        if self.kind == "deadzone":
+            u = u - ca.fmin(ca.fmax(u, -DEADZONE), DEADZONE)
+        elif self.kind == "asymmetric":
+            u = ca.fmax(u, 0) + ASYMMETRY * ca.fmin(u, 0)
+        xn = CartPoleModel.f(self, x, u, ca.DM.zeros(4))
+        if self.kind == "wall":
+            hit = xn[0] > WALL
+            xn = ca.vertcat(ca.if_else(hit, WALL, xn[0]), ca.if_else(hit, -0.3 * xn[1], xn[1]), xn[2], xn[3])
+        return xn + w
+
+    def __reduce__(self):
+        return (NonsmoothCartPole, (self.kind,))
 
 
 class LinearCartPole(CartPoleModel):
@@ -172,6 +222,7 @@ class Case:
     make: Callable[[], tuple[gym.Env, Any, Any, dict]]  # env, model, true model, check options
     expected: bool  # train RL? decided from the physics before the verdict was seen
     why: str
+    blind: bool = False  # the expectation was written before any run of the case
 
 
 def cartpole(scenario="none", *wrappers):
@@ -220,6 +271,32 @@ def pointmaze():
         PointMazeTrue(),
         {"state_fn": pm.state_fn, "reset_fn": pm.reset_fn},
     )
+
+
+class AsymmetricInput:
+    """``model`` with the plant's asymmetric actuator in front of its input (the true model)."""
+
+    def __init__(self, model):
+        self.inner = model
+        for name in ("nx", "nu", "nw", "dt", "task", "disturbance_matrix", "angle_states", "state_names"):
+            if hasattr(model, name):
+                setattr(self, name, getattr(model, name))
+
+    def f(self, x, u, w):
+        return self.inner.f(x, ca.fmax(u, 0) + ASYMMETRY * ca.fmin(u, 0), w)
+
+    def g(self, x, u, w):
+        return self.inner.g(x, u, w) if hasattr(self.inner, "g") else x
+
+    def __reduce__(self):
+        return (AsymmetricInput, (self.inner,))
+
+
+def inverted_pendulum_asymmetric():
+    ipm = example("inverted_pendulum")
+    env = Asymmetric(gym.make("InvertedPendulum-v5"))
+    model = ipm.correct_model(env.unwrapped)
+    return env, model, AsymmetricInput(model), {}
 
 
 def linear_away():
@@ -328,6 +405,46 @@ CASES = [
         False,
         "gain 16 % low, damping 4x high, at 100 Hz feedback",
     ),
+    # --- nonsmooth plants (issue 22); the true models are nonsmooth too, so the truth's MPC may fail ---
+    Case(
+        "deadzone of 1 N on the cart's force",
+        lambda: (cartpole("none", Deadzone), CartPoleModel(), NonsmoothCartPole("deadzone"), {}),
+        True,
+        "the small corrective forces near the upright vanish; a learnt kink in u can add the deadzone back",
+    ),
+    Case(
+        "asymmetric actuator (negative force at half strength)",
+        lambda: (cartpole("none", Asymmetric), CartPoleModel(), NonsmoothCartPole("asymmetric"), {}),
+        True,
+        "a gain error on one side only acts like a bias whenever the MPC pushes back: feedback keeps an offset",
+    ),
+    Case(
+        "inelastic wall at x = 0.35 m (contact)",
+        lambda: (cartpole("none", lambda e: StateTransform(e, wall)), CartPoleModel(), NonsmoothCartPole("wall"), {}),
+        False,
+        "the wall is met only in the transient from some initial states, and it stops the cart (it helps)",
+    ),
+    Case(
+        "MuJoCo InvertedPendulum-v5, asymmetric actuator, correct model",
+        inverted_pendulum_asymmetric,
+        True,
+        "the same one-sided gain on a third-party plant: the model is right but for the actuator",
+        blind=True,
+    ),
+]
+
+#: Cases a check must refuse with a typed error that says what to do: (name, make, exception).
+REFUSALS = [
+    (
+        "discrete actions (gymnasium CartPole-v1)",
+        lambda: (gym.make("CartPole-v1"), CartPoleModel()),
+        gym_litmus.UnsupportedActionSpaceError,
+    ),
+    (
+        "an observation that lacks a state the model needs (Pendulum-v1's 3 entries, a 4-state model)",
+        lambda: (gym.make("Pendulum-v1"), CartPoleModel()),
+        gym_litmus.LitmusError,
+    ),
 ]
 
 
@@ -367,10 +484,22 @@ def main() -> int:
             f"{report.plant_gain:.3f} -> {report.verdict}\n"
             f"     truth: the true model's MPC gains {truth:.3f} [{report.plant.true_ci_low:.3f}, "
             f"{report.plant.true_ci_high:.3f}] on the plant; expected {'train' if case.expected else 'do not train'}"
-            f" ({case.why}); {'AGREES' if agree else 'DISAGREES'}; {len(caught)} warnings; "
+            f" ({case.why}; {'blind' if case.blind else 'not blind'}); {'AGREES' if agree else 'DISAGREES'}; "
+            f"{len(caught)} warnings; lost loops (kappa, learnt on the model, learnt on the plant) "
+            f"{report.knowledge.n_lost_nominal}, {report.learnable.n_lost_learnt}, {report.plant.n_lost_learnt}; "
             f"{time.perf_counter() - t0:.0f} s",
             flush=True,
         )
+    for name, make, expected_error in REFUSALS if not args.only else []:
+        env, model = make()
+        try:
+            gym_litmus.check(env, model, seed=0, options=gym_litmus.CheckOptions.of(n_trajectories=4))
+            outcome = "NOT REFUSED"
+        except expected_error as exc:
+            outcome = f"refused with {type(exc).__name__}: {str(exc)[:160]}"
+        except Exception as exc:  # noqa: BLE001 - the benchmark reports an untyped failure, not raises it
+            outcome = f"FAILED with an unexpected {type(exc).__name__}: {str(exc)[:160]}"
+        print(f"[refusal] {name}: {outcome}", flush=True)
     n_agree = sum(r.passed == (t >= r.kappa_threshold) for _, _, r, t, _, _ in rows)
     n_paper = sum((r.paper_verdict == "rl-recommended") == (t >= r.kappa_threshold) for _, _, r, t, _, _ in rows)
     n_expected = sum(c.expected == (t >= r.kappa_threshold) for _, c, r, t, _, _ in rows)

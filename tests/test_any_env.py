@@ -262,9 +262,12 @@ def test_box_concentration_flags_outliers_and_the_quantile_box_trims_them(fns):
 
 def test_rare_kicks_make_the_kappa_loops_unlike_the_plant_and_say_so():
     env = RareKicks(cartpole("none"))
-    with pytest.warns(LitmusWarning, match="do not represent the plant"):
+    with pytest.warns(LitmusWarning, match="prices disturbances the plant does not have"):
         report = gym_litmus.check(env, CartPoleModel(), task=short_cartpole_task(), **{**SMALL, "n_trajectories": 10})
     assert report.sanity.cost_ratio > 10
+    # one warning for the one cause, with the plant check's ratio (noise-free, the same X0)
+    assert sum("nominal MPC costs" in w for w in report.warnings) == 1
+    assert report.sanity.loops_distrusted and "not meaningful here" in report.headline
     assert any("set by a few transitions" in w for w in report.warnings)
     robust = small_check(
         RareKicks(cartpole("none")), CartPoleModel(), task=short_cartpole_task(), n_trajectories=10, w_quantile=0.005
