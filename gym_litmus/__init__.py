@@ -43,6 +43,7 @@ if TYPE_CHECKING:  # the names below are imported on first use (PEP 562), so `im
     from gym_litmus import plots  # noqa: F401
     from gym_litmus.control.closed_loop import ScenarioResult, run_scenarios
     from gym_litmus.control.mpc import MPC, SolverStats
+    from gym_litmus.control.policy import MPCPolicy
     from gym_litmus.data.reset import InitialStateSetter, ResetFn
     from gym_litmus.data.trajectory import Trajectory, Transitions
     from gym_litmus.data.wrapper import LitmusWrapper
@@ -70,6 +71,7 @@ if TYPE_CHECKING:  # the names below are imported on first use (PEP 562), so `im
     from gym_litmus.pipeline.check import check
     from gym_litmus.pipeline.options import CheckOptions, ExecutionOptions
     from gym_litmus.report.findings import VERDICTS
+    from gym_litmus.report.handover import CorrectedApproxModel, load_corrected
     from gym_litmus.report.litmus_report import LitmusReport
     from gym_litmus.validate import ValidationResult, validate
 
@@ -107,7 +109,10 @@ __all__ = [
     "discretize",
     "lqr_terminal_cost",
     "MPC",
+    "MPCPolicy",
     "SolverStats",
+    "CorrectedApproxModel",
+    "load_corrected",
     "DisturbanceSet",
     "Identification",
     "identify_disturbance_set",
@@ -149,6 +154,7 @@ _LAZY: dict[str, str] = {
     "run_scenarios": "gym_litmus.control.closed_loop",
     "MPC": "gym_litmus.control.mpc",
     "SolverStats": "gym_litmus.control.mpc",
+    "MPCPolicy": "gym_litmus.control.policy",
     "InitialStateSetter": "gym_litmus.data.reset",
     "ResetFn": "gym_litmus.data.reset",
     "Trajectory": "gym_litmus.data.trajectory",
@@ -187,6 +193,8 @@ _LAZY: dict[str, str] = {
     "ExecutionOptions": "gym_litmus.pipeline.options",
     "VERDICTS": "gym_litmus.report.findings",
     "LitmusReport": "gym_litmus.report.litmus_report",
+    "CorrectedApproxModel": "gym_litmus.report.handover",
+    "load_corrected": "gym_litmus.report.handover",
     "ValidationResult": "gym_litmus.validate",
     "validate": "gym_litmus.validate",
 }

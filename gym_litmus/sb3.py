@@ -14,20 +14,79 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import gymnasium as gym
+import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import unwrap_vec_normalize
 
 from gym_litmus.data.envspec import remake_env
 from gym_litmus.data.recording import identity_of, model_fingerprint
+from gym_litmus.data.reset import InitialStateSetter, make_to_state
 from gym_litmus.errors import InvalidArgumentError, InvalidTypeError, TrainingAborted
-from gym_litmus.model.approx import ApproxModel
+from gym_litmus.measure.rollout import initial_states, paired_gain, rollouts
+from gym_litmus.model.approx import ApproxModel, ControlTask
 from gym_litmus.pipeline.check import check
 from gym_litmus.pipeline.options import CheckOptions, ExecutionOptions
 from gym_litmus.report.litmus_report import LitmusReport
+from gym_litmus.runtime.seeding import phase_seed
 
-__all__ = ["LitmusCallback"]
+__all__ = ["AgentComparison", "LitmusCallback", "RawObservationAgent"]
+
+
+@dataclass(frozen=True)
+class AgentComparison:
+    """The trained agent against the report's corrected MPC, on the same initial states and env seeds.
+
+    Attributes:
+        agent_costs: The agent's ``J`` per episode (the task's stage cost summed).
+        corrected_costs: The corrected MPC's ``J`` on the same episodes.
+        gain: ``1 - mean J_agent / mean J_corrected``: above 0, the agent beat the MPC.
+        ci_low: 2.5 % point of its paired bootstrap over episodes.
+        ci_high: 97.5 % point.
+    """
+
+    agent_costs: tuple[float, ...]
+    corrected_costs: tuple[float, ...]
+    gain: float
+    ci_low: float
+    ci_high: float
+
+    @property
+    def agent_cost(self) -> float:
+        """The agent's mean ``J``."""
+        return float(np.mean(self.agent_costs))
+
+    @property
+    def corrected_cost(self) -> float:
+        """The corrected MPC's mean ``J``."""
+        return float(np.mean(self.corrected_costs))
+
+
+class RawObservationAgent:
+    """An SB3 agent acting on the env's own observations, normalised as in training where it was.
+
+    An agent trained on a ``VecNormalize`` env expects normalised observations; scored
+    on a plain env (:func:`gym_litmus.measure.rollout.rollouts`) it gets them through
+    this, with the training statistics frozen.
+
+    Args:
+        agent: The SB3 algorithm (anything with ``predict``).
+        normalize: The training env's ``VecNormalize`` (``unwrap_vec_normalize(venv)``), or ``None``.
+    """
+
+    def __init__(self, agent: Any, normalize: Any = None) -> None:
+        self.agent, self.normalize = agent, normalize
+
+    def predict(
+        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[Any, Any]:
+        """SB3's ``predict`` on a raw observation (normalised first, where the agent trained on normalised ones)."""
+        if self.normalize is not None:
+            observation = self.normalize.normalize_obs(observation)
+        return self.agent.predict(observation, state=state, episode_start=episode_start, deterministic=deterministic)
 
 
 class LitmusCallback(BaseCallback):
@@ -61,6 +120,14 @@ class LitmusCallback(BaseCallback):
         seed: The check's root seed.
         options: What the check computes (:class:`~gym_litmus.pipeline.options.CheckOptions`).
         execution: How it runs (:class:`~gym_litmus.pipeline.options.ExecutionOptions`).
+        compare_episodes: At the end of a training run the gate let through, score the
+            trained agent and the report's corrected MPC (``report.policy("corrected")``)
+            on this many episodes from the same initial states (drawn from X0 with the
+            check's ``seed``) and env seeds, on a fresh copy of the env, by the task's J
+            (:mod:`gym_litmus.measure.rollout`); log both to SB3's logger
+            (``litmus/agent_cost``, ``litmus/corrected_mpc_cost``, ``litmus/agent_gain`` and its
+            interval) and keep them in :attr:`comparison`. An agent trained on a
+            ``VecNormalize`` env sees observations normalised as in training. 0 (default): off.
         **check_options: The flat keywords of :func:`gym_litmus.check` (deprecated there:
             pass ``options`` and ``execution``).
 
@@ -68,6 +135,8 @@ class LitmusCallback(BaseCallback):
         report: The :class:`LitmusReport`, once training started.
         aborted: Whether this callback stopped training.
         abort_reason: Why, in words (``None`` while not aborted).
+        comparison: The agent against the corrected MPC (:class:`AgentComparison`), once
+            a run with ``compare_episodes`` ended; ``None`` before, or when off.
     """
 
     def __init__(
@@ -82,9 +151,12 @@ class LitmusCallback(BaseCallback):
         seed: int = 0,
         options: CheckOptions | None = None,
         execution: ExecutionOptions | None = None,
+        compare_episodes: int = 0,
         **check_options: Any,
     ) -> None:
         super().__init__(verbose)
+        if isinstance(compare_episodes, bool) or not isinstance(compare_episodes, int) or compare_episodes < 0:
+            raise InvalidArgumentError(f"compare_episodes must be an int >= 0, got {compare_episodes!r}")
         if report is not None and not isinstance(report, LitmusReport):
             raise InvalidTypeError(f"report must be a LitmusReport or None, got {type(report).__name__}")
         if env_fn is not None and not callable(env_fn):
@@ -111,6 +183,8 @@ class LitmusCallback(BaseCallback):
         self.aborted = False
         self.abort_reason: str | None = None
         self.ran_check = False
+        self.compare_episodes = compare_episodes
+        self.comparison: AgentComparison | None = None
 
     # --- reaching the env -----------------------------------------------------------
     def _test_env(self) -> gym.Env[Any, Any]:
@@ -208,3 +282,49 @@ class LitmusCallback(BaseCallback):
 
     def _on_step(self) -> bool:
         return not self.aborted
+
+    def _on_training_end(self) -> None:
+        if self.compare_episodes and not self.aborted and self.report is not None:
+            self.comparison = self._compare(self.report)
+            c = self.comparison
+            self.logger.record("litmus/agent_cost", c.agent_cost)
+            self.logger.record("litmus/corrected_mpc_cost", c.corrected_cost)
+            self.logger.record("litmus/agent_gain", c.gain)
+            self.logger.record("litmus/agent_gain_ci_low", c.ci_low)
+            self.logger.record("litmus/agent_gain_ci_high", c.ci_high)
+            self.logger.dump(step=self.num_timesteps)
+            if self.verbose >= 1:
+                print(
+                    f"litmus: the trained agent's J {c.agent_cost:.4g} against {c.corrected_cost:.4g} for the "
+                    f"corrected MPC on {len(c.agent_costs)} episodes (agent gain {c.gain:.1%}, 95 % CI "
+                    f"{c.ci_low:.1%} to {c.ci_high:.1%})"
+                )
+
+    def _compare(self, report: LitmusReport) -> AgentComparison:
+        """The trained agent and the corrected MPC on the same initial states (see ``compare_episodes``)."""
+        held = report.handover
+        env = self._test_env()
+        try:
+            if held is not None:  # the check's model, task and state map
+                model, task, state_fn, reset_fn = held.model, held.task, held.state_fn, held.reset_fn
+            else:  # a report passed in, loaded from JSON: the gate's model and check keywords
+                model = self._model_for(env)
+                task = self.check_options.get("task") or getattr(model, "task", None)
+                state_fn, reset_fn = self.check_options.get("state_fn"), self.check_options.get("reset_fn")
+            if not isinstance(task, ControlTask):
+                raise InvalidArgumentError(
+                    f"compare_episodes needs the check's task: pass task= to LitmusCallback, got {type(task).__name__}"
+                )
+            mpc = report.policy(
+                "corrected", model, task=task, state_fn=state_fn, observation_space=env.observation_space
+            )
+            setter = InitialStateSetter(make_to_state(state_fn), reset_fn)
+            ss_states, ss_boot = phase_seed(int(self.check_options.get("seed", 0)), "compare").spawn(2)
+            x0s, env_seeds = initial_states(task, self.compare_episodes, ss_states)
+            agent = RawObservationAgent(self.model, unwrap_vec_normalize(self.training_env))
+            j_agent = rollouts(env, agent, task, setter, x0s, env_seeds).costs
+            j_mpc = rollouts(env, mpc, task, setter, x0s, env_seeds).costs
+        finally:
+            env.close()
+        gain, lo, hi = paired_gain(np.array(j_mpc), np.array(j_agent), ss_boot)
+        return AgentComparison(j_agent, j_mpc, gain, lo, hi)

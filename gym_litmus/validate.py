@@ -12,7 +12,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, SupportsFloat
 
@@ -25,6 +25,7 @@ from gym_litmus.control.mpc import MPC
 from gym_litmus.data.envspec import remake_env
 from gym_litmus.data.reset import InitialStateSetter, ResetFn, make_to_state
 from gym_litmus.errors import InvalidArgumentError, InvalidModelError
+from gym_litmus.measure.rollout import Predictor, rollouts
 from gym_litmus.model.approx import ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.runtime.progress import showing
 from gym_litmus.type_aliases import Array, StateFn
@@ -137,28 +138,6 @@ def _algo_class(algo: str | type) -> type:
     if cls is None:
         raise InvalidArgumentError(f"algo must name a stable_baselines3 algorithm (PPO, SAC, TD3, ...), got {algo!r}")
     return cls
-
-
-def _episode_cost(
-    env: gym.Env[Any, Any],
-    act: Callable[[Any], Array],
-    x0: Array,
-    env_seed: int,
-    task: ControlTask,
-    cost: ca.Function,
-    setter: InitialStateSetter,
-) -> float:
-    obs, _, _ = setter.reset(env, x0, seed=env_seed)
-    lb, ub = task.array("u_lb"), task.array("u_ub")
-    X, U = [], []
-    for _ in range(task.n_steps):
-        u = np.clip(np.asarray(act(obs), dtype=float).ravel(), lb, ub)
-        X.append(setter.to_state(obs))
-        U.append(u)
-        obs, _, terminated, truncated, _ = env.step(u.astype(env.action_space.dtype))
-        if terminated or truncated:
-            break
-    return float(np.sum(np.asarray(cost.map(len(X))(np.array(X).T, np.array(U).T))))
 
 
 def validate(
@@ -289,24 +268,18 @@ def _validate(
     if eval_env is None:
         eval_env = remake_env(env.spec, instead="eval_env=")
     fns = ModelFunctions(model)
-    x, u = ca.SX.sym("x", fns.nx), ca.SX.sym("u", fns.nu)
-    cost = ca.Function("l", [x, u], [task.stage_cost(x, u)])
-
     ss_agent, ss_x0, ss_env = np.random.SeedSequence(seed).spawn(3)
     x0s = np.random.default_rng(ss_x0).uniform(task.array("x0_lb"), task.array("x0_ub"), size=(n_eval, fns.nx))
     env_seeds = [int(s) for s in ss_env.generate_state(n_eval)]
 
     setter = InitialStateSetter(make_to_state(state_fn), reset_fn)
 
-    def score(act: Callable[[Any], Array], reset: Callable[[], None] = lambda: None) -> list[float]:
-        out = []
-        for x0, s in zip(x0s, env_seeds, strict=True):
-            reset()
-            out.append(_episode_cost(eval_env, act, x0, s, task, cost, setter))
-        return out
+    def score(policy: Predictor) -> list[float]:
+        # each episode starts with episode_start=True: the MPC drops its warm start there
+        return list(rollouts(eval_env, policy, task, setter, x0s, env_seeds).costs)
 
     mpc = MPC(model, task, state_fn=state_fn, observation_space=eval_env.observation_space)
-    mpc_costs = score(lambda obs: mpc.predict(obs)[0], mpc.reset)
+    mpc_costs = score(mpc)
 
     cls = _algo_class(algo)
     kwargs = {"verbose": 0, "device": "cpu", **(algo_kwargs or {})}
@@ -320,7 +293,7 @@ def _validate(
         t0 = time.perf_counter()
         agent.learn(min(chunk, total_timesteps - agent.num_timesteps), reset_num_timesteps=False, progress_bar=bar)
         train_seconds += time.perf_counter() - t0
-        costs = score(lambda obs: agent.predict(obs, deterministic=True)[0])
+        costs = score(agent)
         curve.append((int(agent.num_timesteps), float(np.mean(costs))))
     return ValidationResult(
         algo=cls.__name__,

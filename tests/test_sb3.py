@@ -6,10 +6,11 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from _sb3_logging import Collect
 from stable_baselines3 import PPO, SAC, TD3
 from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.logger import KVWriter, Logger
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 import gym_litmus
@@ -48,16 +49,6 @@ def passing_report():
     report = small_report("constant-bias")
     assert report.passed
     return report
-
-
-class Collect(KVWriter):
-    """An SB3 logger output that keeps what was dumped."""
-
-    def __init__(self, records):
-        self.records = records
-
-    def write(self, key_values, key_excluded, step=0):
-        self.records.append(dict(key_values))
 
 
 def params(model):

@@ -97,6 +97,7 @@ def check(
     # small; its parallelism is its worker processes).
     from gym_litmus.control.jit import start_later_compiles
     from gym_litmus.data.wrapper import LitmusWrapper
+    from gym_litmus.report.handover import attach as attach_handover
 
     start_later_compiles()  # those an earlier check in this process put off (a notebook's)
     with sigterm_as_interrupt(), blas_threads(1), contextlib.ExitStack() as cleanup:
@@ -111,10 +112,12 @@ def check(
             env, source = _identified_wrapper(env, task, state_fn, reset_fn, settings)
             model = state_fn = reset_fn = None
         report, wrapper = _run(env, model, task, true_model, state_fn, reset_fn, settings, cleanup)
+        held = report.handover  # a replaced report is a new object: it gets the same handover
         if source != "given":
             report = dataclasses.replace(report, model_source=source)
         if settings.model.calibrate:
             report = _with_calibration(report, wrapper, task, true_model, settings, cleanup)
+        attach_handover(report, held)
         wrapper.report = report
         return report
 
@@ -315,6 +318,7 @@ def _run(
     """The test's stages in order (:mod:`gym_litmus.pipeline.stages`), on one model."""
     from gym_litmus.measure.preflight import resolve_task
     from gym_litmus.pipeline import stages
+    from gym_litmus.report.handover import Handover, attach
 
     wrapper = _resolve_wrapper(env, model, state_fn, reset_fn)
     run = stages.Run.open(env, wrapper, resolve_task(wrapper.model, task), true_model, settings, cleanup)
@@ -332,5 +336,11 @@ def _run(
         warnings.warn(msg, LitmusWarning, stacklevel=3)
     figure_data = stages.figures(run, recorded, identified, kappa, rho, realised)
     report = stages.report(run, model_check, recorded, identified, kappa, rho, realised, sanity, figure_data)
+    # what the report does not store, for handing over its fix (report.policy, report.corrected_model)
+    base = wrapper.env
+    attach(
+        report,
+        Handover(run.model, run.task, wrapper.state_fn, wrapper.reset_fn, base.observation_space, base.action_space),
+    )
     wrapper.report = report
     return report, wrapper

@@ -56,7 +56,7 @@ from gym_litmus.report.figure_data import FigureData
 from gym_litmus.report.format import pct
 from gym_litmus.type_aliases import Verdict
 
-__all__ = ["Findings", "NON_FINITE_FIELDS", "SCHEMA_VERSION", "VERDICTS"]
+__all__ = ["Findings", "NON_FINITE_FIELDS", "SCHEMA_VERSION", "VERDICTS", "check_correction", "parse_strict_json"]
 
 #: The verdicts a report can give, from "do not train" to "train".
 VERDICTS: tuple[Verdict, ...] = (
@@ -331,25 +331,45 @@ def _check_lengths(report: Findings) -> None:
             ("model_check.step_rms", len(m.step_rms), (m.nx,)),
         ]
     if report.correction is not None:
-        fit = report.correction
-        nz = fit.nx + fit.nu
-        # the features of correction._features: 1, z, the products z_i z_j (i <= j), one bump per centre
-        n_features = 1 + nz + nz * (nz + 1) // 2 + len(fit.centres)
-        need += [
-            ("correction.z_mean", len(fit.z_mean), (nz,)),
-            ("correction.z_scale", len(fit.z_scale), (nz,)),
-            *((f"correction.centres[{i}]", len(c), (nz,)) for i, c in enumerate(fit.centres)),
-            ("correction.coef", len(fit.coef), (n_features,)),
-            *((f"correction.coef[{i}]", len(row), (fit.nx,)) for i, row in enumerate(fit.coef)),
-            ("correction.cv_r2", len(fit.cv_r2), (fit.nx,)),
-            ("correction.residual_std", len(fit.residual_std), (fit.nx,)),
-            ("correction.leftover_std", len(fit.leftover_std), (fit.nx,)),
-            ("correction.lag1", len(fit.lag1), (0, fit.nx)),
-        ]
+        need += _correction_lengths(report.correction, "correction")
     need += [(f"learnability.columns[{i}].index", c.index, (i,)) for i, c in enumerate(report.learnability.columns)]
+    _require_lengths(need)
+
+
+def _correction_lengths(fit: ResidualFit, path: str) -> list[tuple[str, int, tuple[int, ...]]]:
+    """``(path, length, allowed lengths)`` of each tuple of ``fit`` that the fit's dimensions fix."""
+    nz = fit.nx + fit.nu
+    # the features of correction._features: 1, z, the products z_i z_j (i <= j), one bump per centre
+    n_features = 1 + nz + nz * (nz + 1) // 2 + len(fit.centres)
+    return [
+        (f"{path}.z_mean", len(fit.z_mean), (nz,)),
+        (f"{path}.z_scale", len(fit.z_scale), (nz,)),
+        *((f"{path}.centres[{i}]", len(c), (nz,)) for i, c in enumerate(fit.centres)),
+        (f"{path}.coef", len(fit.coef), (n_features,)),
+        *((f"{path}.coef[{i}]", len(row), (fit.nx,)) for i, row in enumerate(fit.coef)),
+        (f"{path}.cv_r2", len(fit.cv_r2), (fit.nx,)),
+        (f"{path}.residual_std", len(fit.residual_std), (fit.nx,)),
+        (f"{path}.leftover_std", len(fit.leftover_std), (fit.nx,)),
+        (f"{path}.lag1", len(fit.lag1), (0, fit.nx)),
+    ]
+
+
+def _require_lengths(need: list[tuple[str, int, tuple[int, ...]]]) -> None:
     for path, got, allowed in need:
         if got not in allowed:
             raise _fail(path, f"expected {' or '.join(map(str, allowed))} (a length or index), got {got}")
+
+
+def check_correction(fit: ResidualFit, path: str = "correction") -> None:
+    """Refuse a loaded residual fit whose tuples do not have the lengths its dimensions imply.
+
+    The check :meth:`Findings.from_dict` runs on ``report.correction``, for files that hold
+    a fit alone (:mod:`gym_litmus.report.handover`).
+
+    Raises:
+        ReportFormatError: The first tuple of the wrong length, by its path.
+    """
+    _require_lengths(_correction_lengths(fit, path))
 
 
 #: Deepest nesting of arrays and objects :meth:`Findings.from_json` reads. A report
@@ -419,6 +439,42 @@ def _find_constant(value: Any, path: str) -> tuple[str, str] | None:
         if found is not None:
             return found
     return None
+
+
+def parse_strict_json(text: str | bytes, what: str = "report") -> Any:
+    """Parse ``text`` as strict JSON: no ``NaN``/``Infinity`` literals, no key twice, nesting bounded.
+
+    Args:
+        text: The JSON text (bytes are decoded as :func:`json.loads` decodes them).
+        what: What the text should be, for the messages (``"report"``).
+
+    Raises:
+        ReportFormatError: ``text`` is not JSON, holds a non-standard literal or an object
+            with a key twice (named by its path), or nests deeper than :data:`MAX_JSON_DEPTH`.
+    """
+    try:
+        if isinstance(text, (bytes, bytearray)):  # as json.loads decodes bytes
+            raw = bytes(text)
+            text = raw.decode(json.detect_encoding(raw), "surrogatepass")
+        depth = _json_depth(text) if isinstance(text, str) else 0
+    except ValueError as exc:  # UnicodeDecodeError
+        raise ReportFormatError(f"not JSON: {exc}") from exc
+    if depth > MAX_JSON_DEPTH:
+        raise ReportFormatError(
+            f"not a {what}: arrays and objects nested {depth} deep; a {what} nests at most {MAX_JSON_DEPTH} deep"
+        )
+    try:
+        parsed = json.loads(text, parse_constant=_Constant, object_pairs_hook=_object)
+        found = _find_constant(parsed, "")
+    except RecursionError as exc:  # a nesting the depth count missed: refused, typed, not a crash
+        raise ReportFormatError(
+            f"not a {what}: arrays and objects nested too deep to read (a {what} nests at most {MAX_JSON_DEPTH} deep)"
+        ) from exc
+    except ValueError as exc:  # json.JSONDecodeError
+        raise ReportFormatError(f"not JSON: {exc}") from exc
+    if found is not None:
+        raise _fail(*found)
+    return parsed
 
 
 @dataclass(frozen=True)
@@ -769,30 +825,7 @@ class Findings:
                 nests arrays and objects deeper than :data:`MAX_JSON_DEPTH`, or is not a
                 valid report.
         """
-        try:
-            if isinstance(text, (bytes, bytearray)):  # as json.loads decodes bytes
-                raw = bytes(text)
-                text = raw.decode(json.detect_encoding(raw), "surrogatepass")
-            depth = _json_depth(text) if isinstance(text, str) else 0
-        except ValueError as exc:  # UnicodeDecodeError
-            raise ReportFormatError(f"not JSON: {exc}") from exc
-        if depth > MAX_JSON_DEPTH:
-            raise ReportFormatError(
-                f"not a report: arrays and objects nested {depth} deep; a report nests at most {MAX_JSON_DEPTH} deep"
-            )
-        try:
-            parsed = json.loads(text, parse_constant=_Constant, object_pairs_hook=_object)
-            found = _find_constant(parsed, "")
-        except RecursionError as exc:  # a nesting the depth count missed: refused, typed, not a crash
-            raise ReportFormatError(
-                f"not a report: arrays and objects nested too deep to read (a report nests at most {MAX_JSON_DEPTH} "
-                "deep)"
-            ) from exc
-        except ValueError as exc:  # json.JSONDecodeError
-            raise ReportFormatError(f"not JSON: {exc}") from exc
-        if found is not None:
-            raise _fail(*found)
-        return cls.from_dict(parsed)
+        return cls.from_dict(parse_strict_json(text))
 
     def to_frame(self) -> pd.DataFrame:
         """One row of headline figures; ``pd.concat`` several reports into a table."""

@@ -18,7 +18,16 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
 from gym_litmus.errors import InvalidArgumentError, MissingDependencyError
-from gym_litmus.report.words import fmt, opening, pct, sections
+from gym_litmus.report.words import (
+    KAPPA_HEADING,
+    LEARNABLE_HEADING,
+    W_HEADING,
+    fmt,
+    learning_pays,
+    opening,
+    pct,
+    sections,
+)
 
 if TYPE_CHECKING:
     from gym_litmus.report.findings import Findings as LitmusReport
@@ -109,6 +118,13 @@ def _numbers(report: LitmusReport) -> list[tuple[str, object]]:
         )
         if p.true_gain is not None:
             rows.append(("true model's gain (real env)", pct(p.true_gain)))
+        if learning_pays(report):
+            rows.append(
+                (
+                    "the bar for an RL agent (J of the corrected MPC, real env)",
+                    f'{fmt(p.learnt_cost)} (nominal MPC {fmt(p.nominal_cost)}): report.policy("corrected")',
+                )
+            )
     rows += [
         ("rho (dependence on state and input)", f"{fmt(lr.rho)} (shuffled: {fmt(lr.rho_null)})"),
         ("bias detected", "yes" if lr.bias_detected else "no"),
@@ -208,12 +224,11 @@ def report_fragment(
         except MissingDependencyError:
             why_not = "Figures need matplotlib: pip install gym-litmus[plot]."
     sect = dict(sections(report))
-    headings = list(sect)
-    # each figure next to the words about it
+    # each figure next to the words about it (by heading: a calibration or a handover adds a section)
     place = {
-        headings[0]: ["kappa", "closed_loops"],
-        headings[1]: ["residuals"],
-        headings[2]: ["disturbances"],
+        KAPPA_HEADING: ["kappa", "closed_loops"],
+        LEARNABLE_HEADING: ["residuals"],
+        W_HEADING: ["disturbances"],
     }
     by_kind = dict(imgs)
     for heading, lines in sect.items():

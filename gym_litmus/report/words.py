@@ -20,10 +20,27 @@ if TYPE_CHECKING:
     from gym_litmus.model.names import VariableNames
     from gym_litmus.report.findings import Findings as LitmusReport
 
-__all__ = ["opening", "sections", "text"]
+__all__ = [
+    "HANDOVER_HEADING",
+    "KAPPA_HEADING",
+    "LEARNABLE_HEADING",
+    "W_HEADING",
+    "learning_pays",
+    "opening",
+    "sections",
+    "text",
+]
 
 #: Width of the printed report.
 WIDTH = 110
+#: The headings of the sections the HTML report puts figures beside.
+KAPPA_HEADING, LEARNABLE_HEADING, W_HEADING = (
+    "What knowing more is worth",
+    "Is the model's error learnable?",
+    "What the disturbances look like",
+)
+#: The heading of the section on the fix a report hands over (where learning pays).
+HANDOVER_HEADING = "The fix, handed over: the bar for an RL agent"
 
 _VERDICT_WORDS = {
     "model-based-sufficient": "model-based control is sufficient; training RL is not worth it",
@@ -212,6 +229,49 @@ def _kappa_lines(report: LitmusReport) -> list[str]:
     if report.paper_verdict != report.verdict:
         lines.append(f"The paper's test alone would say: {report.paper_verdict}.")
     return lines
+
+
+def learning_pays(report: LitmusReport) -> bool:
+    """Whether a learnt correction reaches the threshold, so that there is a fix to hand over.
+
+    True where the realisable gain (the plant gain, else ``kappa_learnable``) of a
+    non-empty correction is at least ``kappa_threshold``: the case of ``"rl-recommended"``
+    on the model as given.
+    """
+    gain, fit = report.realisable_gain, report.correction
+    return gain is not None and fit is not None and not fit.null and gain >= report.kappa_threshold
+
+
+def _handover_lines(report: LitmusReport) -> list[str]:
+    """What the learnt correction hands over, and the bar it sets an RL agent (where learning pays)."""
+    if not learning_pays(report):
+        return []
+    tools = (
+        'report.policy("corrected") is that MPC as a policy with SB3\'s predict() (for evaluate_policy, or to '
+        "deploy; it maps observations to states as the check did, one MPC solve per step), "
+        "report.corrected_model() the model plus the learnt correction (for check(), MPC or your own CasADi code), "
+        "and report.save_corrected(path) keeps the correction as JSON, tied to your model's fingerprint."
+    )
+    p = report.plant
+    if p is None:
+        lg = report.learnable
+        if lg is None:  # learning_pays found a realisable gain: without a plant check it is this one
+            return []
+        return [
+            f"The MPC that plans with the learnt correction gains {pct(lg.kappa)} on the model "
+            f"({_ci(lg.ci_low, lg.ci_high)}); the plant check did not run, so measure it on the env first: "
+            'stable_baselines3.common.evaluation.evaluate_policy(report.policy("corrected"), env). ' + tools,
+            "An RL agent is worth its training only if it beats that MPC, not merely the nominal one.",
+        ]
+    return [
+        f"Without any training, the MPC that plans with the learnt correction cost J {fmt(p.learnt_cost)} on the "
+        f"real env against {fmt(p.nominal_cost)} for the nominal MPC: {pct(p.gain)} less "
+        f"({_ci(p.ci_low, p.ci_high)}; {p.n_episodes} episodes each, from the same initial states). " + tools,
+        f"An RL agent is worth its training only if it beats that MPC, not merely the nominal one: on this task its "
+        f"mean J has to fall below {fmt(p.learnt_cost)}, a gain over the nominal MPC of more than {pct(p.gain)} "
+        f"(the corrected MPC's own gain may be as high as {pct(p.ci_high)}, its interval's upper end). "
+        "LitmusCallback(compare_episodes=...) measures both on the same initial states when training ends.",
+    ]
 
 
 def _decision_pct(report: LitmusReport) -> str:
@@ -405,10 +465,12 @@ def sections(report: LitmusReport) -> list[tuple[str, list[str]]]:
             lines.append(f"On a bound, so their standard errors do not describe them: {', '.join(c.at_bound)}.")
         lines.append("The sections below are the test on the model as given; report.calibrated is the test again.")
         out.append(("Calibration", lines))
+    handover = _handover_lines(report)
     return out + [
-        ("What knowing more is worth", _kappa_lines(report)),
-        ("Is the model's error learnable?", _learnability_lines(report)),
-        ("What the disturbances look like", _w_lines(report)),
+        (KAPPA_HEADING, _kappa_lines(report)),
+        *([(HANDOVER_HEADING, handover)] if handover else []),
+        (LEARNABLE_HEADING, _learnability_lines(report)),
+        (W_HEADING, _w_lines(report)),
         ("How the test ran", _data_lines(report)),
     ]
 

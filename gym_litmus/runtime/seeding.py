@@ -32,6 +32,7 @@ SEED_PHASES = (
     "figures",
     "calibrate",
     "identify",
+    "compare",
 )
 
 
