@@ -290,7 +290,8 @@ def test_the_opening_says_the_verdict_what_it_means_and_the_number(report: Litmu
     number = r.realisable_gain if r.irreducible is not None else r.kappa
     if r.verdict == "rl-unlikely-to-help" and r.irreducible is not None:
         number = r.irreducible.kappa
-    assert pct(number) in text
+    # a negative gain reads "raises the cost by x %"
+    assert pct(number) in text or (number < 0 and f"raises the cost by {pct(-number)}" in text)
     assert ("Provisional" in text) == (not r.knowledge.converged)
     assert str(r).splitlines()[1].strip().startswith("Verdict:")
 
