@@ -233,7 +233,8 @@ def test_wait_at_exit_takes_seconds_only(monkeypatch):
     assert jit._exit_wait() == 5.0  # a bad variable: said on stderr, and the default waited
 
 
-def test_the_plant_check_in_lockstep_gives_the_sequential_costs():
+@pytest.mark.parametrize("cost_bound", [float("inf"), 5.0], ids=["unbounded", "some episodes lost"])
+def test_the_plant_check_in_lockstep_gives_the_sequential_costs(cost_bound):
     import gymnasium as gym
 
     from gym_litmus.data.collect import env_copies
@@ -250,14 +251,18 @@ def test_the_plant_check_in_lockstep_gives_the_sequential_costs():
     data = Transitions(x=x, u=u, x_next=x_next, y_next=x_next, episode=np.repeat(np.arange(8), 50))
     fit = fit_residual_model(fns, data, seed=0)
     assert not fit.null
-    kw = dict(n_episodes=4, jit=False)
+    kw = dict(n_episodes=4, jit=False, cost_bound=cost_bound)
     seq = wrapper.env, wrapper.initial_state_setter, model, fit, model.task
     sequential = plant_gain(*seq, seed=np.random.SeedSequence(5), **kw)
     copies, why = env_copies(wrapper, 4, model.task)
     assert copies is not None, why
     lockstep = plant_gain(*seq, seed=np.random.SeedSequence(5), envs=copies, threads=2, **kw)
     assert lockstep == sequential  # every cost and count (timings aside), to the bit
-    assert sequential.gain > 0.05  # the correction of the bias pays, so the loops did differ
+    if cost_bound == float("inf"):
+        assert sequential.gain > 0.05  # the correction of the bias pays, so the loops did differ
+    else:  # lanes stopped at the bound, each at its own step, alike in lockstep and one by one
+        assert 0 < sequential.n_lost_nominal < 4 and sequential.cost_bound == cost_bound
+        assert sequential.nominal_cost <= cost_bound
 
 
 def test_a_learnt_correction_compiles_after_its_first_check(double_integrator, fns, tmp_path, monkeypatch):

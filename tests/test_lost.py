@@ -89,7 +89,7 @@ def test_a_lost_trajectory_ends_where_it_was_lost():
     runner = ClosedLoopRunner(model, model.task)
     X, U, J = runner.trajectory(np.array([1.0]), np.zeros((2004, 1)), False, cost_bound=1e3)
     assert J == 1e3 and 0 < len(X) < 2000 and len(X) == len(U) and np.isfinite(X).all()
-    running = RunningCost(runner._stage, 4.5)
+    running = RunningCost(runner._stage, 4.5, block=1)  # a look at every step
     assert not running.add(np.array([1.0]), np.array([0.0])) and running.add(np.array([2.0]), np.array([0.0]))
     assert running.capped(123.0) == 4.5
 

@@ -18,7 +18,6 @@ import time
 from concurrent.futures import Executor, Future
 from dataclasses import dataclass
 
-import casadi as ca
 import numpy as np
 
 from gym_litmus.control.compiled import CompiledClosedLoop
@@ -75,8 +74,7 @@ class ClosedLoopRunner:
         self.model, self.task, self.solver = model, task, solver
         self.mpc = MPC(model, task, solver=solver, jit=jit)
         self.fns = self.mpc.fns
-        x, u = ca.SX.sym("x", self.fns.nx), ca.SX.sym("u", self.fns.nu)
-        self._stage = ca.Function("l", [x, u], [task.stage_cost(x, u)])
+        self._stage = task.stage_cost_function(self.fns.nx, self.fns.nu)
         self._cost = self._stage.map(task.n_steps)
 
     def episode_cost(self, x0: Array, w: Array, oracle: bool, cost_bound: float = NO_BOUND) -> float:

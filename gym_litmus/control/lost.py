@@ -33,7 +33,7 @@ from gym_litmus.errors import InvalidArgumentError, SolverError
 from gym_litmus.model.approx import ControlTask
 from gym_litmus.type_aliases import Array
 
-__all__ = ["NO_BOUND", "episode_cost_bound", "cap_costs", "RunningCost"]
+__all__ = ["BLOCK", "NO_BOUND", "episode_cost_bound", "cap_costs", "RunningCost"]
 
 #: No bound: a non-finite loop raises as before (for direct calls of the loops).
 NO_BOUND = math.inf
@@ -77,50 +77,83 @@ def cap_costs(J: Array, bound: float) -> tuple[Array, Array]:
     return np.where(lost & math.isfinite(bound), bound, J), lost
 
 
+#: Steps a loop runs between two looks at its cost: the looks are one mapped call over
+#: every lane's buffered steps (a call per step and lane cost the plant check a quarter
+#: of a second on the cart pole).
+BLOCK = 16
+
+
 class RunningCost:
-    """The cost of one stepwise closed loop so far, and whether it is lost.
+    """The costs of stepwise closed loops (lanes) so far, and which of them are lost.
+
+    The cost is added up a block of steps at a time, so a loop is found lost up to
+    ``block - 1`` steps after its cost passed the bound; its cost is the bound either way.
 
     Args:
-        stage_cost: ``l(x, u)`` as a callable on one state and input (a CasADi function).
+        stage_cost: ``l(x, u)`` as a CasADi function of one state and input.
         bound: The episode's bound (:func:`episode_cost_bound`); ``inf`` for none.
+        n_lanes: Loops run side by side (the plant check's episodes in lockstep).
+        block: Steps per look at the cost.
+
+    Attributes:
+        lost: Per lane, whether its loop is lost.
     """
 
-    def __init__(self, stage_cost, bound: float) -> None:  # noqa: ANN001 - a CasADi function
+    def __init__(self, stage_cost, bound: float, n_lanes: int = 1, block: int = BLOCK) -> None:  # noqa: ANN001
         self._l, self.bound = stage_cost, float(bound)
-        self.total, self.lost = 0.0, False
+        self._rows = int(block) * int(n_lanes)  # buffered steps of all lanes per look
+        self._x: list[Array] = []
+        self._u: list[Array] = []
+        self._lane: list[int] = []
+        self.total = np.zeros(n_lanes)
+        self.lost = np.zeros(n_lanes, dtype=bool)
 
     @property
     def bounded(self) -> bool:
         """Whether there is a bound (without one, a diverging loop raises)."""
         return math.isfinite(self.bound)
 
-    def solve(self, solve: Callable[[], Array]) -> Array | None:
-        """``solve()``, or None, marking the loop lost, where the MPC found no plan (:class:`SolverError`).
+    def solve(self, solve: Callable[[], Array], lane: int = 0) -> Array | None:
+        """``solve()``, or None, marking the lane lost, where the MPC found no plan (:class:`SolverError`).
 
         Without a bound the error propagates.
         """
         try:
             return solve()
-        except SolverError:
-            if not self.bounded:
-                raise
-            self.lost = True
+        except SolverError as exc:
+            self.fail(exc, lane)
             return None
 
-    def state_lost(self, x: Array) -> bool:
-        """Whether the state ``x`` has stopped being finite (an overflow); marks the loop lost."""
-        if math.isfinite(self.bound) and not np.isfinite(x).all():
-            self.lost = True
-        return self.lost
+    def fail(self, error: BaseException, lane: int = 0) -> None:
+        """The MPC raised ``error``: the lane is lost if it found no plan and there is a bound, else it raises."""
+        if not (isinstance(error, SolverError) and self.bounded):
+            raise error
+        self.lost[lane] = True
 
-    def add(self, x: Array, u: Array) -> bool:
-        """Add the step ``(x, u)``; True once the running cost passes the bound (the loop is lost)."""
-        if math.isfinite(self.bound):
-            c = float(self._l(x, u))
-            self.total += c if math.isfinite(c) else math.inf
-            self.lost = self.lost or not self.total <= self.bound
-        return self.lost
+    def state_lost(self, x: Array, lane: int = 0) -> bool:
+        """Whether the lane's state ``x`` has stopped being finite (an overflow); marks the lane lost."""
+        if self.bounded and not np.isfinite(x).all():
+            self.lost[lane] = True
+        return bool(self.lost[lane])
 
-    def capped(self, J: float) -> float:
-        """The episode's cost: ``bound`` when lost, else ``J``."""
-        return self.bound if self.lost else J
+    def add(self, x: Array, u: Array, lane: int = 0) -> bool:
+        """Add the lane's step ``(x, u)``; True once its running cost is seen past the bound (it is lost)."""
+        if self.bounded:
+            self._x.append(x)
+            self._u.append(u)
+            self._lane.append(lane)
+            if len(self._x) >= self._rows:
+                self._look()
+        return bool(self.lost[lane])
+
+    def _look(self) -> None:
+        costs = np.asarray(self._l.map(len(self._x))(np.array(self._x).T, np.array(self._u).T)).ravel()
+        np.add.at(self.total, self._lane, np.where(np.isfinite(costs), costs, np.inf))
+        self.lost |= ~(self.total <= self.bound)
+        self._x, self._u, self._lane = [], [], []
+
+    def capped(self, J: float, lane: int = 0) -> float:
+        """The lane's episode cost from its whole cost ``J``: ``bound`` (and lost) once past it, else ``J``."""
+        if self.bounded and not J <= self.bound:
+            self.lost[lane] = True
+        return self.bound if self.lost[lane] else J

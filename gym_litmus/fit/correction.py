@@ -12,9 +12,10 @@ standardised by the data:
   Newton steps see a smooth model): kinks in ``x`` and ``u`` (a deadzone, an actuator
   stronger one way than the other, a contact) that smooth features fit poorly.
 
-The ridge weight, and whether the hinges are used, are chosen by cross-validation over
-episodes (whole episodes are held out, so that the autocorrelation of a trajectory
-cannot leak into the score), and the cross-validated R^2 of every state is reported.
+The ridge weight is chosen by cross-validation over episodes (whole episodes are held
+out, so that the autocorrelation of a trajectory cannot leak into the score), and the
+cross-validated R^2 of every state is reported. The hinges are kept only where they cut
+the held-out error fold by fold beyond chance (a paired one-sided t-test at 5 %).
 
 The correction stays where the data are: each ``z_j`` is tapered to the range the data
 cover before the features are taken (:func:`taper`: itself inside the range, then bending
@@ -87,11 +88,9 @@ def taper(z, low, high, margin: float = TAPER_MARGIN):  # noqa: ANN001, ANN201 -
     ``high``: continuous with a continuous first derivative (1 at the bounds), and bounded
     by ``[low - margin, high + margin]``. Works on numpy arrays and CasADi expressions.
     """
-    lib = ca if isinstance(z, (ca.SX, ca.MX, ca.DM)) else np
-    lo_part = lib.fmin(z - low, 0) if lib is ca else np.minimum(z - low, 0)
-    hi_part = lib.fmax(z - high, 0) if lib is ca else np.maximum(z - high, 0)
-    inside = z - lo_part - hi_part
-    return inside + margin * (lib.exp(lo_part / margin) - 1) - margin * (lib.exp(-hi_part / margin) - 1)
+    lib = ca if isinstance(z, (ca.SX, ca.MX, ca.DM)) else np  # both have fmin, fmax and exp
+    below, above = lib.fmin(z - low, 0), lib.fmax(z - high, 0)
+    return z - below - above + margin * (lib.exp(below / margin) - 1) - margin * (lib.exp(-above / margin) - 1)
 
 
 #: Ridge weights tried, relative to the number of samples.
@@ -247,10 +246,20 @@ def _features_casadi(
 
 def _ridge(Phi: Array, R: Array, lam: float) -> Array:
     """Ridge coefficients with an unpenalised constant (column 0)."""
-    penalty = np.full(Phi.shape[1], lam * Phi.shape[0])
+    return _ridge_solve(*_gram(Phi, R), lam)
+
+
+def _gram(Phi: Array, R: Array) -> tuple[Array, Array, int]:
+    """``(Phi^T Phi, Phi^T R, rows)``; one array times its own transpose (numpy then takes
+    the symmetric product, whose rounding a product of two copies does not share)."""
+    return Phi.T @ Phi, Phi.T @ R, Phi.shape[0]
+
+
+def _ridge_solve(gram: Array, rhs: Array, lam: float, n: int) -> Array:
+    """:func:`_ridge` from ``Phi^T Phi`` and ``Phi^T R`` of ``n`` rows."""
+    penalty = np.full(gram.shape[0], lam * n)
     penalty[0] = 0.0
-    A = Phi.T @ Phi + np.diag(penalty)
-    return np.linalg.lstsq(A, Phi.T @ R, rcond=None)[0]
+    return np.linalg.lstsq(gram + np.diag(penalty), rhs, rcond=None)[0]
 
 
 def fit_residual_model(
@@ -290,11 +299,11 @@ def fit_residual_model(
     r_std = R.std(axis=0)
     Rs = R / np.where(r_std > 0, r_std, 1.0)  # each state weighs the same in the choice of ridge
     folds = episode_folds(data.episode, n_folds)
-    score, lam, r2 = _cross_validate(Phi, Rs, folds)
+    _, lam, r2, losses = _cross_validate(Phi, Rs, folds)
     knots = np.quantile(Z, HINGE_QUANTILES, axis=0).T
     with_hinges = np.hstack([Phi, _hinges(Z, knots)])
-    score_h, lam_h, r2_h = _cross_validate(with_hinges, Rs, folds)
-    if score_h > score:  # kinks that the smooth features miss, on held-out episodes
+    _, lam_h, r2_h, losses_h = _cross_validate(with_hinges, Rs, folds)
+    if _hinges_help(losses, losses_h):  # kinks that the smooth features miss, on held-out episodes
         Phi, lam, r2 = with_hinges, lam_h, r2_h
     else:
         knots = np.zeros((Z.shape[1], 0))
@@ -344,19 +353,47 @@ def fit_residual_model(
     )
 
 
-def _cross_validate(Phi: Array, Rs: Array, folds: list[np.ndarray]) -> tuple[float, float, Array]:
-    """The best ridge weight of :data:`RIDGE_GRID` over ``folds``: ``(sum of R^2, weight, R^2 per state)``."""
-    best: tuple[float, float, Array] = (-np.inf, RIDGE_GRID[0], np.zeros(Rs.shape[1]))
+def _cross_validate(Phi: Array, Rs: Array, folds: list[np.ndarray]) -> tuple[float, float, Array, Array]:
+    """The best ridge weight of :data:`RIDGE_GRID` over ``folds``.
+
+    Each fold's training Gram matrix is formed once and reused for every weight (the
+    products are the same as :func:`_ridge` forms, so are the coefficients).
+
+    Returns:
+        ``(sum of R^2, weight, R^2 per state, loss per fold)``: each fold's held-out squared
+        error summed over states, each state's divided by its total sum of squares (so the
+        losses of the folds add up to ``n_states - sum of R^2``).
+    """
+    best: tuple[float, float, Array, Array] = (-np.inf, RIDGE_GRID[0], np.zeros(Rs.shape[1]), np.zeros(len(folds)))
     sst = ((Rs - Rs.mean(axis=0)) ** 2).sum(axis=0)
+    weight = np.where(sst > 0, 1 / np.where(sst > 0, sst, 1.0), 0.0)
+    train = [_gram(Phi[~held], Rs[~held]) for held in folds]
     for lam in RIDGE_GRID:
         pred = np.empty_like(Rs)
-        for held in folds:
-            pred[held] = Phi[held] @ _ridge(Phi[~held], Rs[~held], lam)
+        for held, (gram, rhs, n_train) in zip(folds, train, strict=True):
+            pred[held] = Phi[held] @ _ridge_solve(gram, rhs, lam, n_train)
         sse = ((Rs - pred) ** 2).sum(axis=0)
         r2 = np.where(sst > 0, 1 - sse / np.where(sst > 0, sst, 1.0), 0.0)
         if float(r2.sum()) > best[0]:
-            best = (float(r2.sum()), lam, r2)
+            losses = np.array([float((((Rs[held] - pred[held]) ** 2).sum(axis=0) * weight).sum()) for held in folds])
+            best = (float(r2.sum()), lam, r2, losses)
     return best
+
+
+def _hinges_help(loss_smooth: Array, loss_hinged: Array) -> bool:
+    """Whether the hinges cut the held-out loss fold by fold beyond chance (paired one-sided t-test, 5 %).
+
+    Fifteen more features win a plain comparison on noise about half the time, and each
+    one that enters costs the MPC's graph; so the richer family must beat the smoother one
+    consistently across the held-out folds.
+    """
+    from scipy.special import stdtrit  # the t quantile (scipy.stats takes 1.5 s to import)
+
+    gain = np.asarray(loss_smooth) - np.asarray(loss_hinged)
+    if len(gain) < 2 or gain.mean() <= 0:
+        return False
+    se = float(gain.std(ddof=1)) / np.sqrt(len(gain))
+    return se == 0 or float(gain.mean()) / se > float(stdtrit(len(gain) - 1, 0.95))
 
 
 def lag1_autocorrelation(e: Array, episode: np.ndarray) -> Array:

@@ -27,7 +27,6 @@ collection could (one batched MPC call per step), with the same costs.
 
 from __future__ import annotations
 
-import functools
 from concurrent.futures import Executor
 from dataclasses import dataclass
 from typing import Any
@@ -36,13 +35,14 @@ import casadi as ca
 import gymnasium as gym
 import numpy as np
 
+from gym_litmus.control.closed_loop import ClosedLoopRunner
 from gym_litmus.control.compiled import CompiledClosedLoop
 from gym_litmus.control.lost import NO_BOUND, RunningCost, cap_costs
 from gym_litmus.control.mpc import MPC, SolverName, SolverStats
 from gym_litmus.data.reset import InitialStateSetter
-from gym_litmus.errors import InvalidArgumentError, NegativeCostError, NonFiniteDataError
+from gym_litmus.errors import InvalidArgumentError, NegativeCostError
 from gym_litmus.fit.correction import CorrectedModel, ResidualFit
-from gym_litmus.model.approx import SYMBOLIC_LOCK, ApproxModel, ControlTask, ModelFunctions
+from gym_litmus.model.approx import SYMBOLIC_LOCK, ApproxModel, ControlTask
 from gym_litmus.runtime.seeding import scenario_seed
 from gym_litmus.type_aliases import Array
 
@@ -205,41 +205,17 @@ def _learnable_stepwise(
     solver: SolverName,
     cost_bound: float = NO_BOUND,
 ) -> tuple[list[tuple[int, float, float]], SolverStats]:
-    """Scenarios ``indices`` of :func:`learnable_gain` with the stepwise MPC."""
+    """Scenarios ``indices`` of :func:`learnable_gain` with the stepwise MPC (the closed loops of kappa's runner)."""
     with SYMBOLIC_LOCK:  # this may run in a thread pool
-        corrected = CorrectedModel(model, fit, task)
-        plant = ModelFunctions(corrected)
+        # the runner's plant is the corrected model, and its MPC the one that plans with it
+        runner = ClosedLoopRunner(CorrectedModel(model, fit, task), task, solver, jit=False)
         nominal = MPC(model, task, solver=solver, jit=False)
-        learnt = MPC(corrected, task, solver=solver, jit=False)
-        stage = task.stage_cost_function(plant.nx, plant.nu)
     out = []
     for i in indices:
         x0, e = _learnable_scenario(leftovers, task, seed, i)
-        costs = []
-        for mpc in (nominal, learnt):
-            mpc.reset()
-            X, U = np.empty((task.n_steps, plant.nx)), np.empty((task.n_steps, plant.nu))
-            x, n = x0, task.n_steps
-            running = RunningCost(stage, cost_bound)
-            for k in range(task.n_steps):
-                if running.state_lost(x):
-                    n = k
-                    break
-                u = running.solve(lambda: mpc.solve(x))  # noqa: B023
-                if u is None:  # no plan from here: lost
-                    n = k
-                    break
-                X[k], U[k] = x, u
-                if running.add(x, u):
-                    n = k + 1
-                    break
-                x = plant.step(x, u, e[k])
-            if not np.isfinite(X[:n]).all():
-                raise NonFiniteDataError(f"a closed loop on the corrected model diverged from x0 = {x0.tolist()}")
-            J = float(np.sum(np.asarray(stage.map(n)(X[:n].T, U[:n].T)))) if n else 0.0
-            costs.append(running.capped(J))
+        costs = [runner.trajectory(x0, e, False, mpc, cost_bound)[2] for mpc in (nominal, runner.mpc)]
         out.append((i, costs[0], costs[1]))
-    return out, SolverStats.merge([nominal.stats(), learnt.stats()])
+    return out, SolverStats.merge([nominal.stats(), runner.mpc.stats()])
 
 
 def learnable_gain(
@@ -338,11 +314,11 @@ def _episodes_lockstep(
     X: list[list[Array]] = [[] for _ in range(n)]
     U: list[list[Array]] = [[] for _ in range(n)]
     terminated = [False] * n
-    running_cost = [RunningCost(cost, cost_bound) for _ in range(n)]
+    running_cost = RunningCost(cost, cost_bound, n_lanes=n)
     running = list(range(n))
     for _ in range(task.n_steps):
         states = {j: np.asarray(setter.to_state(obs[j]), dtype=float) for j in running}
-        running = [j for j in running if not running_cost[j].state_lost(states[j])]
+        running = [j for j in running if not running_cost.state_lost(states[j], j)]
         if not running:
             break
         batch = np.array([states[j] for j in running])
@@ -351,11 +327,11 @@ def _episodes_lockstep(
         still = []
         for lane, j in enumerate(running):
             error = solved.errors[lane]
-            if error is not None:  # no plan from here: lost where there is a bound
-                running_cost[j].solve(functools.partial(_reraise, error))
+            if error is not None:  # no plan from here: lost where there is a bound, else raised
+                running_cost.fail(error, j)
                 continue
             X[j].append(batch[lane]), U[j].append(u[lane])
-            if running_cost[j].add(batch[lane], u[lane]):
+            if running_cost.add(batch[lane], u[lane], j):
                 continue
             obs[j], _, term, trunc, _ = envs[j].step(u[lane].astype(envs[j].action_space.dtype))
             if term or trunc:
@@ -366,12 +342,9 @@ def _episodes_lockstep(
     out = []
     for j in range(n):
         J = float(np.sum(np.asarray(cost.map(len(X[j]))(np.array(X[j]).T, np.array(U[j]).T)))) if X[j] else 0.0
-        out.append((running_cost[j].capped(J), len(X[j]), terminated[j], ok[j], running_cost[j].lost))
+        capped = running_cost.capped(J, j)  # decides lost for the steps since its last look
+        out.append((capped, len(X[j]), terminated[j], ok[j], bool(running_cost.lost[j])))
     return out
-
-
-def _reraise(error: BaseException) -> Array:
-    raise error
 
 
 def _paired_gain(j_ref: Array, j_new: Array, idx: np.ndarray) -> tuple[float, float, float]:

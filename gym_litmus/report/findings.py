@@ -54,7 +54,7 @@ from gym_litmus.measure.sanity import Sanity
 from gym_litmus.model.disturbance import DisturbanceSet
 from gym_litmus.model.names import VariableNames
 from gym_litmus.report.figure_data import FigureData
-from gym_litmus.report.format import pct
+from gym_litmus.report.format import cost_change, pct
 from gym_litmus.type_aliases import Verdict
 
 __all__ = ["Findings", "NON_FINITE_FIELDS", "SCHEMA_VERSION", "VERDICTS", "check_correction", "parse_strict_json"]
@@ -766,7 +766,7 @@ class Findings:
             )
         where = "on the real env" if self.plant is not None else "on the model"
         gain = self.realisable_gain
-        change = f"cuts the cost by {_pct(gain)}" if gain >= 0 else f"raises the cost by {_pct(-gain)}"
+        change = cost_change(gain)
         learnt = f"a correction learnt from the recorded data {change} {where}" + (
             f" (95 % CI {_pct(self.plant.ci_low)} to {_pct(self.plant.ci_high)})" if self.plant is not None else ""
         )

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["fixed", "fmt", "pct"]
+__all__ = ["cost_change", "fixed", "fmt", "pct"]
 
 
 def fmt(value: float, digits: int = 3) -> str:
@@ -27,3 +27,8 @@ def pct(value: float, digits: int = 1) -> str:
         return fmt(value)
     text = f"{100 * value:.{digits}f}"
     return "0 %" if float(text) == 0 else f"{text} %"
+
+
+def cost_change(gain: float) -> str:
+    """A gain ``1 - J_new / J_ref`` in words: ``cuts the cost by x %``, or ``raises the cost by x %``."""
+    return f"cuts the cost by {pct(gain)}" if gain >= 0 else f"raises the cost by {pct(-gain)}"

@@ -13,7 +13,7 @@ import math
 import textwrap
 from typing import TYPE_CHECKING
 
-from gym_litmus.report.format import fixed, fmt, pct
+from gym_litmus.report.format import cost_change, fixed, fmt, pct
 from gym_litmus.runtime.wording import counted
 
 if TYPE_CHECKING:
@@ -125,9 +125,7 @@ def opening(report: LitmusReport) -> str:
         learnt = (
             "Nothing in the model's error could be learnt from the state and input"
             if nothing
-            else f"A correction learnt from the recorded data cuts the cost by {pct(gain)} {where}{ci}"
-            if gain >= 0
-            else f"A correction learnt from the recorded data raises the cost by {pct(-gain)} {where}{ci}"
+            else f"A correction learnt from the recorded data {cost_change(gain)} {where}{ci}"
         )
         lost = report.learnt_lost
         if lost and not nothing:
