@@ -2,11 +2,23 @@
 
 The residual ``r(x, u) = x_{k+1} - f(x_k, u_k, 0)`` (state coordinates, angles modulo
 2 pi) is fitted by ridge regression on a documented feature set of ``z = [x, u]``,
-standardised by the data:
+standardised by the data, in one of two families (:data:`FAMILIES`):
 
-- a constant, the linear terms and every pairwise product ``z_i z_j`` (i <= j);
-- Gaussian bumps ``exp(-|z - c|^2 / (2 h^2))`` at ``n_bumps`` centres drawn from the
-  data (seeded), with ``h`` the median distance between centres;
+- ``"control-affine"``: a constant, the linear terms, every pairwise product ``z_i z_j``
+  (i <= j) with at most one input in it, and Gaussian bumps ``exp(-|x - c|^2 / (2 h^2))``
+  over the states at ``n_bumps`` centres drawn from the data (seeded), ``h`` the median
+  distance between centres: ``m_hat = a(x) + B(x) u``, with no curvature in ``u``;
+- ``"full"``: the same with the products of inputs too and the bumps over ``[x, u]``.
+
+Most plants are affine in their inputs (a force, a torque, a heat flow), and so are
+most models' errors; curvature in ``u`` that the data do not demand makes the MPC that
+plans with ``f + m_hat`` nonconvex in ``u``. On the CSTR, whose cost is linear in its
+heat input, the full family's bumps gave the plans small, rugged input curvature: the
+SQP's active-set steps jumped between bang-bang plans and its line search crawled, and
+its MPC fell back to IPOPT at 9 of 10 steps (0.2-1 s each), where the control-affine fit
+held out better (R^2 0.9984 against 0.9961) and every step converged. So the full family
+is taken only where it cuts the held-out error fold by fold beyond chance (the same
+paired one-sided t-test at 5 % as the hinges below).
 - where they help, hinges ``max(0, z_j - q)`` at the quartiles ``q`` of each ``z_j``,
   rounded over :data:`HINGE_WIDTH` standard deviations (a softplus, so that the MPC's
   Newton steps see a smooth model): kinks in ``x`` and ``u`` (a deadzone, an actuator
@@ -59,6 +71,7 @@ __all__ = [
     "TAPER_MARGIN",
     "HINGE_QUANTILES",
     "HINGE_WIDTH",
+    "FAMILIES",
 ]
 
 #: Lag-1 autocorrelation of the leftovers at or below which a state counts as measured with
@@ -70,6 +83,8 @@ MEASUREMENT_NOISE_LAG1 = -0.3
 #: never n_{k+1}. A fit that predicts more is learning a real effect (a parameter error
 #: driven by an exploration input can also have a negative lag-1 autocorrelation).
 MEASUREMENT_NOISE_MAX_R2 = 0.5
+#: The feature families: affine in ``u`` (the default), or with curvature in ``u`` too.
+FAMILIES = ("control-affine", "full")
 #: The feature groups after the constant, in the order of the features.
 FEATURE_GROUPS = ("linear", "pairs", "bumps", "hinges")
 #: Where the hinge features bend, as quantiles of each standardised input.
@@ -123,6 +138,10 @@ class ResidualFit:
         z_high: Upper end of that range.
         knots: Per input ``z_j``, where its hinges bend (standardised), ``(nx + nu,
             len(HINGE_QUANTILES))``; ``()`` when the cross-validation chose no hinges.
+        family: The smooth features' family (:data:`FAMILIES`): ``"control-affine"``
+            (no product of two inputs; the bumps over the states, whose centres then
+            have ``nx`` entries) or ``"full"`` (fits made before the choice were full).
+            The hinges, where kept, may still bend in ``u`` (a deadzone).
     """
 
     nx: int
@@ -142,6 +161,21 @@ class ResidualFit:
     z_low: tuple[float, ...] = ()
     z_high: tuple[float, ...] = ()
     knots: tuple[tuple[float, ...], ...] = ()
+    family: str = "full"
+
+    def __post_init__(self) -> None:
+        if self.family not in FAMILIES:
+            raise ValueError(f"family must be one of {FAMILIES}, got {self.family!r}")
+
+    @property
+    def bump_dims(self) -> int:
+        """How many leading entries of ``z`` the bumps act on: ``nx`` (control-affine) or ``nx + nu``."""
+        return self.nx if self.family == "control-affine" else self.nx + self.nu
+
+    @property
+    def n_pairs(self) -> int:
+        """Pairwise products among the features."""
+        return len(_pairs(self.nx + self.nu, self.bump_dims))
 
     @property
     def measurement_noise(self) -> tuple[bool, ...]:
@@ -179,7 +213,9 @@ class ResidualFit:
         if len(used) == 0:
             return ca.DM.zeros(self.nx)
         groups = FEATURE_GROUPS if self.knots else FEATURE_GROUPS[:-1]
-        phi = _features_casadi(z, [ca.DM(c) for c in self.centres], 2 * self.width**2, groups, ca.DM(self.knot_array))
+        phi = _features_casadi(
+            z, [ca.DM(c) for c in self.centres], 2 * self.width**2, groups, ca.DM(self.knot_array), self.bump_dims
+        )
         return ca.mtimes(ca.DM(coef[used]).T, ca.vertcat(*[phi[int(i)] for i in used]))
 
     def predict(self, X: Array, U: Array) -> Array:
@@ -187,11 +223,14 @@ class ResidualFit:
         Z = (np.hstack([X, U]) - np.asarray(self.z_mean)) / np.asarray(self.z_scale)
         if self.z_low:
             Z = taper(Z, np.asarray(self.z_low), np.asarray(self.z_high))
-        return _features(Z, np.asarray(self.centres), self.width, self.knot_array) @ np.asarray(self.coef)
+        centres = np.asarray(self.centres, dtype=float).reshape(len(self.centres), self.bump_dims)
+        return _features(Z, centres, self.width, self.knot_array, self.bump_dims) @ np.asarray(self.coef)
 
 
-def _pairs(nz: int) -> list[tuple[int, int]]:
-    return [(i, j) for i in range(nz) for j in range(i, nz)]
+def _pairs(nz: int, nx: int | None = None) -> list[tuple[int, int]]:
+    """The products ``z_i z_j`` (i <= j); with ``nx < nz``, those with at most one input (``i < nx``)."""
+    first = nz if nx is None else nx
+    return [(i, j) for i in range(min(first, nz)) for j in range(i, nz)]
 
 
 def _hinge(a, width: float = HINGE_WIDTH):  # noqa: ANN001, ANN202 - numpy or CasADi alike
@@ -206,11 +245,15 @@ def _hinges(Z: Array, knots: Array) -> Array:
     return _hinge(Z[:, :, None] - knots[None, :, :]).reshape(len(Z), -1)
 
 
-def _features(Z: Array, centres: Array, width: float, knots: Array | None = None) -> Array:
+def _features(
+    Z: Array, centres: Array, width: float, knots: Array | None = None, bump_dims: int | None = None
+) -> Array:
+    """The features of ``Z``; ``bump_dims < nz``: the control-affine family (bumps over ``Z[:, :bump_dims]``)."""
     n, nz = Z.shape
-    cols = [np.ones((n, 1)), Z] + [(Z[:, i] * Z[:, j])[:, None] for i, j in _pairs(nz)]
+    dims = nz if bump_dims is None else bump_dims
+    cols = [np.ones((n, 1)), Z] + [(Z[:, i] * Z[:, j])[:, None] for i, j in _pairs(nz, dims)]
     if len(centres):
-        d2 = ((Z[:, None, :] - centres[None, :, :]) ** 2).sum(axis=2)
+        d2 = ((Z[:, None, :dims] - centres[None, :, :dims]) ** 2).sum(axis=2)
         cols.append(np.exp(-d2 / (2 * width**2)))
     if knots is not None and knots.size:
         cols.append(_hinges(Z, knots))
@@ -223,21 +266,23 @@ def _features_casadi(
     two_h2: Symbolic,
     groups: tuple[str, ...] = FEATURE_GROUPS,
     knots: Symbolic | None = None,
+    bump_dims: int | None = None,
 ) -> Symbolic:
     """The features of :func:`_features` as a CasADi column: the constant, then ``groups`` in order.
 
-    ``centres``, ``two_h2`` (``2 h^2``) and ``knots`` (``(nz, n_knots)``) may be numbers
-    or symbols (the parametric twin's).
+    ``centres`` (each of ``bump_dims`` entries, ``nz`` by default), ``two_h2`` (``2 h^2``)
+    and ``knots`` (``(nz, n_knots)``) may be numbers or symbols (the parametric twin's).
     """
     nz = z.shape[0]
+    dims = nz if bump_dims is None else bump_dims
     parts = [ca.DM.ones(1)]
     if "linear" in groups:
         parts.append(z)
     if "pairs" in groups:
-        parts += [z[i] * z[j] for i, j in _pairs(nz)]
+        parts += [z[i] * z[j] for i, j in _pairs(nz, dims)]
     if "bumps" in groups:
         for c in centres:
-            d = z - c
+            d = z[:dims] - c
             parts.append(ca.exp(-ca.dot(d, d) / two_h2))
     if "hinges" in groups and knots is not None:
         parts += [_hinge(z[j] - knots[j, q]) for j in range(nz) for q in range(knots.shape[1])]
@@ -289,21 +334,24 @@ def fit_residual_model(
     mean, scale = Zraw.mean(axis=0), np.maximum(Zraw.std(axis=0), 1e-12)
     Z = (Zraw - mean) / scale
     n = len(Z)
-    centres = Z[rng.choice(n, size=min(n_bumps, n), replace=False)] if n_bumps else np.zeros((0, Z.shape[1]))
-    if len(centres) >= 2:
-        dist = np.sqrt(((centres[:, None] - centres[None]) ** 2).sum(axis=2))
-        width = float(np.median(dist[np.triu_indices(len(centres), 1)])) or 1.0
-    else:
-        width = 1.0
-    Phi = _features(Z, centres, width)
+    drawn = Z[rng.choice(n, size=min(n_bumps, n), replace=False)] if n_bumps else np.zeros((0, Z.shape[1]))
     r_std = R.std(axis=0)
     Rs = R / np.where(r_std > 0, r_std, 1.0)  # each state weighs the same in the choice of ridge
     folds = episode_folds(data.episode, n_folds)
-    _, lam, r2, losses = _cross_validate(Phi, Rs, folds)
+    # the control-affine family first; curvature in u only where the held-out folds demand it
+    if len(drawn) >= 2:
+        dist = np.sqrt(((drawn[:, None] - drawn[None]) ** 2).sum(axis=2))
+        width = float(np.median(dist[np.triu_indices(len(drawn), 1)])) or 1.0
+    else:
+        width = 1.0
+    candidates = [_family_fit(Z, Rs, folds, drawn, width, dims) for dims in (fns.nx, Z.shape[1])]
+    (family, dims, centres, width, Phi, lam, r2, losses), full = candidates
+    if _richer_helps(losses, full[-1]):
+        family, dims, centres, width, Phi, lam, r2, losses = full
     knots = np.quantile(Z, HINGE_QUANTILES, axis=0).T
     with_hinges = np.hstack([Phi, _hinges(Z, knots)])
     _, lam_h, r2_h, losses_h = _cross_validate(with_hinges, Rs, folds)
-    if _hinges_help(losses, losses_h):  # kinks that the smooth features miss, on held-out episodes
+    if _richer_helps(losses, losses_h):  # kinks that the smooth features miss, on held-out episodes
         Phi, lam, r2 = with_hinges, lam_h, r2_h
     else:
         knots = np.zeros((Z.shape[1], 0))
@@ -350,7 +398,37 @@ def fit_residual_model(
         z_low=tuple(float(v) for v in Z.min(axis=0)),
         z_high=tuple(float(v) for v in Z.max(axis=0)),
         knots=tuple(tuple(float(v) for v in row) for row in knots) if knots.size else (),
+        family=family,
     )
+
+
+def _family_fit(
+    Z: Array, Rs: Array, folds: list[np.ndarray], drawn: Array, width: float, dims: int
+) -> tuple[str, int, Array, float, Array, float, Array, Array]:
+    """The smooth features of one family, cross-validated.
+
+    Both families take the same centres and width (the median distance between the
+    centres in ``[x, u]``), so that they differ only in whether the bumps and products see
+    the inputs' curvature. (The distance over the states alone is no width: where the
+    data dwell at a steady state and vary mainly in ``u``, it is a few hundredths of a
+    standard deviation, and bumps that narrow make ``f + m_hat`` rugged for the MPC.)
+
+    Args:
+        Z: Standardised ``[x, u]``.
+        Rs: The residuals, each state divided by its standard deviation.
+        folds: Held-out rows per fold.
+        drawn: The bump centres drawn from ``Z`` (the same rows for both families).
+        width: The bumps' width ``h``.
+        dims: ``nx`` for the control-affine family, ``nx + nu`` for the full one.
+
+    Returns:
+        ``(family, dims, centres, width, features, ridge weight, R^2 per state, loss per fold)``.
+    """
+    centres = drawn[:, :dims]
+    Phi = _features(Z, centres, width, bump_dims=dims)
+    _, lam, r2, losses = _cross_validate(Phi, Rs, folds)
+    family = FAMILIES[0] if dims < Z.shape[1] else FAMILIES[1]
+    return family, dims, centres, width, Phi, lam, r2, losses
 
 
 def _cross_validate(Phi: Array, Rs: Array, folds: list[np.ndarray]) -> tuple[float, float, Array, Array]:
@@ -380,16 +458,17 @@ def _cross_validate(Phi: Array, Rs: Array, folds: list[np.ndarray]) -> tuple[flo
     return best
 
 
-def _hinges_help(loss_smooth: Array, loss_hinged: Array) -> bool:
-    """Whether the hinges cut the held-out loss fold by fold beyond chance (paired one-sided t-test, 5 %).
+def _richer_helps(loss_simpler: Array, loss_richer: Array) -> bool:
+    """Whether richer features cut the held-out loss fold by fold beyond chance (paired one-sided t-test, 5 %).
 
     Fifteen more features win a plain comparison on noise about half the time, and each
-    one that enters costs the MPC's graph; so the richer family must beat the smoother one
-    consistently across the held-out folds.
+    one that enters costs the MPC's graph (curvature in ``u`` makes its plans nonconvex
+    too); so the richer family must beat the simpler one consistently across the
+    held-out folds.
     """
     from scipy.special import stdtrit  # the t quantile (scipy.stats takes 1.5 s to import)
 
-    gain = np.asarray(loss_smooth) - np.asarray(loss_hinged)
+    gain = np.asarray(loss_simpler) - np.asarray(loss_richer)
     if len(gain) < 2 or gain.mean() <= 0:
         return False
     se = float(gain.std(ddof=1)) / np.sqrt(len(gain))
@@ -471,7 +550,8 @@ class ParametricCorrectedModel:
         self.model, self.fit = model, fit
         self.nx, self.nu, self.dt = int(model.nx), int(model.nu), float(model.dt)
         self.nz = nz = self.nx + self.nu
-        n_pairs, n_bumps = len(_pairs(nz)), len(fit.centres)
+        n_pairs, n_bumps = fit.n_pairs, len(fit.centres)
+        self.bump_dims = dims = fit.bump_dims
         knots = fit.knot_array
         n_hinges = knots.size
         self.corrected = [j for j, learnt in enumerate(fit.learnt) if learnt]
@@ -490,7 +570,7 @@ class ParametricCorrectedModel:
         #: Whether ``z`` is tapered to the data's range (fits made before the taper are not).
         self.clipped = bool(fit.z_low)
         self.n_features = len(rows)
-        centres = np.asarray(fit.centres, dtype=float).reshape(n_bumps, nz)[: self.n_bumps]
+        centres = np.asarray(fit.centres, dtype=float).reshape(n_bumps, dims)[: self.n_bumps]
         box = [fit.z_low, fit.z_high] if self.clipped else []
         #: The fit's values, in the order :meth:`f` reads them.
         self.shared_values = np.concatenate(
@@ -511,7 +591,7 @@ class ParametricCorrectedModel:
         self.task = getattr(model, "task", None) if task is None else task
 
     def f(self, x: Symbolic, u: Symbolic, w: Symbolic) -> Symbolic:
-        nx, nz, nb, nk = self.nx, self.nz, self.n_bumps, self.n_knots
+        nx, nz, nb, nk, dims = self.nx, self.nz, self.n_bumps, self.n_knots, self.bump_dims
         theta = w[nx:]
         mean, scale = theta[:nz], theta[nz : 2 * nz]
         at = 2 * nz
@@ -519,12 +599,13 @@ class ParametricCorrectedModel:
         if self.clipped:
             z = taper(z, theta[at : at + nz], theta[at + nz : at + 2 * nz])
             at += 2 * nz
-        centres, two_h2 = theta[at : at + nb * nz], theta[at + nb * nz]
-        at += nb * nz + 1
+        centres, two_h2 = theta[at : at + nb * dims], theta[at + nb * dims]
+        at += nb * dims + 1
         knots = ca.reshape(theta[at : at + nz * nk], nk, nz).T if nk else None
         at += nz * nk
         coef = ca.reshape(theta[at:], self.n_features, len(self.corrected))
-        phi = _features_casadi(z, [centres[k * nz : (k + 1) * nz] for k in range(nb)], two_h2, self.groups, knots)
+        bumps = [centres[k * dims : (k + 1) * dims] for k in range(nb)]
+        phi = _features_casadi(z, bumps, two_h2, self.groups, knots, dims)
         m_hat = ca.mtimes(coef.T, phi)
         rows = [m_hat[self.corrected.index(j)] if j in self.corrected else 0 for j in range(nx)]
         return ca.vertcat(self.model.f(x, u, ca.DM.zeros(int(self.model.nw)))) + ca.vertcat(*rows) + w[:nx]

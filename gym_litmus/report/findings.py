@@ -273,6 +273,8 @@ ADDED_LATER = frozenset(
         (ResidualFit, "z_low"),
         (ResidualFit, "z_high"),
         (ResidualFit, "knots"),
+        # the control-affine family (gym_litmus.fit.correction.FAMILIES): older fits were full
+        (ResidualFit, "family"),
         (ModelCheck, "state_names"),
     }
 )
@@ -361,10 +363,10 @@ def _check_lengths(report: Findings) -> None:
 def _correction_lengths(fit: ResidualFit, path: str) -> list[tuple[str, int, tuple[int, ...]]]:
     """``(path, length, allowed lengths)`` of each tuple of ``fit`` that the fit's dimensions fix."""
     nz = fit.nx + fit.nu
-    # the features of correction._features: 1, z, the products z_i z_j (i <= j), one bump per
-    # centre, one hinge per knot of each input
+    # the features of correction._features: 1, z, the products z_i z_j of the family, one bump
+    # per centre, one hinge per knot of each input
     n_knots = len(fit.knots[0]) if fit.knots else 0
-    n_features = 1 + nz + nz * (nz + 1) // 2 + len(fit.centres) + nz * n_knots
+    n_features = 1 + nz + fit.n_pairs + len(fit.centres) + nz * n_knots
     return [
         (f"{path}.z_mean", len(fit.z_mean), (nz,)),
         (f"{path}.z_scale", len(fit.z_scale), (nz,)),
@@ -372,7 +374,7 @@ def _correction_lengths(fit: ResidualFit, path: str) -> list[tuple[str, int, tup
         (f"{path}.z_high", len(fit.z_high), (len(fit.z_low),)),
         (f"{path}.knots", len(fit.knots), (0, nz)),
         *((f"{path}.knots[{i}]", len(k), (n_knots,)) for i, k in enumerate(fit.knots)),
-        *((f"{path}.centres[{i}]", len(c), (nz,)) for i, c in enumerate(fit.centres)),
+        *((f"{path}.centres[{i}]", len(c), (fit.bump_dims,)) for i, c in enumerate(fit.centres)),
         (f"{path}.coef", len(fit.coef), (n_features,)),
         *((f"{path}.coef[{i}]", len(row), (fit.nx,)) for i, row in enumerate(fit.coef)),
         (f"{path}.cv_r2", len(fit.cv_r2), (fit.nx,)),
