@@ -1,7 +1,8 @@
-"""The litmus test on the CSTR with mismatched rate constants (paper Sec. IV-B).
+"""The litmus test on the CSTR with mismatched rate constants (paper Sec. IV-B): the default check.
 
-python examples/cstr.py            # 20 trajectories of 600 min, kappa to 0.001
-python examples/cstr.py --quick    # tiny settings, seconds
+python examples/cstr.py            # the default check: 50 trajectories of 600 min, the paper's
+                                   # test, the learnt correction and the plant check
+python examples/cstr.py --quick    # the paper's test alone at tiny settings: the plumbing, seconds
 """
 
 from __future__ import annotations
@@ -23,7 +24,6 @@ class Args:
     """CSTR litmus test."""
 
     seed: int = 0
-    n_trajectories: int = 20
     quick: bool = False
     out: str = "litmus-reports/cstr"
 
@@ -34,21 +34,25 @@ env = gym.make("gym_litmus/CSTR-v0")
 model = env.unwrapped.approx_model
 # The economic cost is linear in the states and the input, so the SQP's QPs are not convex
 # and the optimal plans are bang-bang: the compiled SQP certifies each QP's active set
-# with its Riccati fast path (qrqp only as a fallback) and globalises with a line search,
-# so the kappa loops run compiled, with the stepwise loops' kappa. The learnt-correction
-# loops and the plant check would run the MPC ~100 000 more times: this example keeps
-# to the paper's test (README, "Verdicts that hold").
-task, execution = model.task, gym_litmus.ExecutionOptions()
-options = gym_litmus.CheckOptions.of(
-    n_trajectories=args.n_trajectories, loop="compiled", realisable=False, plant_check=False
-)
+# with its Riccati fast path (qrqp only as a fallback) and globalises with a line search.
+# The learnt correction is affine in the heat input (the control-affine family: curvature
+# in u that the data do not demand made these plans cycle), so its loops run compiled too.
+task, options, execution = model.task, gym_litmus.CheckOptions(), gym_litmus.ExecutionOptions()
 if args.quick:
-    task, options, execution = quick_check(task, options)
+    # the learnt correction's loops run on CasADi's virtual machine until their C code is
+    # compiled (once per machine), 40 s at these settings on a fresh cache: not for a smoke test
+    task, options, execution = quick_check(task, options.replace(realisable=False, plant_check=False))
     warnings.simplefilter("ignore", RuntimeWarning)  # two kappa batches do not converge
 report = gym_litmus.check(env, model, task=task, seed=args.seed, options=options, execution=execution)
 print(report)
-solver = report.knowledge.solver  # the kappa loops run compiled: nothing should need re-running
-print(f"  kappa loops: {solver.n_flagged} compiled steps flagged, {solver.n_rerun} scenarios re-run stepwise")
+for name, stage in (
+    ("kappa", report.knowledge),
+    ("kappa_irreducible", report.irreducible),
+    ("kappa_learnable", report.learnable),
+):
+    if stage is not None:  # compiled loops; a flagged episode is re-run stepwise and counted
+        st = stage.solver
+        print(f"  {name} loops: {st.n_flagged} compiled episodes flagged, {st.n_rerun} scenarios re-run stepwise")
 print(
     f"  ours vs paper: kappa {report.kappa:.3f} vs {PAPER['kappa']:.3f}, verdict {report.verdict} vs {PAPER['verdict']}"
 )

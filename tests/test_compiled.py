@@ -412,12 +412,14 @@ def test_a_stiff_friction_model_falls_back_with_counts_not_errors():
     # flagged episodes are re-run stepwise, and counted: the same kappa
     assert fast.solver.n_flagged >= fast.solver.n_rerun and fast.solver.n_rerun <= 4
     assert fast.solver.n_failed == 0 and abs(fast.kappa - stepwise.kappa) < 1e-9
-    # the MPC's compiled step solves most of them (a flagged one goes to sqpmethod, counted)
+    # the MPC's compiled step solves most of them (a flagged one goes to IPOPT, counted)
     runner = ClosedLoopRunner(model, task, solver="compiled")
     x0, w = sample_scenario(scenario_seed(np.random.SeedSequence(1), 0), task, W)
     runner.episode_cost(x0, w, False)
     stats = runner.mpc.stats()
-    assert stats.n_failed == 0 and stats.n_retried < stats.n_solves / 2
+    assert stats.n_failed == 0 and 0 < stats.n_retried < stats.n_solves / 2
+    # straight to IPOPT: sqpmethod (which fails where the globalised compiled SQP does) is never built
+    assert set(runner.mpc._solvers) == {"ipopt"}
 
 
 def test_an_input_clip_in_the_model_runs_on_the_compiled_path():

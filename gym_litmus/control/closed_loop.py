@@ -24,7 +24,7 @@ from gym_litmus.control.compiled import CompiledClosedLoop
 from gym_litmus.control.lost import NO_BOUND, RunningCost, cap_costs
 from gym_litmus.control.mpc import MPC, SolverName, SolverStats
 from gym_litmus.errors import InvalidArgumentError, NegativeCostError, NonFiniteDataError
-from gym_litmus.model.approx import SYMBOLIC_LOCK, ApproxModel, ControlTask
+from gym_litmus.model.approx import SYMBOLIC_LOCK, ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.model.disturbance import DisturbanceSet
 from gym_litmus.type_aliases import LOOPS, Array, Loop
 
@@ -68,12 +68,18 @@ def sample_scenario(seed: np.random.SeedSequence, task: ControlTask, W: Disturba
 
 
 class ClosedLoopRunner:
-    """Runs both closed loops of scenarios with one MPC (and its warm starts)."""
+    """Runs both closed loops of scenarios with one MPC (and its warm starts).
+
+    A model with a learnt correction (one with a ``parametric`` twin,
+    :class:`~gym_litmus.fit.correction.CorrectedModel`) is planned with by its twin,
+    whose C code serves every fit (compiled once per model), and is the plant as itself.
+    """
 
     def __init__(self, model: ApproxModel, task: ControlTask, solver: SolverName = "sqp", jit: bool = False) -> None:
         self.model, self.task, self.solver = model, task, solver
-        self.mpc = MPC(model, task, solver=solver, jit=jit)
-        self.fns = self.mpc.fns
+        parametric = getattr(model, "parametric", None)
+        self.mpc = MPC(parametric() if callable(parametric) else model, task, solver=solver, jit=jit)
+        self.fns = ModelFunctions(model) if callable(parametric) else self.mpc.fns
         self._stage = task.stage_cost_function(self.fns.nx, self.fns.nu)
         self._cost = self._stage.map(task.n_steps)
 
@@ -160,10 +166,8 @@ class _Runners:
     @property
     def stepwise(self) -> ClosedLoopRunner:
         if self._stepwise is None:
-            # a model with a learnt correction changes with every data set: its C code would be compiled per fit
-            jit = self.jit and not hasattr(self.model, "parametric")
-            with SYMBOLIC_LOCK:
-                self._stepwise = ClosedLoopRunner(self.model, self.task, self.solver, jit)
+            with SYMBOLIC_LOCK:  # a corrected model plans with its twin (C code compiled once per model)
+                self._stepwise = ClosedLoopRunner(self.model, self.task, self.solver, self.jit)
         return self._stepwise
 
     def compiled(self, iterations: int) -> CompiledClosedLoop:

@@ -5,7 +5,10 @@ sequence over the horizon is a parameter, zero for the nominal MPC and the true
 future for the oracle. Solvers: CasADi's ``sqpmethod`` with the ``qrqp`` QP solver on
 an SX graph, our compiled SQP step (:mod:`gym_litmus.control.compiled`, called through CasADi's
 buffer interface, 0.07 ms per cart-pole solve with its C code), or IPOPT. A solve that
-fails falls back down that chain, and every event is counted.
+fails falls back to IPOPT, and every event is counted. (A flagged compiled step goes to
+IPOPT directly: where the globalised compiled SQP fails, sqpmethod, a plainer SQP on the
+same QPs, failed too in what we measured, at 50 iterations and 1.5 s a solve on the CSTR
+with a learnt correction, where IPOPT took 11 ms.)
 """
 
 from __future__ import annotations
@@ -50,7 +53,7 @@ class SolverStats:
     Attributes:
         n_solves: Solves attempted.
         n_retried: Solves where the first solver failed and a fallback was tried (the
-            compiled step falls back to sqpmethod, sqpmethod to IPOPT).
+            compiled step and sqpmethod fall back to IPOPT).
         n_failed: Solves where every solver failed; the shifted previous plan was applied.
         n_flagged: Compiled closed-loop episodes stopped at a step flagged as failed or
             not converged (an episode skips its remaining steps after its first flag).
@@ -196,7 +199,7 @@ class MPC:
         task: Cost, bounds and horizon. Defaults to ``model.task``.
         solver: ``"sqp"`` (CasADi's sqpmethod + qrqp, IPOPT retry on failure),
             ``"compiled"`` (our SQP step as one CasADi Function, about 4x faster from
-            Python; a flagged step is retried with sqpmethod, then IPOPT) or ``"ipopt"``.
+            Python; a flagged step is retried with IPOPT) or ``"ipopt"``.
         state_fn: Maps one observation (as the env returns it: a dict for a Dict
             space) to the model state in :meth:`predict`.
         observation_space: The env's observation space, which tells :meth:`predict` a
@@ -295,7 +298,7 @@ class MPC:
 
     @property
     def _primary(self) -> ca.Function:
-        """The solver of a stepwise solve, and of a compiled step that was flagged: IPOPT or sqpmethod."""
+        """The solver of a stepwise solve: IPOPT or sqpmethod."""
         return self._nlpsol("ipopt" if self.solver_name == "ipopt" else "sqpmethod")
 
     # --- solving ------------------------------------------------------------------
@@ -347,7 +350,8 @@ class MPC:
                 self._times.append(time.perf_counter() - t0)
                 self._n_solves += 1
                 return out[:nu].copy()
-            self._n_retried += 1  # flagged: solve the same NLP with sqpmethod (then IPOPT)
+            self._n_retried += 1  # flagged: solve the same NLP with IPOPT
+            return self._solve_nlp(x, w_flat, warm, slot, args, t0, after_compiled=True)
         return self._solve_nlp(x, w_flat, warm, slot, args, t0)
 
     def _start(self, x: Array, warm: Mapping[str, Array] | None) -> tuple[Array, Array, Array]:
@@ -372,11 +376,22 @@ class MPC:
         )
 
     def _solve_nlp(
-        self, x: Array, w_flat: Array, warm: Mapping[str, Array] | None, slot: int, args: dict[str, Any], t0: float
+        self,
+        x: Array,
+        w_flat: Array,
+        warm: Mapping[str, Array] | None,
+        slot: int,
+        args: dict[str, Any],
+        t0: float,
+        *,
+        after_compiled: bool = False,
     ) -> Array:
-        """The stepwise solve (sqpmethod, IPOPT on failure) of one state, counted as one solve begun at ``t0``."""
-        sol, ok = self._call(self._primary, args)
-        if not ok and self.solver_name != "ipopt":
+        """The stepwise solve (sqpmethod, IPOPT on failure) of one state, counted as one solve begun at ``t0``.
+
+        ``after_compiled``: the compiled step was flagged on this state; IPOPT alone.
+        """
+        sol, ok = self._call(self._ipopt if after_compiled else self._primary, args)
+        if not ok and self.solver_name != "ipopt" and not after_compiled:
             self._n_retried += 1
             sol, ok = self._call(self._ipopt, args)
         self._times.append(time.perf_counter() - t0)
@@ -408,8 +423,8 @@ class MPC:
         (and counts the same): with the compiled solver every lane runs the very SQP step
         of :meth:`solve`, mapped over the lanes (``Function.map``: the same arithmetic
         per lane) and called once through the buffer interface; a lane whose step is
-        flagged is then solved stepwise exactly as :meth:`solve` does (sqpmethod, then
-        IPOPT). The other solvers solve the lanes one after another.
+        flagged is then solved stepwise exactly as :meth:`solve` does (with IPOPT).
+        The other solvers solve the lanes one after another.
 
         Args:
             states: Current states, shape ``(B, nx)``.
@@ -524,7 +539,8 @@ class MPC:
             args = self._nlp_args(x, w_flat, *self._start(x, warm))
             t_lane = time.perf_counter() - share  # the lane's share of the batched call counts as its time
             result.u[j] = np.nan
-            self._solve_lane(result, j, functools.partial(self._solve_nlp, x, w_flat, warm, slot, args, t_lane))
+            retry = functools.partial(self._solve_nlp, x, w_flat, warm, slot, args, t_lane, after_compiled=True)
+            self._solve_lane(result, j, retry)
 
     def _first_solve_error(self, x: Array, w_flat: Array) -> LitmusError:
         """Why the first solve of an episode failed: a non-finite model or cost, or no plan found."""

@@ -15,9 +15,9 @@ leaves, ``e``, stays unknown. Two figures price what learning buys:
   disturbance can bias.
 
 The model closed loops run as :class:`~gym_litmus.control.compiled.CompiledClosedLoop` (one
-batched call per chunk; a flagged episode is re-run with the stepwise MPC on the folded
-corrected model and counted, as kappa's are). The corrected model changes with every
-data set, so the loops, and the plant check's learnt MPC, plan with its parametric twin
+batched call per chunk; a flagged episode is re-run with the stepwise MPC, on the folded
+corrected model as the plant, and counted, as kappa's are). The corrected model changes with every
+data set, so the loops, their stepwise re-runs and the plant check's learnt MPC plan with its parametric twin
 (:class:`~gym_litmus.fit.correction.ParametricCorrectedModel`): the fit's values are
 run-time parameters, so its C code is compiled once per model and kind of fit (put off
 to the next check or the exit on a fresh cache) and serves every later data set. The
@@ -168,7 +168,7 @@ def _learnable_chunk(
     whose cost passes ``cost_bound`` is lost, costed at the bound.
     """
     if solver != "compiled":
-        return _learnable_stepwise(model, fit, leftovers, task, indices, seed, solver, cost_bound)
+        return _learnable_stepwise(model, fit, leftovers, task, indices, seed, solver, cost_bound, jit)
     nominal, learnt = _compiled_loops(model, CorrectedModel(model, fit, task), task, jit)
     scenarios = [_learnable_scenario(leftovers, task, seed, i) for i in indices]
     x0s, es = np.stack([x for x, _ in scenarios]), np.stack([e for _, e in scenarios])
@@ -190,7 +190,9 @@ def _learnable_chunk(
         n_vm_episodes=(2 - in_c) * len(indices),
     )
     if redo:
-        again, stepwise = _learnable_stepwise(model, fit, leftovers, task, redo, seed, "sqp", cost_bound)
+        # stepwise, as kappa's flagged scenarios are: the compiled step where it converges,
+        # sqpmethod and IPOPT where not
+        again, stepwise = _learnable_stepwise(model, fit, leftovers, task, redo, seed, solver, cost_bound, jit)
         rows, stats = sorted(rows + again), SolverStats.merge([stats, stepwise])
     return rows, stats
 
@@ -204,12 +206,13 @@ def _learnable_stepwise(
     seed: np.random.SeedSequence,
     solver: SolverName,
     cost_bound: float = NO_BOUND,
+    jit: bool = False,
 ) -> tuple[list[tuple[int, float, float]], SolverStats]:
     """Scenarios ``indices`` of :func:`learnable_gain` with the stepwise MPC (the closed loops of kappa's runner)."""
     with SYMBOLIC_LOCK:  # this may run in a thread pool
         # the runner's plant is the corrected model, and its MPC the one that plans with it
-        runner = ClosedLoopRunner(CorrectedModel(model, fit, task), task, solver, jit=False)
-        nominal = MPC(model, task, solver=solver, jit=False)
+        runner = ClosedLoopRunner(CorrectedModel(model, fit, task), task, solver, jit=jit)
+        nominal = MPC(model, task, solver=solver, jit=jit)
     out = []
     for i in indices:
         x0, e = _learnable_scenario(leftovers, task, seed, i)

@@ -224,7 +224,7 @@ def _kappa_lines(report: LitmusReport) -> list[str]:
     if report.plant is not None:
         p = report.plant
         line = (
-            f"On the real env (plant check): the MPC with the learnt correction costs {pct(p.gain)} less "
+            f"On the real env (plant check): the MPC with the learnt correction {cost_change(p.gain)} "
             f"({_ci(p.ci_low, p.ci_high)}; {counted(p.n_episodes, 'episode')} each, from the same initial states "
             f"and env seeds: J {fmt(p.learnt_cost)} against {fmt(p.nominal_cost)} for the nominal MPC)"
         )
