@@ -147,8 +147,9 @@ def double_pendulum_task(
     """Regulate both poles upright with the cart at 0 from a small X0 box, u in the ctrlrange, 10 s episodes.
 
     No state bounds: from this X0 the MPC keeps the tip far above the env's 1 m limit
-    and the cart inside the slider's +-1 m (the example prints both), and hard bounds
-    would only make the QPs general ones.
+    (the example prints whether any collected episode ended early), and hard bounds
+    would only make the QPs general ones. The angles are not wrapped: a kappa loop on the
+    model that a wide W topples is charged for every turn (the env would have ended it).
     """
     Q, R = np.diag(Q_WEIGHTS), np.array([[R_WEIGHT]])
     return gym_litmus.ControlTask(
