@@ -165,7 +165,7 @@ class ResidualFit:
 
     def __post_init__(self) -> None:
         if self.family not in FAMILIES:
-            raise ValueError(f"family must be one of {FAMILIES}, got {self.family!r}")
+            raise InvalidArgumentError(f"family must be one of {FAMILIES}, got {self.family!r}")
 
     @property
     def bump_dims(self) -> int:
