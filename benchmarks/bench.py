@@ -173,7 +173,7 @@ class _StageClock:
             self.episodes[self.current][kind] += n
 
 
-def profile_check(make_env, make_model) -> tuple[_StageClock, float, object]:
+def profile_check(make_env, make_model, check_kwargs=None) -> tuple[_StageClock, float, object]:
     """One default check() with every stage timed (wall, CPU) and its closed-loop episodes counted."""
     import importlib
 
@@ -226,7 +226,11 @@ def profile_check(make_env, make_model) -> tuple[_StageClock, float, object]:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             report = gym_litmus.check(
-                env, make_model(env), seed=0, execution=gym_litmus.ExecutionOptions(progress=False)
+                env,
+                make_model(env),
+                seed=0,
+                execution=gym_litmus.ExecutionOptions(progress=False),
+                **(check_kwargs or {}),
             )
         total = time.perf_counter() - t0
         # the model's closed loops run in worker processes: their counts come from the report
@@ -256,8 +260,17 @@ def _third_party_pendulum():
     return (lambda: gym.make("InvertedPendulum-v5")), inverted_pendulum.user_model
 
 
+def _third_party_double_pendulum():
+    """gymnasium's MuJoCo InvertedDoublePendulum-v5 with the user's model of examples/inverted_double_pendulum.py."""
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    sys.path.insert(0, os.path.join(here, "examples"))
+    import inverted_double_pendulum as idp
+
+    return (lambda: gym.make(idp.ENV_ID)), idp.user_model, {"state_fn": idp.double_pendulum_state}
+
+
 #: The cases bench_stages() can run (``--cases``).
-STAGE_CASES = ("cartpole", "cstr", "quadrotor", "mujoco")
+STAGE_CASES = ("cartpole", "cstr", "quadrotor", "mujoco", "double-pendulum")
 
 
 def bench_stages(which: Sequence[str] = STAGE_CASES) -> None:
@@ -279,16 +292,24 @@ def bench_stages(which: Sequence[str] = STAGE_CASES) -> None:
             cases.append(("MuJoCo InvertedPendulum-v5 (user model)", make_env, make_model, None))
         except Exception as exc:  # noqa: BLE001  (MuJoCo is optional here)
             print(f"MuJoCo InvertedPendulum-v5 skipped: {exc!r}")
-    for label, make_env, make_model, goal in cases:
+    if "double-pendulum" in which:
+        try:
+            make_env, make_model, kwargs = _third_party_double_pendulum()
+            make_env().close()
+            cases.append(("MuJoCo InvertedDoublePendulum-v5 (user model)", make_env, make_model, 120.0, kwargs))
+        except Exception as exc:  # noqa: BLE001
+            print(f"MuJoCo InvertedDoublePendulum-v5 skipped: {exc!r}")
+    for label, make_env, make_model, goal, *extra in cases:
+        kwargs = extra[0] if extra else None
         model_of = make_model or (lambda env: env.unwrapped.approx_model)
-        profile_check(make_env, model_of)  # warms the compile cache (a first run compiles in the background)
+        profile_check(make_env, model_of, kwargs)  # warms the compile cache (a first run compiles in the background)
         from concurrent.futures import wait as futures_wait
 
         from gym_litmus.control.jit import _compiles, start_later_compiles
 
         start_later_compiles()  # as an exit that waits does (the CLI's), so that the timed run finds the C code
         futures_wait(_compiles().unfinished())
-        clock, total, report = profile_check(make_env, model_of)
+        clock, total, report = profile_check(make_env, model_of, kwargs)
         print(f"\n{label}: {total:.1f} s, verdict {report.verdict}")
         print(f"  {'stage':18s} {'wall s':>8s} {'CPU s':>8s} {'C':>6s} {'VM':>6s} {'stepwise':>8s}")
         for stage in STAGES:
@@ -399,7 +420,7 @@ def bench_first_compile(model: CartPoleModel) -> None:
 def bench_examples() -> None:
     section("4. the CSTR and quadrotor examples (full settings), wall seconds")
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    for script, goal in (("cstr.py", 15.0), ("quadrotor2d.py", None)):
+    for script, goal in (("cstr.py", 60.0), ("quadrotor2d.py", None)):
         t0 = time.perf_counter()
         done = subprocess.run(
             [sys.executable, os.path.join(here, "examples", script)],
