@@ -308,7 +308,9 @@ def bench_stages(which: Sequence[str] = STAGE_CASES) -> None:
         from gym_litmus.control.jit import _compiles, start_later_compiles
 
         start_later_compiles()  # as an exit that waits does (the CLI's), so that the timed run finds the C code
-        futures_wait(_compiles().unfinished())
+        _, pending = futures_wait(_compiles().unfinished(), timeout=600)
+        if pending:  # seen once after the double pendulum: the compile thread idle, a future never done
+            print(f"  {len(pending)} compiles not done after 600 s: the timed run may use the VM for them")
         clock, total, report = profile_check(make_env, model_of, kwargs)
         print(f"\n{label}: {total:.1f} s, verdict {report.verdict}")
         print(f"  {'stage':18s} {'wall s':>8s} {'CPU s':>8s} {'C':>6s} {'VM':>6s} {'stepwise':>8s}")

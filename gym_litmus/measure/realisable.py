@@ -27,6 +27,7 @@ collection could (one batched MPC call per step), with the same costs.
 
 from __future__ import annotations
 
+import time
 from concurrent.futures import Executor
 from dataclasses import dataclass
 from typing import Any
@@ -172,8 +173,10 @@ def _learnable_chunk(
     nominal, learnt = _compiled_loops(model, CorrectedModel(model, fit, task), task, jit)
     scenarios = [_learnable_scenario(leftovers, task, seed, i) for i in indices]
     x0s, es = np.stack([x for x, _ in scenarios]), np.stack([e for _, e in scenarios])
+    t0 = time.perf_counter()
     J_nom, flags_nom, low_nom, general_nom = nominal.run(x0s, es, oracle=False)
     J_learnt, flags_learnt, low_learnt, general_learnt = learnt.run(x0s, es, oracle=False)
+    per_step_ms = (time.perf_counter() - t0) * 1e3 / (2 * len(indices) * task.n_steps)  # as kappa's chunks time it
     in_c = int(nominal.last_in_c) + int(learnt.last_in_c)
     trusted = (flags_nom == 0) & (flags_learnt == 0) & np.isfinite(J_nom) & np.isfinite(J_learnt)
     J_nom, J_learnt = cap_costs(J_nom, cost_bound)[0], cap_costs(J_learnt, cost_bound)[0]
@@ -186,6 +189,7 @@ def _learnable_chunk(
         n_flagged=int(flags_nom.sum() + flags_learnt.sum()),
         n_rerun=len(redo),
         n_general_qp=int(general_nom.sum() + general_learnt.sum()),
+        median_solve_ms=per_step_ms,
         n_c_episodes=in_c * len(indices),
         n_vm_episodes=(2 - in_c) * len(indices),
     )
