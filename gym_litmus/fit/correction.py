@@ -14,15 +14,16 @@ Most plants are affine in their inputs (a force, a torque, a heat flow), and so 
 most models' errors; curvature in ``u`` that the data do not demand makes the MPC that
 plans with ``f + m_hat`` nonconvex in ``u``. On the CSTR, whose cost is linear in its
 heat input, the full family's bumps gave the plans small, rugged input curvature: the
-SQP's active-set steps jumped between bang-bang plans and its line search crawled, and
-its MPC fell back to IPOPT at 9 of 10 steps (0.2-1 s each), where the control-affine fit
-held out better (R^2 0.9984 against 0.9961) and every step converged. So the full family
-is taken only where it cuts the held-out error fold by fold beyond chance (the same
-paired one-sided t-test at 5 % as the hinges below).
-- where they help, hinges ``max(0, z_j - q)`` at the quartiles ``q`` of each ``z_j``,
-  rounded over :data:`HINGE_WIDTH` standard deviations (a softplus, so that the MPC's
-  Newton steps see a smooth model): kinks in ``x`` and ``u`` (a deadzone, an actuator
-  stronger one way than the other, a contact) that smooth features fit poorly.
+SQP's active-set steps jumped between bang-bang plans (its filter accepted each of two
+from the other), and its MPC fell back to IPOPT at 9 of 10 steps (0.2-1 s each), where
+the control-affine fit held out better (R^2 0.9984 against 0.9961) and every step
+converged. So the full family is taken only where it cuts the held-out error fold by
+fold beyond chance (the same paired one-sided t-test at 5 % as the hinges below).
+
+Either family takes, where they help, hinges ``max(0, z_j - q)`` at the quartiles ``q``
+of each ``z_j``, rounded over :data:`HINGE_WIDTH` standard deviations (a softplus, so
+that the MPC's Newton steps see a smooth model): kinks in ``x`` and ``u`` (a deadzone,
+an actuator stronger one way than the other, a contact) that smooth features fit poorly.
 
 The ridge weight is chosen by cross-validation over episodes (whole episodes are held
 out, so that the autocorrelation of a trajectory cannot leak into the score), and the
