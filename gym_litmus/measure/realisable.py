@@ -195,7 +195,7 @@ def _learnable_chunk(
     )
     if redo:
         # stepwise, as kappa's flagged scenarios are: the compiled step where it converges,
-        # sqpmethod and IPOPT where not
+        # IPOPT where not
         again, stepwise = _learnable_stepwise(model, fit, leftovers, task, redo, seed, solver, cost_bound, jit)
         rows, stats = sorted(rows + again), SolverStats.merge([stats, stepwise])
     return rows, stats
