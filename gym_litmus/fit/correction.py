@@ -7,7 +7,8 @@ standardised by the data, in one of two families (:data:`FAMILIES`):
 - ``"control-affine"``: a constant, the linear terms, every pairwise product ``z_i z_j``
   (i <= j) with at most one input in it, and Gaussian bumps ``exp(-|x - c|^2 / (2 h^2))``
   over the states at ``n_bumps`` centres drawn from the data (seeded), ``h`` the median
-  distance between centres: ``m_hat = a(x) + B(x) u``, with no curvature in ``u``;
+  distance between the centres in ``[x, u]``: ``m_hat = a(x) + B(x) u``, with no
+  curvature in ``u``;
 - ``"full"``: the same with the products of inputs too and the bumps over ``[x, u]``.
 
 Most plants are affine in their inputs (a force, a torque, a heat flow), and so are
