@@ -1,29 +1,19 @@
 """The MuJoCo example (InvertedDoublePendulum-v5 with a hand-written model) runs end to end."""
 
-import sys
-from pathlib import Path
-
 import casadi as ca
 import numpy as np
 import pytest
-from test_examples import run_example
+from test_examples import import_example, run_example
 
 import gym_litmus
 
 mujoco = pytest.importorskip("mujoco")
 gym = pytest.importorskip("gymnasium")
 
-EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
-
 
 @pytest.fixture(scope="module")
 def example():
-    sys.path.insert(0, str(EXAMPLES))
-    try:
-        import inverted_double_pendulum
-    finally:
-        sys.path.remove(str(EXAMPLES))
-    return inverted_double_pendulum
+    return import_example("inverted_double_pendulum")
 
 
 @pytest.mark.filterwarnings("ignore")

@@ -1,28 +1,18 @@
 """The MuJoCo example (InvertedPendulum-v5 with a hand-written model) runs end to end."""
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
-from test_examples import run_example
+from test_examples import import_example, run_example
 
 import gym_litmus
 
 pytest.importorskip("mujoco")
 gym = pytest.importorskip("gymnasium")
 
-EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
-
 
 @pytest.fixture(scope="module")
 def example():
-    sys.path.insert(0, str(EXAMPLES))
-    try:
-        import inverted_pendulum
-    finally:
-        sys.path.remove(str(EXAMPLES))
-    return inverted_pendulum
+    return import_example("inverted_pendulum")
 
 
 def test_example_runs_quick_and_starts_episodes_with_mujoco_set_state(tmp_path):

@@ -12,6 +12,17 @@ import gym_litmus
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
+def import_example(name):
+    """The example module ``examples/<name>.py``, imported (the examples are scripts, not a package)."""
+    import importlib
+
+    sys.path.insert(0, str(EXAMPLES))
+    try:
+        return importlib.import_module(name)
+    finally:
+        sys.path.remove(str(EXAMPLES))
+
+
 def run_example(name, out):
     proc = subprocess.run(
         [sys.executable, str(EXAMPLES / name), "--quick", "--out", str(out)],

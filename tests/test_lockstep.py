@@ -8,9 +8,7 @@ raise, and envs that cannot be batched and fall back to the sequential loop.
 
 from __future__ import annotations
 
-import sys
 import threading
-from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -29,8 +27,6 @@ from gym_litmus.data.trajectory import Trajectory
 from gym_litmus.model.fastcall import SwitchingCall
 from gym_litmus_envs._base import ModelEnv
 from gym_litmus_envs.cartpole import SCENARIOS, CartPoleEnv
-
-EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
 # --- envs ------------------------------------------------------------------------------
@@ -204,11 +200,9 @@ def test_pendulum_v1_in_lockstep_records_what_the_sequential_loop_records(behavi
 def test_a_mujoco_env_in_lockstep_records_what_the_sequential_loop_records(behaviour):
     """InvertedPendulum-v5 (states set by MuJoCo's set_state); under random inputs the pole falls at different steps."""
     pytest.importorskip("mujoco")
-    sys.path.insert(0, str(EXAMPLES))
-    try:
-        import inverted_pendulum
-    finally:
-        sys.path.remove(str(EXAMPLES))
+    from test_examples import import_example
+
+    inverted_pendulum = import_example("inverted_pendulum")
     model = inverted_pendulum.user_model(gym.make(inverted_pendulum.ENV_ID))
     task = inverted_pendulum.pendulum_task(model, n_steps=50)
     (seq, s_seq), (lock, s_lock) = collect_both(

@@ -347,9 +347,9 @@ def fit_residual_model(
     else:
         width = 1.0
     candidates = [_family_fit(Z, Rs, folds, drawn, width, dims) for dims in (fns.nx, Z.shape[1])]
-    (family, dims, centres, width, Phi, lam, r2, losses), full = candidates
+    (family, dims, centres, Phi, lam, r2, losses), full = candidates
     if _richer_helps(losses, full[-1]):
-        family, dims, centres, width, Phi, lam, r2, losses = full
+        family, dims, centres, Phi, lam, r2, losses = full
     knots = np.quantile(Z, HINGE_QUANTILES, axis=0).T
     with_hinges = np.hstack([Phi, _hinges(Z, knots)])
     _, lam_h, r2_h, losses_h = _cross_validate(with_hinges, Rs, folds)
@@ -406,7 +406,7 @@ def fit_residual_model(
 
 def _family_fit(
     Z: Array, Rs: Array, folds: list[np.ndarray], drawn: Array, width: float, dims: int
-) -> tuple[str, int, Array, float, Array, float, Array, Array]:
+) -> tuple[str, int, Array, Array, float, Array, Array]:
     """The smooth features of one family, cross-validated.
 
     Both families take the same centres and width (the median distance between the
@@ -424,13 +424,13 @@ def _family_fit(
         dims: ``nx`` for the control-affine family, ``nx + nu`` for the full one.
 
     Returns:
-        ``(family, dims, centres, width, features, ridge weight, R^2 per state, loss per fold)``.
+        ``(family, dims, centres, features, ridge weight, R^2 per state, loss per fold)``.
     """
     centres = drawn[:, :dims]
     Phi = _features(Z, centres, width, bump_dims=dims)
     _, lam, r2, losses = _cross_validate(Phi, Rs, folds)
     family = FAMILIES[0] if dims < Z.shape[1] else FAMILIES[1]
-    return family, dims, centres, width, Phi, lam, r2, losses
+    return family, dims, centres, Phi, lam, r2, losses
 
 
 def _cross_validate(Phi: Array, Rs: Array, folds: list[np.ndarray]) -> tuple[float, float, Array, Array]:
