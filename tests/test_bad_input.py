@@ -231,7 +231,7 @@ def test_names_and_units_with_dollars_are_drawn_as_plain_text(dollar_report: Lit
     from gym_litmus.report.figures import PLOT_KINDS
 
     page = dollar_report.to_html()  # draws every figure (mathtext is parsed when a figure is rendered)
-    assert page.count("data:image/png;base64,") == 4
+    assert page.count("data:image/png;base64,") == len(PLOT_KINDS)
     loaded = LitmusReport.from_json(dollar_report.to_json())
     texts = []
     for kind in PLOT_KINDS:

@@ -132,6 +132,7 @@ def test_calibrate_recovers_all_cart_pole_constants_at_once(cartpole_data):
         assert abs(cal.params[name] - true) < 3 * cal.stderr[name], (name, cal.params[name], cal.stderr[name])
     text = str(cal)
     assert "m_pole" in text and "± " in text and "(was 0.13)" in text
+    assert "    theta [rad]: " in text and "    x0: " not in text  # the model's declared state names
     json.dumps(cal.to_dict(), allow_nan=False)
 
 

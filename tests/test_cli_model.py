@@ -32,7 +32,7 @@ def test_own_model_on_a_classic_control_env_writes_figures_and_html(
     assert "theta" in out and "rad/s" in out  # the model's names and units
     assert sorted(p.name for p in figs.iterdir()) == [f"Pendulum-v1_{kind}.png" for kind in sorted(PLOT_KINDS)]
     text = page.read_text(encoding="utf-8")
-    assert text.count("data:image/png;base64,") == 4 and label in text
+    assert text.count("data:image/png;base64,") == len(PLOT_KINDS) and label in text
 
 
 @pytest.mark.parametrize("factory", ["_cli_model:pendulum", "_cli_model:pendulum_tuple", "_cli_model:pendulum_for"])

@@ -441,3 +441,31 @@ def test_an_input_clip_in_the_model_runs_on_the_compiled_path():
     J_plain, *_ = CompiledClosedLoop(plain, task).run(x0s, ws, False)
     assert np.all(flags == 0)
     np.testing.assert_allclose(J, J_plain, rtol=1e-8)
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_where_the_loops_ran_changes_no_result_when_solves_fall_back(tmp_path, monkeypatch):
+    """kappa on a model whose loops fall back: the same, bit for bit, on the VM, on a cold cache and a warm one."""
+    from concurrent.futures import wait
+
+    from gym_litmus.control.jit import _compiles, compiler, start_later_compiles
+
+    if compiler() is None:
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("GYM_LITMUS_CACHE", str(tmp_path))
+    model = _stiff_friction_cartpole()
+    task = model.task.replace(n_steps=60, horizon=15)
+    W = DisturbanceSet((-0.002,) * 4, (0.002,) * 4)
+    kw = dict(seed=1, batch_size=4, min_batches=2, max_batches=2, loop="compiled")
+    vm = knowledge_advantage(model, W, task, jit=False, **kw)
+    cold = knowledge_advantage(model, W, task, jit=True, **kw)  # C where a compile finished in time
+    start_later_compiles()
+    wait(_compiles().unfinished(), timeout=600)
+    warm = knowledge_advantage(model, W, task, jit=True, **kw)
+    assert warm.solver.n_c_episodes > 0  # the warm run's loops ran as C
+    # the loops fell back: flagged episodes re-run stepwise, flagged steps retried with IPOPT
+    assert vm.solver.n_rerun > 0 and vm.solver.n_retried > 0
+    for other in (cold, warm):
+        assert other.deltas == vm.deltas and other.kappa == vm.kappa
+        for count in ("n_solves", "n_retried", "n_failed", "n_flagged", "n_rerun", "n_general_qp"):
+            assert getattr(other.solver, count) == getattr(vm.solver, count), count

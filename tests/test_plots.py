@@ -80,13 +80,57 @@ def test_figure_data_round_trips_and_stays_out_of_equality(report: LitmusReport,
 def test_replayed_closed_loops_are_the_kappa_scenarios(report: LitmusReport) -> None:
     fd = report.figures
     assert fd is not None and fd.traces_note == "" and fd.scenarios == (0, 1, 2)
-    assert [t.controller for t in fd.traces if t.scenario == 0] == ["nominal", "oracle", "learnt"]  # one was learnt
-    assert [t.controller for t in fd.traces if t.scenario == 2] == ["nominal", "oracle"]  # the first scenario only
+    assert all([t.controller for t in fd.traces if t.scenario == s] == ["nominal", "oracle"] for s in fd.scenarios)
     for s in fd.scenarios:
         nominal, oracle = fd.trace(s, "nominal"), fd.trace(s, "oracle")
         # the stepwise replay gives the compiled loops' J to round-off: the same scenario seeds
         assert 1 - oracle.cost / nominal.cost == pytest.approx(report.knowledge.deltas[s], abs=1e-6)
         assert np.asarray(nominal.x).shape == (30, 4) and np.asarray(nominal.u).shape == (30, 1)
+
+
+def test_plant_traces_are_the_plant_checks_episodes(report: LitmusReport) -> None:
+    # the figure of the plant check shows the episodes whose J the plant gain is made of, not a replay
+    fd, p = report.figures, report.plant
+    assert fd is not None and p is not None and report.correction is not None and not report.correction.null
+    assert fd.plant_episodes == (0, 1)  # n_plant_episodes=2, fewer than N_TRACES
+    for controller, mean in (("nominal", p.nominal_cost), ("corrected", p.learnt_cost)):
+        costs = [fd.plant_trace(e, controller).cost for e in fd.plant_episodes]
+        assert np.mean(costs) == pytest.approx(mean, rel=1e-12)
+    trace = fd.plant_trace(0, "corrected")
+    x, u = np.asarray(trace.x), np.asarray(trace.u)
+    assert x.shape == (30, 4) and u.shape == (30, 1)
+    assert np.all(np.abs(u) <= 10.0)  # what the env was given: clipped to the input bounds
+    # the cost is the task's J of exactly these states and inputs (to the 4 digits the trace keeps)
+    task = report.handover.task
+    stage = task.stage_cost_function(4, 1)
+    J = float(np.sum(np.asarray(stage.map(len(x))(x.T, u.T))))
+    assert J == pytest.approx(trace.cost, rel=1e-2)
+    assert fd.plant_trace(0, "nominal").x != trace.x  # the two controllers differ on the same episode
+
+
+def test_plant_loops_figure(either: LitmusReport) -> None:
+    fig = either.plot("plant_loops")
+    panels = _panels(fig)
+    assert len(panels) == (4 + 1) * 2  # (states + inputs) x kept episodes
+    assert [line.get_label() for line in panels[0].get_lines()][:2] == ["nominal", "corrected"]  # no true model given
+    assert "episode 0: J nominal" in panels[0].get_title() and "real env" in fig.get_suptitle()
+    # without a plant check the figure says why it is empty
+    fd = dataclasses.replace(either.figures, plant_traces=())
+    none = dataclasses.replace(either, plant=None, figures=fd).plot("plant_loops")
+    assert "no plant check" in none.axes[0].texts[0].get_text()
+
+
+def test_a_report_from_before_the_plant_traces_loads_and_draws(report: LitmusReport) -> None:
+    import json
+
+    d = json.loads(report.to_json())
+    del d["figures"]["plant_traces"]  # older reports kept none, and replayed a "learnt" loop instead
+    d["figures"]["traces"].append({**d["figures"]["traces"][0], "controller": "learnt"})
+    old = LitmusReport.from_json(json.dumps(d))
+    assert old.figures.plant_traces == () and old.figures.trace(0, "learnt") is not None
+    labels = [line.get_label() for line in _panels(old.plot("closed_loops"))[0].get_lines()]
+    assert "learnt" not in labels  # an experiment no number of the report measured is not drawn
+    assert "kept none" in old.plot("plant_loops").axes[0].texts[0].get_text()
 
 
 def test_the_sample_keeps_the_extremes() -> None:
@@ -106,7 +150,8 @@ def test_closed_loops_figure(either: LitmusReport) -> None:
     panels = _panels(fig)
     assert len(panels) == (4 + 1) * 3  # (states + inputs) x scenarios
     labels = [line.get_label() for line in panels[0].get_lines()]
-    assert labels[:3] == ["nominal", "oracle", "learnt"]
+    assert labels[:2] == ["nominal", "oracle"] and "learnt" not in labels
+    assert "kappa's experiment" in fig.get_suptitle()
     u_name = either.names.inputs[0]  # the model's name for its input ("force" for the cart pole)
     u_axes = [a for a in panels if a.get_ylabel().startswith(u_name)]
     bounds = sorted({line.get_ydata()[0] for line in panels[-1].get_lines() if line.get_label() == "input bound"})
@@ -157,7 +202,8 @@ def test_a_figure_can_take_the_place_of_an_axes(report: LitmusReport) -> None:
 
 
 def test_an_unknown_kind_names_the_kinds(report: LitmusReport) -> None:
-    with pytest.raises(InvalidArgumentError, match="kind must be one of 'closed_loops', 'kappa', 'disturbances'"):
+    kinds = "'closed_loops', 'plant_loops', 'kappa', 'disturbances'"
+    with pytest.raises(InvalidArgumentError, match=f"kind must be one of {kinds}"):
         report.plot("histogram")
     with pytest.raises(InvalidArgumentError, match="no figure data"):
         dataclasses.replace(report, figures=None).plot("closed_loops")

@@ -56,6 +56,7 @@ from gym_litmus.errors import (
     NonFiniteModelError,
 )
 from gym_litmus.model.approx import SYMBOLIC_LOCK, ApproxModel, ModelFunctions, validate_model
+from gym_litmus.model.names import variable_names
 from gym_litmus.model.params import _replace_params, declared_params, with_params
 from gym_litmus.type_aliases import Array
 
@@ -463,8 +464,9 @@ class Calibration:
             note = "  (at a bound)" if k in self.at_bound else ""
             lines.append(f"  {k:<{width}} = {_estimate(v, self.stderr[k])} (was {self.nominal[k]:.6g}){note}")
         lines.append(f"  one-step RMS error per state, held out ({self.n_folds} folds by episode), before -> after:")
+        names = variable_names(self.model)
         for j, (b, a) in enumerate(zip(self.cv_rms_before, self.cv_rms_after, strict=True)):
-            lines.append(f"    x{j}: {b:.3g} -> {a:.3g}")
+            lines.append(f"    {names.state(j, unit=True)}: {b:.3g} -> {a:.3g}")
         return "\n".join(lines)
 
 

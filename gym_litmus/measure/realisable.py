@@ -28,9 +28,10 @@ collection could (one batched MPC call per step), with the same costs.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from concurrent.futures import Executor
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import casadi as ca
 import gymnasium as gym
@@ -47,7 +48,7 @@ from gym_litmus.model.approx import SYMBOLIC_LOCK, ApproxModel, ControlTask
 from gym_litmus.runtime.seeding import scenario_seed
 from gym_litmus.type_aliases import Array
 
-__all__ = ["LearnableGain", "PlantGain", "learnable_gain", "plant_gain", "N_BOOTSTRAP"]
+__all__ = ["LearnableGain", "PlantEpisode", "PlantGain", "learnable_gain", "plant_gain", "N_BOOTSTRAP"]
 
 #: Resamples of the paired bootstrap.
 N_BOOTSTRAP = 2000
@@ -291,6 +292,32 @@ def learnable_gain(
     )
 
 
+@dataclass(frozen=True)
+class PlantEpisode:
+    """One episode of the plant check on the real env, as it ran (the figures draw it).
+
+    Attributes:
+        controller: ``"nominal"`` (plans with the model), ``"corrected"`` (plans with
+            the model plus the learnt correction) or ``"true model"`` (plans with the
+            plant's true model, where one was given).
+        episode: The episode's index: the same index is the same initial state and env
+            seed for every controller.
+        x: The model state before each step (the check's ``state_fn`` of the
+            observation), one row per step.
+        u: The input applied at each step (clipped to the task's bounds).
+        cost: The episode's ``J`` (the bound, where it was lost).
+        lost: Whether the episode was lost (:mod:`gym_litmus.control.lost`): ``x`` and
+            ``u`` end where it was stopped.
+    """
+
+    controller: Literal["nominal", "corrected", "true model"]
+    episode: int
+    x: Array
+    u: Array
+    cost: float
+    lost: bool
+
+
 def _episodes_lockstep(
     envs: list[gym.Env[Any, Any]],
     setter: InitialStateSetter,
@@ -301,8 +328,11 @@ def _episodes_lockstep(
     cost: ca.Function,
     threads: int,
     cost_bound: float = NO_BOUND,
-) -> list[tuple[float, int, bool, bool, bool]]:
-    """Episodes of ``mpc`` from ``x0s``, env ``j`` running episode ``j``: ``(J, steps, terminated, from_x0, lost)``.
+) -> list[tuple[float, int, bool, bool, bool, Array, Array]]:
+    """Episodes of ``mpc`` from ``x0s``, env ``j`` running episode ``j``.
+
+    Each is ``(J, steps, terminated, from_x0, lost, X, U)``, with the states and inputs
+    of its steps.
 
     Each step is one :meth:`~gym_litmus.control.mpc.MPC.solve_batch` call over the
     episodes still running, lane ``j`` on warm-start slot ``j``: lane for lane the
@@ -350,7 +380,8 @@ def _episodes_lockstep(
     for j in range(n):
         J = float(np.sum(np.asarray(cost.map(len(X[j]))(np.array(X[j]).T, np.array(U[j]).T)))) if X[j] else 0.0
         capped = running_cost.capped(J, j)  # decides lost for the steps since its last look
-        out.append((capped, len(X[j]), terminated[j], ok[j], bool(running_cost.lost[j])))
+        Xj, Uj = np.array(X[j]).reshape(-1, x0s.shape[1]), np.array(U[j]).reshape(-1, len(lb))
+        out.append((capped, len(X[j]), terminated[j], ok[j], bool(running_cost.lost[j]), Xj, Uj))
     return out
 
 
@@ -378,6 +409,7 @@ def plant_gain(
     envs: list[gym.Env[Any, Any]] | None = None,
     threads: int = 1,
     cost_bound: float = NO_BOUND,
+    on_episode: Callable[[PlantEpisode], None] | None = None,
 ) -> PlantGain:
     """The learnt correction's gain on the real env (see the module docstring).
 
@@ -401,6 +433,10 @@ def plant_gain(
         threads: Threads of the batched MPC call (the same arithmetic per lane on any number).
         cost_bound: An episode whose cost passes it (or whose state stops being finite)
             is lost: stopped, costed at the bound and counted (:mod:`gym_litmus.control.lost`).
+        on_episode: Called with each finished episode (:class:`PlantEpisode`), controller
+            by controller and episode by episode (the check keeps the first few for its
+            figures). Where nothing was learnt the corrected MPC is the nominal one: its
+            episodes are reported once, as ``"nominal"``.
     """
     if not (isinstance(n_episodes, (int, np.integer)) and n_episodes >= 1):
         raise InvalidArgumentError(f"n_episodes must be an int >= 1, got {n_episodes!r}")
@@ -418,6 +454,7 @@ def plant_gain(
     lost = np.zeros(J.shape, dtype=bool)
     if envs is not None and len(envs) != int(n_episodes):
         raise InvalidArgumentError(f"envs must hold n_episodes={n_episodes} env copies, got {len(envs)}")
+    names: tuple[Literal["nominal", "corrected", "true model"], ...] = ("nominal", "corrected", "true model")
     for c, mpc in enumerate(controllers):
         if c == 1 and fit.null:  # the same controller: the same episodes
             J[:, 1], lost[:, 1] = J[:, 0], lost[:, 0]
@@ -431,8 +468,10 @@ def plant_gain(
             ]
         else:
             episodes = _episodes_lockstep(envs, setter, mpc, x0s, env_seeds, task, cost, threads, cost_bound)
-        for i, (J_i, n, term, ok, lost_i) in enumerate(episodes):
+        for i, (J_i, n, term, ok, lost_i, X, U) in enumerate(episodes):
             J[i, c], lost[i, c] = J_i, lost_i
+            if on_episode is not None:
+                on_episode(PlantEpisode(names[c], i, X, U, float(J_i), bool(lost_i)))
             n_term += int(term)
             if c == 0:
                 steps += n

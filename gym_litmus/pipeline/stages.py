@@ -37,7 +37,7 @@ from gym_litmus.measure.identify import Identification, identify_disturbance_set
 from gym_litmus.measure.knowledge import KnowledgeAdvantage, knowledge_advantage
 from gym_litmus.measure.learnability import Learnability, learnability
 from gym_litmus.measure.preflight import ModelCheck, check_model
-from gym_litmus.measure.realisable import LearnableGain, PlantGain, learnable_gain, plant_gain
+from gym_litmus.measure.realisable import LearnableGain, PlantEpisode, PlantGain, learnable_gain, plant_gain
 from gym_litmus.measure.sanity import Sanity, assess_sanity
 from gym_litmus.model.approx import ApproxModel, ControlTask, ModelFunctions, validate_model
 from gym_litmus.model.disturbance import DisturbanceSet
@@ -45,7 +45,7 @@ from gym_litmus.model.names import variable_names
 from gym_litmus.model.params import declared_params
 from gym_litmus.model.sampling import disturbance_sampler
 from gym_litmus.pipeline.options import Settings
-from gym_litmus.report.figure_data import FigureData, build_figure_data
+from gym_litmus.report.figure_data import N_TRACES, FigureData, build_figure_data
 from gym_litmus.report.litmus_report import LitmusReport
 from gym_litmus.runtime.progress import stage_done
 from gym_litmus.runtime.seeding import SEED_PHASES, phase_seed
@@ -378,6 +378,8 @@ class Realised:
     learnable: LearnableGain | None = None
     irreducible: KnowledgeAdvantage | None = None
     plant: PlantGain | None = None
+    #: The plant check's first episodes of each controller, as they ran (for the figures).
+    plant_episodes: tuple[PlantEpisode, ...] = ()
 
 
 def realisable(run: Run, recorded: Recorded, kappa: KnowledgeAdvantage) -> Realised:
@@ -430,7 +432,7 @@ def realisable(run: Run, recorded: Recorded, kappa: KnowledgeAdvantage) -> Reali
                 jit=run.jit,
                 cost_bound=run.cost_bound,
             )
-    plant = None
+    plant, kept = None, []
     if ro.plant_check:
         with run.timed("plant"):
             envs, lockstep = None, run.settings.execution.lockstep
@@ -452,8 +454,9 @@ def realisable(run: Run, recorded: Recorded, kappa: KnowledgeAdvantage) -> Reali
                 envs=envs,
                 threads=mpc_threads(),
                 cost_bound=run.cost_bound,
+                on_episode=lambda e: kept.append(e) if e.episode < N_TRACES else None,
             )
-    return Realised(correction, learnable, irreducible, plant)
+    return Realised(correction, learnable, irreducible, plant, tuple(kept))
 
 
 def sanity(
@@ -491,7 +494,7 @@ def figures(
     rho: Learnability,
     realised: Realised,
 ) -> FigureData:
-    """What the figures need beyond the numbers: a sample of the data and a few replayed scenarios."""
+    """What the figures need beyond the numbers: a data sample, replayed kappa scenarios, the plant's episodes."""
     with run.timed("figures"):
         return build_figure_data(  # 0.1-0.3 s
             run.model,
@@ -501,7 +504,7 @@ def figures(
             recorded.data,
             kappa,
             rho,
-            realised.correction,
+            realised.plant_episodes,
             kappa_seed=run.seeds["kappa"],
             sample_seed=run.seeds["figures"],
             solver=run.settings.kappa.solver,

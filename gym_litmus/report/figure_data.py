@@ -6,8 +6,11 @@ a small, JSON-friendly :class:`FigureData` in the report (``report.figures``), s
 :mod:`gym_litmus.report.figures` can draw a report loaded back from JSON:
 
 - the closed loops of the first kappa scenarios (:data:`N_TRACES`), replayed by the
-  stepwise MPC from the same scenario seeds: nominal, oracle and, where something was
-  learnt, in the first (:data:`N_LEARNT_TRACES`) the MPC with the learnt correction;
+  stepwise MPC from the same scenario seeds: nominal and oracle, the experiment kappa
+  reports (the replay's ``J`` are kappa's);
+- the plant check's first episodes on the real env (:data:`N_TRACES`), as they ran,
+  not replayed: the nominal MPC, the MPC with the learnt correction and, where a true
+  model was given, the true-model MPC, the experiment the plant gain reports;
 - a sample of the recorded transitions (at most :data:`MAX_POINTS`, drawn from an
   explicit seed, and always including the transitions that set the box W and the
   extreme residuals): ``[x_k, u_k]``, the identified ``w_k`` and the residual the
@@ -16,10 +19,15 @@ a small, JSON-friendly :class:`FigureData` in the report (``report.figures``), s
 
 The kappa histogram and its interval after each batch come from the report's own
 ``knowledge.deltas`` and ``knowledge.history``.
+
+Reports written before the plant's episodes were kept have none; their traces may hold a
+``"learnt"`` controller, the MPC with the correction replayed against draws from W (an
+experiment no figure of the report measured, so it is no longer drawn).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -27,13 +35,13 @@ import numpy as np
 
 from gym_litmus.control.closed_loop import ClosedLoopRunner, sample_scenario
 from gym_litmus.control.lost import NO_BOUND
-from gym_litmus.control.mpc import MPC, SolverName
+from gym_litmus.control.mpc import SolverName
 from gym_litmus.data.trajectory import Transitions, output_residuals, state_residuals
 from gym_litmus.errors import DimensionMismatchError, LitmusError
-from gym_litmus.fit.correction import CorrectedModel, ResidualFit
 from gym_litmus.measure.identify import TAIL_FRACTION, Identification
 from gym_litmus.measure.knowledge import KnowledgeAdvantage
 from gym_litmus.measure.learnability import Learnability
+from gym_litmus.measure.realisable import PlantEpisode
 from gym_litmus.model.approx import SYMBOLIC_LOCK, ApproxModel, ControlTask
 from gym_litmus.model.disturbance import DisturbanceSet
 from gym_litmus.model.names import VariableNames, variable_names
@@ -42,7 +50,6 @@ from gym_litmus.type_aliases import Array
 
 __all__ = [
     "MAX_POINTS",
-    "N_LEARNT_TRACES",
     "N_TRACES",
     "ClosedLoopTrace",
     "FigureData",
@@ -52,16 +59,14 @@ __all__ = [
 
 #: Most transitions kept in :class:`TransitionSample`.
 MAX_POINTS = 1000
-#: kappa scenarios whose closed loops are replayed.
+#: kappa scenarios whose closed loops are replayed, and plant-check episodes kept.
 N_TRACES = 3
-#: Of those, how many also replay the MPC with the learnt correction: it runs on CasADi's
-#: virtual machine, 35-90 ms per cart-pole episode, against 15 ms for the compiled MPC.
-N_LEARNT_TRACES = 1
 #: Significant digits kept of sampled values and trajectories: 0.1 % of a value is
 #: below what a figure shows, and the JSON is half as long as with full doubles.
 DIGITS = 4
 
-Controller = Literal["nominal", "oracle", "learnt"]
+#: ``"learnt"`` is found only in reports written before the plant's episodes were kept.
+Controller = Literal["nominal", "oracle", "corrected", "true model", "learnt"]
 Rows = tuple[tuple[float, ...], ...]
 
 
@@ -83,15 +88,19 @@ def _rows(a: Array) -> Rows:
 
 @dataclass(frozen=True)
 class ClosedLoopTrace:
-    """One closed-loop episode of a kappa scenario, replayed by the stepwise MPC.
+    """One closed-loop episode: of a kappa scenario (replayed), or of the plant check (as it ran).
 
     Attributes:
-        scenario: The kappa scenario (its seed is kappa's scenario seed of that index).
-        controller: ``"nominal"`` (plans with ``w = 0``), ``"oracle"`` (knows the future
-            ``w``) or ``"learnt"`` (plans with the learnt correction ``f + m_hat``, on the
-            same plant: the model with the scenario's ``w``).
-        x: The state before each step, ``n_steps`` rows of ``nx``.
-        u: The input applied at each step, ``n_steps`` rows of ``nu``.
+        scenario: The kappa scenario (its seed is kappa's scenario seed of that index),
+            or the plant check's episode (the same initial state and env seed for each
+            controller).
+        controller: In kappa's traces ``"nominal"`` (plans with ``w = 0``) or
+            ``"oracle"`` (knows the future ``w``), on the model with the scenario's
+            ``w``. In the plant's, on the real env: ``"nominal"`` (plans with the
+            model), ``"corrected"`` (with the learnt correction) or ``"true model"``.
+        x: The state before each step, ``n_steps`` rows of ``nx`` (fewer where the loop
+            was lost or the env ended the episode).
+        u: The input applied at each step, a row of ``nu`` per row of ``x``.
         cost: The episode's ``J``.
     """
 
@@ -156,14 +165,15 @@ class FigureData:
         u_ub: The task's input upper bounds.
         x_lb: The task's state lower bounds, if it has any (None for an infinite one).
         x_ub: The task's state upper bounds, if it has any.
-        traces: The replayed closed loops, per scenario nominal and oracle, and (where a
-            correction was learnt) learnt in the first :data:`N_LEARNT_TRACES` scenarios.
+        traces: kappa's replayed closed loops, per scenario nominal and oracle.
         traces_note: Why there are fewer traces than scenarios asked for (a replay that
             failed; empty if none did).
         transitions: The sample of recorded transitions.
         w_tail_low: Per component of ``w``, the 0.1 % quantile of all identified ``w_k``
             (the inner box that ``report.w_concentration.tail_widening`` compares W with).
         w_tail_high: The 99.9 % quantile.
+        plant_traces: The plant check's first :data:`N_TRACES` episodes per controller on
+            the real env, as they ran (none without a plant check).
     """
 
     names: VariableNames
@@ -180,15 +190,25 @@ class FigureData:
     transitions: TransitionSample
     w_tail_low: tuple[float, ...]
     w_tail_high: tuple[float, ...]
+    plant_traces: tuple[ClosedLoopTrace, ...] = ()
 
     @property
     def scenarios(self) -> tuple[int, ...]:
         """The replayed scenarios, in order."""
         return tuple(dict.fromkeys(t.scenario for t in self.traces))
 
+    @property
+    def plant_episodes(self) -> tuple[int, ...]:
+        """The plant check's episodes kept, in order."""
+        return tuple(dict.fromkeys(t.scenario for t in self.plant_traces))
+
     def trace(self, scenario: int, controller: Controller) -> ClosedLoopTrace | None:
         """The trace of ``controller`` in ``scenario``, if it was replayed."""
         return next((t for t in self.traces if t.scenario == scenario and t.controller == controller), None)
+
+    def plant_trace(self, episode: int, controller: Controller) -> ClosedLoopTrace | None:
+        """The plant check's episode ``episode`` of ``controller``, if it was kept."""
+        return next((t for t in self.plant_traces if t.scenario == episode and t.controller == controller), None)
 
 
 def _disturbance_names(E: Array | None, nw: int, names: VariableNames) -> tuple[tuple[str, ...], tuple[str, ...]]:
@@ -234,28 +254,18 @@ def _replay(
     task: ControlTask,
     draws: DisturbanceSet,
     knowledge: KnowledgeAdvantage,
-    correction: ResidualFit | None,
     kappa_seed: np.random.SeedSequence,
     runner: ClosedLoopRunner,
-    solver: SolverName,
     n_traces: int,
     cost_bound: float,
 ) -> tuple[list[ClosedLoopTrace], str]:
     """The closed loops of kappa's first scenarios, and why some are missing (empty if none)."""
     traces: list[ClosedLoopTrace] = []
     try:
-        learnt = None
-        if correction is not None and not correction.null:
-            with SYMBOLIC_LOCK:  # built as the plant check builds it, so its SQP step is shared (compiled.py)
-                twin = CorrectedModel(model, correction, task).parametric()
-                learnt = MPC(twin, task, solver=solver, jit=runner.mpc.jit)
         for i in range(min(n_traces, knowledge.n_scenarios)):
             x0, w = sample_scenario(scenario_seed(kappa_seed, i), task, draws)
-            runs: list[tuple[Controller, bool, MPC | None]] = [("nominal", False, None), ("oracle", True, None)]
-            if learnt is not None and i < N_LEARNT_TRACES:
-                runs.append(("learnt", False, learnt))
-            for name, oracle, mpc in runs:
-                X, U, J = runner.trajectory(x0, w, oracle, mpc, cost_bound)
+            for name, oracle in (("nominal", False), ("oracle", True)):
+                X, U, J = runner.trajectory(x0, w, oracle, None, cost_bound)
                 traces.append(ClosedLoopTrace(i, name, _rows(X), _rows(U), J))
     except LitmusError as exc:  # a figure must not cost the report: say what is missing and why
         return traces, f"the replay of the closed loops stopped: {exc}"
@@ -270,7 +280,7 @@ def build_figure_data(
     data: Transitions,
     knowledge: KnowledgeAdvantage,
     learn: Learnability,
-    correction: ResidualFit | None,
+    plant_episodes: Sequence[PlantEpisode] = (),
     *,
     kappa_seed: np.random.SeedSequence,
     sample_seed: np.random.SeedSequence,
@@ -290,13 +300,14 @@ def build_figure_data(
         data: The recorded transitions.
         knowledge: kappa's result (how many scenarios ran).
         learn: The learnability result (which residuals it used).
-        correction: The residual fit, if the check made one.
+        plant_episodes: The plant check's episodes to keep as they ran (the first
+            ``n_traces`` of each controller are kept).
         kappa_seed: kappa's root seed: scenario ``i`` replays from its ``i``-th child.
         sample_seed: Seeds the sample of transitions.
         solver: The stepwise MPC solver (the check's).
         jit: Whether the MPC's QP data runs as compiled C (the check's).
         max_points: Most transitions sampled.
-        n_traces: kappa scenarios to replay.
+        n_traces: kappa scenarios to replay, and plant episodes to keep.
         cost_bound: A replayed loop whose cost passes it is lost: its trace ends there
             (:mod:`gym_litmus.control.lost`).
 
@@ -331,7 +342,12 @@ def build_figure_data(
         w=_rows(w[rows]),
         r=_rows(r[rows]),
     )
-    traces, note = _replay(model, task, draws, knowledge, correction, kappa_seed, runner, solver, n_traces, cost_bound)
+    traces, note = _replay(model, task, draws, knowledge, kappa_seed, runner, n_traces, cost_bound)
+    plant_traces = tuple(
+        ClosedLoopTrace(e.episode, e.controller, _rows(e.x), _rows(e.u), float(e.cost))
+        for e in plant_episodes
+        if e.episode < n_traces
+    )
     x_lb, x_ub = task.array("x_lb"), task.array("x_ub")
     w_names, w_units = _disturbance_names(fns.disturbance_matrix, w.shape[1], names)
     return FigureData(
@@ -349,4 +365,5 @@ def build_figure_data(
         transitions=sample,
         w_tail_low=tuple(float(v) for v in tail_low),
         w_tail_high=tuple(float(v) for v in tail_high),
+        plant_traces=plant_traces,
     )

@@ -3,8 +3,10 @@
 :func:`plot` (also ``report.plot(kind)``) draws one of :data:`PLOT_KINDS`:
 
 - ``"closed_loops"``: states and inputs over time of the first kappa scenarios (3),
-  nominal against oracle MPC (and the MPC with the learnt correction, where one was
-  learnt), with the input bounds;
+  nominal against oracle MPC on the model, with the input bounds (kappa's experiment);
+- ``"plant_loops"``: the plant check's first episodes (3) on the real env, as they
+  ran: the nominal MPC, the MPC with the learnt correction and, where a true model was
+  given, the true-model MPC (the plant gain's experiment);
 - ``"kappa"``: the histogram of the per-scenario cost reductions delta, and kappa after
   each batch with its 95 % interval and the threshold;
 - ``"disturbances"``: per component, the identified ``w_k`` against the step within
@@ -38,15 +40,21 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
     from gym_litmus.measure.learnability import ResidualColumn
-    from gym_litmus.report.figure_data import FigureData
+    from gym_litmus.report.figure_data import ClosedLoopTrace, FigureData
     from gym_litmus.report.findings import Findings as LitmusReport
 
 __all__ = ["PLOT_KINDS", "RESIDUAL_LABELS", "plot", "png", "residual_label"]
 
 #: The figures :func:`plot` draws.
-PLOT_KINDS: tuple[str, ...] = ("closed_loops", "kappa", "disturbances", "residuals")
+PLOT_KINDS: tuple[str, ...] = ("closed_loops", "plant_loops", "kappa", "disturbances", "residuals")
 #: Line colour per controller, the same in every figure.
-COLOURS = {"nominal": "C0", "oracle": "C1", "learnt": "C2"}
+COLOURS = {"nominal": "C0", "oracle": "C1", "corrected": "C2", "true model": "C3", "learnt": "C2"}
+#: Line style per controller.
+STYLES = {"nominal": "-", "oracle": "--", "corrected": ":", "true model": "-", "learnt": ":"}
+#: The plant check's controllers, in the order their costs are named.
+PLANT_CONTROLLERS = ("nominal", "corrected", "true model")
+#: ... and drawn: the corrected MPC on top, where it often lies on the true-model MPC's line.
+_PLANT_DRAW_ORDER = ("nominal", "true model", "corrected")
 #: Most residual components (rows) and coordinates (columns) in the residual figure.
 MAX_RESIDUAL_ROWS, MAX_RESIDUAL_COLUMNS = 8, 10
 #: Most disturbance components drawn.
@@ -144,29 +152,32 @@ def _empty(axes: Axes, text: str) -> None:
     axes.set_axis_off()
 
 
-def _closed_loops(report: LitmusReport, ax: Axes | None) -> Figure:
-    fd = _figure_data(report)
+def _trace_grid(
+    fd: FigureData,
+    ax: Axes | None,
+    columns: tuple[int, ...],
+    traces: Callable[[int], list[ClosedLoopTrace]],
+    title: Callable[[int], str],
+    suptitle: str,
+    empty: str,
+) -> Figure:
+    """States and inputs over time, one column per scenario or episode, one line per controller's trace."""
     names = fd.names
     nx, nu = len(names.states), len(names.inputs)
-    scenarios = fd.scenarios
-    fig, make = _grid(ax, (3.6 * max(1, len(scenarios)) + 1, 1.5 * (nx + nu) + 1.2))
-    if not scenarios:
-        _empty(make(1, 1)[0, 0], "no closed loops replayed" + (f": {fd.traces_note}" if fd.traces_note else ""))
+    fig, make = _grid(ax, (3.6 * max(1, len(columns)) + 1, 1.5 * (nx + nu) + 1.2))
+    if not columns:
+        _empty(make(1, 1)[0, 0], empty)
         return fig
-    axes = make(nx + nu, len(scenarios), sharex=True)
-    for col, s in enumerate(scenarios):
-        nominal, oracle = fd.trace(s, "nominal"), fd.trace(s, "oracle")
-        for controller in ("nominal", "oracle", "learnt"):
-            trace = fd.trace(s, controller)
-            if trace is None:
-                continue
-            X, U = np.asarray(trace.x), np.asarray(trace.u)
+    axes = make(nx + nu, len(columns), sharex=True)
+    for col, s in enumerate(columns):
+        for trace in traces(s):
+            X, U = np.asarray(trace.x).reshape(-1, nx), np.asarray(trace.u).reshape(-1, nu)
             t = np.arange(len(X)) * fd.dt
-            style = {"nominal": "-", "oracle": "--", "learnt": ":"}[controller]
+            style, colour = STYLES[trace.controller], COLOURS[trace.controller]
             for i in range(nx):
-                axes[i, col].plot(t, X[:, i], style, color=COLOURS[controller], lw=1.2, label=controller)
+                axes[i, col].plot(t, X[:, i], style, color=colour, lw=1.2, label=trace.controller)
             for j in range(nu):
-                axes[nx + j, col].step(t, U[:, j], style, where="post", color=COLOURS[controller], lw=1.0)
+                axes[nx + j, col].step(t, U[:, j], style, where="post", color=colour, lw=1.0)
         for i in range(nx):
             for bounds in (fd.x_lb, fd.x_ub):
                 if bounds is not None and bounds[i] is not None:
@@ -174,13 +185,7 @@ def _closed_loops(report: LitmusReport, ax: Axes | None) -> Figure:
         for j in range(nu):
             for bound in (fd.u_lb[j], fd.u_ub[j]):
                 axes[nx + j, col].axhline(bound, color="0.4", ls="-.", lw=0.8, label="input bound")
-        if nominal is not None and oracle is not None:
-            delta = 0.0 if nominal.cost == 0 else 1 - oracle.cost / nominal.cost
-            title = f"scenario {s}: J nominal {nominal.cost:.3g}\noracle {oracle.cost:.3g} ({_less(delta)})"
-            learnt = fd.trace(s, "learnt")
-            if learnt is not None:
-                title += f", learnt {learnt.cost:.3g}"
-            axes[0, col].set_title(title, fontsize=9, **PLAIN_TEXT)
+        axes[0, col].set_title(title(s), fontsize=9, **PLAIN_TEXT)
         axes[-1, col].set_xlabel("time [s]", **PLAIN_TEXT)
     for i in range(nx):
         axes[i, 0].set_ylabel(names.state(i, unit=True), **PLAIN_TEXT)
@@ -190,12 +195,51 @@ def _closed_loops(report: LitmusReport, ax: Axes | None) -> Figure:
     handles += axes[nx, 0].get_legend_handles_labels()[0][-1:]
     labels += ["input bound"]
     _legend(fig, handles, labels)
-    fig.suptitle(
-        "Closed loops of the first kappa scenarios (the model with the scenario's disturbances)",
-        fontsize=10,
-        **PLAIN_TEXT,
-    )
+    fig.suptitle(suptitle, fontsize=10, **PLAIN_TEXT)
     return fig
+
+
+def _closed_loops(report: LitmusReport, ax: Axes | None) -> Figure:
+    fd = _figure_data(report)
+
+    def title(s: int) -> str:
+        nominal, oracle = fd.trace(s, "nominal"), fd.trace(s, "oracle")
+        if nominal is None or oracle is None:
+            return f"scenario {s}"
+        delta = 0.0 if nominal.cost == 0 else 1 - oracle.cost / nominal.cost
+        return f"scenario {s}: J nominal {nominal.cost:.3g}\noracle {oracle.cost:.3g} ({_less(delta)})"
+
+    return _trace_grid(
+        fd,
+        ax,
+        fd.scenarios,
+        lambda s: [t for c in ("nominal", "oracle") if (t := fd.trace(s, c)) is not None],
+        title,
+        "kappa's experiment: its first scenarios, on the model with the scenario's disturbances",
+        "no closed loops replayed" + (f": {fd.traces_note}" if fd.traces_note else ""),
+    )
+
+
+def _plant_loops(report: LitmusReport, ax: Axes | None) -> Figure:
+    fd = _figure_data(report)
+
+    def title(e: int) -> str:
+        parts = [f"{c} {t.cost:.3g}" for c in PLANT_CONTROLLERS if (t := fd.plant_trace(e, c)) is not None]
+        return f"episode {e}: J " + ", ".join(parts[:2]) + ("\n" + ", ".join(parts[2:]) if parts[2:] else "")
+
+    if report.plant is None:
+        empty = "no plant check in this report (it ran with realisable=False or plant_check=False)"
+    else:
+        empty = "this report kept none of the plant check's episodes (it was written before they were kept)"
+    return _trace_grid(
+        fd,
+        ax,
+        fd.plant_episodes,
+        lambda e: [t for c in _PLANT_DRAW_ORDER if (t := fd.plant_trace(e, c)) is not None],
+        title,
+        "The plant check's experiment: its first episodes on the real env, as they ran",
+        empty,
+    )
 
 
 def _less(delta: float) -> str:
@@ -374,6 +418,7 @@ def _residuals(report: LitmusReport, ax: Axes | None) -> Figure:
 
 _DRAW: dict[str, Callable[[LitmusReport, Any], Figure]] = {
     "closed_loops": _closed_loops,
+    "plant_loops": _plant_loops,
     "kappa": _kappa,
     "disturbances": _disturbances,
     "residuals": _residuals,

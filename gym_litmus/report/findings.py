@@ -21,8 +21,8 @@ JSON format (:data:`SCHEMA_VERSION` ``"gym_litmus.report/2"``; ``/1`` files stil
     :class:`~gym_litmus.errors.ReportFormatError` with the path of the offending field.
     Every field must be present, except those added to ``/2`` later (:data:`ADDED_LATER`:
     ``KnowledgeAdvantage.decided``, ``SolverStats.n_c_episodes`` and ``n_vm_episodes``,
-    ``ModelCheck.state_names``, the lost-loop counts and bounds), which reports written before
-    them lack; they load with their defaults.
+    ``ModelCheck.state_names``, the lost-loop counts and bounds, ``FigureData.plant_traces``),
+    which reports written before them lack; they load with their defaults.
 """
 
 from __future__ import annotations
@@ -276,6 +276,8 @@ ADDED_LATER = frozenset(
         # the control-affine family (gym_litmus.fit.correction.FAMILIES): older fits were full
         (ResidualFit, "family"),
         (ModelCheck, "state_names"),
+        # the plant check's episodes, kept for the figures (older reports replayed a "learnt" loop instead)
+        (FigureData, "plant_traces"),
     }
 )
 

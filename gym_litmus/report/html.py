@@ -42,9 +42,14 @@ CAPTIONS = {
         "scenarios, with its 95 % interval; sampling stops once a batch moves it by less than 0.001."
     ),
     "closed_loops": (
-        "The first kappa scenarios, replayed: states and inputs over time of the nominal MPC (plans with no "
-        "disturbance), the oracle MPC (knows the future disturbances) and, where a correction was learnt, in the "
-        "first scenario the MPC that plans with it; all on the model with the scenario's disturbance draws. "
+        "kappa's experiment: its first scenarios, replayed (the same J as kappa's): states and inputs over time of "
+        "the nominal MPC (plans with no disturbance) and the oracle MPC (knows the future disturbances), on the "
+        "model with the scenario's disturbance draws. Dash-dotted lines: the bounds."
+    ),
+    "plant_loops": (
+        "The plant check's experiment: its first episodes on the real env, as they ran (the states are the model's "
+        "state of each observation): the nominal MPC, the MPC that plans with the learnt correction and, where a "
+        "true model was given, the MPC that plans with it, from the same initial states and env seeds. "
         "Dash-dotted lines: the bounds."
     ),
     "disturbances": (
@@ -58,7 +63,7 @@ CAPTIONS = {
         "marks a detected bias (a mean offset), which is learnable too."
     ),
 }
-_ORDER = ("kappa", "closed_loops", "disturbances", "residuals")
+_ORDER = ("kappa", "closed_loops", "plant_loops", "disturbances", "residuals")
 
 _STYLE = """
 .litmus-report { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; line-height: 1.45;
@@ -226,7 +231,7 @@ def report_fragment(
     sect = dict(sections(report))
     # each figure next to the words about it (by heading: a calibration or a handover adds a section)
     place = {
-        KAPPA_HEADING: ["kappa", "closed_loops"],
+        KAPPA_HEADING: ["kappa", "closed_loops", "plant_loops"],
         LEARNABLE_HEADING: ["residuals"],
         W_HEADING: ["disturbances"],
     }

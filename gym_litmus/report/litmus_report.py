@@ -105,7 +105,7 @@ class LitmusReport(Findings):
         """One figure of the report, a matplotlib ``Figure`` (:func:`gym_litmus.report.figures.plot`).
 
         Args:
-            kind: ``"closed_loops"``, ``"kappa"``, ``"disturbances"`` or ``"residuals"``
+            kind: ``"closed_loops"``, ``"plant_loops"``, ``"kappa"``, ``"disturbances"`` or ``"residuals"``
                 (:data:`gym_litmus.report.figures.PLOT_KINDS`).
             ax: A matplotlib Axes whose place the figure's panels take; ``None`` for a
                 new figure.
