@@ -15,6 +15,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+import gym_litmus
 from gym_litmus import MPC, ModelFunctions, Transitions
 from gym_litmus.data.collect import collect_trajectories
 from gym_litmus.data.wrapper import LitmusWrapper
@@ -109,3 +110,54 @@ def test_the_cstr_mpc_that_plans_with_its_correction_converges_at_every_step():
         x = plant.step(x, u, np.zeros(3))
     stats = mpc.stats()
     assert stats.n_solves == 60 and stats.n_retried == 0 and stats.n_failed == 0
+
+
+class _Reach(gym_litmus.Model):
+    """A double integrator that reaches for a target carried in the state (constant in every episode)."""
+
+    nx, nu, nw, dt = 3, 1, 3, 0.1
+    disturbance_matrix = np.eye(3)
+
+    def f(self, x, u, w):
+        import casadi as ca
+
+        return ca.vertcat(x[0] + 0.1 * x[1], x[1] + 0.1 * u[0], x[2]) + w
+
+
+def _reach_cost(x, u):
+    return (x[0] - x[2]) ** 2 + 0.1 * x[1] ** 2 + 0.01 * u[0] ** 2
+
+
+def test_a_state_the_data_never_varied_does_not_make_the_correction_ill_posed():
+    # gymnasium's Reacher carries its target's velocity (always 0) in the state: standardised
+    # by a spread of nothing, the features' derivatives along it were 1e12 and the corrected
+    # MPC fell back to IPOPT at every step
+    import casadi as ca
+
+    model = _Reach()
+    fns = ModelFunctions(model)
+    rng = np.random.default_rng(0)
+    n = 400
+    x = np.c_[rng.uniform(-1, 1, size=(n, 2)), np.zeros(n)]
+    u = rng.uniform(-1, 1, size=(n, 1))
+    damping = np.c_[np.zeros(n), -0.05 * x[:, 1], np.zeros(n)]  # a forgotten damping on the velocity
+    x_next = fns.f_batch(x, u, damping)
+    data = Transitions(x=x, u=u, x_next=x_next, y_next=x_next, episode=np.repeat(np.arange(8), n // 8))
+    fit = fit_residual_model(fns, data, seed=0)
+    assert fit.z_scale[2] == 1.0 and fit.cv_r2[1] > 0.99
+    # m_hat's derivative along the constant state is that of an ordinary input, not 1e12
+    xs, us = ca.SX.sym("x", 3), ca.SX.sym("u", 1)
+    jac = ca.Function("J", [xs, us], [ca.jacobian(fit.casadi(xs, us), xs)])
+    J = np.asarray(jac([0.2, -0.3, 1e-13], [0.1]))
+    assert np.abs(J).max() < 10.0
+    task = gym_litmus.ControlTask(
+        u_lb=(-1.0,), u_ub=(1.0,), x0_lb=(-0.5, -0.1, 0.0), x0_ub=(0.5, 0.1, 0.0),
+        stage_cost=_reach_cost, horizon=15, n_steps=30,
+    )  # fmt: skip
+    corrected = CorrectedModel(model, fit, task)
+    mpc = MPC(corrected.parametric(), task, solver="compiled", jit=False)
+    plant = ModelFunctions(corrected)
+    state = np.array([0.4, 0.0, 0.0])
+    for _ in range(30):
+        state = plant.step(state, mpc.solve(state), np.zeros(plant.nw))
+    assert mpc.stats().n_retried == 0 and abs(state[0]) < 0.05  # every compiled step converged, and it reached

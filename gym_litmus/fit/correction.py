@@ -122,7 +122,8 @@ class ResidualFit:
         nx: State dimension.
         nu: Input dimension.
         z_mean: Mean of ``[x, u]`` on the data (standardisation).
-        z_scale: Standard deviation of ``[x, u]`` (at least 1e-12).
+        z_scale: Standard deviation of ``[x, u]``; for a column the data never varied
+            its magnitude, or 1 (fits made before that hold 1e-12 there).
         centres: Bump centres in standardised coordinates, ``(n_bumps, nx + nu)``.
         width: Bump width ``h``.
         coef: Coefficients, ``(n_features, nx)``; zero columns for states not learnt.
@@ -333,7 +334,7 @@ def fit_residual_model(
     rng = np.random.default_rng(seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed))
     R = state_residuals(fns, data)
     Zraw = np.hstack([data.x, data.u])
-    mean, scale = Zraw.mean(axis=0), np.maximum(Zraw.std(axis=0), 1e-12)
+    mean, scale = Zraw.mean(axis=0), _standard_scale(Zraw)
     Z = (Zraw - mean) / scale
     n = len(Z)
     drawn = Z[rng.choice(n, size=min(n_bumps, n), replace=False)] if n_bumps else np.zeros((0, Z.shape[1]))
@@ -458,6 +459,22 @@ def _cross_validate(Phi: Array, Rs: Array, folds: list[np.ndarray]) -> tuple[flo
             losses = np.array([float((((Rs[held] - pred[held]) ** 2).sum(axis=0) * weight).sum()) for held in folds])
             best = (float(r2.sum()), lam, r2, losses)
     return best
+
+
+def _standard_scale(Zraw: Array) -> Array:
+    """Per column of ``[x, u]``, what standardises it: its standard deviation on the data.
+
+    A column the data never varied (a target's velocity that is always 0, a parameter
+    carried in the state: spread below 1e-9 of its magnitude) takes its magnitude, or 1,
+    instead. Divided by a spread of nothing, a deviation of 1e-13 in a plan would be a
+    standardised 0.1, and the features' derivatives along it 1e12: the MPC's QPs would be
+    ill-posed at every step (they were, on gymnasium's Reacher). The data are all at the
+    column's mean either way, so the fit on them does not change.
+    """
+    std = Zraw.std(axis=0)
+    magnitude = np.abs(Zraw).max(axis=0) if len(Zraw) else np.zeros(Zraw.shape[1])
+    constant = std <= 1e-9 * magnitude
+    return np.where(constant | (std == 0), np.maximum(magnitude, 1.0), std)
 
 
 def _richer_helps(loss_simpler: Array, loss_richer: Array) -> bool:
