@@ -128,8 +128,9 @@ class LitmusCallback(BaseCallback):
             (``litmus/agent_cost``, ``litmus/corrected_mpc_cost``, ``litmus/agent_gain`` and its
             interval) and keep them in :attr:`comparison`. An agent trained on a
             ``VecNormalize`` env sees observations normalised as in training. 0 (default): off.
-        **check_options: The flat keywords of :func:`gym_litmus.check` (deprecated there:
-            pass ``options`` and ``execution``).
+        **check_options: Passed to :func:`gym_litmus.check`: for an env of your own its
+            ``task=``, ``state_fn=``, ``reset_fn=`` and ``true_model=``; also its flat
+            option keywords (deprecated there: pass ``options`` and ``execution``).
 
     Attributes:
         report: The :class:`LitmusReport`, once training started.

@@ -155,11 +155,19 @@ def test_without_a_terminal_each_stage_writes_one_line(progress: bool | None) ->
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
-    lines = [ln for ln in done.stderr.splitlines() if ln.startswith("gym_litmus: ") and " done in " in ln]
+    ours = [ln.removeprefix("gym_litmus: ") for ln in done.stderr.splitlines() if ln.startswith("gym_litmus: ")]
+    lines = [ln for ln in ours if " done in " in ln]
     if progress is False:
         assert lines == []
     else:
-        stages = [ln.removeprefix("gym_litmus: ").split(" done in ")[0] for ln in lines]
+        stages = [ln.split(" done in ")[0] for ln in lines]
         assert stages[:3] == ["pre-flight", "collecting data", "identifying W"]
         assert "kappa loops" in stages and "plant check" in stages and "figure data" in stages
         assert all(ln.endswith(" s") for ln in lines)
+        # each stage also says when it starts, so a log tells a slow stage from a hung one
+        for stage in stages:
+            start, end = (
+                ours.index(f"{stage} ..."),
+                next(i for i, ln in enumerate(ours) if ln.startswith(stage + " done")),
+            )
+            assert start < end

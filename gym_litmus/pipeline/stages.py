@@ -47,7 +47,7 @@ from gym_litmus.model.sampling import disturbance_sampler
 from gym_litmus.pipeline.options import Settings
 from gym_litmus.report.figure_data import N_TRACES, FigureData, build_figure_data
 from gym_litmus.report.litmus_report import LitmusReport
-from gym_litmus.runtime.progress import stage_done
+from gym_litmus.runtime.progress import stage_done, stage_started
 from gym_litmus.runtime.seeding import SEED_PHASES, phase_seed
 from gym_litmus.runtime.wording import counted
 from gym_litmus.runtime.workers import executor_workers, own_pool
@@ -176,7 +176,8 @@ class Run:
 
     @contextlib.contextmanager
     def timed(self, stage: str) -> Iterator[None]:
-        """Record the wall time of the ``with`` block as ``timings[stage]``, and say it (:func:`stage_done`)."""
+        """Record the wall time of the ``with`` block as ``timings[stage]``; say its start and its end."""
+        stage_started(STAGE_WORDS.get(stage, stage), self.settings.execution.progress)
         t0 = time.perf_counter()
         failed = True
         try:

@@ -337,8 +337,9 @@ def _learnability_lines(report: LitmusReport) -> list[str]:
         rho = (
             f"Dependence on state and input (the paper's rho): {fmt(lr.rho)} on a scale from 0 (independent) to 1 (a "
             f"function of them). Shuffled data of this size score {fmt(lr.rho_null)} on average (95 % of shuffles "
-            f"below {fmt(lr.rho_null_q95)}; the chance of scoring {fmt(lr.rho)} without any dependence: "
-            f"{fmt(lr.p_value, 2)}). The excess {fmt(excess)} is {'at least' if lr.dependent else 'below'} the "
+            f"below {fmt(lr.rho_null_q95)}; permutation p-value {fmt(lr.p_value, 2)}, that is (1 + the shuffles "
+            f"scoring {fmt(lr.rho)} or more) / (1 + the shuffles), so never below 1 / (1 + the shuffles)). "
+            f"The excess {fmt(excess)} is {'at least' if lr.dependent else 'below'} the "
             f"{fmt(lr.rho_threshold)} required: {found}."
         )
     else:

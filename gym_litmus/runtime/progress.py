@@ -19,7 +19,7 @@ import sys
 from collections.abc import Iterator
 from typing import Any
 
-__all__ = ["announce", "progress_bar", "progress_scope", "showing", "stage_done"]
+__all__ = ["announce", "progress_bar", "progress_scope", "showing", "stage_done", "stage_started"]
 
 # What the innermost progress_scope said: None outside any scope (then: a terminal decides).
 _SCOPE: contextvars.ContextVar[bool | None] = contextvars.ContextVar("gym_litmus_progress", default=None)
@@ -77,6 +77,15 @@ def announce(message: str) -> None:
     tqdm.write(message, file=sys.stderr)
 
 
+def stage_started(stage: str, enabled: bool | None) -> None:
+    """Say that ``stage`` starts, as :func:`stage_done` says its end (``gym_litmus: kappa loops ...``).
+
+    A log that sees only the ends of stages cannot tell a slow stage from a hung one. The
+    record is DEBUG (the CLI's INFO log shows the ends alone).
+    """
+    _stage_line(f"{stage} ...", enabled, logging.DEBUG)
+
+
 def stage_done(stage: str, seconds: float, enabled: bool | None) -> None:
     """Say that ``stage`` took ``seconds``: an INFO record, and a stderr line where no bar is shown.
 
@@ -84,10 +93,14 @@ def stage_done(stage: str, seconds: float, enabled: bool | None) -> None:
     when stderr is not a terminal, unless logging already shows gym_litmus's INFO records
     (the CLI's). ``enabled=False`` writes none.
     """
+    _stage_line(f"{stage} done in {seconds:.1f} s", enabled, logging.INFO)
+
+
+def _stage_line(text: str, enabled: bool | None, level: int) -> None:
     log = logging.getLogger("gym_litmus")
-    log.info("%s done in %.1f s", stage, seconds)
+    log.log(level, "%s", text)
     if enabled is not None or showing(None) or sys.stderr is None:
         return
     if log.isEnabledFor(logging.INFO) and log.hasHandlers():
         return
-    print(f"gym_litmus: {stage} done in {seconds:.1f} s", file=sys.stderr, flush=True)
+    print(f"gym_litmus: {text}", file=sys.stderr, flush=True)
