@@ -326,10 +326,9 @@ class _Job:
             raise CompilationError(f"no C compiler found (CC={os.environ.get('CC', 'cc')!r}); pass jit=False")
         self.cc = cc
         if fn is None:  # a lookup by key only (cached_library): nothing to build
-            self.name, self.n_instructions, self.code = str(name), 0, ""
+            self.name, self.code = str(name), ""
         else:
             self.name = fn.name()
-            self.n_instructions = fn.n_instructions()
             gen = ca.CodeGenerator(f"{self.name}.c", {"with_header": False})
             gen.add(fn)
             self.code = gen.dump()
@@ -343,7 +342,7 @@ class _Job:
         return _problem(self.target) is None
 
     def build(self, *, again: bool = False) -> None:
-        _build(self.name, self.n_instructions, self.code, self.cc, self.folder, self.stem, again=again)
+        _build(self.name, self.code, self.cc, self.folder, self.stem, again=again)
 
     def load(self) -> ca.Function:
         try:
@@ -891,7 +890,7 @@ def _flock(locks: ModuleType, fd: int, path: Path, wait: bool) -> bool:
     return True
 
 
-def _build(name: str, n_instructions: int, code: str, cc: str, folder: Path, stem: str, *, again: bool = False) -> None:
+def _build(name: str, code: str, cc: str, folder: Path, stem: str, *, again: bool = False) -> None:
     """Compile ``code`` (of ``name``) into ``folder/<stem>.so`` with its record, unless another process just did.
 
     With ``again``, compile even if the cached library matches its record (it did not load).
@@ -910,7 +909,8 @@ def _build(name: str, n_instructions: int, code: str, cc: str, folder: Path, ste
                 problem = "it does not load"
             if target.exists():
                 _log.warning("the cached %s is not loaded (%s): compiling it again", target, problem)
-            _log.info("compiling %s to C (%d instructions), once: cached in %s", name, n_instructions, folder)
+            # the generated code's size (the Function's own n_instructions counts its outer MX calls only)
+            _log.info("compiling %s to C (%d lines), once: cached in %s", name, code.count("\n"), folder)
             # the log reaches only those who configured logging; a watcher of progress bars is told too
             announce(f"gym_litmus: compiling {name} to C, once (a few seconds); cached in {folder}")
             if locked:
