@@ -250,7 +250,6 @@ def _sample_rows(columns: list[Array], n: int, rng: np.random.Generator, max_poi
 
 
 def _replay(
-    model: ApproxModel,
     task: ControlTask,
     draws: DisturbanceSet,
     knowledge: KnowledgeAdvantage,
@@ -342,7 +341,7 @@ def build_figure_data(
         w=_rows(w[rows]),
         r=_rows(r[rows]),
     )
-    traces, note = _replay(model, task, draws, knowledge, kappa_seed, runner, n_traces, cost_bound)
+    traces, note = _replay(task, draws, knowledge, kappa_seed, runner, n_traces, cost_bound)
     plant_traces = tuple(
         ClosedLoopTrace(e.episode, e.controller, _rows(e.x), _rows(e.u), float(e.cost))
         for e in plant_episodes
