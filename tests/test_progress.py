@@ -95,6 +95,8 @@ def test_a_one_time_compile_is_announced_when_progress_is_on(
     assert float(f(2.0)) == 6.0
     err = capsys.readouterr().err
     assert err.count("gym_litmus: compiling announced to C, once") == 1
+    start, end = err.index("compiling announced to C"), err.index("gym_litmus: compiled announced to C in ")
+    assert start < end and err.count("compiled announced to C in ") == 1  # its end is said too, once
 
 
 def test_validate_limits_torch_threads_and_restores_them() -> None:

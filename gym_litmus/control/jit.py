@@ -66,6 +66,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+import time
 import warnings
 import weakref
 from collections.abc import Callable, Iterator
@@ -920,10 +921,14 @@ def _build(name: str, code: str, cc: str, folder: Path, stem: str, *, again: boo
                 build.mkdir(mode=0o700)
             else:  # no lock: a private folder, as another process may be compiling the same key
                 build = Path(tempfile.mkdtemp(dir=folder, prefix=f"{_BUILD}{stem}-"))
+            started = time.perf_counter()
             try:
                 _compile(code, cc, name, build, target)
             finally:
                 shutil.rmtree(build, ignore_errors=True)
+            seconds = time.perf_counter() - started
+            _log.info("compiled %s to C in %.1f s", name, seconds)
+            announce(f"gym_litmus: compiled {name} to C in {seconds:.1f} s")
     except OSError as exc:
         raise CompilationError(
             f"cannot build in the compile cache {str(folder)!r} ({exc}); set GYM_LITMUS_CACHE or pass jit=False"
