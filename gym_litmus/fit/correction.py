@@ -473,8 +473,7 @@ def _standard_scale(Zraw: Array) -> Array:
     """
     std = Zraw.std(axis=0)
     magnitude = np.abs(Zraw).max(axis=0) if len(Zraw) else np.zeros(Zraw.shape[1])
-    constant = std <= 1e-9 * magnitude
-    return np.where(constant | (std == 0), np.maximum(magnitude, 1.0), std)
+    return np.where(std <= 1e-9 * magnitude, np.maximum(magnitude, 1.0), std)  # a spread of 0 included
 
 
 def _richer_helps(loss_simpler: Array, loss_richer: Array) -> bool:

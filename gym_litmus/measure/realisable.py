@@ -378,9 +378,9 @@ def _episodes_lockstep(
         running = still
     out = []
     for j in range(n):
-        J = float(np.sum(np.asarray(cost.map(len(X[j]))(np.array(X[j]).T, np.array(U[j]).T)))) if X[j] else 0.0
-        capped = running_cost.capped(J, j)  # decides lost for the steps since its last look
         Xj, Uj = np.array(X[j]).reshape(-1, x0s.shape[1]), np.array(U[j]).reshape(-1, len(lb))
+        J = float(np.sum(np.asarray(cost.map(len(Xj))(Xj.T, Uj.T)))) if len(Xj) else 0.0
+        capped = running_cost.capped(J, j)  # decides lost for the steps since its last look
         out.append((capped, len(X[j]), terminated[j], ok[j], bool(running_cost.lost[j]), Xj, Uj))
     return out
 

@@ -45,7 +45,7 @@ from gym_litmus.model.names import variable_names
 from gym_litmus.model.params import declared_params
 from gym_litmus.model.sampling import disturbance_sampler
 from gym_litmus.pipeline.options import Settings
-from gym_litmus.report.figure_data import N_TRACES, FigureData, build_figure_data
+from gym_litmus.report.figure_data import FigureData, build_figure_data
 from gym_litmus.report.litmus_report import LitmusReport
 from gym_litmus.runtime.progress import stage_done, stage_started
 from gym_litmus.runtime.seeding import SEED_PHASES, phase_seed
@@ -379,7 +379,7 @@ class Realised:
     learnable: LearnableGain | None = None
     irreducible: KnowledgeAdvantage | None = None
     plant: PlantGain | None = None
-    #: The plant check's first episodes of each controller, as they ran (for the figures).
+    #: The plant check's episodes, as they ran (the figures keep the first few of each controller).
     plant_episodes: tuple[PlantEpisode, ...] = ()
 
 
@@ -455,7 +455,7 @@ def realisable(run: Run, recorded: Recorded, kappa: KnowledgeAdvantage) -> Reali
                 envs=envs,
                 threads=mpc_threads(),
                 cost_bound=run.cost_bound,
-                on_episode=lambda e: kept.append(e) if e.episode < N_TRACES else None,
+                on_episode=kept.append,
             )
     return Realised(correction, learnable, irreducible, plant, tuple(kept))
 
