@@ -18,7 +18,12 @@ from gym_litmus_envs.cartpole import CartPoleModel, cartpole_task
 def pytest_configure(config: pytest.Config) -> None:
     # Compiled MPC code goes to a cache of this session, not the user's (workers and
     # example subprocesses inherit the variable).
-    os.environ["GYM_LITMUS_CACHE"] = tempfile.mkdtemp(prefix="gym_litmus_jit_")
+    # pytest-xdist's workers inherit the controller's: one cache, each compile done once.
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        os.environ["GYM_LITMUS_CACHE"] = tempfile.mkdtemp(prefix="gym_litmus_jit_")
+    # -O0: compiles about 6x faster than the default -O1, with the same results bit for
+    # bit (tests/test_c_loop.py); compiling was 420 s of the suite's 700 s at -O1.
+    os.environ.setdefault("GYM_LITMUS_OPT_LEVEL", "0")
     # nor does any exit wait to finish compiles for a next run (that cache is gone by then)
     os.environ.setdefault("GYM_LITMUS_EXIT_COMPILE_WAIT", "0")
     try:  # two torch threads on two busy cores are up to 10x slower

@@ -10,10 +10,10 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from gym_litmus import CompilationError, DisturbanceSet, knowledge_advantage
+from gym_litmus import CompilationError, DisturbanceSet, InvalidArgumentError, knowledge_advantage
 from gym_litmus.control.closed_loop import sample_scenario
 from gym_litmus.control.compiled import CompiledClosedLoop
-from gym_litmus.control.jit import compile_in_background, compiler
+from gym_litmus.control.jit import compile_flags, compile_in_background, compiler
 from gym_litmus.runtime.seeding import scenario_seed
 
 pytestmark = pytest.mark.skipif(compiler() is None, reason="no C compiler")
@@ -46,6 +46,29 @@ def test_the_c_closed_loop_gives_the_virtual_machines_results(scenarios, tmp_pat
     kappa_vm = np.mean(1 - vm.run(x0s, ws, True)[0] / vm.run(x0s, ws, False)[0])
     kappa_c = np.mean(1 - c.run(x0s, ws, True)[0] / c.run(x0s, ws, False)[0])
     assert abs(kappa_c - kappa_vm) <= 1e-10
+
+
+def test_every_optimisation_level_gives_the_same_closed_loops_bit_for_bit(scenarios, tmp_path, monkeypatch):
+    # The suite compiles at -O0 (conftest: 6x faster to compile); users run -O1 code.
+    model, task, _, x0s, ws = scenarios
+    monkeypatch.setenv("GYM_LITMUS_CACHE", str(tmp_path))
+    results, libraries = {}, set()
+    for level in ("0", "1"):
+        monkeypatch.setenv("GYM_LITMUS_OPT_LEVEL", level)
+        loop = CompiledClosedLoop(model, task, jit=True, wait_for_compile=True)
+        results[level] = [loop.run(x0s, ws, oracle) for oracle in (False, True)]
+        assert loop.n_vm_episodes == 0 and loop.compiled_ready
+        libraries |= {p.name for p in tmp_path.glob("closed_loop_episode_*.so")}
+    assert len(libraries) == 2  # each level has its own library in the cache
+    for at_o0, at_o1 in zip(results["0"], results["1"], strict=True):
+        for a, b in zip(at_o0, at_o1, strict=True):
+            assert np.array_equal(a, b)
+
+
+def test_an_optimisation_level_that_is_not_one_is_refused_by_name(monkeypatch):
+    monkeypatch.setenv("GYM_LITMUS_OPT_LEVEL", "fast")
+    with pytest.raises(InvalidArgumentError, match=r"GYM_LITMUS_OPT_LEVEL must be 0, 1, 2 or 3.*'fast'"):
+        compile_flags()
 
 
 def test_batches_run_on_the_virtual_machine_until_the_c_code_is_ready(scenarios, tmp_path, monkeypatch):

@@ -111,14 +111,40 @@ _T = TypeVar("_T")
 #: Prefix of the per-key build folders in the cache.
 _BUILD = "build-"
 
-#: Optimisation flags: -O1 compiles in a few seconds and runs within ~10 % of -O2 on this code.
+#: The compiler's flags after the optimisation level (:func:`compile_flags`).
 #: ``-ffp-contract=off``: no fused multiply-adds (the default on targets that have them,
 #: e.g. aarch64), so the C code rounds exactly as CasADi's virtual machine does and a
 #: result does not depend on which of the two ran it (see :func:`compile_in_background`).
-FLAGS = ("-O1", "-ffp-contract=off", "-shared", "-fPIC")
+#: No level reorders floating-point arithmetic without ``-ffast-math``, so every level
+#: gives the same results bit for bit (tested).
+FLAGS = ("-ffp-contract=off", "-shared", "-fPIC")
+
+#: The environment variable that sets the optimisation level, 0 to 3 (default 1).
+OPT_LEVEL_VARIABLE = "GYM_LITMUS_OPT_LEVEL"
+
+#: -O1 compiles in a few seconds and runs within ~10 % of -O2 on this code; -O0 compiles
+#: about 6x faster and its code runs about 2x slower (a cart-pole closed loop: 5 s against
+#: 31 s to compile on a loaded core; a state-noise check 12.1 s against 6.5 s to run).
+DEFAULT_OPT_LEVEL = 1
 
 #: The environment variable that opts in to a cache shared with the folder's group.
 SHARED_CACHE_VARIABLE = "GYM_LITMUS_SHARED_CACHE"
+
+
+def compile_flags() -> tuple[str, ...]:
+    """The compiler's flags: ``-O<level>`` from ``$GYM_LITMUS_OPT_LEVEL`` (default 1), then :data:`FLAGS`.
+
+    Raises:
+        InvalidArgumentError: The variable is set to anything but 0, 1, 2 or 3.
+    """
+    raw = os.environ.get(OPT_LEVEL_VARIABLE, "").strip()
+    if not raw:
+        return (f"-O{DEFAULT_OPT_LEVEL}", *FLAGS)
+    if raw not in ("0", "1", "2", "3"):
+        raise InvalidArgumentError(
+            f"{OPT_LEVEL_VARIABLE} must be 0, 1, 2 or 3 (the C compiler's -O level), got {raw!r}"
+        )
+    return (f"-O{raw}", *FLAGS)
 
 
 def compiler() -> str | None:
@@ -189,7 +215,7 @@ def cached_library(name: str, key: str) -> ca.Function | None:
 
 def _keyed(key: str, cc: str) -> str:
     """The stem's hash of a library filed under a caller's ``key``: the compiler, flags and CasADi added."""
-    return "k" + hashlib.sha256("\0".join([key, cc, *FLAGS, ca.__version__]).encode()).hexdigest()[:19]
+    return "k" + hashlib.sha256("\0".join([key, cc, *compile_flags(), ca.__version__]).encode()).hexdigest()[:19]
 
 
 def compile_in_background(fn: ca.Function, key: str | None = None) -> Future[ca.Function]:
@@ -199,7 +225,7 @@ def compile_in_background(fn: ca.Function, key: str | None = None) -> Future[ca.
     otherwise the compile runs in a background thread of this process (the compiler is a
     subprocess, so it takes the other core while the caller goes on with CasADi's virtual
     machine). The code is generated here, so ``fn`` may be dropped after the call. C code
-    compiled with :data:`FLAGS` gives the virtual machine's results bit for bit, so a
+    compiled with :func:`compile_flags` gives the virtual machine's results bit for bit, so a
     caller may switch to it whenever it is ready.
 
     Args:
@@ -325,7 +351,7 @@ class _Job:
         cc = compiler()
         if cc is None:
             raise CompilationError(f"no C compiler found (CC={os.environ.get('CC', 'cc')!r}); pass jit=False")
-        self.cc = cc
+        self.cc, self.flags = cc, compile_flags()
         if fn is None:  # a lookup by key only (cached_library): nothing to build
             self.name, self.code = str(name), ""
         else:
@@ -334,7 +360,7 @@ class _Job:
             gen.add(fn)
             self.code = gen.dump()
         if key is None:
-            key = hashlib.sha256("\0".join([self.code, cc, *FLAGS, ca.__version__]).encode()).hexdigest()[:20]
+            key = hashlib.sha256("\0".join([self.code, cc, *self.flags, ca.__version__]).encode()).hexdigest()[:20]
         self.folder = _trusted_cache()
         self.stem = f"{self.name}_{key}"
         self.target = self.folder / f"{self.stem}.so"
@@ -343,7 +369,7 @@ class _Job:
         return _problem(self.target) is None
 
     def build(self, *, again: bool = False) -> None:
-        _build(self.name, self.code, self.cc, self.folder, self.stem, again=again)
+        _build(self.name, self.code, (self.cc, *self.flags), self.folder, self.stem, again=again)
 
     def load(self) -> ca.Function:
         try:
@@ -891,7 +917,7 @@ def _flock(locks: ModuleType, fd: int, path: Path, wait: bool) -> bool:
     return True
 
 
-def _build(name: str, code: str, cc: str, folder: Path, stem: str, *, again: bool = False) -> None:
+def _build(name: str, code: str, command: tuple[str, ...], folder: Path, stem: str, *, again: bool = False) -> None:
     """Compile ``code`` (of ``name``) into ``folder/<stem>.so`` with its record, unless another process just did.
 
     With ``again``, compile even if the cached library matches its record (it did not load).
@@ -923,7 +949,7 @@ def _build(name: str, code: str, cc: str, folder: Path, stem: str, *, again: boo
                 build = Path(tempfile.mkdtemp(dir=folder, prefix=f"{_BUILD}{stem}-"))
             started = time.perf_counter()
             try:
-                _compile(code, cc, name, build, target)
+                _compile(code, command, name, build, target)
             finally:
                 shutil.rmtree(build, ignore_errors=True)
             seconds = time.perf_counter() - started
@@ -935,8 +961,8 @@ def _build(name: str, code: str, cc: str, folder: Path, stem: str, *, again: boo
         ) from exc
 
 
-def _compile(code: str, cc: str, name: str, build: Path, target: Path) -> None:
-    """Compile ``code`` in the folder ``build``, then move the library and its record into place.
+def _compile(code: str, command: tuple[str, ...], name: str, build: Path, target: Path) -> None:
+    """Compile ``code`` in the folder ``build`` with ``command`` (compiler and flags), then move the library into place.
 
     Raises:
         CompilationError: The compiler failed or cannot run.
@@ -944,8 +970,9 @@ def _compile(code: str, cc: str, name: str, build: Path, target: Path) -> None:
     """
     src, lib, record = build / f"{name}.c", build / f"{name}.so", build / "record.json"
     src.write_text(code)
+    cc = command[0]
     try:
-        run = _run_compiler([cc, *FLAGS, str(src), "-o", str(lib), "-lm"])
+        run = _run_compiler([*command, str(src), "-o", str(lib), "-lm"])
     except OSError as exc:
         raise CompilationError(
             f"cannot run the C compiler {cc!r} ({exc}); set CC to a C compiler or pass jit=False"
