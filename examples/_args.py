@@ -23,14 +23,19 @@ def parse_args(cls: type[T]) -> T:
 
 
 #: Tiny settings for a smoke test of an example (``--quick``): not a real verdict.
-QUICK = {"n_trajectories": 3, "batch_size": 3, "min_batches": 2, "max_batches": 2}
+QUICK = {"n_trajectories": 3, "batch_size": 3, "min_batches": 2, "max_batches": 2, "n_plant_episodes": 5}
 
 
 def quick_check(task, options, n_steps: int = 60):
-    """``(task, options, execution)`` for a smoke test (``--quick``): short episodes, tiny settings, one worker."""
+    """``(task, options, execution)`` for a smoke test (``--quick``): short episodes, tiny settings, one worker.
+
+    Nothing is compiled to C (``jit=False``): the short episodes' C code would serve no
+    real run, and a script's exit does not wait for it, so its compiles only took the
+    other core and were thrown away (the quadrotor's smoke test: 6 compiles dropped).
+    """
     from gym_litmus import ExecutionOptions
 
-    return task.replace(n_steps=n_steps), options.replace(**QUICK), ExecutionOptions(n_workers=1)
+    return task.replace(n_steps=n_steps), options.replace(**QUICK), ExecutionOptions(n_workers=1, jit=False)
 
 
 def gate_check(quick: bool):

@@ -186,7 +186,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--quick",
         action="store_true",
-        help="tiny settings for a smoke test (not a real verdict); values given explicitly are kept",
+        help="tiny settings for a smoke test (not a real verdict), compiled to no C; values given explicitly are kept",
     )
     p.add_argument("--json", type=Path, default=None, metavar="DIR", help="directory to write one JSON report per run")
     p.add_argument(
@@ -294,7 +294,9 @@ def options_from_args(args: argparse.Namespace) -> tuple[CheckOptions, Execution
     if workers is None and args.quick:
         workers = QUICK_WORKERS
     execution = ExecutionOptions(
-        jit=False if args.no_jit else None,
+        # A smoke test compiles nothing: its short episodes' C code would serve no real run,
+        # and its exit does not wait for it, so the compiles only took the other core.
+        jit=False if args.no_jit or args.quick else None,
         n_workers=workers,
         progress=False if args.no_progress else None,
         lockstep=not args.no_lockstep,

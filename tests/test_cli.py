@@ -178,6 +178,7 @@ def test_quick_changes_only_values_the_user_did_not_give(calls: list[dict[str, A
     got = [(c["options"].collection.n_trajectories, c["execution"].n_workers) for c in calls]
     assert got == [(3, 1), (7, 2)]
     assert all(c["task"].n_steps == 40 and c["options"].kappa.max_batches == 2 for c in calls)
+    assert all(c["execution"].jit is False for c in calls)  # a smoke test's C code would serve no real run
     calls.clear()
     assert cli.main(["--quick", "--scenario", "state-noise", "--max-batches", "5"]) == 0
     assert calls[0]["options"].kappa.max_batches == 5  # given, so kept
