@@ -71,6 +71,25 @@ def test_an_optimisation_level_that_is_not_one_is_refused_by_name(monkeypatch):
         compile_flags()
 
 
+def test_a_check_with_a_bad_optimisation_level_stops_naming_the_variable(tmp_path, monkeypatch):
+    import gymnasium as gym
+
+    import gym_litmus
+
+    monkeypatch.setenv("GYM_LITMUS_CACHE", str(tmp_path))
+    monkeypatch.setenv("GYM_LITMUS_OPT_LEVEL", "-O3")
+    env = gym.make("gym_litmus/CartPole-v0", scenario="velocity-noise")
+    with pytest.raises(InvalidArgumentError, match=r"GYM_LITMUS_OPT_LEVEL .*got '-O3'"):
+        gym_litmus.check(
+            env,
+            env.unwrapped.approx_model,
+            seed=0,
+            options=gym_litmus.CheckOptions.of(n_trajectories=3),
+            execution=gym_litmus.ExecutionOptions(jit=True, n_workers=1),
+        )
+    assert not list(tmp_path.glob("*.so"))  # nothing was compiled at a level no one asked for
+
+
 def test_batches_run_on_the_virtual_machine_until_the_c_code_is_ready(scenarios, tmp_path, monkeypatch):
     model, task, _, x0s, ws = scenarios
     monkeypatch.setenv("GYM_LITMUS_CACHE", str(tmp_path))
