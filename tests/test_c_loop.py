@@ -65,7 +65,7 @@ def test_every_optimisation_level_gives_the_same_closed_loops_bit_for_bit(scenar
             assert np.array_equal(a, b)
 
 
-def test_an_optimisation_level_that_is_not_one_is_refused_by_name(monkeypatch):
+def test_an_optimisation_level_other_than_0_to_3_is_refused_by_name(monkeypatch):
     monkeypatch.setenv("GYM_LITMUS_OPT_LEVEL", "fast")
     with pytest.raises(InvalidArgumentError, match=r"GYM_LITMUS_OPT_LEVEL must be 0, 1, 2 or 3.*'fast'"):
         compile_flags()
