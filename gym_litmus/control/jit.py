@@ -116,13 +116,21 @@ _BUILD = "build-"
 #: e.g. aarch64), so the C code rounds exactly as CasADi's virtual machine does and a
 #: result does not depend on which of the two ran it (see :func:`compile_in_background`).
 #: No level reorders floating-point arithmetic without ``-ffast-math``, so every level
-#: gives the same results bit for bit (tested).
-FLAGS = ("-ffp-contract=off", "-shared", "-fPIC")
+#: gives the same results bit for bit (tested). ``-fno-semantic-interposition`` and
+#: ``-finline-small-functions``: CasADi's code calls global helpers (``casadi_sq``,
+#: ``casadi_fmax``) thousands of times per evaluation, and in position-independent code GCC
+#: inlines a global function only when it may assume no other library interposes it; at
+#: ``-O1`` it also inlines small functions only when asked. Together they run a learnt
+#: correction's closed loops 1.5x faster (a cart pole's episode: 22 ms against 33 ms) with a
+#: compile no slower (11.7 s against 12.8 s), and change no rounding (inlining reorders no
+#: arithmetic). GCC's flags; clang accepts the first and ignores the second, with a warning.
+FLAGS = ("-ffp-contract=off", "-fno-semantic-interposition", "-finline-small-functions", "-shared", "-fPIC")
 
 #: The environment variable that sets the optimisation level, 0 to 3 (default 1).
 OPT_LEVEL_VARIABLE = "GYM_LITMUS_OPT_LEVEL"
 
-#: -O1 compiles in a few seconds and runs within ~10 % of -O2 on this code; -O0 compiles
+#: -O1 (with :data:`FLAGS`' inlining) compiles in a few seconds and runs as fast as -O2 (which
+#: compiles 4x longer) on this code; -O0 compiles
 #: about 6x faster and its code runs about 2x slower (a cart-pole closed loop: 5 s against
 #: 31 s to compile on a loaded core; a state-noise check 12.1 s against 6.5 s to run).
 DEFAULT_OPT_LEVEL = 1
