@@ -265,6 +265,43 @@ def test_the_plant_check_in_lockstep_gives_the_sequential_costs(cost_bound):
         assert sequential.nominal_cost <= cost_bound
 
 
+def test_a_plant_episode_whose_mpc_failed_a_horizon_of_solves_in_a_row_is_lost():
+    import gymnasium as gym
+
+    from gym_litmus.control.mpc import BatchSolve
+    from gym_litmus.data.collect import env_copies
+    from gym_litmus.measure.realisable import _episodes_lockstep
+
+    env = gym.make("gym_litmus/CartPole-v0", scenario="velocity-noise")
+    model = env.unwrapped.approx_model
+    task = model.task.replace(horizon=5, n_steps=30)
+    wrapper = gym_litmus.LitmusWrapper(env, model)
+    envs, why = env_copies(wrapper, 2, task)
+    assert envs is not None, why
+
+    class FailingLane0:
+        """Lane 0's solves fail from its 4th on (the shifted plan, here 0, applied); lane 1's never."""
+
+        def __init__(self):
+            self.calls = 0
+
+        def reset(self, slot=None):
+            self.calls = 0
+
+        def solve_batch(self, states, slots, threads=1, raise_errors=True):
+            B = len(states)
+            failed = np.array([int(self.calls >= 3 and s == 0) for s in slots])
+            self.calls += 1
+            return BatchSolve(np.zeros((B, 1)), np.zeros(B, int), failed, np.zeros(B, int), np.zeros(B), [None] * B)
+
+    cost = task.stage_cost_function(model.nx, model.nu)
+    x0s = np.zeros((2, model.nx))  # upright: the env runs the whole episode with u = 0
+    out = _episodes_lockstep(envs, wrapper.initial_state_setter, FailingLane0(), x0s, [1, 2], task, cost, 1, 1e9)
+    (J0, steps0, _, _, lost0, X0, _), (J1, steps1, _, _, lost1, _, _) = out
+    assert lost0 and J0 == 1e9 and steps0 == len(X0) == 3 + task.horizon - 1  # lost at its 5th failure in a row
+    assert not lost1 and steps1 == task.n_steps and J1 < 1e9
+
+
 def test_a_learnt_correction_compiles_after_its_first_check(double_integrator, fns, tmp_path, monkeypatch):
     from concurrent.futures import wait
 

@@ -94,6 +94,46 @@ def test_a_lost_trajectory_ends_where_it_was_lost():
     assert running.capped(123.0) == 4.5
 
 
+class _FailsFrom:
+    """An MPC whose solves fail from solve ``start`` on, except those listed in ``ok``:
+    it applies its shifted plan (here, 0), and counts the failure as :class:`MPC` does."""
+
+    def __init__(self, start: int, ok: tuple[int, ...] = ()) -> None:
+        self.start, self.ok, self.n, self.n_failed = start, ok, 0, 0
+
+    def reset(self, slot=None):
+        self.n = 0
+
+    def mark(self):
+        return (self.n, 0, self.n_failed, 0, 0)
+
+    def solve(self, x, w=None, *, slot=0):
+        if self.n >= self.start and self.n not in self.ok:
+            self.n_failed += 1
+        self.n += 1
+        return np.zeros(1)
+
+
+def test_a_loop_whose_mpc_failed_a_horizon_of_solves_in_a_row_is_lost():
+    model = Runaway()
+    runner = ClosedLoopRunner(model, model.task)
+    N, x0, w = model.task.horizon, np.array([0.5]), np.zeros((2004, 1))
+    # solves 3 .. 3 + N - 1 fail: the shifted plan has run out, no controller steers the loop
+    X, U, J = runner.trajectory(x0, w, False, mpc=_FailsFrom(3), cost_bound=1e300)
+    assert J == 1e300 and len(X) == len(U) == 3 + N - 1
+    # one success in between starts the count again: the loop runs until its cost is lost
+    mpc = _FailsFrom(3, ok=(3 + N - 1,))
+    X, _, _ = runner.trajectory(x0, w, False, mpc=mpc, cost_bound=1e300)
+    assert len(X) == 3 + N + N - 1
+    # without a bound a failing MPC goes on applying its plan, as before (here it overflows)
+    with pytest.raises(gym_litmus.NonFiniteDataError):
+        runner.trajectory(x0, w, False, mpc=_FailsFrom(3))
+    running = RunningCost(runner._stage, 1.0, n_lanes=2, horizon=2)
+    assert not running.planned(True, 0) and not running.planned(True, 1) and not running.planned(False, 1)
+    assert running.planned(True, 0) and not running.planned(True, 1) and running.n_without_plan == 1
+    assert not RunningCost(runner._stage, 1.0).planned(True)  # no horizon: never for this reason
+
+
 def test_the_correction_is_bounded_outside_the_data_and_exact_inside(double_integrator, fns):
     rng = np.random.default_rng(0)
     x, u = rng.uniform(-1, 1, size=(400, 2)), rng.uniform(-1, 1, size=(400, 1))

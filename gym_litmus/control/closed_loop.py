@@ -116,14 +116,15 @@ class ClosedLoopRunner:
         X = np.empty((n, self.fns.nx))
         U = np.empty((n, self.fns.nu))
         x = x0
-        running = RunningCost(self._stage, cost_bound)
+        running = RunningCost(self._stage, cost_bound, horizon=N)
         mpc.reset(0)
         for k in range(n):
             if running.state_lost(x):
                 X, U = X[:k], U[:k]
                 break
+            failed = mpc.mark()[2]
             u = running.solve(lambda: mpc.solve(x, w[k : k + N] if oracle else None, slot=0))  # noqa: B023
-            if u is None:  # no plan from here: lost
+            if u is None or running.planned(mpc.mark()[2] > failed):  # no plan from here: lost
                 X, U = X[:k], U[:k]
                 break
             X[k], U[k] = x, u

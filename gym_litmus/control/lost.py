@@ -8,8 +8,11 @@ loops under one bound on the episode cost:
 
 - a loop is **lost** when its running cost passes the bound, its state stops being
   finite (an overflow: a cost that is not a number passes every bound), or its MPC finds
-  no plan at all from where the loop has gone (a first solve that every solver failed,
-  with no earlier plan to fall back on: :class:`~gym_litmus.errors.SolverError`);
+  no plan at all from where the loop has gone: a first solve that every solver failed,
+  with no earlier plan to fall back on (:class:`~gym_litmus.errors.SolverError`), or
+  as many failed solves in a row as the horizon has steps. A failed solve applies the
+  previous plan shifted by one step; after a horizon of them that plan has run out (it
+  repeats its last input), and the loop runs open: no controller is steering it;
 - a lost loop is stopped there, and its cost is the bound. Stage costs are ``>= 0``, so
   a loop whose whole cost passes the bound passes it at some step, whichever way it ran
   (compiled C, CasADi's virtual machine or stepwise): the cost is the same;
@@ -94,13 +97,21 @@ class RunningCost:
         bound: The episode's bound (:func:`episode_cost_bound`); ``inf`` for none.
         n_lanes: Loops run side by side (the plant check's episodes in lockstep).
         block: Steps per look at the cost.
+        horizon: Failed solves in a row after which a lane is lost (:meth:`planned`);
+            ``None``: never for that reason.
 
     Attributes:
         lost: Per lane, whether its loop is lost.
+        n_without_plan: Lanes lost because their MPC had failed a horizon of solves in a row.
     """
 
-    def __init__(self, stage_cost, bound: float, n_lanes: int = 1, block: int = BLOCK) -> None:  # noqa: ANN001
+    def __init__(  # noqa: ANN001
+        self, stage_cost, bound: float, n_lanes: int = 1, block: int = BLOCK, horizon: int | None = None
+    ) -> None:
         self._l, self.bound = stage_cost, float(bound)
+        self._horizon = horizon
+        self._failed_in_a_row = np.zeros(n_lanes, dtype=int)
+        self.n_without_plan = 0
         self._rows = int(block) * int(n_lanes)  # buffered steps of all lanes per look
         self._x: list[Array] = []
         self._u: list[Array] = []
@@ -129,6 +140,19 @@ class RunningCost:
         if not (isinstance(error, SolverError) and self.bounded):
             raise error
         self.lost[lane] = True
+
+    def planned(self, failed: bool, lane: int = 0) -> bool:
+        """Record whether the lane's last solve failed; True once it has failed a horizon of them in a row (lost).
+
+        Only with a bound and a horizon: without them a failing MPC goes on applying its
+        shifted plan, as before.
+        """
+        self._failed_in_a_row[lane] = self._failed_in_a_row[lane] + 1 if failed else 0
+        if self.bounded and self._horizon is not None and self._failed_in_a_row[lane] >= self._horizon:
+            if not self.lost[lane]:
+                self.n_without_plan += 1
+            self.lost[lane] = True
+        return bool(self.lost[lane])
 
     def state_lost(self, x: Array, lane: int = 0) -> bool:
         """Whether the lane's state ``x`` has stopped being finite (an overflow); marks the lane lost."""

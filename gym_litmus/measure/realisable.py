@@ -351,7 +351,7 @@ def _episodes_lockstep(
     X: list[list[Array]] = [[] for _ in range(n)]
     U: list[list[Array]] = [[] for _ in range(n)]
     terminated = [False] * n
-    running_cost = RunningCost(cost, cost_bound, n_lanes=n)
+    running_cost = RunningCost(cost, cost_bound, n_lanes=n, horizon=task.horizon)
     running = list(range(n))
     for _ in range(task.n_steps):
         states = {j: np.asarray(setter.to_state(obs[j]), dtype=float) for j in running}
@@ -366,6 +366,8 @@ def _episodes_lockstep(
             error = solved.errors[lane]
             if error is not None:  # no plan from here: lost where there is a bound, else raised
                 running_cost.fail(error, j)
+                continue
+            if running_cost.planned(bool(solved.n_failed[lane]), j):  # a horizon of failed solves: lost
                 continue
             X[j].append(batch[lane]), U[j].append(u[lane])
             if running_cost.add(batch[lane], u[lane], j):

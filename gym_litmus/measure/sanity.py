@@ -219,7 +219,8 @@ def assess_sanity(
     if n_lost_nominal:
         doubts.append(
             f"{counted(n_lost_nominal, 'nominal kappa loop')} of {n_scenarios} left the region the data describe "
-            f"(cost past {cost_bound:.4g}, {lost_cost_factor:g}x the costliest recorded step per step) and "
+            f"(cost past {cost_bound:.4g}, {lost_cost_factor:g}x the costliest recorded step per step, or a "
+            "horizon of failed MPC solves in a row) and "
             f"{'was' if n_lost_nominal == 1 else 'were'} stopped there, costed at that bound"
         )
         if plant_cost_per_step is not None and 2 * n_lost_nominal > n_scenarios:
