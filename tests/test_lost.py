@@ -130,7 +130,7 @@ def test_a_loop_whose_mpc_failed_a_horizon_of_solves_in_a_row_is_lost():
         runner.trajectory(x0, w, False, mpc=_FailsFrom(3))
     running = RunningCost(runner._stage, 1.0, n_lanes=2, horizon=2)
     assert not running.planned(True, 0) and not running.planned(True, 1) and not running.planned(False, 1)
-    assert running.planned(True, 0) and not running.planned(True, 1) and running.n_without_plan == 1
+    assert running.planned(True, 0) and not running.planned(True, 1) and running.lost.tolist() == [True, False]
     assert not RunningCost(runner._stage, 1.0).planned(True)  # no horizon: never for this reason
 
 

@@ -121,9 +121,10 @@ _BUILD = "build-"
 #: ``casadi_fmax``) thousands of times per evaluation, and in position-independent code GCC
 #: inlines a global function only when it may assume no other library interposes it; at
 #: ``-O1`` it also inlines small functions only when asked. Together they run a learnt
-#: correction's closed loops 1.5x faster (a cart pole's episode: 22 ms against 33 ms) with a
-#: compile no slower (11.7 s against 12.8 s), and change no rounding (inlining reorders no
-#: arithmetic). GCC's flags; clang accepts the first and ignores the second, with a warning.
+#: correction's closed loops 1.2-1.4x faster (a cart pole's episode: 21.8 ms against 30.9 ms;
+#: ``benchmarks/bench_inlining.py``) with a compile no slower (11.7 s against 12.8 s), and
+#: change no rounding (inlining reorders no arithmetic). GCC's flags; clang accepts the
+#: first and ignores the second, with a warning.
 FLAGS = ("-ffp-contract=off", "-fno-semantic-interposition", "-finline-small-functions", "-shared", "-fPIC")
 
 #: The environment variable that sets the optimisation level, 0 to 3 (default 1).

@@ -102,7 +102,6 @@ class RunningCost:
 
     Attributes:
         lost: Per lane, whether its loop is lost.
-        n_without_plan: Lanes lost because their MPC had failed a horizon of solves in a row.
     """
 
     def __init__(  # noqa: ANN001
@@ -111,7 +110,6 @@ class RunningCost:
         self._l, self.bound = stage_cost, float(bound)
         self._horizon = horizon
         self._failed_in_a_row = np.zeros(n_lanes, dtype=int)
-        self.n_without_plan = 0
         self._rows = int(block) * int(n_lanes)  # buffered steps of all lanes per look
         self._x: list[Array] = []
         self._u: list[Array] = []
@@ -149,8 +147,6 @@ class RunningCost:
         """
         self._failed_in_a_row[lane] = self._failed_in_a_row[lane] + 1 if failed else 0
         if self.bounded and self._horizon is not None and self._failed_in_a_row[lane] >= self._horizon:
-            if not self.lost[lane]:
-                self.n_without_plan += 1
             self.lost[lane] = True
         return bool(self.lost[lane])
 
