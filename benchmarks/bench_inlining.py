@@ -28,8 +28,8 @@ import time
 
 import numpy as np
 
-#: The flags before inlining was asked for.
-WITHOUT = ("-ffp-contract=off", "-shared", "-fPIC")
+#: The flags that ask for inlining; the comparison drops them from ``jit.FLAGS``.
+INLINING = ("-fno-semantic-interposition", "-finline-small-functions")
 
 
 def _child(flags: str, fit_path: str, env_id: str, scenario: str, episodes: int) -> None:
@@ -37,7 +37,7 @@ def _child(flags: str, fit_path: str, env_id: str, scenario: str, episodes: int)
     import gym_litmus.control.jit as jit
 
     if flags == "without":
-        jit.FLAGS = WITHOUT
+        jit.FLAGS = tuple(f for f in jit.FLAGS if f not in INLINING)
     import gymnasium as gym
 
     import gym_litmus  # noqa: F401  (registers the benchmark envs)

@@ -129,9 +129,9 @@ def test_a_loop_whose_mpc_failed_a_horizon_of_solves_in_a_row_is_lost():
     with pytest.raises(gym_litmus.NonFiniteDataError):
         runner.trajectory(x0, w, False, mpc=_FailsFrom(3))
     running = RunningCost(runner._stage, 1.0, n_lanes=2, horizon=2)
-    assert not running.planned(True, 0) and not running.planned(True, 1) and not running.planned(False, 1)
-    assert running.planned(True, 0) and not running.planned(True, 1) and running.lost.tolist() == [True, False]
-    assert not RunningCost(runner._stage, 1.0).planned(True)  # no horizon: never for this reason
+    assert not running.solve_lost(True, 0) and not running.solve_lost(True, 1) and not running.solve_lost(False, 1)
+    assert running.solve_lost(True, 0) and not running.solve_lost(True, 1) and running.lost.tolist() == [True, False]
+    assert not RunningCost(runner._stage, 1.0).solve_lost(True)  # no horizon: never for this reason
 
 
 def test_the_correction_is_bounded_outside_the_data_and_exact_inside(double_integrator, fns):

@@ -124,7 +124,7 @@ class ClosedLoopRunner:
                 break
             failed = mpc.mark()[2]
             u = running.solve(lambda: mpc.solve(x, w[k : k + N] if oracle else None, slot=0))  # noqa: B023
-            if u is None or running.planned(mpc.mark()[2] > failed):  # no plan from here: lost
+            if u is None or running.solve_lost(mpc.mark()[2] > failed):  # no plan from here: lost
                 X, U = X[:k], U[:k]
                 break
             X[k], U[k] = x, u

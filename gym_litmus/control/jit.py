@@ -130,10 +130,10 @@ FLAGS = ("-ffp-contract=off", "-fno-semantic-interposition", "-finline-small-fun
 #: The environment variable that sets the optimisation level, 0 to 3 (default 1).
 OPT_LEVEL_VARIABLE = "GYM_LITMUS_OPT_LEVEL"
 
-#: -O1 (with :data:`FLAGS`' inlining) compiles in a few seconds and runs as fast as -O2 (which
-#: compiles 4x longer) on this code; -O0 compiles
-#: about 6x faster and its code runs about 2x slower (a cart-pole closed loop: 5 s against
-#: 31 s to compile on a loaded core; a state-noise check 12.1 s against 6.5 s to run).
+#: -O1 (with :data:`FLAGS`' inlining) compiles in a few seconds and runs as fast as -O2,
+#: which compiles 4x longer, on this code; -O0 compiles about 6x faster and its code runs
+#: about 2x slower (a cart-pole closed loop: 5 s against 31 s to compile on a loaded core;
+#: a state-noise check 12.1 s against 6.5 s to run).
 DEFAULT_OPT_LEVEL = 1
 
 #: The environment variable that opts in to a cache shared with the folder's group.

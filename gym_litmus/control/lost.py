@@ -97,7 +97,7 @@ class RunningCost:
         bound: The episode's bound (:func:`episode_cost_bound`); ``inf`` for none.
         n_lanes: Loops run side by side (the plant check's episodes in lockstep).
         block: Steps per look at the cost.
-        horizon: Failed solves in a row after which a lane is lost (:meth:`planned`);
+        horizon: Failed solves in a row after which a lane is lost (:meth:`solve_lost`);
             ``None``: never for that reason.
 
     Attributes:
@@ -139,7 +139,7 @@ class RunningCost:
             raise error
         self.lost[lane] = True
 
-    def planned(self, failed: bool, lane: int = 0) -> bool:
+    def solve_lost(self, failed: bool, lane: int = 0) -> bool:
         """Record whether the lane's last solve failed; True once it has failed a horizon of them in a row (lost).
 
         Only with a bound and a horizon: without them a failing MPC goes on applying its

@@ -367,7 +367,7 @@ def _episodes_lockstep(
             if error is not None:  # no plan from here: lost where there is a bound, else raised
                 running_cost.fail(error, j)
                 continue
-            if running_cost.planned(bool(solved.n_failed[lane]), j):  # a horizon of failed solves: lost
+            if running_cost.solve_lost(bool(solved.n_failed[lane]), j):  # a horizon of failed solves: lost
                 continue
             X[j].append(batch[lane]), U[j].append(u[lane])
             if running_cost.add(batch[lane], u[lane], j):
