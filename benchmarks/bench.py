@@ -24,6 +24,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import warnings
 from collections.abc import Sequence
@@ -146,24 +147,39 @@ STAGES = (
 
 
 class _StageClock:
-    """Wall and CPU seconds per stage, and closed-loop episodes run as C, on the VM and stepwise."""
+    """Wall and CPU seconds per stage, and closed-loop episodes run as C, on the VM and stepwise.
+
+    The check runs some stages side by side (kappa beside rho and the fit; the plant check
+    beside kappa_irreducible and kappa_learnable, whose batches are submitted from helper
+    threads): each thread has its own current stage, CPU seconds are the thread's own
+    (``time.thread_time``; the workers' are not counted), and the walls of stages that ran
+    side by side overlap.
+    """
 
     def __init__(self) -> None:
         self.wall = dict.fromkeys(STAGES, 0.0)
         self.cpu = dict.fromkeys(STAGES, 0.0)
         self.episodes = {stage: {"C": 0, "VM": 0, "stepwise": 0} for stage in STAGES}
-        self.current: str | None = None
+        self._here = threading.local()
+
+    @property
+    def current(self) -> str | None:
+        return getattr(self._here, "stage", None)
+
+    @current.setter
+    def current(self, stage: str | None) -> None:
+        self._here.stage = stage
 
     def timed(self, stage_of, fn):
         def wrapper(*args, **kwargs):
             stage = stage_of(args, kwargs)
             outer, self.current = self.current, stage
-            w0, c0 = time.perf_counter(), time.process_time()
+            w0, c0 = time.perf_counter(), time.thread_time()
             try:
                 return fn(*args, **kwargs)
             finally:
                 self.wall[stage] += time.perf_counter() - w0
-                self.cpu[stage] += time.process_time() - c0
+                self.cpu[stage] += time.thread_time() - c0
                 self.current = outer
 
         return wrapper
@@ -320,6 +336,7 @@ def bench_stages(which: Sequence[str] = STAGE_CASES) -> None:
                 f"  {stage:18s} {clock.wall[stage]:8.2f} {clock.cpu[stage]:8.2f} {e['C']:6d} {e['VM']:6d} "
                 f"{e['stepwise']:8d}"
             )
+        print("  (kappa ran beside rho and the fit, the plant check beside the kappa_* loops: their walls overlap)")
         share = clock.wall["figures"] / total
         target(
             f"{label}: default check, warm cache",

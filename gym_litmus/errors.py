@@ -108,7 +108,7 @@ class ConformanceError(LitmusError, ValueError):
 
 
 class IdentificationError(LitmusError, RuntimeError):
-    """The disturbance-set identification failed (LP failure or containment violated)."""
+    """The disturbance-set identification failed (its box does not contain every sample)."""
 
 
 class CompilationError(LitmusError, RuntimeError):

@@ -137,3 +137,86 @@ def test_a_worker_alternating_between_two_problems_builds_each_once(problem, mon
     assert loads == []
     cl._runners(third)  # a third problem drops the least recently used one (kappa's)
     assert cl._runners(irreducible) is second and cl._runners(kappa) is not first and loads == [1, 1]
+
+
+# --- check(): stages side by side on one pool -------------------------------------------
+
+CHECK = dict(n_trajectories=8, batch_size=4, min_batches=2, max_batches=3, n_plant_episodes=4, seed=0, progress=False)
+
+
+def _check(n_workers, **kw):
+    import gymnasium as gym
+
+    import gym_litmus
+
+    env = gym.make("gym_litmus/CartPole-v0", scenario="constant-bias")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # three batches do not converge: the report says so
+        return gym_litmus.check(env, **{**CHECK, "n_workers": n_workers, **kw})
+
+
+def _untimed(report):
+    import json
+
+    from _golden import _untimed as untimed
+
+    return untimed(json.loads(report.to_json()))
+
+
+def test_a_check_on_a_pool_is_the_check_in_one_process():
+    """kappa beside rho and the fit, the plant check beside kappa_irreducible and kappa_learnable: the same report."""
+    one, pool = _check(1), _check(2)
+    assert pool.correction is not None and not pool.correction.null and pool.plant is not None
+    assert _untimed(one) == _untimed(pool)
+    # the plant check ran inside the learnt correction's stage, beside its loops
+    assert pool.timings["plant"] <= pool.timings["realisable"]
+
+
+def test_an_error_in_the_plant_check_stops_the_loops_beside_it(monkeypatch):
+    import multiprocessing
+    import threading
+
+    from gym_litmus.pipeline import stages
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("the env broke in the plant check")
+
+    monkeypatch.setattr(stages, "_plant", broken)
+    with pytest.raises(RuntimeError, match="the env broke"):
+        _check(2)
+    assert multiprocessing.active_children() == []  # the pool was stopped, its workers ended
+    helpers = ("gym-litmus-loops", "gym-litmus-kappa")
+    assert not [t for t in threading.enumerate() if t.name.startswith(helpers)]  # and the helpers joined
+
+
+def _takes_the_symbolic_lock() -> int:
+    from gym_litmus.model.approx import SYMBOLIC_LOCK
+
+    with SYMBOLIC_LOCK:
+        return os.getpid()
+
+
+def test_a_pool_started_before_another_thread_takes_the_symbolic_lock_does_not_hang():
+    """A worker forked while another thread holds the lock inherits it held, and waits on it for ever."""
+    import threading
+
+    from gym_litmus.model.approx import SYMBOLIC_LOCK
+    from gym_litmus.runtime.workers import own_pool
+
+    held, release = threading.Event(), threading.Event()
+
+    def hold():
+        with SYMBOLIC_LOCK:
+            held.set()
+            release.wait(120)
+
+    with own_pool(None, 2) as pool:
+        holder = threading.Thread(target=hold)
+        holder.start()
+        held.wait()
+        try:
+            # own_pool forked its workers before the lock was taken: theirs is free
+            assert pool.submit(_takes_the_symbolic_lock).result(timeout=60) != os.getpid()
+        finally:
+            release.set()
+            holder.join()

@@ -73,6 +73,25 @@ def test_iid_noise_gives_no_learnable_gain_whatever_the_encoding(encoding):
     assert report.verdict != "rl-recommended"  # all that is left is noise no learner can predict
 
 
+def test_noise_that_a_plain_held_out_comparison_would_learn_is_not_learnt(fns):
+    """A state is learnt only where the fit beats the training mean fold by fold beyond chance.
+
+    The best of the ridge grid on pure noise has a held-out R^2 above 0 for some state in a
+    quarter of these data sets; a correction fitted to noise only costs the MPC's graph.
+    """
+    plain = learnt = 0
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        x, u = rng.uniform(-1, 1, size=(400, 2)), rng.uniform(-1, 1, size=(400, 1))
+        x_next = fns.f_batch(x, u, 1e-3 * rng.normal(size=(400, 2)))
+        data = Transitions(x=x, u=u, x_next=x_next, y_next=x_next, episode=np.repeat(np.arange(8), 50))
+        fit = fit_residual_model(fns, data, seed=0)
+        plain += any(r > 0 for r in fit.cv_r2)
+        learnt += not fit.null
+    assert plain >= 8  # what "R^2 > 0" alone would have learnt
+    assert learnt <= 4  # a one-sided 5 % test per state: about 4 of 40 data sets by chance
+
+
 def test_a_constant_bias_is_learnt_and_pays():
     env = gym.make("gym_litmus/CartPole-v0", scenario="constant-bias")
     report = small_check(env, CartPoleModel())  # 200 steps: a bias costs more the longer it acts

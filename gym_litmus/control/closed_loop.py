@@ -202,7 +202,8 @@ Problem = tuple[ApproxModel, ControlTask, SolverName, bool]
 def _pack(problem: Problem) -> Problem | bytes:
     """The problem pickled once for the workers (a tuple if it cannot be pickled, for thread pools)."""
     try:
-        return pickle.dumps(problem)
+        with SYMBOLIC_LOCK:  # a model holding CasADi expressions serialises them
+            return pickle.dumps(problem)
     except (pickle.PicklingError, AttributeError, TypeError):
         return problem
 

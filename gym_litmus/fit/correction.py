@@ -198,7 +198,7 @@ class ResidualFit:
 
     @property
     def learnt(self) -> tuple[bool, ...]:
-        """Per state: whether a correction was kept (cross-validated R^2 > 0)."""
+        """Per state: whether a correction was kept (it beat the null model on held-out folds beyond chance)."""
         return tuple(bool(np.any(np.asarray(self.coef)[:, j] != 0)) for j in range(self.nx))
 
     @property
@@ -359,14 +359,19 @@ def fit_residual_model(
     else:
         knots = np.zeros((Z.shape[1], 0))
     coef = _ridge(Phi, R, lam)
-    # A constant residual (sst = 0) is learnt exactly by the intercept alone; a state whose
-    # held-out R^2 is not positive was not learnt at all.
+    # A constant residual (sst = 0) is learnt exactly by the intercept alone. Any other
+    # state is learnt only where the fit beats the null model (the training mean) on the
+    # held-out folds beyond chance, as richer features must beat simpler ones: the best of
+    # the ridge grid on noise has a positive held-out R^2 often enough (1e-4 on a cart
+    # pole's white state noise), and a correction of noise only costs the MPC's graph.
     constant = r_std <= 1e-12 * np.maximum(np.abs(R).max(axis=0), 1e-300)
+    fit_losses, null_losses = _state_fold_losses(Phi, Rs, folds, lam)
+    beats_null = np.array([_richer_helps(null_losses[:, j], fit_losses[:, j]) for j in range(R.shape[1])])
     coef[:, constant] = 0.0
     coef[0, constant] = R.mean(axis=0)[constant]
     # a "constant" that is round-off of the state's own size is nothing to learn
     roundoff = constant & (np.abs(R.mean(axis=0)) <= 1e-12 * np.maximum(np.abs(data.x_next).max(axis=0), 1.0))
-    keep = ((r2 > 0) | constant) & ~roundoff
+    keep = (((r2 > 0) & beats_null) | constant) & ~roundoff
     coef[:, ~keep] = 0.0
     # Features that change no prediction by more than 1e-6 of its spread are dropped, so
     # that the MPC's graph carries only what matters (a bias leaves the intercept alone).
@@ -461,6 +466,20 @@ def _cross_validate(Phi: Array, Rs: Array, folds: list[np.ndarray]) -> tuple[flo
     return best
 
 
+def _state_fold_losses(Phi: Array, Rs: Array, folds: list[np.ndarray], lam: float) -> tuple[Array, Array]:
+    """Held-out squared errors ``(n_folds, n_states)`` of the ridge fit at ``lam``, and of the null model.
+
+    The null model predicts each held-out fold by its training folds' mean (the intercept
+    alone), so the two differ only in what the features add.
+    """
+    fit, null = np.empty((len(folds), Rs.shape[1])), np.empty((len(folds), Rs.shape[1]))
+    for f, held in enumerate(folds):
+        gram, rhs, n_train = _gram(Phi[~held], Rs[~held])
+        fit[f] = ((Rs[held] - Phi[held] @ _ridge_solve(gram, rhs, lam, n_train)) ** 2).sum(axis=0)
+        null[f] = ((Rs[held] - Rs[~held].mean(axis=0)) ** 2).sum(axis=0)
+    return fit, null
+
+
 def _standard_scale(Zraw: Array) -> Array:
     """Per column of ``[x, u]``, what standardises it: its standard deviation on the data.
 
@@ -482,7 +501,8 @@ def _richer_helps(loss_simpler: Array, loss_richer: Array) -> bool:
     Fifteen more features win a plain comparison on noise about half the time, and each
     one that enters costs the MPC's graph (curvature in ``u`` makes its plans nonconvex
     too); so the richer family must beat the simpler one consistently across the
-    held-out folds.
+    held-out folds. The same test decides whether a state is learnt at all (the fit
+    against the null model).
     """
     from scipy.special import stdtrit  # the t quantile (scipy.stats takes 1.5 s to import)
 

@@ -4,8 +4,10 @@ Each measured transition ``(x_k, u_k, x_{k+1})`` is explained by a disturbance
 ``w_k`` with ``f(x_k, u_k, w_k) = x_{k+1}``: by the pseudo-inverse of ``E`` for an
 additive disturbance, by a per-sample Gauss-Newton least squares otherwise. W is the
 smallest box containing every ``w_k``, so every measured trajectory lies in the
-model's one-step reachable set. The box is computed as a linear program (HiGHS); its
-closed form, the componentwise min and max, is what the tests check it against.
+model's one-step reachable set. The paper states it as a linear program; for a box
+its objective and constraints separate by component, so its one optimum is the
+componentwise min and max, computed as such (the tests hold it to HiGHS's solution of
+the LP, bit for bit, which took 0.15 s for 10,000 transitions).
 """
 
 from __future__ import annotations
@@ -13,8 +15,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.optimize
-import scipy.sparse as sp
 
 from gym_litmus.data.trajectory import Transitions
 from gym_litmus.errors import ConformanceError, IdentificationError, InvalidArgumentError
@@ -122,9 +122,14 @@ def disturbances_from_transitions(fns: ModelFunctions, data: Transitions, gn_ite
         for _ in range(gn_iters):
             r = fns.difference(fns.f_batch(data.x, data.u, w), data.x_next)
             J = np.asarray(jac(data.x.T, data.u.T, w.T)).reshape(fns.nx, n, fns.nw).transpose(1, 0, 2)
-            step = np.stack([np.linalg.lstsq(J[i], r[i], rcond=None)[0] for i in range(n)])
+            # a row where f or its Jacobian is not finite gets no step and stays non-finite
+            # (identify_disturbance_set refuses it, naming it; lstsq would raise LinAlgError)
+            ok = np.isfinite(J).all(axis=(1, 2)) & np.isfinite(r).all(axis=1) & np.isfinite(w).all(axis=1)
+            step = np.full_like(w, np.nan)
+            for i in np.flatnonzero(ok):
+                step[i] = np.linalg.lstsq(J[i], r[i], rcond=None)[0]
             w = w - step
-            if np.max(np.abs(step)) <= 1e-14 * max(1.0, float(np.max(np.abs(w)))):
+            if not ok.any() or np.max(np.abs(step[ok])) <= 1e-14 * max(1.0, float(np.max(np.abs(w[ok])))):
                 break
     err = np.abs(fns.difference(fns.f_batch(data.x, data.u, w), data.x_next))
     return w, float(err.max())
@@ -136,41 +141,16 @@ def _violation(W: DisturbanceSet, w: Array) -> float:
 
 
 def _smallest_box(w: Array, center: WCenter) -> tuple[Array, Array]:
-    """Smallest box containing every row of ``w``, by linear programming (HiGHS)."""
-    n, nw = w.shape
-    rows = np.arange(n * nw)
-    cols = np.tile(np.arange(nw), n)
-    ones = np.ones(n * nw)
+    """Smallest box containing every row of ``w`` (centred at 0 for ``center="zero"``).
+
+    The LP ``min sum(hi - lo) s.t. lo_j <= w_kj <= hi_j`` (or ``min sum(a)`` s.t.
+    ``|w_kj| <= a_j``) separates by component, and each component's optimum is the
+    extreme sample: the componentwise min and max.
+    """
     if center == "identified":
-        # variables [lo, hi]; minimise sum(hi - lo) s.t. lo_j <= w_kj <= hi_j
-        A = sp.vstack(
-            [
-                sp.csr_matrix((ones, (rows, cols)), shape=(n * nw, 2 * nw)),
-                sp.csr_matrix((-ones, (rows, cols + nw)), shape=(n * nw, 2 * nw)),
-            ]
-        )
-        b = np.concatenate([w.ravel(), -w.ravel()])
-        c = np.concatenate([-np.ones(nw), np.ones(nw)])
-        bounds = [(None, None)] * (2 * nw)
-    else:
-        # variables a >= 0; minimise sum(a) s.t. -a_j <= w_kj <= a_j
-        A = sp.vstack([sp.csr_matrix((-ones, (rows, cols)), shape=(n * nw, nw))] * 2)
-        b = np.concatenate([-w.ravel(), w.ravel()])
-        c = np.ones(nw)
-        bounds = [(0, None)] * nw
-    res = scipy.optimize.linprog(
-        c,
-        A_ub=A,
-        b_ub=b,
-        bounds=bounds,
-        method="highs",
-        options={"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10},
-    )
-    if res.status != 0:
-        raise IdentificationError(f"the disturbance-set LP failed: {res.message}")
-    if center == "identified":
-        return res.x[:nw], res.x[nw:]
-    return -res.x, res.x.copy()
+        return w.min(axis=0), w.max(axis=0)
+    a = np.abs(w).max(axis=0)
+    return -a, a.copy()
 
 
 def identify_disturbance_set(
@@ -200,8 +180,8 @@ def identify_disturbance_set(
             ``conformance``.
 
     Raises:
-        ConformanceError: Some transition cannot be explained by any ``w``.
-        IdentificationError: The LP failed or its box misses a sample by more than the margin.
+        ConformanceError: Some transition cannot be explained by any ``w`` (or no finite one was found).
+        IdentificationError: The box misses a sample by more than the margin.
     """
     if center not in ("identified", "zero"):
         raise InvalidArgumentError(f"center must be 'identified' or 'zero', got {center!r}")
@@ -212,6 +192,13 @@ def identify_disturbance_set(
             f"the model cannot reproduce the data: max |f(x, u, w) - x_next| = {rec_err:.3g} with the best w "
             f"(tolerance {conformance_tol * scale:.3g}); the disturbance does not reach every state it needs to: "
             "give w a component on every state (nw = nx, disturbance_matrix = numpy.eye(nx))"
+        )
+    bad = ~np.all(np.isfinite(w), axis=1)
+    if np.any(bad):  # a NaN would otherwise become W's bound
+        raise ConformanceError(
+            f"no finite disturbance was found that explains {int(bad.sum())} of {len(w)} transitions (the first is "
+            f"transition {int(np.argmax(bad))}): model.f or its Jacobian in w stopped being finite on the way "
+            "(Gauss-Newton from w = 0)"
         )
     if not (isinstance(quantile, (int, float)) and 0 <= quantile < 0.5):
         raise InvalidArgumentError(f"quantile must be a number in [0, 0.5), got {quantile!r}")

@@ -23,7 +23,7 @@ from gym_litmus.control.jit import resolve_jit
 from gym_litmus.control.lost import NO_BOUND
 from gym_litmus.control.mpc import SolverName, SolverStats
 from gym_litmus.errors import InvalidArgumentError, InvalidModelError
-from gym_litmus.model.approx import ApproxModel, ControlTask, ModelFunctions
+from gym_litmus.model.approx import SYMBOLIC_LOCK, ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.model.disturbance import DisturbanceSet
 from gym_litmus.runtime.progress import progress_bar, progress_scope
 from gym_litmus.runtime.seeding import scenario_seed
@@ -163,6 +163,7 @@ def knowledge_advantage(
     name: str = "kappa",
     threshold: float | None = None,
     cost_bound: float = NO_BOUND,
+    speculate: bool = True,
 ) -> KnowledgeAdvantage:
     """Estimate the knowledge advantage of an oracle MPC over the nominal MPC.
 
@@ -199,11 +200,17 @@ def knowledge_advantage(
         cost_bound: A loop whose cost passes it is lost: stopped, costed at the bound and
             counted (:mod:`gym_litmus.control.lost`); ``inf`` (default) lets a diverging
             loop raise :class:`~gym_litmus.errors.NonFiniteDataError`.
+        speculate: With an executor, submit the next batch while this one is judged, so
+            that the workers never wait on the test (the default). A batch not needed is
+            dropped, but one already running finishes unless its pool is stopped: pass
+            ``False`` where the executor has other work to do meanwhile. The result is
+            the same either way.
     """
     task = getattr(model, "task", None) if task is None else task
     if not isinstance(task, ControlTask):
         raise InvalidModelError(f"task must be a ControlTask (or model.task must be set), got {type(task).__name__}")
-    fns = ModelFunctions(model)
+    with SYMBOLIC_LOCK:  # this may run beside the plant check's thread (check()'s realisable stage)
+        fns = ModelFunctions(model)
     if W.nw != fns.nw:
         raise InvalidArgumentError(f"W has dimension {W.nw} but model.nw is {fns.nw}")
     for argument, v, lo in (
@@ -255,7 +262,12 @@ def knowledge_advantage(
             else:
                 current = pending.pop(b, None) or submit(b)
                 ahead = b + 1
-                if executor is not None and ahead < max_batches and not (store is not None and store.has(ahead)):
+                if (
+                    speculate
+                    and executor is not None
+                    and ahead < max_batches
+                    and not (store is not None and store.has(ahead))
+                ):
                     pending[ahead] = submit(ahead)
                 if executor is not None and b == 0 and jit:
                     compile_here(model, task, solver, loop, jit)  # while the workers run the first batch

@@ -27,6 +27,8 @@ collection could (one batched MPC call per step), with the same costs.
 
 from __future__ import annotations
 
+import pickle
+import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Executor
@@ -145,11 +147,36 @@ def _learnable_scenario(
     return x0, leftovers[rng.integers(len(leftovers), size=task.n_steps)]
 
 
-def _compiled_loops(model: ApproxModel, corrected: CorrectedModel, task: ControlTask, jit: bool):
-    """The nominal and learnt closed loops on the corrected plant (its parametric twin: see the module docstring)."""
-    twin = corrected.parametric()
-    with SYMBOLIC_LOCK:  # this may run in a thread pool
-        return CompiledClosedLoop(model, task, plant=twin, jit=jit), CompiledClosedLoop(twin, task, jit=jit)
+class _LastLoops(threading.local):
+    """Per thread: the last fit's two closed loops, so that a worker builds them once for all its chunks."""
+
+    def __init__(self) -> None:
+        self.key: bytes | None = None
+        self.loops: tuple[CompiledClosedLoop, CompiledClosedLoop] | None = None
+
+
+_LAST_LOOPS = _LastLoops()
+
+
+def _compiled_loops(
+    model: ApproxModel, corrected: CorrectedModel, task: ControlTask, jit: bool
+) -> tuple[CompiledClosedLoop, CompiledClosedLoop]:
+    """The nominal and learnt closed loops on the corrected plant (its parametric twin: see the module docstring).
+
+    Reused while the fit stays the same (compared pickled): building the two cost 0.1 s,
+    paid per chunk of scenarios before.
+    """
+    with SYMBOLIC_LOCK:  # this may run in a thread pool, or beside the plant check
+        try:
+            key: bytes | None = pickle.dumps((model, corrected.fit, task, jit))
+        except (pickle.PicklingError, AttributeError, TypeError):
+            key = None
+        if key is not None and key == _LAST_LOOPS.key and _LAST_LOOPS.loops is not None:
+            return _LAST_LOOPS.loops
+        twin = corrected.parametric()
+        loops = CompiledClosedLoop(model, task, plant=twin, jit=jit), CompiledClosedLoop(twin, task, jit=jit)
+    _LAST_LOOPS.key, _LAST_LOOPS.loops = key, loops
+    return loops
 
 
 def _learnable_chunk(
@@ -381,7 +408,11 @@ def _episodes_lockstep(
     out = []
     for j in range(n):
         Xj, Uj = np.array(X[j]).reshape(-1, x0s.shape[1]), np.array(U[j]).reshape(-1, len(lb))
-        J = float(np.sum(np.asarray(cost.map(len(Xj))(Xj.T, Uj.T)))) if len(Xj) else 0.0
+        J = 0.0
+        if len(Xj):
+            with SYMBOLIC_LOCK:  # map makes a Function
+                mapped = cost.map(len(Xj))
+            J = float(np.sum(np.asarray(mapped(Xj.T, Uj.T))))
         capped = running_cost.capped(J, j)  # decides lost for the steps since its last look
         out.append((capped, len(X[j]), terminated[j], ok[j], bool(running_cost.lost[j]), Xj, Uj))
     return out
@@ -447,10 +478,13 @@ def plant_gain(
         task.array("x0_lb"), task.array("x0_ub"), size=(int(n_episodes), len(task.x0_lb))
     )
     env_seeds = [int(s) for s in ss_env.generate_state(int(n_episodes))]
-    nominal = MPC(model, task, solver=solver, jit=jit)
-    learnt = nominal if fit.null else MPC(CorrectedModel(model, fit, task).parametric(), task, solver=solver, jit=jit)
-    controllers = [nominal, learnt] + ([] if true_model is None else [MPC(true_model, task, solver=solver, jit=jit)])
-    cost = task.stage_cost_function(int(model.nx), int(model.nu))
+    with SYMBOLIC_LOCK:  # check() runs its model loops beside this, submitted from other threads
+        nominal = MPC(model, task, solver=solver, jit=jit)
+        twin = None if fit.null else CorrectedModel(model, fit, task).parametric()
+        learnt = nominal if twin is None else MPC(twin, task, solver=solver, jit=jit)
+        true = [] if true_model is None else [MPC(true_model, task, solver=solver, jit=jit)]
+        controllers = [nominal, learnt, *true]
+        cost = task.stage_cost_function(int(model.nx), int(model.nu))
     J = np.empty((int(n_episodes), len(controllers)))
     steps, n_term, from_x0 = 0, 0, 0
     lost = np.zeros(J.shape, dtype=bool)

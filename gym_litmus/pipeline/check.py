@@ -328,9 +328,8 @@ def _run(
     stages.open_checkpoint(run)
     recorded = stages.record(run)
     identified = stages.identify(run, recorded)
-    kappa = stages.knowledge(run, identified)
-    rho = stages.learnability_of(run, recorded)
-    realised = stages.realisable(run, recorded, kappa)
+    kappa, rho, fitted = stages.kappa_rho_fit(run, recorded, identified)
+    realised = stages.realisable(run, kappa, fitted)
     sanity = stages.sanity(run, recorded, identified, kappa, realised)
     for msg in sanity.warnings:
         warnings.warn(msg, LitmusWarning, stacklevel=3)

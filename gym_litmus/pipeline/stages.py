@@ -5,7 +5,8 @@ traced model functions, the task, the options, the phase seeds, the checkpoint s
 and whether C code runs. Each stage takes the run and the results it builds on and
 returns its own frozen result; :meth:`Run.timed` records its wall time under the name
 the report prints. ``check._run`` is then the sequence
-record -> identify -> kappa -> rho -> realisable -> sanity -> figures -> report.
+record -> identify -> kappa (beside rho and the fit) -> realisable (beside the plant check) -> sanity
+-> figures -> report.
 
 The stages do not warn: they return what they found (``ModelCheck.warnings``,
 ``Sanity.warnings``) and the caller warns, so that a warning points at the user's call.
@@ -16,7 +17,7 @@ from __future__ import annotations
 import contextlib
 import time
 from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from importlib import metadata
 from typing import Any
@@ -50,16 +51,19 @@ from gym_litmus.report.litmus_report import LitmusReport
 from gym_litmus.runtime.progress import stage_done, stage_started
 from gym_litmus.runtime.seeding import SEED_PHASES, phase_seed
 from gym_litmus.runtime.wording import counted
-from gym_litmus.runtime.workers import executor_workers, own_pool
+from gym_litmus.runtime.workers import executor_workers, own_pool, start_workers
 
 __all__ = [
     "MAX_LEARNABLE_SCENARIOS",
     "Identified",
     "Realised",
     "Recorded",
+    "Fitted",
     "Run",
     "figures",
+    "fit",
     "identify",
+    "kappa_rho_fit",
     "knowledge",
     "learnability_of",
     "open_checkpoint",
@@ -73,6 +77,9 @@ __all__ = [
 #: Cap on the stepwise closed-loop scenarios of kappa_learnable (as many as kappa ran, up to this).
 MAX_LEARNABLE_SCENARIOS = 40
 
+#: Chunks of kappa_learnable's scenarios per worker of the pool.
+LEARNABLE_CHUNKS_PER_WORKER = 2
+
 #: What the stage lines (:func:`~gym_litmus.runtime.progress.stage_done`) call each timed stage.
 STAGE_WORDS = {
     "check_model": "pre-flight",
@@ -80,6 +87,7 @@ STAGE_WORDS = {
     "identify": "identifying W",
     "kappa": "kappa loops",
     "rho": "learnability",
+    "fit": "residual fit",
     "realisable": "learnt correction (kappa_learnable, kappa_irreducible)",
     "plant": "plant check",
     "figures": "figure data",
@@ -188,10 +196,18 @@ class Run:
             if not failed:
                 stage_done(STAGE_WORDS.get(stage, stage), self.timings[stage], self.settings.execution.progress)
 
-    def kappa(self, model: ApproxModel, W: Any, seed: np.random.SeedSequence, **extra: Any) -> KnowledgeAdvantage:
-        """:func:`knowledge_advantage` with this run's kappa options, in a pool of its own if none is given."""
+    def kappa(
+        self,
+        model: ApproxModel,
+        W: Any,
+        seed: np.random.SeedSequence,
+        *,
+        pool: Executor | None = None,
+        **extra: Any,
+    ) -> KnowledgeAdvantage:
+        """:func:`knowledge_advantage` with this run's kappa options, on ``pool``, else in a pool of its own."""
         ko, eo = self.settings.kappa, self.settings.execution
-        with own_pool(eo.executor, eo.workers) as pool:
+        with contextlib.nullcontext(pool) if pool is not None else own_pool(eo.executor, eo.workers) as executor:
             return knowledge_advantage(
                 model,
                 W,
@@ -203,7 +219,7 @@ class Run:
                 max_batches=ko.max_batches,
                 solver=ko.solver,
                 loop=ko.loop,
-                executor=pool,
+                executor=executor,
                 progress=eo.progress,
                 cost_bound=self.cost_bound,
                 **extra,
@@ -340,14 +356,15 @@ def identify(run: Run, recorded: Recorded) -> Identified:
     return Identified(ident, draws)
 
 
-def knowledge(run: Run, identified: Identified) -> KnowledgeAdvantage:
-    """Part 1: kappa, nominal against oracle MPC on the model (:mod:`gym_litmus.measure.knowledge`)."""
+def knowledge(run: Run, identified: Identified, pool: Executor | None = None) -> KnowledgeAdvantage:
+    """Part 1: kappa, nominal against oracle MPC on the model (:mod:`gym_litmus.measure.knowledge`), on ``pool``."""
     store = run.store
     with run.timed("kappa"):
         return run.kappa(
             run.model,
             identified.draws,
             run.seeds["kappa"],
+            pool=pool,
             jit=run.jit,
             store=None if store is None else store.batches("kappa", identified.draws, run.settings.kappa.batch_size),
         )
@@ -383,81 +400,168 @@ class Realised:
     plant_episodes: tuple[PlantEpisode, ...] = ()
 
 
-def realisable(run: Run, recorded: Recorded, kappa: KnowledgeAdvantage) -> Realised:
-    """The learnt correction, kappa_learnable, kappa_irreducible and the plant check (beyond the paper)."""
-    ro, ko, io = run.settings.realisable, run.settings.kappa, run.settings.identification
+@dataclass(frozen=True)
+class Fitted:
+    """The learnt correction and what it leaves: the start of the realisable split."""
+
+    correction: ResidualFit
+    #: What the fit leaves of the process noise, per transition (kappa_learnable resamples it).
+    leftovers: np.ndarray
+    #: The sampler of kappa_irreducible's ``e``.
+    draws: Any
+
+
+def fit(run: Run, recorded: Recorded) -> Fitted | None:
+    """The residual fit, what it leaves of the process noise, and the sampler of kappa_irreducible's ``e``."""
+    ro, io = run.settings.realisable, run.settings.identification
     if not ro.realisable:
-        return Realised()
-    fns, data, store = run.fns, recorded.data, run.store
-    with run.timed("realisable"):
+        return None
+    fns, data = run.fns, recorded.data
+    with run.timed("fit"):
         correction = fit_residual_model(fns, data, seed=run.seeds["fit"])
         # measurement noise is kept out of the plant: only the process part of e is drawn
         share = process_share(correction)
         leftovers = (state_residuals(fns, data) - correction.predict(data.x, data.u)) * share
-        corrected = CorrectedModel(run.model, correction, run.task)
         ident_e = identify_disturbance_set(
-            ModelFunctions(corrected),
+            ModelFunctions(CorrectedModel(run.model, correction, run.task)),
             data,
             center=io.w_center,
             quantile=io.w_quantile,
         )
-        box_e = DisturbanceSet(tuple(np.asarray(ident_e.W.lower) * share), tuple(np.asarray(ident_e.W.upper) * share))
-        W_e = disturbance_sampler(box_e, ident_e.samples * share, data.episode, ro.irreducible_sampling)
-        E = fns.disturbance_matrix
-        same = correction.null and ro.irreducible_sampling == ko.w_sampling and not any(correction.measurement_noise)
-        if same and E is not None and E.shape[0] == E.shape[1] and np.array_equal(E, np.eye(len(E))):
-            irreducible = kappa  # nothing learnt, w = the state residual: the same problem as kappa's
-        else:
-            irreducible = run.kappa(
-                corrected,
-                W_e,
-                run.seeds["irreducible"],
-                jit=run.jit,
-                store=None if store is None else store.batches("irreducible", W_e, ko.batch_size),
-                name="kappa_irreducible",
-                # only its side of the threshold enters the verdict: stop once that is decided
-                threshold=run.settings.verdict.kappa_threshold,
-            )
-        eo = run.settings.execution
+        lower, upper = np.asarray(ident_e.W.lower) * share, np.asarray(ident_e.W.upper) * share
+        box_e = DisturbanceSet(tuple(lower), tuple(upper))
+        draws = disturbance_sampler(box_e, ident_e.samples * share, data.episode, ro.irreducible_sampling)
+    return Fitted(correction, leftovers, draws)
+
+
+def kappa_rho_fit(
+    run: Run, recorded: Recorded, identified: Identified
+) -> tuple[KnowledgeAdvantage, Learnability, Fitted | None]:
+    """kappa, rho and the residual fit; with a pool, kappa runs on it while this thread computes the other two.
+
+    kappa's batches are submitted from a helper thread, which only submits, waits and
+    judges convergence; rho and the fit need only the data. Each result is a function of
+    its own seed, so the report is the one they give run one after another.
+    """
+    eo = run.settings.execution
+    # the helper is entered first, so left last: an error here stops the pool before the helper is joined
+    with ThreadPoolExecutor(1, thread_name_prefix="gym-litmus-kappa") as helper:
         with own_pool(eo.executor, eo.workers) as pool:
-            learnable = learnable_gain(
-                run.model,
-                correction,
-                leftovers,
-                run.task,
-                n_scenarios=min(kappa.n_scenarios, MAX_LEARNABLE_SCENARIOS),
-                seed=run.seeds["learnable"],
-                solver=ko.solver,
-                executor=pool,
-                n_chunks=executor_workers(pool),
-                jit=run.jit,
-                cost_bound=run.cost_bound,
+            if pool is None:
+                return knowledge(run, identified), learnability_of(run, recorded), fit(run, recorded)
+            start_workers(pool)  # here, before the helper thread: forked beside it, a worker may hang
+            job = helper.submit(knowledge, run, identified, pool)
+            rho, fitted = learnability_of(run, recorded), fit(run, recorded)
+            return job.result(), rho, fitted
+
+
+def realisable(run: Run, kappa: KnowledgeAdvantage, fitted: Fitted | None) -> Realised:
+    """kappa_learnable, kappa_irreducible and the plant check of the learnt correction (beyond the paper).
+
+    With a pool of workers, kappa_irreducible's batches and kappa_learnable's chunks share
+    it (submitted from two helper threads, which only submit and wait), and the plant
+    check steps the env in this thread meanwhile: the three need only the fit, and each
+    result is a function of its own seeds, so the report is the one they give run one
+    after another, while the cores are not left idle as this thread steps the env. The
+    plant check's time is then part of this stage's.
+    """
+    if fitted is None:
+        return Realised()
+    ro, eo = run.settings.realisable, run.settings.execution
+    correction, leftovers, W_e = fitted.correction, fitted.leftovers, fitted.draws
+    kept: list[PlantEpisode] = []
+    plant = None
+    with run.timed("realisable"), contextlib.ExitStack() as stack:
+        # entered first, left last: an interrupt stops the pool, so the helpers do not wait on it
+        helpers = stack.enter_context(ThreadPoolExecutor(2, thread_name_prefix="gym-litmus-loops"))
+        pool = stack.enter_context(own_pool(eo.executor, eo.workers))
+        start_workers(pool)  # here, before the helper threads: forked beside them, a worker may hang
+        if pool is None:
+            irreducible = _irreducible(run, correction, W_e, kappa, pool)
+            learnable = _learnable(run, correction, leftovers, kappa, pool)
+        else:
+            jobs = (
+                helpers.submit(_irreducible, run, correction, W_e, kappa, pool, True),
+                helpers.submit(_learnable, run, correction, leftovers, kappa, pool),
             )
-    plant, kept = None, []
-    if ro.plant_check:
-        with run.timed("plant"):
-            envs, lockstep = None, run.settings.execution.lockstep
-            # lockstep=True (or an int of 2 or more) runs the episodes together, on copies of the
-            # env where the collection would (copies that step apart), else one after another
-            if lockstep is True or (lockstep is not False and int(lockstep) >= 2):
-                envs, _ = env_copies(run.wrapper, ro.n_plant_episodes, run.task)
-            plant = plant_gain(
-                run.wrapper.env,
-                run.wrapper.initial_state_setter,
-                run.model,
-                correction,
-                run.task,
-                n_episodes=ro.n_plant_episodes,
-                seed=run.seeds["plant"],
-                solver=ko.solver,
-                jit=run.jit,
-                true_model=run.true_model,
-                envs=envs,
-                threads=mpc_threads(),
-                cost_bound=run.cost_bound,
-                on_episode=kept.append,
-            )
+            if ro.plant_check:
+                plant = _plant(run, correction, kept)
+            irreducible, learnable = jobs[0].result(), jobs[1].result()
+    if ro.plant_check and plant is None:
+        plant = _plant(run, correction, kept)
     return Realised(correction, learnable, irreducible, plant, tuple(kept))
+
+
+def _irreducible(
+    run: Run, correction: ResidualFit, W_e: Any, kappa: KnowledgeAdvantage, pool: Executor | None, shared: bool = False
+) -> KnowledgeAdvantage:
+    """kappa_irreducible: the paper's kappa on what the fit leaves (kappa itself where that is the same problem)."""
+    ro, ko = run.settings.realisable, run.settings.kappa
+    E = run.fns.disturbance_matrix
+    same = correction.null and ro.irreducible_sampling == ko.w_sampling and not any(correction.measurement_noise)
+    if same and E is not None and E.shape[0] == E.shape[1] and np.array_equal(E, np.eye(len(E))):
+        return kappa  # nothing learnt, w = the state residual: the same problem as kappa's
+    store = run.store
+    return run.kappa(
+        CorrectedModel(run.model, correction, run.task),
+        W_e,
+        run.seeds["irreducible"],
+        pool=pool,
+        jit=run.jit,
+        store=None if store is None else store.batches("irreducible", W_e, ko.batch_size),
+        name="kappa_irreducible",
+        # only its side of the threshold enters the verdict: stop once that is decided
+        threshold=run.settings.verdict.kappa_threshold,
+        # on the pool it shares with kappa_learnable, a batch not needed would run on beside the plant check
+        speculate=not shared,
+    )
+
+
+def _learnable(
+    run: Run, correction: ResidualFit, leftovers: np.ndarray, kappa: KnowledgeAdvantage, pool: Executor | None
+) -> LearnableGain:
+    """kappa_learnable: the nominal MPC against the one that plans with the fit, on the corrected model."""
+    return learnable_gain(
+        run.model,
+        correction,
+        leftovers,
+        run.task,
+        n_scenarios=min(kappa.n_scenarios, MAX_LEARNABLE_SCENARIOS),
+        seed=run.seeds["learnable"],
+        solver=run.settings.kappa.solver,
+        executor=pool,
+        # more chunks than workers: episodes differ in cost, and equal halves left a worker idle
+        n_chunks=LEARNABLE_CHUNKS_PER_WORKER * executor_workers(pool),
+        jit=run.jit,
+        cost_bound=run.cost_bound,
+    )
+
+
+def _plant(run: Run, correction: ResidualFit, kept: list[PlantEpisode]) -> PlantGain:
+    """The plant check: the nominal MPC against the one that plans with the fit, on the real env."""
+    ro = run.settings.realisable
+    with run.timed("plant"):
+        envs, lockstep = None, run.settings.execution.lockstep
+        # lockstep=True (or an int of 2 or more) runs the episodes together, on copies of the
+        # env where the collection would (copies that step apart), else one after another
+        if lockstep is True or (lockstep is not False and int(lockstep) >= 2):
+            envs, _ = env_copies(run.wrapper, ro.n_plant_episodes, run.task)
+        return plant_gain(
+            run.wrapper.env,
+            run.wrapper.initial_state_setter,
+            run.model,
+            correction,
+            run.task,
+            n_episodes=ro.n_plant_episodes,
+            seed=run.seeds["plant"],
+            solver=run.settings.kappa.solver,
+            jit=run.jit,
+            true_model=run.true_model,
+            envs=envs,
+            threads=mpc_threads(),
+            cost_bound=run.cost_bound,
+            on_episode=kept.append,
+        )
 
 
 def sanity(

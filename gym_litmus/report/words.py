@@ -64,6 +64,7 @@ _TIMING_WORDS = {
     "identify": "identifying W",
     "kappa": "kappa loops",
     "rho": "learnability",
+    "fit": "residual fit",
     "realisable": "learnt correction",
     "plant": "plant check",
     "figures": "figure data",
@@ -452,7 +453,9 @@ def _data_lines(report: LitmusReport) -> list[str]:
     parts = [f"{_TIMING_WORDS.get(name, name)} {sec:.1f} s" for name, sec in t.items() if name != "total"]
     if "total" in t:
         parts.append(f"total {t['total']:.1f} s")
-    lines.append("Time: " + ", ".join(parts) + ".")
+    overlap = "total" in t and sum(sec for name, sec in t.items() if name != "total") > t["total"]
+    # with a pool, kappa runs beside rho and the fit, and the plant check within the learnt correction's stage
+    lines.append("Time: " + ", ".join(parts) + (" (stages that ran side by side overlap)" if overlap else "") + ".")
     lines.append(f"Seed: {report.seed} (the same seed gives the same report).")
     return lines
 

@@ -19,7 +19,7 @@ from concurrent.futures import Executor, ProcessPoolExecutor
 
 from gym_litmus.errors import Terminated
 
-__all__ = ["executor_workers", "own_pool", "sigterm_as_interrupt"]
+__all__ = ["executor_workers", "own_pool", "sigterm_as_interrupt", "start_workers"]
 
 
 def _die_with_parent(parent: int) -> None:
@@ -65,14 +65,31 @@ def _stop_pool(pool: ProcessPoolExecutor) -> None:
         process.join()
 
 
+def _nothing() -> None:
+    """A task that does nothing: submitted to make a pool start its workers."""
+
+
+def start_workers(executor: Executor | None) -> None:
+    """Make a process pool fork its workers now, from this thread, if it has not yet.
+
+    A pool that forks starts its workers at its first task, from the thread that submits
+    it. Forked while another thread holds a lock (:data:`~gym_litmus.model.approx.SYMBOLIC_LOCK`,
+    or one inside CasADi), a worker inherits the lock held and waits on it for ever: so
+    pools are started before the threads that submit to them.
+    """
+    if isinstance(executor, ProcessPoolExecutor):
+        executor.submit(_nothing).result()
+
+
 @contextlib.contextmanager
 def own_pool(executor: Executor | None, n_workers: int) -> Iterator[Executor | None]:
-    """The given executor, or a process pool of our own for one phase (stopped after it)."""
+    """The given executor, or a process pool of our own for one phase (stopped after it); its workers started."""
     if executor is not None or n_workers <= 1:
         yield executor
         return
     pool = ProcessPoolExecutor(n_workers, initializer=_die_with_parent, initargs=(os.getpid(),))
     try:
+        start_workers(pool)
         yield pool
     finally:
         _stop_pool(pool)
