@@ -17,7 +17,7 @@ from __future__ import annotations
 import contextlib
 import time
 from collections.abc import Iterator
-from concurrent.futures import Executor, ThreadPoolExecutor
+from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from importlib import metadata
 from typing import Any
@@ -51,7 +51,7 @@ from gym_litmus.report.litmus_report import LitmusReport
 from gym_litmus.runtime.progress import stage_done, stage_started
 from gym_litmus.runtime.seeding import SEED_PHASES, phase_seed
 from gym_litmus.runtime.wording import counted
-from gym_litmus.runtime.workers import executor_workers, own_pool, start_workers
+from gym_litmus.runtime.workers import executor_workers, own_pool, start_workers, stop_pool
 
 __all__ = [
     "MAX_LEARNABLE_SCENARIOS",
@@ -450,9 +450,18 @@ def kappa_rho_fit(
             if pool is None:
                 return knowledge(run, identified), learnability_of(run, recorded), fit(run, recorded)
             start_workers(pool)  # here, before the helper thread: forked beside it, a worker may hang
-            job = helper.submit(knowledge, run, identified, pool)
+            job = helper.submit(_knowledge_then_stop, run, identified, pool, eo.executor is None)
             rho, fitted = learnability_of(run, recorded), fit(run, recorded)
             return job.result(), rho, fitted
+
+
+def _knowledge_then_stop(run: Run, identified: Identified, pool: Executor, ours: bool) -> KnowledgeAdvantage:
+    """:func:`knowledge`, then stop the pool if it is ours: its speculative batch would take the cores from the fit."""
+    try:
+        return knowledge(run, identified, pool)
+    finally:
+        if ours and isinstance(pool, ProcessPoolExecutor):
+            stop_pool(pool)
 
 
 def realisable(run: Run, kappa: KnowledgeAdvantage, fitted: Fitted | None) -> Realised:

@@ -19,7 +19,7 @@ from concurrent.futures import Executor, ProcessPoolExecutor
 
 from gym_litmus.errors import Terminated
 
-__all__ = ["executor_workers", "own_pool", "sigterm_as_interrupt", "start_workers"]
+__all__ = ["executor_workers", "own_pool", "sigterm_as_interrupt", "start_workers", "stop_pool"]
 
 
 def _die_with_parent(parent: int) -> None:
@@ -48,11 +48,12 @@ def _die_with_parent(parent: int) -> None:
     threading.Thread(target=watch, name="gym-litmus-parent-watch", daemon=True).start()
 
 
-def _stop_pool(pool: ProcessPoolExecutor) -> None:
+def stop_pool(pool: ProcessPoolExecutor) -> None:
     """Close a pool we made, stopping the speculative batch still running after convergence.
 
     Left to finish, it would compete for the cores with the rest of the check (the RDC
     took 4 s instead of 0.2 s after the CSTR's stepwise loops) and with whatever runs next.
+    Stopping a pool twice is harmless.
     """
     if hasattr(pool, "terminate_workers"):  # Python >= 3.14
         pool.terminate_workers()
@@ -92,7 +93,7 @@ def own_pool(executor: Executor | None, n_workers: int) -> Iterator[Executor | N
         start_workers(pool)
         yield pool
     finally:
-        _stop_pool(pool)
+        stop_pool(pool)
 
 
 @contextlib.contextmanager
