@@ -149,11 +149,11 @@ STAGES = (
 class _StageClock:
     """Wall and CPU seconds per stage, and closed-loop episodes run as C, on the VM and stepwise.
 
-    The check runs some stages side by side (kappa beside rho and the fit; the plant check
-    beside kappa_irreducible and kappa_learnable, whose batches are submitted from helper
-    threads): each thread has its own current stage, CPU seconds are the thread's own
-    (``time.thread_time``; the workers' are not counted), and the walls of stages that ran
-    side by side overlap.
+    The check runs some stages side by side (kappa's batches on the pool while rho and the
+    fit run in this process; kappa_irreducible's and kappa_learnable's while the plant
+    check runs): the walls of stages that ran side by side overlap. CPU seconds are this
+    thread's (``time.thread_time``; the workers' are not counted), and each thread has its
+    own current stage.
     """
 
     def __init__(self) -> None:

@@ -164,7 +164,7 @@ def _untimed(report):
 
 
 def test_a_check_on_a_pool_is_the_check_in_one_process():
-    """kappa beside rho and the fit, the plant check beside kappa_irreducible and kappa_learnable: the same report."""
+    """kappa's batches beside rho and the fit, the plant check beside kappa_*'s batches: the same report."""
     one, pool = _check(1), _check(2)
     assert pool.correction is not None and not pool.correction.null and pool.plant is not None
     assert _untimed(one) == _untimed(pool)
@@ -174,7 +174,6 @@ def test_a_check_on_a_pool_is_the_check_in_one_process():
 
 def test_an_error_in_the_plant_check_stops_the_loops_beside_it(monkeypatch):
     import multiprocessing
-    import threading
 
     from gym_litmus.pipeline import stages
 
@@ -185,8 +184,6 @@ def test_an_error_in_the_plant_check_stops_the_loops_beside_it(monkeypatch):
     with pytest.raises(RuntimeError, match="the env broke"):
         _check(2)
     assert multiprocessing.active_children() == []  # the pool was stopped, its workers ended
-    helpers = ("gym-litmus-loops", "gym-litmus-kappa")
-    assert not [t for t in threading.enumerate() if t.name.startswith(helpers)]  # and the helpers joined
 
 
 def _takes_the_symbolic_lock() -> int:
@@ -197,7 +194,7 @@ def _takes_the_symbolic_lock() -> int:
 
 
 def test_a_pool_started_before_another_thread_takes_the_symbolic_lock_does_not_hang():
-    """A worker forked while another thread holds the lock inherits it held, and waits on it for ever."""
+    """A worker forked while another thread (a background compile) holds the lock inherits it held, and hangs."""
     import threading
 
     from gym_litmus.model.approx import SYMBOLIC_LOCK

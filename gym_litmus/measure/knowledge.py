@@ -23,7 +23,7 @@ from gym_litmus.control.jit import resolve_jit
 from gym_litmus.control.lost import NO_BOUND
 from gym_litmus.control.mpc import SolverName, SolverStats
 from gym_litmus.errors import InvalidArgumentError, InvalidModelError
-from gym_litmus.model.approx import SYMBOLIC_LOCK, ApproxModel, ControlTask, ModelFunctions
+from gym_litmus.model.approx import ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.model.disturbance import DisturbanceSet
 from gym_litmus.runtime.progress import progress_bar, progress_scope
 from gym_litmus.runtime.seeding import scenario_seed
@@ -32,7 +32,7 @@ from gym_litmus.runtime.workers import executor_workers
 if TYPE_CHECKING:
     from gym_litmus.data.checkpoint import BatchStore
 
-__all__ = ["KnowledgeAdvantage", "knowledge_advantage", "decision_z"]
+__all__ = ["KnowledgeAdvantage", "PendingKnowledge", "decision_z", "knowledge_advantage", "start_knowledge_advantage"]
 
 
 @dataclass(frozen=True)
@@ -206,11 +206,100 @@ def knowledge_advantage(
             ``False`` where the executor has other work to do meanwhile. The result is
             the same either way.
     """
+    return start_knowledge_advantage(
+        model,
+        W,
+        task,
+        seed=seed,
+        batch_size=batch_size,
+        tol=tol,
+        min_batches=min_batches,
+        max_batches=max_batches,
+        solver=solver,
+        loop=loop,
+        jit=jit,
+        executor=executor,
+        progress=progress,
+        store=store,
+        name=name,
+        threshold=threshold,
+        cost_bound=cost_bound,
+        speculate=speculate,
+    ).result()
+
+
+def start_knowledge_advantage(
+    model: ApproxModel,
+    W: DisturbanceSet,
+    task: ControlTask | None = None,
+    *,
+    seed: np.random.SeedSequence | int = 0,
+    batch_size: int = 10,
+    tol: float = 1e-3,
+    min_batches: int = 3,
+    max_batches: int = 50,
+    solver: SolverName = "compiled",
+    loop: Loop = "compiled",
+    jit: bool | None = None,
+    executor: Executor | None = None,
+    progress: bool | None = None,
+    store: BatchStore | None = None,
+    name: str = "kappa",
+    threshold: float | None = None,
+    cost_bound: float = NO_BOUND,
+    speculate: bool = True,
+) -> PendingKnowledge:
+    """:func:`knowledge_advantage`, started: with an executor its first batches run while the caller works on.
+
+    The arguments are :func:`knowledge_advantage`'s. With an executor, the first batch
+    (and, with ``speculate``, the second) is submitted and this process's C compile of
+    the closed loops started before this returns; :meth:`PendingKnowledge.result` runs
+    the rest of the batches and returns the estimate. Without one, nothing runs until
+    :meth:`~PendingKnowledge.result`. The estimate is the same either way.
+
+    Args:
+        model: The approximate model; closed loops run on it with the sampled ``w``.
+        W: Disturbance set to sample from.
+        task: Control task (``model.task`` by default).
+        seed: Root seed; scenario ``i`` uses its ``i``-th child.
+        batch_size: Scenarios per batch (paper: ``n_b = 10``).
+        tol: Convergence threshold on the change of kappa per batch (paper: 0.001).
+        min_batches: Batches always run, so a lucky first change cannot stop sampling.
+        max_batches: Cap on the number of batches.
+        solver: Stepwise MPC solver (``"compiled"``, ``"sqp"`` or ``"ipopt"``) for
+            ``loop="stepwise"`` and for re-running scenarios whose compiled loop was flagged.
+        loop: ``"compiled"`` (default: converged SQP, one CasADi call per batch),
+            ``"rti"`` (one SQP iteration per step, fastest, may bias J slightly) or
+            ``"stepwise"`` (the MPC called from Python every step).
+        jit: Compile the MPC's QP data to C (:mod:`gym_litmus.control.jit`): about 3x faster
+            loops, same kappa; ``None`` (default) does so if a C compiler is found.
+        executor: Any ``concurrent.futures.Executor`` (a process pool, Dask's
+            ``Client.get_executor(pure=False)``, ...); each batch is split into one chunk
+            per worker. ``None`` runs here.
+        progress: Progress bar (scenarios run, kappa and its interval); ``None`` shows it
+            only on a terminal.
+        store: Where finished batches are kept (:class:`~gym_litmus.data.checkpoint.BatchStore`):
+            a batch found there is not run again, a batch run is written there.
+        name: What the progress bar and the convergence warning call this estimate
+            (``check()`` runs a second one, ``"kappa_irreducible"``).
+        threshold: Stop early, after at least ``min_batches`` batches, once the estimate's
+            interval of :func:`decision_z` standard errors lies wholly below or above this
+            value (``decided`` in the result): a caller that only needs to know which side
+            of a threshold kappa is on gets the answer without converging. ``None`` (the
+            paper's test) samples until convergence.
+        cost_bound: A loop whose cost passes it is lost: stopped, costed at the bound and
+            counted (:mod:`gym_litmus.control.lost`); ``inf`` (default) lets a diverging
+            loop raise :class:`~gym_litmus.errors.NonFiniteDataError`.
+        speculate: With an executor, submit the next batch while this one is judged, so
+            that the workers never wait on the test (the default). A batch not needed is
+            dropped, but one already running finishes unless its pool is stopped: pass
+            ``False`` where the executor has other work to do meanwhile. The result is
+            the same either way.
+    """
     task = getattr(model, "task", None) if task is None else task
     if not isinstance(task, ControlTask):
         raise InvalidModelError(f"task must be a ControlTask (or model.task must be set), got {type(task).__name__}")
-    with SYMBOLIC_LOCK:  # this may run beside the plant check's thread (check()'s realisable stage)
-        fns = ModelFunctions(model)
+    fns = ModelFunctions(model)
     if W.nw != fns.nw:
         raise InvalidArgumentError(f"W has dimension {W.nw} but model.nw is {fns.nw}")
     for argument, v, lo in (
@@ -224,75 +313,149 @@ def knowledge_advantage(
         raise InvalidArgumentError(f"max_batches ({max_batches}) must be >= min_batches ({min_batches})")
     if not (np.isfinite(tol) and tol > 0):
         raise InvalidArgumentError(f"tol must be a positive number, got {tol!r}")
-    jit = resolve_jit(jit)
     root = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
-    n_chunks = executor_workers(executor)
-    results: list[ScenarioResult] = []
-    stats: list[SolverStats] = []
-    history: list[float] = []
-    converged = decided = False
-    z_decide = decision_z(max_batches)
-    # No total: kappa usually converges long before max_batches, so a bar out of
-    # max_batches would never fill; it counts scenarios and shows kappa with its interval.
-    bar = progress_bar(None, name, progress, unit="scenario")
+    return PendingKnowledge(
+        model,
+        task,
+        W,
+        root,
+        batch_size=int(batch_size),
+        tol=float(tol),
+        min_batches=int(min_batches),
+        max_batches=int(max_batches),
+        solver=solver,
+        loop=loop,
+        jit=resolve_jit(jit),
+        executor=executor,
+        progress=progress,
+        store=store,
+        name=name,
+        threshold=threshold,
+        cost_bound=cost_bound,
+        speculate=speculate,
+    )
 
-    def submit(b: int) -> PendingScenarios:
-        jobs = [(i, scenario_seed(root, i)) for i in range(b * batch_size, (b + 1) * batch_size)]
+
+class PendingKnowledge:
+    """A kappa estimate under way (:func:`start_knowledge_advantage`); :meth:`result` finishes it."""
+
+    def __init__(
+        self,
+        model: ApproxModel,
+        task: ControlTask,
+        W: DisturbanceSet,
+        root: np.random.SeedSequence,
+        *,
+        batch_size: int,
+        tol: float,
+        min_batches: int,
+        max_batches: int,
+        solver: SolverName,
+        loop: Loop,
+        jit: bool,
+        executor: Executor | None,
+        progress: bool | None,
+        store: BatchStore | None,
+        name: str,
+        threshold: float | None,
+        cost_bound: float,
+        speculate: bool,
+    ) -> None:
+        self.model, self.task, self.W, self.root = model, task, W, root
+        self.batch_size, self.tol, self.min_batches, self.max_batches = batch_size, tol, min_batches, max_batches
+        self.solver, self.loop, self.jit, self.executor = solver, loop, jit, executor
+        self.progress, self.store, self.name, self.threshold = progress, store, name, threshold
+        self.cost_bound, self.speculate = cost_bound, speculate
+        self.n_chunks = executor_workers(executor)
+        # With an executor the next batch is already running while this one is judged, so
+        # workers never wait on the convergence test; its results are used only if needed.
+        self._pending: dict[int, PendingScenarios] = {}
+        self._compiled = False
+        self._done: KnowledgeAdvantage | None = None
+        if executor is not None:
+            self._submit_ahead(0)
+            with progress_scope(progress):  # a one-time C compile in this process is announced
+                self._compile_here()
+
+    def _submit(self, b: int) -> PendingScenarios:
+        jobs = [(i, scenario_seed(self.root, i)) for i in range(b * self.batch_size, (b + 1) * self.batch_size)]
         return PendingScenarios(
-            model,
-            task,
-            W,
+            self.model,
+            self.task,
+            self.W,
             jobs,
-            solver=solver,
-            loop=loop,
-            jit=jit,
-            executor=executor,
-            n_chunks=n_chunks,
-            cost_bound=cost_bound,
+            solver=self.solver,
+            loop=self.loop,
+            jit=self.jit,
+            executor=self.executor,
+            n_chunks=self.n_chunks,
+            cost_bound=self.cost_bound,
         )
 
-    # With an executor the next batch is already running while this one is judged, so
-    # workers never wait on the convergence test; its results are used only if needed.
-    pending: dict[int, PendingScenarios] = {}
-    with progress_scope(progress):  # a one-time C compile in this process is announced beside the bar
-        for b in range(max_batches):
-            saved = store.load(b) if store is not None else None
-            if saved is not None:
-                batch, st = saved
-            else:
-                current = pending.pop(b, None) or submit(b)
-                ahead = b + 1
-                if (
-                    speculate
-                    and executor is not None
-                    and ahead < max_batches
-                    and not (store is not None and store.has(ahead))
-                ):
-                    pending[ahead] = submit(ahead)
-                if executor is not None and b == 0 and jit:
-                    compile_here(model, task, solver, loop, jit)  # while the workers run the first batch
-                batch, st = current.result()
-                if store is not None:
-                    store.save(b, batch, st)
-            results.extend(batch)
-            stats.append(st)
-            history.append(float(np.mean([r.delta for r in results])))
-            bar.set_postfix_str(_kappa_postfix(results), refresh=False)  # drawn by the update
-            bar.update(len(batch))
-            if b + 1 >= max(min_batches, 2) and abs(history[-1] - history[-2]) < tol:
-                converged = True
-                break
-            if threshold is not None and b + 1 >= max(min_batches, 2) and _decided(results, threshold, z_decide):
-                decided = True
-                break
-    for rest in pending.values():
-        rest.cancel()
-    bar.close()
-    if not (converged or decided):
-        warnings.warn(
-            f"{name} did not converge to tol={tol} within max_batches={max_batches} "
-            f"({len(results)} scenarios); the report says converged=False",
-            RuntimeWarning,
-            stacklevel=2,
+    def _submit_ahead(self, b: int) -> None:
+        """Batch ``b`` and, speculating, ``b + 1`` under way (those not stored, not submitted yet)."""
+        for batch in (b, b + 1) if self.speculate else (b,):
+            stored = self.store is not None and self.store.has(batch)
+            if batch < self.max_batches and batch not in self._pending and not stored:
+                self._pending[batch] = self._submit(batch)
+
+    def _compile_here(self) -> None:
+        if not self._compiled and self.jit:
+            compile_here(self.model, self.task, self.solver, self.loop, self.jit)  # while the workers run
+        self._compiled = True
+
+    def result(self) -> KnowledgeAdvantage:
+        """Run the batches until kappa converges, is decided or reaches ``max_batches``; the estimate."""
+        if self._done is None:
+            self._done = self._run()
+        return self._done
+
+    def _run(self) -> KnowledgeAdvantage:
+        store, executor = self.store, self.executor
+        results: list[ScenarioResult] = []
+        stats: list[SolverStats] = []
+        history: list[float] = []
+        converged = decided = False
+        z_decide = decision_z(self.max_batches)
+        # No total: kappa usually converges long before max_batches, so a bar out of
+        # max_batches would never fill; it counts scenarios and shows kappa with its interval.
+        bar = progress_bar(None, self.name, self.progress, unit="scenario")
+        with progress_scope(self.progress):  # a one-time C compile in this process is announced beside the bar
+            for b in range(self.max_batches):
+                saved = store.load(b) if store is not None else None
+                if saved is not None:
+                    batch, st = saved
+                else:
+                    if executor is not None:
+                        self._submit_ahead(b)
+                    current = self._pending.pop(b, None) or self._submit(b)
+                    if executor is not None and b == 0:
+                        self._compile_here()  # while the workers run the first batch
+                    batch, st = current.result()
+                    if store is not None:
+                        store.save(b, batch, st)
+                results.extend(batch)
+                stats.append(st)
+                history.append(float(np.mean([r.delta for r in results])))
+                bar.set_postfix_str(_kappa_postfix(results), refresh=False)  # drawn by the update
+                bar.update(len(batch))
+                enough = b + 1 >= max(self.min_batches, 2)
+                if enough and abs(history[-1] - history[-2]) < self.tol:
+                    converged = True
+                    break
+                if self.threshold is not None and enough and _decided(results, self.threshold, z_decide):
+                    decided = True
+                    break
+        for rest in self._pending.values():
+            rest.cancel()
+        bar.close()
+        if not (converged or decided):
+            warnings.warn(
+                f"{self.name} did not converge to tol={self.tol} within max_batches={self.max_batches} "
+                f"({len(results)} scenarios); the report says converged=False",
+                RuntimeWarning,
+                stacklevel=4,
+            )
+        return KnowledgeAdvantage.from_results(
+            results, history, converged, SolverStats.merge(stats), decided, self.cost_bound
         )
-    return KnowledgeAdvantage.from_results(results, history, converged, SolverStats.merge(stats), decided, cost_bound)

@@ -31,7 +31,7 @@ import pickle
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import Executor
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -50,7 +50,16 @@ from gym_litmus.model.approx import SYMBOLIC_LOCK, ApproxModel, ControlTask
 from gym_litmus.runtime.seeding import scenario_seed
 from gym_litmus.type_aliases import Array
 
-__all__ = ["LearnableGain", "PlantEpisode", "PlantGain", "learnable_gain", "plant_gain", "N_BOOTSTRAP"]
+__all__ = [
+    "N_BOOTSTRAP",
+    "LearnableGain",
+    "PendingLearnableGain",
+    "PlantEpisode",
+    "PlantGain",
+    "learnable_gain",
+    "plant_gain",
+    "start_learnable_gain",
+]
 
 #: Resamples of the paired bootstrap.
 N_BOOTSTRAP = 2000
@@ -166,7 +175,7 @@ def _compiled_loops(
     Reused while the fit stays the same (compared pickled): building the two cost 0.1 s,
     paid per chunk of scenarios before.
     """
-    with SYMBOLIC_LOCK:  # this may run in a thread pool, or beside the plant check
+    with SYMBOLIC_LOCK:  # this may run in a thread pool
         try:
             key: bytes | None = pickle.dumps((model, corrected.fit, task, jit))
         except (pickle.PicklingError, AttributeError, TypeError):
@@ -286,37 +295,109 @@ def learnable_gain(
         cost_bound: A loop whose cost passes it is lost: stopped, costed at the bound and
             counted (:mod:`gym_litmus.control.lost`); ``inf`` (default) raises instead.
     """
+    return start_learnable_gain(
+        model,
+        fit,
+        leftovers,
+        task,
+        n_scenarios=n_scenarios,
+        seed=seed,
+        solver=solver,
+        executor=executor,
+        n_chunks=n_chunks,
+        jit=jit,
+        cost_bound=cost_bound,
+    ).result()
+
+
+def start_learnable_gain(
+    model: ApproxModel,
+    fit: ResidualFit,
+    leftovers: Array,
+    task: ControlTask,
+    *,
+    n_scenarios: int,
+    seed: np.random.SeedSequence,
+    solver: SolverName = "compiled",
+    executor: Executor | None = None,
+    n_chunks: int = 1,
+    jit: bool = False,
+    cost_bound: float = NO_BOUND,
+) -> PendingLearnableGain:
+    """:func:`learnable_gain`, started: with an executor its chunks run while the caller works on.
+
+    The arguments are :func:`learnable_gain`'s; :meth:`PendingLearnableGain.result` waits
+    for the chunks (or, without an executor, runs them) and returns the gain.
+    """
     if not (isinstance(n_scenarios, (int, np.integer)) and n_scenarios >= 1):
         raise InvalidArgumentError(f"n_scenarios must be an int >= 1, got {n_scenarios!r}")
-    if fit.null:  # both MPCs plan with f: every scenario's gain is exactly 0
-        return LearnableGain(0.0, 0.0, 0.0, 0, None, None, SolverStats())
-    chunks = [c.tolist() for c in np.array_split(np.arange(int(n_scenarios)), max(1, n_chunks)) if len(c)]
-    args = (model, fit, leftovers, task)
-    if executor is None:
-        parts = [_learnable_chunk(*args, c, seed, solver, jit, cost_bound) for c in chunks]
-    else:
-        futures = [executor.submit(_learnable_chunk, *args, c, seed, solver, jit, cost_bound) for c in chunks]
-        if jit and solver == "compiled":
-            # A worker's compile ends with its pool: this process, which outlives it, compiles
-            # the two loops (at once loaded where the cache has them), for the next check.
-            _compiled_loops(model, CorrectedModel(model, fit, task), task, jit)
-        parts = [f.result() for f in futures]
-    rows = sorted(r for part, _ in parts for r in part)
-    j_nom, j_learnt = np.array([r[1] for r in rows]), np.array([r[2] for r in rows])
-    d = np.where(j_nom == 0, 0.0, 1.0 - j_learnt / np.where(j_nom == 0, 1.0, j_nom))
-    lo, hi = _normal_ci(d)
-    return LearnableGain(
-        float(d.mean()),
-        lo,
-        hi,
-        int(n_scenarios),
-        float(j_nom.mean()),
-        float(j_learnt.mean()),
-        SolverStats.merge([st for _, st in parts]),
-        cost_bound=float(cost_bound) if np.isfinite(cost_bound) else None,
-        n_lost_nominal=int(np.sum(j_nom >= cost_bound)),
-        n_lost_learnt=int(np.sum(j_learnt >= cost_bound)),
+    return PendingLearnableGain(
+        model, fit, leftovers, task, int(n_scenarios), seed, solver, executor, n_chunks, jit, cost_bound
     )
+
+
+class PendingLearnableGain:
+    """kappa_learnable under way (:func:`start_learnable_gain`); :meth:`result` finishes it."""
+
+    def __init__(
+        self,
+        model: ApproxModel,
+        fit: ResidualFit,
+        leftovers: Array,
+        task: ControlTask,
+        n_scenarios: int,
+        seed: np.random.SeedSequence,
+        solver: SolverName,
+        executor: Executor | None,
+        n_chunks: int,
+        jit: bool,
+        cost_bound: float,
+    ) -> None:
+        self.n_scenarios, self.cost_bound, self.fit = n_scenarios, cost_bound, fit
+        self._args = (model, fit, leftovers, task)
+        self._solver, self._seed, self._jit = solver, seed, jit
+        self._chunks = [c.tolist() for c in np.array_split(np.arange(n_scenarios), max(1, n_chunks)) if len(c)]
+        self._futures: list[Future[tuple[list[tuple[int, float, float]], SolverStats]]] = []
+        self._done: LearnableGain | None = None
+        if fit.null:  # both MPCs plan with f: every scenario's gain is exactly 0
+            self._done = LearnableGain(0.0, 0.0, 0.0, 0, None, None, SolverStats())
+        elif executor is not None:
+            extra = (seed, solver, jit, cost_bound)
+            self._futures = [executor.submit(_learnable_chunk, *self._args, c, *extra) for c in self._chunks]
+            if jit and solver == "compiled":
+                # A worker's compile ends with its pool: this process, which outlives it, compiles
+                # the two loops (at once loaded where the cache has them), for the next check.
+                _compiled_loops(model, CorrectedModel(model, fit, task), task, jit)
+
+    def result(self) -> LearnableGain:
+        """The gain, once every chunk is in."""
+        if self._done is None:
+            if self._futures:
+                parts = [f.result() for f in self._futures]
+            else:
+                extra = (self._seed, self._solver, self._jit, self.cost_bound)
+                parts = [_learnable_chunk(*self._args, c, *extra) for c in self._chunks]
+            self._done = self._gain(parts)
+        return self._done
+
+    def _gain(self, parts: list[tuple[list[tuple[int, float, float]], SolverStats]]) -> LearnableGain:
+        cost_bound = self.cost_bound
+        rows = sorted(r for part, _ in parts for r in part)
+        j_nom, j_learnt = np.array([r[1] for r in rows]), np.array([r[2] for r in rows])
+        d = np.where(j_nom == 0, 0.0, 1.0 - j_learnt / np.where(j_nom == 0, 1.0, j_nom))
+        lo, hi = _normal_ci(d)
+        return LearnableGain(
+            float(d.mean()),
+            lo,
+            hi,
+            self.n_scenarios,
+            float(j_nom.mean()),
+            float(j_learnt.mean()),
+            SolverStats.merge([st for _, st in parts]),
+            cost_bound=float(cost_bound) if np.isfinite(cost_bound) else None,
+            n_lost_nominal=int(np.sum(j_nom >= cost_bound)),
+            n_lost_learnt=int(np.sum(j_learnt >= cost_bound)),
+        )
 
 
 @dataclass(frozen=True)
@@ -408,11 +489,7 @@ def _episodes_lockstep(
     out = []
     for j in range(n):
         Xj, Uj = np.array(X[j]).reshape(-1, x0s.shape[1]), np.array(U[j]).reshape(-1, len(lb))
-        J = 0.0
-        if len(Xj):
-            with SYMBOLIC_LOCK:  # map makes a Function
-                mapped = cost.map(len(Xj))
-            J = float(np.sum(np.asarray(mapped(Xj.T, Uj.T))))
+        J = float(np.sum(np.asarray(cost.map(len(Xj))(Xj.T, Uj.T)))) if len(Xj) else 0.0
         capped = running_cost.capped(J, j)  # decides lost for the steps since its last look
         out.append((capped, len(X[j]), terminated[j], ok[j], bool(running_cost.lost[j]), Xj, Uj))
     return out
@@ -478,13 +555,12 @@ def plant_gain(
         task.array("x0_lb"), task.array("x0_ub"), size=(int(n_episodes), len(task.x0_lb))
     )
     env_seeds = [int(s) for s in ss_env.generate_state(int(n_episodes))]
-    with SYMBOLIC_LOCK:  # check() runs its model loops beside this, submitted from other threads
-        nominal = MPC(model, task, solver=solver, jit=jit)
-        twin = None if fit.null else CorrectedModel(model, fit, task).parametric()
-        learnt = nominal if twin is None else MPC(twin, task, solver=solver, jit=jit)
-        true = [] if true_model is None else [MPC(true_model, task, solver=solver, jit=jit)]
-        controllers = [nominal, learnt, *true]
-        cost = task.stage_cost_function(int(model.nx), int(model.nu))
+    nominal = MPC(model, task, solver=solver, jit=jit)
+    twin = None if fit.null else CorrectedModel(model, fit, task).parametric()
+    learnt = nominal if twin is None else MPC(twin, task, solver=solver, jit=jit)
+    true = [] if true_model is None else [MPC(true_model, task, solver=solver, jit=jit)]
+    controllers = [nominal, learnt, *true]
+    cost = task.stage_cost_function(int(model.nx), int(model.nu))
     J = np.empty((int(n_episodes), len(controllers)))
     steps, n_term, from_x0 = 0, 0, 0
     lost = np.zeros(J.shape, dtype=bool)

@@ -17,7 +17,7 @@ from __future__ import annotations
 import contextlib
 import time
 from collections.abc import Iterator
-from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from importlib import metadata
 from typing import Any
@@ -35,10 +35,17 @@ from gym_litmus.data.wrapper import LitmusWrapper
 from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, NoDataError
 from gym_litmus.fit.correction import CorrectedModel, ResidualFit, fit_residual_model, process_share
 from gym_litmus.measure.identify import Identification, identify_disturbance_set
-from gym_litmus.measure.knowledge import KnowledgeAdvantage, knowledge_advantage
+from gym_litmus.measure.knowledge import KnowledgeAdvantage, PendingKnowledge, start_knowledge_advantage
 from gym_litmus.measure.learnability import Learnability, learnability
 from gym_litmus.measure.preflight import ModelCheck, check_model
-from gym_litmus.measure.realisable import LearnableGain, PlantEpisode, PlantGain, learnable_gain, plant_gain
+from gym_litmus.measure.realisable import (
+    LearnableGain,
+    PendingLearnableGain,
+    PlantEpisode,
+    PlantGain,
+    plant_gain,
+    start_learnable_gain,
+)
 from gym_litmus.measure.sanity import Sanity, assess_sanity
 from gym_litmus.model.approx import ApproxModel, ControlTask, ModelFunctions, validate_model
 from gym_litmus.model.disturbance import DisturbanceSet
@@ -51,7 +58,7 @@ from gym_litmus.report.litmus_report import LitmusReport
 from gym_litmus.runtime.progress import stage_done, stage_started
 from gym_litmus.runtime.seeding import SEED_PHASES, phase_seed
 from gym_litmus.runtime.wording import counted
-from gym_litmus.runtime.workers import executor_workers, own_pool, start_workers, stop_pool
+from gym_litmus.runtime.workers import executor_workers, own_pool
 
 __all__ = [
     "MAX_LEARNABLE_SCENARIOS",
@@ -64,7 +71,7 @@ __all__ = [
     "fit",
     "identify",
     "kappa_rho_fit",
-    "knowledge",
+    "start_knowledge",
     "learnability_of",
     "open_checkpoint",
     "preflight",
@@ -196,34 +203,32 @@ class Run:
             if not failed:
                 stage_done(STAGE_WORDS.get(stage, stage), self.timings[stage], self.settings.execution.progress)
 
-    def kappa(
+    def start_kappa(
         self,
         model: ApproxModel,
         W: Any,
         seed: np.random.SeedSequence,
-        *,
-        pool: Executor | None = None,
+        pool: Executor | None,
         **extra: Any,
-    ) -> KnowledgeAdvantage:
-        """:func:`knowledge_advantage` with this run's kappa options, on ``pool``, else in a pool of its own."""
+    ) -> PendingKnowledge:
+        """:func:`start_knowledge_advantage` with this run's kappa options, on ``pool``."""
         ko, eo = self.settings.kappa, self.settings.execution
-        with contextlib.nullcontext(pool) if pool is not None else own_pool(eo.executor, eo.workers) as executor:
-            return knowledge_advantage(
-                model,
-                W,
-                self.task,
-                seed=seed,
-                batch_size=ko.batch_size,
-                tol=ko.tol,
-                min_batches=ko.min_batches,
-                max_batches=ko.max_batches,
-                solver=ko.solver,
-                loop=ko.loop,
-                executor=executor,
-                progress=eo.progress,
-                cost_bound=self.cost_bound,
-                **extra,
-            )
+        return start_knowledge_advantage(
+            model,
+            W,
+            self.task,
+            seed=seed,
+            batch_size=ko.batch_size,
+            tol=ko.tol,
+            min_batches=ko.min_batches,
+            max_batches=ko.max_batches,
+            solver=ko.solver,
+            loop=ko.loop,
+            executor=pool,
+            progress=eo.progress,
+            cost_bound=self.cost_bound,
+            **extra,
+        )
 
 
 def _check_data_budget(wrapper: LitmusWrapper, task: ControlTask, settings: Settings) -> None:
@@ -356,18 +361,17 @@ def identify(run: Run, recorded: Recorded) -> Identified:
     return Identified(ident, draws)
 
 
-def knowledge(run: Run, identified: Identified, pool: Executor | None = None) -> KnowledgeAdvantage:
-    """Part 1: kappa, nominal against oracle MPC on the model (:mod:`gym_litmus.measure.knowledge`), on ``pool``."""
+def start_knowledge(run: Run, identified: Identified, pool: Executor | None) -> PendingKnowledge:
+    """Part 1, started on ``pool``: kappa, nominal against oracle MPC (:mod:`gym_litmus.measure.knowledge`)."""
     store = run.store
-    with run.timed("kappa"):
-        return run.kappa(
-            run.model,
-            identified.draws,
-            run.seeds["kappa"],
-            pool=pool,
-            jit=run.jit,
-            store=None if store is None else store.batches("kappa", identified.draws, run.settings.kappa.batch_size),
-        )
+    return run.start_kappa(
+        run.model,
+        identified.draws,
+        run.seeds["kappa"],
+        pool,
+        jit=run.jit,
+        store=None if store is None else store.batches("kappa", identified.draws, run.settings.kappa.batch_size),
+    )
 
 
 def learnability_of(run: Run, recorded: Recorded) -> Learnability:
@@ -437,103 +441,79 @@ def fit(run: Run, recorded: Recorded) -> Fitted | None:
 def kappa_rho_fit(
     run: Run, recorded: Recorded, identified: Identified
 ) -> tuple[KnowledgeAdvantage, Learnability, Fitted | None]:
-    """kappa, rho and the residual fit; with a pool, kappa runs on it while this thread computes the other two.
+    """kappa, rho and the residual fit; with a pool, kappa's first batches run on it while rho and the fit run here.
 
-    kappa's batches are submitted from a helper thread, which only submits, waits and
-    judges convergence; rho and the fit need only the data. Each result is a function of
-    its own seed, so the report is the one they give run one after another.
+    Each result is a function of its own seed, so the report is the one they give run one
+    after another; the kappa stage's time then includes theirs.
     """
     eo = run.settings.execution
-    # the helper is entered first, so left last: an error here stops the pool before the helper is joined
-    with ThreadPoolExecutor(1, thread_name_prefix="gym-litmus-kappa") as helper:
-        with own_pool(eo.executor, eo.workers) as pool:
-            if pool is None:
-                return knowledge(run, identified), learnability_of(run, recorded), fit(run, recorded)
-            start_workers(pool)  # here, before the helper thread: forked beside it, a worker may hang
-            job = helper.submit(_knowledge_then_stop, run, identified, pool, eo.executor is None)
-            rho, fitted = learnability_of(run, recorded), fit(run, recorded)
-            return job.result(), rho, fitted
-
-
-def _knowledge_then_stop(run: Run, identified: Identified, pool: Executor, ours: bool) -> KnowledgeAdvantage:
-    """:func:`knowledge`, then stop the pool if it is ours: its speculative batch would take the cores from the fit."""
-    try:
-        return knowledge(run, identified, pool)
-    finally:
-        if ours and isinstance(pool, ProcessPoolExecutor):
-            stop_pool(pool)
+    with own_pool(eo.executor, eo.workers) as pool, run.timed("kappa"):
+        pending = start_knowledge(run, identified, pool)
+        # with a pool, kappa's first batches run on it while rho and the fit run here
+        beside = (learnability_of(run, recorded), fit(run, recorded)) if pool is not None else None
+        kappa = pending.result()
+    rho, fitted = beside if beside is not None else (learnability_of(run, recorded), fit(run, recorded))
+    return kappa, rho, fitted
 
 
 def realisable(run: Run, kappa: KnowledgeAdvantage, fitted: Fitted | None) -> Realised:
     """kappa_learnable, kappa_irreducible and the plant check of the learnt correction (beyond the paper).
 
-    With a pool of workers, kappa_irreducible's batches and kappa_learnable's chunks share
-    it (submitted from two helper threads, which only submit and wait), and the plant
-    check steps the env in this thread meanwhile: the three need only the fit, and each
-    result is a function of its own seeds, so the report is the one they give run one
-    after another, while the cores are not left idle as this thread steps the env. The
-    plant check's time is then part of this stage's.
+    With a pool of workers, kappa_irreducible's first batches and kappa_learnable's chunks
+    are submitted to it first, and the plant check steps the env here while they run: the
+    three need only the fit, and each result is a function of its own seeds, so the
+    report is the one they give run one after another, and the cores are not idle while
+    this process steps the env. The plant check's time is then part of this stage's.
     """
     if fitted is None:
         return Realised()
     ro, eo = run.settings.realisable, run.settings.execution
-    correction, leftovers, W_e = fitted.correction, fitted.leftovers, fitted.draws
+    correction = fitted.correction
     kept: list[PlantEpisode] = []
     plant = None
-    with run.timed("realisable"), contextlib.ExitStack() as stack:
-        # entered first, left last: an interrupt stops the pool, so the helpers do not wait on it
-        helpers = stack.enter_context(ThreadPoolExecutor(2, thread_name_prefix="gym-litmus-loops"))
-        pool = stack.enter_context(own_pool(eo.executor, eo.workers))
-        start_workers(pool)  # here, before the helper threads: forked beside them, a worker may hang
-        if pool is None:
-            irreducible = _irreducible(run, correction, W_e, kappa, pool)
-            learnable = _learnable(run, correction, leftovers, kappa, pool)
-        else:
-            jobs = (
-                helpers.submit(_irreducible, run, correction, W_e, kappa, pool, True),
-                helpers.submit(_learnable, run, correction, leftovers, kappa, pool),
-            )
-            if ro.plant_check:
-                plant = _plant(run, correction, kept)
-            irreducible, learnable = jobs[0].result(), jobs[1].result()
+    with own_pool(eo.executor, eo.workers) as pool, run.timed("realisable"):
+        irreducible = _start_irreducible(run, fitted, kappa, pool)
+        learnable = _start_learnable(run, fitted, kappa, pool)
+        if pool is not None and ro.plant_check:
+            plant = _plant(run, correction, kept)
+        irreducible_gain = irreducible if isinstance(irreducible, KnowledgeAdvantage) else irreducible.result()
+        learnable_gain = learnable.result()
     if ro.plant_check and plant is None:
         plant = _plant(run, correction, kept)
-    return Realised(correction, learnable, irreducible, plant, tuple(kept))
+    return Realised(correction, learnable_gain, irreducible_gain, plant, tuple(kept))
 
 
-def _irreducible(
-    run: Run, correction: ResidualFit, W_e: Any, kappa: KnowledgeAdvantage, pool: Executor | None, shared: bool = False
-) -> KnowledgeAdvantage:
-    """kappa_irreducible: the paper's kappa on what the fit leaves (kappa itself where that is the same problem)."""
+def _start_irreducible(
+    run: Run, fitted: Fitted, kappa: KnowledgeAdvantage, pool: Executor | None
+) -> KnowledgeAdvantage | PendingKnowledge:
+    """kappa_irreducible, started: the paper's kappa on what the fit leaves (kappa itself for the same problem)."""
     ro, ko = run.settings.realisable, run.settings.kappa
-    E = run.fns.disturbance_matrix
+    correction, E = fitted.correction, run.fns.disturbance_matrix
     same = correction.null and ro.irreducible_sampling == ko.w_sampling and not any(correction.measurement_noise)
     if same and E is not None and E.shape[0] == E.shape[1] and np.array_equal(E, np.eye(len(E))):
         return kappa  # nothing learnt, w = the state residual: the same problem as kappa's
     store = run.store
-    return run.kappa(
+    return run.start_kappa(
         CorrectedModel(run.model, correction, run.task),
-        W_e,
+        fitted.draws,
         run.seeds["irreducible"],
-        pool=pool,
+        pool,
         jit=run.jit,
-        store=None if store is None else store.batches("irreducible", W_e, ko.batch_size),
+        store=None if store is None else store.batches("irreducible", fitted.draws, ko.batch_size),
         name="kappa_irreducible",
         # only its side of the threshold enters the verdict: stop once that is decided
         threshold=run.settings.verdict.kappa_threshold,
-        # on the pool it shares with kappa_learnable, a batch not needed would run on beside the plant check
-        speculate=not shared,
     )
 
 
-def _learnable(
-    run: Run, correction: ResidualFit, leftovers: np.ndarray, kappa: KnowledgeAdvantage, pool: Executor | None
-) -> LearnableGain:
-    """kappa_learnable: the nominal MPC against the one that plans with the fit, on the corrected model."""
-    return learnable_gain(
+def _start_learnable(
+    run: Run, fitted: Fitted, kappa: KnowledgeAdvantage, pool: Executor | None
+) -> PendingLearnableGain:
+    """kappa_learnable, started: the nominal MPC against the one that plans with the fit, on the corrected model."""
+    return start_learnable_gain(
         run.model,
-        correction,
-        leftovers,
+        fitted.correction,
+        fitted.leftovers,
         run.task,
         n_scenarios=min(kappa.n_scenarios, MAX_LEARNABLE_SCENARIOS),
         seed=run.seeds["learnable"],

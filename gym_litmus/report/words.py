@@ -454,7 +454,7 @@ def _data_lines(report: LitmusReport) -> list[str]:
     if "total" in t:
         parts.append(f"total {t['total']:.1f} s")
     overlap = "total" in t and sum(sec for name, sec in t.items() if name != "total") > t["total"]
-    # with a pool, kappa runs beside rho and the fit, and the plant check within the learnt correction's stage
+    # with a pool, kappa includes rho and the fit, and the learnt correction its plant check
     lines.append("Time: " + ", ".join(parts) + (" (stages that ran side by side overlap)" if overlap else "") + ".")
     lines.append(f"Seed: {report.seed} (the same seed gives the same report).")
     return lines
