@@ -193,27 +193,28 @@ def _takes_the_symbolic_lock() -> int:
         return os.getpid()
 
 
-def test_a_pool_started_before_another_thread_takes_the_symbolic_lock_does_not_hang():
-    """A worker forked while another thread (a background compile) holds the lock inherits it held, and hangs."""
+def test_a_pool_forked_while_another_thread_holds_the_symbolic_lock_does_not_hang():
+    """A worker forked while another thread (a background compile) holds the lock would inherit it held, and hang.
+
+    The fork waits for the lock instead (``os.register_at_fork``), so the worker's is free.
+    """
     import threading
 
     from gym_litmus.model.approx import SYMBOLIC_LOCK
     from gym_litmus.runtime.workers import own_pool
 
-    held, release = threading.Event(), threading.Event()
+    held = threading.Event()
 
     def hold():
         with SYMBOLIC_LOCK:
             held.set()
-            release.wait(120)
+            threading.Event().wait(1.0)  # the fork below starts while the lock is held
 
-    with own_pool(None, 2) as pool:
-        holder = threading.Thread(target=hold)
-        holder.start()
-        held.wait()
-        try:
-            # own_pool forked its workers before the lock was taken: theirs is free
+    holder = threading.Thread(target=hold)
+    holder.start()
+    held.wait()
+    try:
+        with own_pool(None, 2) as pool:  # forks at its first task, while the lock may still be held
             assert pool.submit(_takes_the_symbolic_lock).result(timeout=60) != os.getpid()
-        finally:
-            release.set()
-            holder.join()
+    finally:
+        holder.join()

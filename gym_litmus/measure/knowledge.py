@@ -163,7 +163,6 @@ def knowledge_advantage(
     name: str = "kappa",
     threshold: float | None = None,
     cost_bound: float = NO_BOUND,
-    speculate: bool = True,
 ) -> KnowledgeAdvantage:
     """Estimate the knowledge advantage of an oracle MPC over the nominal MPC.
 
@@ -200,11 +199,6 @@ def knowledge_advantage(
         cost_bound: A loop whose cost passes it is lost: stopped, costed at the bound and
             counted (:mod:`gym_litmus.control.lost`); ``inf`` (default) lets a diverging
             loop raise :class:`~gym_litmus.errors.NonFiniteDataError`.
-        speculate: With an executor, submit the next batch while this one is judged, so
-            that the workers never wait on the test (the default). A batch not needed is
-            dropped, but one already running finishes unless its pool is stopped: pass
-            ``False`` where the executor has other work to do meanwhile. The result is
-            the same either way.
     """
     return start_knowledge_advantage(
         model,
@@ -224,7 +218,6 @@ def knowledge_advantage(
         name=name,
         threshold=threshold,
         cost_bound=cost_bound,
-        speculate=speculate,
     ).result()
 
 
@@ -247,54 +240,14 @@ def start_knowledge_advantage(
     name: str = "kappa",
     threshold: float | None = None,
     cost_bound: float = NO_BOUND,
-    speculate: bool = True,
 ) -> PendingKnowledge:
     """:func:`knowledge_advantage`, started: with an executor its first batches run while the caller works on.
 
-    The arguments are :func:`knowledge_advantage`'s. With an executor, the first batch
-    (and, with ``speculate``, the second) is submitted and this process's C compile of
-    the closed loops started before this returns; :meth:`PendingKnowledge.result` runs
-    the rest of the batches and returns the estimate. Without one, nothing runs until
-    :meth:`~PendingKnowledge.result`. The estimate is the same either way.
-
-    Args:
-        model: The approximate model; closed loops run on it with the sampled ``w``.
-        W: Disturbance set to sample from.
-        task: Control task (``model.task`` by default).
-        seed: Root seed; scenario ``i`` uses its ``i``-th child.
-        batch_size: Scenarios per batch (paper: ``n_b = 10``).
-        tol: Convergence threshold on the change of kappa per batch (paper: 0.001).
-        min_batches: Batches always run, so a lucky first change cannot stop sampling.
-        max_batches: Cap on the number of batches.
-        solver: Stepwise MPC solver (``"compiled"``, ``"sqp"`` or ``"ipopt"``) for
-            ``loop="stepwise"`` and for re-running scenarios whose compiled loop was flagged.
-        loop: ``"compiled"`` (default: converged SQP, one CasADi call per batch),
-            ``"rti"`` (one SQP iteration per step, fastest, may bias J slightly) or
-            ``"stepwise"`` (the MPC called from Python every step).
-        jit: Compile the MPC's QP data to C (:mod:`gym_litmus.control.jit`): about 3x faster
-            loops, same kappa; ``None`` (default) does so if a C compiler is found.
-        executor: Any ``concurrent.futures.Executor`` (a process pool, Dask's
-            ``Client.get_executor(pure=False)``, ...); each batch is split into one chunk
-            per worker. ``None`` runs here.
-        progress: Progress bar (scenarios run, kappa and its interval); ``None`` shows it
-            only on a terminal.
-        store: Where finished batches are kept (:class:`~gym_litmus.data.checkpoint.BatchStore`):
-            a batch found there is not run again, a batch run is written there.
-        name: What the progress bar and the convergence warning call this estimate
-            (``check()`` runs a second one, ``"kappa_irreducible"``).
-        threshold: Stop early, after at least ``min_batches`` batches, once the estimate's
-            interval of :func:`decision_z` standard errors lies wholly below or above this
-            value (``decided`` in the result): a caller that only needs to know which side
-            of a threshold kappa is on gets the answer without converging. ``None`` (the
-            paper's test) samples until convergence.
-        cost_bound: A loop whose cost passes it is lost: stopped, costed at the bound and
-            counted (:mod:`gym_litmus.control.lost`); ``inf`` (default) lets a diverging
-            loop raise :class:`~gym_litmus.errors.NonFiniteDataError`.
-        speculate: With an executor, submit the next batch while this one is judged, so
-            that the workers never wait on the test (the default). A batch not needed is
-            dropped, but one already running finishes unless its pool is stopped: pass
-            ``False`` where the executor has other work to do meanwhile. The result is
-            the same either way.
+    The arguments are :func:`knowledge_advantage`'s. With an executor, the first two
+    batches are submitted and this process's C compile of the closed loops started
+    before this returns; :meth:`PendingKnowledge.result` runs the rest of the batches and
+    returns the estimate. Without one, nothing runs until then. The estimate is the same
+    either way.
     """
     task = getattr(model, "task", None) if task is None else task
     if not isinstance(task, ControlTask):
@@ -332,7 +285,6 @@ def start_knowledge_advantage(
         name=name,
         threshold=threshold,
         cost_bound=cost_bound,
-        speculate=speculate,
     )
 
 
@@ -359,13 +311,12 @@ class PendingKnowledge:
         name: str,
         threshold: float | None,
         cost_bound: float,
-        speculate: bool,
     ) -> None:
         self.model, self.task, self.W, self.root = model, task, W, root
         self.batch_size, self.tol, self.min_batches, self.max_batches = batch_size, tol, min_batches, max_batches
         self.solver, self.loop, self.jit, self.executor = solver, loop, jit, executor
         self.progress, self.store, self.name, self.threshold = progress, store, name, threshold
-        self.cost_bound, self.speculate = cost_bound, speculate
+        self.cost_bound = cost_bound
         self.n_chunks = executor_workers(executor)
         # With an executor the next batch is already running while this one is judged, so
         # workers never wait on the convergence test; its results are used only if needed.
@@ -393,8 +344,8 @@ class PendingKnowledge:
         )
 
     def _submit_ahead(self, b: int) -> None:
-        """Batch ``b`` and, speculating, ``b + 1`` under way (those not stored, not submitted yet)."""
-        for batch in (b, b + 1) if self.speculate else (b,):
+        """Batches ``b`` and ``b + 1`` under way (those not stored, not submitted yet)."""
+        for batch in (b, b + 1):
             stored = self.store is not None and self.store.has(batch)
             if batch < self.max_batches and batch not in self._pending and not stored:
                 self._pending[batch] = self._submit(batch)

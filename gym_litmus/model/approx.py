@@ -9,6 +9,7 @@ compiled :class:`ModelFunctions`).
 
 from __future__ import annotations
 
+import os
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -41,6 +42,13 @@ __all__ = [
 #: threads tracing models at once crashed the interpreter (SIGSEGV in ``jacobian``).
 #: Evaluating finished Functions needs no lock.
 SYMBOLIC_LOCK = threading.RLock()
+
+if hasattr(os, "register_at_fork"):
+    # A process forked while another thread holds the lock (a background compile generating
+    # its C code) would inherit it held, and hang at its first expression: a fork waits for it.
+    os.register_at_fork(
+        before=SYMBOLIC_LOCK.acquire, after_in_parent=SYMBOLIC_LOCK.release, after_in_child=SYMBOLIC_LOCK.release
+    )
 
 
 @runtime_checkable

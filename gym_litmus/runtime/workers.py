@@ -19,7 +19,7 @@ from concurrent.futures import Executor, ProcessPoolExecutor
 
 from gym_litmus.errors import Terminated
 
-__all__ = ["executor_workers", "own_pool", "sigterm_as_interrupt", "start_workers", "stop_pool"]
+__all__ = ["executor_workers", "own_pool", "sigterm_as_interrupt"]
 
 
 def _die_with_parent(parent: int) -> None:
@@ -48,12 +48,11 @@ def _die_with_parent(parent: int) -> None:
     threading.Thread(target=watch, name="gym-litmus-parent-watch", daemon=True).start()
 
 
-def stop_pool(pool: ProcessPoolExecutor) -> None:
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
     """Close a pool we made, stopping the speculative batch still running after convergence.
 
     Left to finish, it would compete for the cores with the rest of the check (the RDC
     took 4 s instead of 0.2 s after the CSTR's stepwise loops) and with whatever runs next.
-    Stopping a pool twice is harmless.
     """
     if hasattr(pool, "terminate_workers"):  # Python >= 3.14
         pool.terminate_workers()
@@ -66,34 +65,17 @@ def stop_pool(pool: ProcessPoolExecutor) -> None:
         process.join()
 
 
-def _nothing() -> None:
-    """A task that does nothing: submitted to make a pool start its workers."""
-
-
-def start_workers(executor: Executor | None) -> None:
-    """Make a process pool fork its workers now, from this thread, if it has not yet.
-
-    A pool that forks starts its workers at its first task, from the thread that submits
-    it. Forked while another thread holds a lock (:data:`~gym_litmus.model.approx.SYMBOLIC_LOCK`,
-    or one inside CasADi), a worker inherits the lock held and waits on it for ever: so
-    pools are started before the threads that submit to them.
-    """
-    if isinstance(executor, ProcessPoolExecutor):
-        executor.submit(_nothing).result()
-
-
 @contextlib.contextmanager
 def own_pool(executor: Executor | None, n_workers: int) -> Iterator[Executor | None]:
-    """The given executor, or a process pool of our own for one phase (stopped after it); its workers started."""
+    """The given executor, or a process pool of our own for one phase (stopped after it)."""
     if executor is not None or n_workers <= 1:
         yield executor
         return
     pool = ProcessPoolExecutor(n_workers, initializer=_die_with_parent, initargs=(os.getpid(),))
     try:
-        start_workers(pool)
         yield pool
     finally:
-        stop_pool(pool)
+        _stop_pool(pool)
 
 
 @contextlib.contextmanager
