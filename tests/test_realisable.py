@@ -74,7 +74,7 @@ def test_iid_noise_gives_no_learnable_gain_whatever_the_encoding(encoding):
 
 
 def test_noise_that_a_plain_held_out_comparison_would_learn_is_not_learnt(fns):
-    """A state is learnt only where the fit beats the training mean fold by fold beyond chance.
+    """A state is learnt only where the fit beats no correction fold by fold beyond chance.
 
     The best of the ridge grid on pure noise has a held-out R^2 above 0 for some state in a
     quarter of these data sets; a correction fitted to noise only costs the MPC's graph.
@@ -89,7 +89,7 @@ def test_noise_that_a_plain_held_out_comparison_would_learn_is_not_learnt(fns):
         plain += any(r > 0 for r in fit.cv_r2)
         learnt += not fit.null
     assert plain >= 8  # what "R^2 > 0" alone would have learnt
-    assert learnt <= 4  # a one-sided 5 % test per state: about 4 of 40 data sets by chance
+    assert learnt <= 4  # a one-sided 5 % test per state: at most about 4 of 40 data sets by chance
 
 
 def test_a_constant_bias_is_learnt_and_pays():

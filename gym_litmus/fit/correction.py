@@ -198,7 +198,7 @@ class ResidualFit:
 
     @property
     def learnt(self) -> tuple[bool, ...]:
-        """Per state: whether a correction was kept (it beat the null model on held-out folds beyond chance)."""
+        """Per state: whether a correction was kept (it beat no correction on held-out folds beyond chance)."""
         return tuple(bool(np.any(np.asarray(self.coef)[:, j] != 0)) for j in range(self.nx))
 
     @property
@@ -360,8 +360,8 @@ def fit_residual_model(
         knots = np.zeros((Z.shape[1], 0))
     coef = _ridge(Phi, R, lam)
     # A constant residual (sst = 0) is learnt exactly by the intercept alone. Any other
-    # state is learnt only where the fit beats the null model (the training mean) on the
-    # held-out folds beyond chance, as richer features must beat simpler ones: the best of
+    # state is learnt only where the fit beats no correction on the held-out folds beyond
+    # chance, as richer features must beat simpler ones: the best of
     # the ridge grid on noise has a positive held-out R^2 often enough (1e-4 on a cart
     # pole's white state noise), and a correction of noise only costs the MPC's graph.
     constant = r_std <= 1e-12 * np.maximum(np.abs(R).max(axis=0), 1e-300)
@@ -469,14 +469,15 @@ def _cross_validate(Phi: Array, Rs: Array, folds: list[np.ndarray]) -> tuple[flo
 def _state_fold_losses(Phi: Array, Rs: Array, folds: list[np.ndarray], lam: float) -> tuple[Array, Array]:
     """Held-out squared errors ``(n_folds, n_states)`` of the ridge fit at ``lam``, and of the null model.
 
-    The null model predicts each held-out fold by its training folds' mean (the intercept
-    alone), so the two differ only in what the features add.
+    The null model is no correction (it predicts 0): a bias, which the intercept learns,
+    is something to learn (a constant push on the input was lost when the null model was
+    the training folds' mean).
     """
     fit, null = np.empty((len(folds), Rs.shape[1])), np.empty((len(folds), Rs.shape[1]))
     for f, held in enumerate(folds):
         gram, rhs, n_train = _gram(Phi[~held], Rs[~held])
         fit[f] = ((Rs[held] - Phi[held] @ _ridge_solve(gram, rhs, lam, n_train)) ** 2).sum(axis=0)
-        null[f] = ((Rs[held] - Rs[~held].mean(axis=0)) ** 2).sum(axis=0)
+        null[f] = (Rs[held] ** 2).sum(axis=0)
     return fit, null
 
 
@@ -502,7 +503,7 @@ def _richer_helps(loss_simpler: Array, loss_richer: Array) -> bool:
     one that enters costs the MPC's graph (curvature in ``u`` makes its plans nonconvex
     too); so the richer family must beat the simpler one consistently across the
     held-out folds. The same test decides whether a state is learnt at all (the fit
-    against the null model).
+    against no correction).
     """
     from scipy.special import stdtrit  # the t quantile (scipy.stats takes 1.5 s to import)
 
