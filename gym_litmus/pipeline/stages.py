@@ -441,7 +441,7 @@ def fit(run: Run, recorded: Recorded) -> Fitted | None:
 def kappa_rho_fit(
     run: Run, recorded: Recorded, identified: Identified
 ) -> tuple[KnowledgeAdvantage, Learnability, Fitted | None]:
-    """kappa, rho and the residual fit; with a pool, kappa's first batches run on it while rho and the fit run here.
+    """kappa, rho and the residual fit; with a process pool, kappa's first batches run while rho and the fit run here.
 
     Each result is a function of its own seed, so the report is the one they give run one
     after another; the kappa stage's time then includes theirs.
@@ -450,10 +450,19 @@ def kappa_rho_fit(
     with own_pool(eo.executor, eo.workers) as pool, run.timed("kappa"):
         pending = start_knowledge(run, identified, pool)
         # with a pool, kappa's first batches run on it while rho and the fit run here
-        beside = (learnability_of(run, recorded), fit(run, recorded)) if pool is not None else None
+        beside = (learnability_of(run, recorded), fit(run, recorded)) if _in_processes(pool) else None
         kappa = pending.result()
     rho, fitted = beside if beside is not None else (learnability_of(run, recorded), fit(run, recorded))
     return kappa, rho, fitted
+
+
+def _in_processes(pool: Executor | None) -> bool:
+    """Whether ``pool`` runs its tasks outside this process, so that this one may work meanwhile.
+
+    A thread pool's tasks call CasADi in this process, whose symbolic core (and the DMs a
+    call makes) is not thread-safe: beside them, this thread only waits, as before.
+    """
+    return pool is not None and not isinstance(pool, ThreadPoolExecutor)
 
 
 def realisable(run: Run, kappa: KnowledgeAdvantage, fitted: Fitted | None) -> Realised:
@@ -474,7 +483,7 @@ def realisable(run: Run, kappa: KnowledgeAdvantage, fitted: Fitted | None) -> Re
     with own_pool(eo.executor, eo.workers) as pool, run.timed("realisable"):
         irreducible = _start_irreducible(run, fitted, kappa, pool)
         learnable = _start_learnable(run, fitted, kappa, pool)
-        if pool is not None and ro.plant_check:
+        if _in_processes(pool) and ro.plant_check:
             plant = _plant(run, correction, kept)
         irreducible_gain = irreducible if isinstance(irreducible, KnowledgeAdvantage) else irreducible.result()
         learnable_gain = learnable.result()
