@@ -122,6 +122,31 @@ def _biased_cartpole() -> Any:
     return CartPoleVariant(bias=0.005)
 
 
+def _validity_cartpole(wrapper: str, true_model: Callable[[], Any]) -> Callable[[], tuple[gym.Env, Any, Any]]:
+    """A case of ``benchmarks/validity.py``: the exact cart pole's env in one of its plant wrappers."""
+
+    def make() -> tuple[gym.Env, Any, Any]:
+        import validity
+
+        from gym_litmus_envs.cartpole import CartPoleModel
+
+        return validity.cartpole("none", getattr(validity, wrapper)), CartPoleModel(), true_model()
+
+    return make
+
+
+def _pushed_cartpole() -> Any:
+    from validity import CartPoleVariant
+
+    return CartPoleVariant(offset=2.0)
+
+
+def _asymmetric_cartpole() -> Any:
+    from validity import NonsmoothCartPole
+
+    return NonsmoothCartPole("asymmetric")
+
+
 CASES = [
     Case("cartpole-velocity-noise", _cartpole("velocity-noise", _cartpole_model)),
     Case("cartpole-state-noise", _cartpole("state-noise", _cartpole_model)),
@@ -129,6 +154,9 @@ CASES = [
     Case("cstr", _cstr),
     Case("quadrotor", _quadrotor("standard")),
     Case("quadrotor-near-ground", _quadrotor("near-ground")),
+    # the validity benchmark's cases whose verdict is rl-recommended (a plant wrapper on the exact cart pole)
+    Case("cartpole-push-2N", _validity_cartpole("ConstantPush", _pushed_cartpole)),
+    Case("cartpole-asymmetric-actuator", _validity_cartpole("Asymmetric", _asymmetric_cartpole)),
 ]
 
 
@@ -188,7 +216,11 @@ def run_case(case: Case, settings: dict[str, Any]) -> dict[str, Any]:
     ss_eval, ss_agents, ss_boot = np.random.SeedSequence(settings["seed"]).spawn(3)
     x0s, env_seeds = initial_states(task, settings["n_eval"], ss_eval)
     setter = InitialStateSetter(make_to_state(None))
-    eval_env = gym.make(env.spec)  # a fresh copy: these episodes are not the check's data
+
+    def fresh_env() -> gym.Env:  # the case's own env, wrappers included (gym.make(env.spec) drops them)
+        return case.make()[0]
+
+    eval_env = fresh_env()  # a fresh copy: these episodes are not the check's data
     controllers: dict[str, Any] = {
         "nominal MPC": report.policy("nominal"),
         "corrected MPC": report.policy("corrected") if report.correction is not None else report.policy("nominal"),
@@ -197,7 +229,7 @@ def run_case(case: Case, settings: dict[str, Any]) -> dict[str, Any]:
     J = {name: np.array(rollouts(eval_env, p, task, setter, x0s, env_seeds).costs) for name, p in controllers.items()}
     agent_costs, train_seconds = [], []
     for seed in (int(s) for s in ss_agents.generate_state(settings["seeds"])):
-        agent, venv, seconds = _train(case, lambda: gym.make(env.spec), settings["budget"], seed, quick)
+        agent, venv, seconds = _train(case, fresh_env, settings["budget"], seed, quick)
         scored = rollouts(eval_env, RawObservationAgent(agent, venv), task, setter, x0s, env_seeds)
         agent_costs.append(scored.costs)
         train_seconds.append(seconds)

@@ -146,6 +146,47 @@ def test_kappa_stops_once_its_side_of_a_threshold_is_decided(double_integrator):
     assert decision_z(50) == pytest.approx(3.29, abs=0.01)
 
 
+def test_one_lost_oracle_loop_does_not_keep_kappa_from_being_decided_below_the_threshold():
+    """Deltas are at most 1 but not bounded below: the test for "below" clips them, which only raises the mean."""
+    from gym_litmus.control.closed_loop import ScenarioResult
+    from gym_litmus.measure.knowledge import DECISION_CLIP, _decided
+
+    rng = np.random.default_rng(0)
+    typical = 0.02 + 0.05 * rng.standard_normal(39)
+    lost = 1.0 - 1001.0  # an oracle loop lost at the bound: delta -1000
+
+    def results(deltas):
+        return [ScenarioResult(i, 1.0, 1.0 - d) for i, d in enumerate(deltas)]
+
+    z = decision_z(50)
+    with_lost = np.append(typical, lost)
+    raw_upper = with_lost.mean() + z * with_lost.std(ddof=1) / np.sqrt(len(with_lost))
+    assert raw_upper > 0.1  # the raw interval reaches far above the threshold: undecidable at any n here
+    assert _decided(results(with_lost), 0.1, z)  # clipped, it lies below
+    assert not _decided(results(typical), 0.0, z)  # a threshold inside the interval decides nothing
+    # clipping raises the mean, so it never decides "below" where the deltas sit above the threshold
+    above = np.append(0.5 + 0.01 * rng.standard_normal(39), lost)
+    assert not _decided(results(above), 0.3, z) and np.maximum(above, DECISION_CLIP).mean() > 0.3
+    # "above" is judged on the raw deltas, whose lost loop rightly keeps it undecided
+    assert not _decided(results(above), 0.1, z) and _decided(results(above[:-1]), 0.1, z)
+
+
+def test_an_estimate_the_verdict_no_longer_needs_runs_only_its_batches_always_run(double_integrator):
+    from gym_litmus.measure.knowledge import start_knowledge_advantage
+
+    W = DisturbanceSet((-0.05, -0.05), (0.05, 0.05))
+    kw = dict(seed=3, batch_size=4, min_batches=3, max_batches=12, tol=1e-12, jit=False, progress=False)
+    with pytest.warns(RuntimeWarning, match="did not converge"):
+        full = knowledge_advantage(double_integrator, W, **kw)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # stopping on purpose is no convergence failure
+        short = start_knowledge_advantage(double_integrator, W, **kw).result(needed=False)
+    assert short.not_needed and not short.converged and not short.decided and not full.not_needed
+    assert short.n_scenarios == 12 and short.deltas == full.deltas[:12]
+
+
 def test_a_report_written_before_decided_existed_loads():
     from _golden import GOLDEN
 
@@ -307,7 +348,8 @@ def test_a_learnt_correction_compiles_after_its_first_check(double_integrator, f
 
     cache = tmp_path / "cache"
     monkeypatch.setenv("GYM_LITMUS_CACHE", str(cache))
-    monkeypatch.setattr(jit, "_LATER", {})  # only this test's put-off compiles (earlier checks leave theirs)
+    for name in ("_LATER", "_VM_SPENT", "_STARTED"):  # only this test's put-off compiles (earlier checks leave theirs)
+        monkeypatch.setattr(jit, name, {})
     task = double_integrator.task
     twin = CorrectedModel(double_integrator, _fit(fns, _smooth, seed=3)).parametric()
     first = CompiledClosedLoop(twin, task, plant=twin, jit=True)
@@ -319,3 +361,42 @@ def test_a_learnt_correction_compiles_after_its_first_check(double_integrator, f
     later = CompiledClosedLoop(twin, task, plant=twin, jit=True)
     assert later.compiled_ready and not later.graph_built
     np.testing.assert_array_equal(later.run(x0s, ws, oracle=False)[0], J_vm)
+
+
+def test_a_put_off_compile_starts_once_the_virtual_machine_has_cost_as_much(
+    double_integrator, fns, tmp_path, monkeypatch
+):
+    """Rent or buy: a learnt correction's loops and MPC step compile in the same run once their VM time pays for it."""
+    from concurrent.futures import wait
+
+    from gym_litmus.control.mpc import MPC
+
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("GYM_LITMUS_CACHE", str(cache))
+    for name in ("_LATER", "_VM_SPENT", "_STARTED"):  # only this test's put-off compiles
+        monkeypatch.setattr(jit, name, {})
+    task = double_integrator.task
+    twin = CorrectedModel(double_integrator, _fit(fns, _smooth, seed=4)).parametric()
+    loop = CompiledClosedLoop(twin, task, plant=twin, jit=True)
+    x0s, ws = _scenarios(task, 2)
+    monkeypatch.setattr(jit, "PUT_OFF_VM_SECONDS", 1e9)  # a short use: put off, as before
+    J_vm = loop.run(x0s, ws, oracle=False)[0]
+    J_again = loop.run(x0s, ws, oracle=False)[0]
+    assert not loop.last_in_c and not jit._STARTED and len(jit._LATER) == 1
+    monkeypatch.setattr(jit, "PUT_OFF_VM_SECONDS", 0.0)  # any VM time now pays for the compile
+    loop.run(x0s, ws, oracle=False)
+    assert len(jit._STARTED) == 1 and not jit._LATER  # started in this run, no longer put off
+    wait(list(jit._STARTED.values()), timeout=600)
+    J_c = loop.run(x0s, ws, oracle=False)[0]
+    assert loop.last_in_c  # the same object switched to the C code
+    np.testing.assert_array_equal(J_c, J_vm)
+    np.testing.assert_array_equal(J_again, J_vm)
+
+    mpc = MPC(twin, task, solver="compiled", jit=True)
+    x = np.asarray(x0s[0], dtype=float)
+    u_vm = mpc.solve(x)  # charged (the threshold is 0): its compile starts
+    assert not mpc._compiled.in_c
+    wait(list(jit._STARTED.values()), timeout=600)
+    mpc.reset()
+    assert mpc._compiled.in_c
+    np.testing.assert_array_equal(mpc.solve(x), u_vm)

@@ -38,6 +38,7 @@ from __future__ import annotations
 import hashlib
 import os
 import threading
+import time
 from collections import OrderedDict
 from collections.abc import Callable
 from concurrent.futures import Future
@@ -50,6 +51,7 @@ import numpy as np
 from gym_litmus.control.jit import (
     cache_dir,
     cached_library,
+    charge_vm,
     compile_function,
     compile_in_background,
     compile_later,
@@ -1008,6 +1010,8 @@ class CompiledClosedLoop:
         self._graph: ca.Function | None = None
         self._compiled: Future[ca.Function] | None = None
         self._compiled_pid = 0
+        #: The key of a compile put off (:func:`compile_later`), charged for runs on the VM.
+        self._put_off_key: str | None = None
         self._batched: dict[tuple[bool, int], ca.Function] = {}
         #: Episodes run on CasADi's virtual machine while the C code was being compiled.
         self.n_vm_episodes = 0
@@ -1096,6 +1100,7 @@ class CompiledClosedLoop:
             self._compiled.set_result(cached)
         elif self._later:
             self._compiled = None
+            self._put_off_key = key
             compile_later("closed_loop_episode", key, lambda: self._episode)
         else:
             self._compiled = compile_in_background(self._episode, key=key)
@@ -1116,6 +1121,13 @@ class CompiledClosedLoop:
         if self.wait_for_compile or compiled.done():
             return True, compiled.result()  # raises the compile's CompilationError
         return False, self._episode
+
+    def _charge_vm(self, seconds: float) -> None:
+        """Charge a put-off compile for a run on the virtual machine; it starts once worth it (:func:`charge_vm`)."""
+        if self._compiled is None and self._put_off_key is not None:
+            future = charge_vm(self._put_off_key, seconds)
+            if future is not None:
+                self._compiled, self._compiled_pid = future, os.getpid()
 
     @property
     def compiled_ready(self) -> bool:
@@ -1160,8 +1172,11 @@ class CompiledClosedLoop:
             self.n_vm_episodes += B
         windows, now = zip(*(self._windows(w, oracle) for w in ws), strict=True)
         args = (x0s.T, np.hstack(windows), np.hstack(now))
+        t0 = time.perf_counter()
         try:
             out = self._batched[in_c, B](*args)
+            if not in_c and self.jit:
+                self._charge_vm(time.perf_counter() - t0)
         except RuntimeError:
             if not in_c:
                 raise

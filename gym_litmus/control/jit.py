@@ -86,6 +86,7 @@ from gym_litmus.runtime.wording import counted
 __all__ = [
     "cached_library",
     "cancel_queued_compiles",
+    "charge_vm",
     "compile_later",
     "start_later_compiles",
     "source_key",
@@ -287,6 +288,25 @@ _LATER_LOCK = threading.Lock()
 _LATER_PID = [os.getpid()]
 
 
+#: Seconds of CasADi's virtual machine a put-off function may take in one process before
+#: its compile starts after all (:func:`charge_vm`): about what compiling such code takes
+#: here (10-20 s at -O1 on one core; a learnt correction's closed loop 20-45 s).
+PUT_OFF_VM_SECONDS = 15.0
+#: Virtual-machine seconds charged to each put-off key in this process.
+_VM_SPENT: dict[str, float] = {}
+#: The compiles :func:`charge_vm` started, by key.
+_STARTED: dict[str, Future[ca.Function]] = {}
+
+
+def _own_lists() -> None:
+    """Forget the put-off lists of the parent in a forked worker (called under ``_LATER_LOCK``)."""
+    if _LATER_PID[0] != os.getpid():
+        _LATER.clear()
+        _VM_SPENT.clear()
+        _STARTED.clear()
+        _LATER_PID[0] = os.getpid()
+
+
 def compile_later(name: str, key: str, build: Callable[[], ca.Function]) -> None:
     """File the compile of ``build()`` (a function called ``name``) under ``key``, to start later.
 
@@ -297,33 +317,77 @@ def compile_later(name: str, key: str, build: Callable[[], ca.Function]) -> None
     when it starts (a notebook's next check, the CLI's next scenario) and an exit that waits
     (``GYM_LITMUS_EXIT_COMPILE_WAIT``) calls before its wait, so that the next run finds the
     C code; an exit that does not wait drops them. ``build`` is called then, not now.
+
+    Where the first use turns out long (loops re-run stepwise, a model whose solves fall
+    back), the callers charge the virtual machine's time to the key (:func:`charge_vm`),
+    and the compile starts once that time reaches what the compile would cost.
     """
     with _LATER_LOCK:
-        if _LATER_PID[0] != os.getpid():  # a forked worker: the parent's list is not its own
-            _LATER.clear()
-            _LATER_PID[0] = os.getpid()
-        _LATER.setdefault(key, (name, build))
+        _own_lists()
+        if key not in _STARTED:
+            _LATER.setdefault(key, (name, build))
+
+
+def charge_vm(key: str, seconds: float) -> Future[ca.Function] | None:
+    """Count ``seconds`` of the virtual machine spent on the put-off function filed under ``key``.
+
+    Once they add up to :data:`PUT_OFF_VM_SECONDS` in this process, its compile starts
+    in the background here, as the rent-or-buy rule has it: running on the virtual
+    machine until that has cost what the compile costs, then compiling, spends at most
+    about twice what the better of the two choices would have, however long the use
+    turns out. The C code rounds as the virtual machine does, so the switch changes no
+    result, only the speed.
+
+    Returns:
+        The compile's future once started (then on every call), else ``None`` (not put
+        off, or not yet worth compiling).
+    """
+    with _LATER_LOCK:
+        _own_lists()
+        if key in _STARTED:
+            return _STARTED[key]
+        if key not in _LATER:
+            return None
+        spent = _VM_SPENT[key] = _VM_SPENT.get(key, 0.0) + seconds
+        if spent < PUT_OFF_VM_SECONDS:
+            return None
+        name, build = _LATER.pop(key)
+    future = _start_put_off(name, key, build)
+    with _LATER_LOCK:
+        if future is not None:
+            _STARTED[key] = future
+    return future
+
+
+def _start_put_off(name: str, key: str, build: Callable[[], ca.Function]) -> Future[ca.Function] | None:
+    """The compile of a put-off function started (or its cached library loaded); ``None`` if it cannot start."""
+    try:
+        cached = cached_library(name, key)
+        if cached is not None:
+            done: Future[ca.Function] = Future()
+            done.set_result(cached)
+            return done
+        with SYMBOLIC_LOCK:
+            fn = build()
+        return compile_in_background(fn, key=key)
+    except Exception as exc:  # noqa: BLE001  (speed only: the code runs on the VM instead)
+        _log.warning("the put-off compile of %s was not started: %r", name, exc)
+        return None
 
 
 def start_later_compiles() -> int:
     """Submit the compiles :func:`compile_later` put off (those not cached by now); returns how many."""
     with _LATER_LOCK:
-        if _LATER_PID[0] != os.getpid():
-            _LATER.clear()
-            _LATER_PID[0] = os.getpid()
+        _own_lists()
         later = list(_LATER.items())
         _LATER.clear()
     n = 0
     for key, (name, build) in later:
-        try:
-            if cached_library(name, key) is not None:
-                continue
-            with SYMBOLIC_LOCK:
-                fn = build()
-            compile_in_background(fn, key=key)
-            n += 1
-        except Exception as exc:  # noqa: BLE001  (speed only: the code runs on the VM instead)
-            _log.warning("the put-off compile of %s was not started: %r", name, exc)
+        future = _start_put_off(name, key, build)
+        if future is not None:
+            with _LATER_LOCK:  # so that a caller still on the virtual machine switches too (charge_vm)
+                _STARTED[key] = future
+            n += not future.done()  # a cached library is loaded, not compiled
     return n
 
 

@@ -26,7 +26,7 @@ import casadi as ca
 import numpy as np
 
 from gym_litmus.control.compiled import packed_step_key, sqp_step_function
-from gym_litmus.control.jit import cached_library, compile_in_background, compile_later, resolve_jit
+from gym_litmus.control.jit import cached_library, charge_vm, compile_in_background, compile_later, resolve_jit
 from gym_litmus.control.nlp import MPCProblem
 from gym_litmus.errors import (
     DimensionMismatchError,
@@ -122,7 +122,9 @@ def _packed_step(
                         _LOADED.popitem(last=False)
         if done is not None:
             return (lambda: _packed_graph(sqp_step_function(prob))), done
-        if prob.n_shared:  # a learnt correction's step: its compile waits for the next check or the exit
+        if prob.n_shared:
+            # a learnt correction's step: its compile waits for the next check or the exit,
+            # or until its time on the virtual machine pays for it (MPC charges it)
             compile_later("sqp_step_packed", key, lambda: _packed_graph(sqp_step_function(prob)))
             return _packed_graph(sqp_step_function(prob)), None
     step = sqp_step_function(prob)
@@ -269,10 +271,13 @@ class MPC:
         self._nlpsol_options = {"ipopt": ipopt_opts, "sqpmethod": sqp_opts}
         self._solvers: dict[str, ca.Function] = {}
         self._compiled: SwitchingCall | None = None
+        self._put_off_key: str | None = None
         if self.solver_name == "compiled":
             # One packed input and output: each numpy <-> CasADi conversion costs more than the arithmetic.
             packed, compiled = _packed_step(prob, self.jit)
             self._compiled = SwitchingCall(packed, compiled)
+            if self.jit and compiled is None and prob.n_shared:  # put off: charged for its VM time
+                self._put_off_key = packed_step_key(prob)
         self._lbz, self._ubz, self._sx, self._su = prob.lbz, prob.ubz, prob.sx, prob.su
         nu, nz, ng = self.fns.nu, prob.nz, prob.ng
         # where a warm start sits in a row of the compiled step's outputs (u, z, lam_g, lam_x, ok, n_qp)
@@ -340,6 +345,8 @@ class MPC:
             nu, nz, ng = self.fns.nu, self._nz, self._ng
             cold = 1.0 if warm is None else 0.0  # a first solve may take more SQP iterations
             out = cast(Array, self._compiled(np.concatenate([x, z0, lam_g0, lam_x0, w_flat, [cold]])))
+            if self._put_off_key is not None:
+                self._charge_vm(time.perf_counter() - t0)
             self._n_general += int(out[-1])  # QPs off the Riccati path
             if out[-2] == 1.0:  # the step's ok flag
                 self._warm[slot] = {
@@ -353,6 +360,17 @@ class MPC:
             self._n_retried += 1  # flagged: solve the same NLP with IPOPT
             return self._solve_nlp(x, w_flat, warm, slot, args, t0, after_compiled=True)
         return self._solve_nlp(x, w_flat, warm, slot, args, t0)
+
+    def _charge_vm(self, seconds: float) -> None:
+        """Charge the put-off compile of the step for a call on the virtual machine (:func:`charge_vm`)."""
+        step = cast(SwitchingCall, self._compiled)
+        if step.in_c:
+            self._put_off_key = None
+            return
+        future = charge_vm(cast(str, self._put_off_key), seconds)
+        if future is not None:
+            step.attach(future)
+            self._put_off_key = None
 
     def _start(self, x: Array, warm: Mapping[str, Array] | None) -> tuple[Array, Array, Array]:
         """The initial plan and multipliers ``(z0, lam_x0, lam_g0)`` of a solve from ``x``."""
@@ -520,6 +538,8 @@ class MPC:
         t0 = time.perf_counter()
         out = cast(Array, call(packed)).reshape(B, -1)  # lane j's outputs are row j
         share = (time.perf_counter() - t0) / B
+        if self._put_off_key is not None:
+            self._charge_vm(share * B)
         general = out[:, -1].astype(int)  # QPs off the Riccati path
         self._n_general += int(general.sum())
         result.n_general_qp[:] = general

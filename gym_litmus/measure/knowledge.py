@@ -62,6 +62,10 @@ class KnowledgeAdvantage:
             the bound: :mod:`gym_litmus.control.lost`); ``None`` without one.
         n_lost_nominal: Scenarios whose nominal loop was lost.
         n_lost_oracle: Scenarios whose oracle loop was lost.
+        not_needed: Sampling stopped after the batches always run (``min_batches``,
+            at least 2), neither converged nor decided, because the verdict no longer
+            depended on this estimate (for kappa_irreducible: the plant gain had reached
+            the threshold).
     """
 
     kappa: float
@@ -81,6 +85,7 @@ class KnowledgeAdvantage:
     cost_bound: float | None = None
     n_lost_nominal: int = 0
     n_lost_oracle: int = 0
+    not_needed: bool = False
 
     @classmethod
     def from_results(
@@ -91,6 +96,7 @@ class KnowledgeAdvantage:
         solver: SolverStats,
         decided: bool = False,
         cost_bound: float = NO_BOUND,
+        not_needed: bool = False,
     ) -> KnowledgeAdvantage:
         deltas = np.array([r.delta for r in results])
         bounded = math.isfinite(cost_bound)
@@ -114,6 +120,7 @@ class KnowledgeAdvantage:
             cost_bound=float(cost_bound) if bounded else None,
             n_lost_nominal=sum(r.nominal_cost >= cost_bound for r in results) if bounded else 0,
             n_lost_oracle=sum(r.oracle_cost >= cost_bound for r in results) if bounded else 0,
+            not_needed=not_needed,
         )
 
 
@@ -127,11 +134,28 @@ def decision_z(max_batches: int, alpha: float = 0.05) -> float:
     return NormalDist().inv_cdf(1.0 - alpha / (2.0 * max(int(max_batches), 1)))
 
 
+#: Where the test for "kappa lies below the threshold" clips each scenario's delta from
+#: below (an oracle twice as costly as the nominal MPC): see :func:`_decided`.
+DECISION_CLIP = -1.0
+
+
 def _decided(results: list[ScenarioResult], threshold: float, z: float) -> bool:
+    """Whether kappa's interval of ``z`` standard errors lies wholly on one side of ``threshold``.
+
+    A delta is at most 1 (costs are >= 0) but unbounded below: one lost oracle loop (costed
+    at the loss bound) gives a delta of -1000 and a standard error that no sample size
+    of this test brings down. So the upper end, which decides "below", is that of the
+    deltas clipped from below at :data:`DECISION_CLIP`: their mean is at least kappa, so
+    an upper bound on it bounds kappa too (conservative for any clip; the clip sets only
+    how soon it decides). The lower end, which decides "above", is the raw deltas', whose
+    low outliers rightly keep it from deciding.
+    """
     deltas = np.array([r.delta for r in results])
-    half = z * float(deltas.std(ddof=1)) / np.sqrt(len(deltas))
-    mean = float(deltas.mean())
-    return bool(mean + half < threshold or mean - half > threshold)
+    root_n = np.sqrt(len(deltas))
+    clipped = np.maximum(deltas, DECISION_CLIP)
+    upper = float(clipped.mean()) + z * float(clipped.std(ddof=1)) / root_n
+    lower = float(deltas.mean()) - z * float(deltas.std(ddof=1)) / root_n
+    return bool(upper < threshold or lower > threshold)
 
 
 def _kappa_postfix(results: list[ScenarioResult]) -> str:
@@ -343,11 +367,12 @@ class PendingKnowledge:
             cost_bound=self.cost_bound,
         )
 
-    def _submit_ahead(self, b: int) -> None:
-        """Batches ``b`` and ``b + 1`` under way (those not stored, not submitted yet)."""
+    def _submit_ahead(self, b: int, last: int | None = None) -> None:
+        """Batches ``b`` and ``b + 1`` under way (those not stored, not submitted yet, before ``last``)."""
+        last = self.max_batches if last is None else last
         for batch in (b, b + 1):
             stored = self.store is not None and self.store.has(batch)
-            if batch < self.max_batches and batch not in self._pending and not stored:
+            if batch < last and batch not in self._pending and not stored:
                 self._pending[batch] = self._submit(batch)
 
     def _compile_here(self) -> None:
@@ -355,13 +380,20 @@ class PendingKnowledge:
             compile_here(self.model, self.task, self.solver, self.loop, self.jit)  # while the workers run
         self._compiled = True
 
-    def result(self) -> KnowledgeAdvantage:
-        """Run the batches until kappa converges, is decided or reaches ``max_batches``; the estimate."""
+    def result(self, needed: bool = True) -> KnowledgeAdvantage:
+        """Run the batches until kappa converges, is decided or reaches ``max_batches``; the estimate.
+
+        Args:
+            needed: ``False`` where the caller's decision no longer depends on the
+                estimate: only the batches always run are run (``min_batches``, at least
+                2), and the result says so (``not_needed``). The caller must decide this
+                from results that do not depend on timing, so that a seed gives one report.
+        """
         if self._done is None:
-            self._done = self._run()
+            self._done = self._run(needed)
         return self._done
 
-    def _run(self) -> KnowledgeAdvantage:
+    def _run(self, needed: bool) -> KnowledgeAdvantage:
         store, executor = self.store, self.executor
         results: list[ScenarioResult] = []
         stats: list[SolverStats] = []
@@ -378,7 +410,7 @@ class PendingKnowledge:
                     batch, st = saved
                 else:
                     if executor is not None:
-                        self._submit_ahead(b)
+                        self._submit_ahead(b, None if needed else max(self.min_batches, 2))
                     current = self._pending.pop(b, None) or self._submit(b)
                     if executor is not None and b == 0:
                         self._compile_here()  # while the workers run the first batch
@@ -397,16 +429,19 @@ class PendingKnowledge:
                 if self.threshold is not None and enough and _decided(results, self.threshold, z_decide):
                     decided = True
                     break
+                if enough and not needed:
+                    break
         for rest in self._pending.values():
             rest.cancel()
         bar.close()
-        if not (converged or decided):
+        if not (converged or decided or not needed):
             warnings.warn(
                 f"{self.name} did not converge to tol={self.tol} within max_batches={self.max_batches} "
                 f"({len(results)} scenarios); the report says converged=False",
                 RuntimeWarning,
                 stacklevel=4,
             )
+        stopped = not (needed or converged or decided)
         return KnowledgeAdvantage.from_results(
-            results, history, converged, SolverStats.merge(stats), decided, self.cost_bound
+            results, history, converged, SolverStats.merge(stats), decided, self.cost_bound, stopped
         )

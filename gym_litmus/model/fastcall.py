@@ -127,6 +127,11 @@ class SwitchingCall:
                 self._vm = NumpyCall(self.fn)
             return self._vm(*args)
 
+    def attach(self, compiled: Future[ca.Function]) -> None:
+        """Switch to ``compiled`` once it is ready (for a call made with none: a compile started later)."""
+        if self._future is None and not self._in_c:
+            self._future = compiled
+
     def mapped(self, n: int, threads: int = 1) -> SwitchingCall:
         """``n`` lanes of this function in one call (``Function.map``, on ``threads`` threads), kept per size.
 

@@ -468,27 +468,39 @@ def _in_processes(pool: Executor | None) -> bool:
 def realisable(run: Run, kappa: KnowledgeAdvantage, fitted: Fitted | None) -> Realised:
     """kappa_learnable, kappa_irreducible and the plant check of the learnt correction (beyond the paper).
 
-    With a pool of workers, kappa_irreducible's first batches and kappa_learnable's chunks
-    are submitted to it first, and the plant check steps the env here while they run: the
-    three need only the fit, and each result is a function of its own seeds, so the
-    report is the one they give run one after another, and the cores are not idle while
-    this process steps the env. The plant check's time is then part of this stage's.
+    With a pool of worker processes, kappa_irreducible's first batches and
+    kappa_learnable's chunks are submitted to it first, and the plant check steps the env
+    here while they run: the three need only the fit, and each result is a function of
+    its own seeds, so the report is the one they give run one after another, and the
+    cores are not idle while this process steps the env. The plant check's time is then
+    part of this stage's.
+
+    Where the plant gain reaches the threshold, the verdict is ``"rl-recommended"``
+    whatever kappa_irreducible is, so it runs only the batches always run and says so
+    (``not_needed``); the plant gain is a function of its seed, so the same seed still
+    gives the same report.
     """
     if fitted is None:
         return Realised()
     ro, eo = run.settings.realisable, run.settings.execution
     correction = fitted.correction
     kept: list[PlantEpisode] = []
-    plant = None
     with own_pool(eo.executor, eo.workers) as pool, run.timed("realisable"):
-        irreducible = _start_irreducible(run, fitted, kappa, pool)
+        beside = _in_processes(pool)
+        irreducible = _start_irreducible(run, fitted, kappa, pool) if beside else None
         learnable = _start_learnable(run, fitted, kappa, pool)
-        if _in_processes(pool) and ro.plant_check:
-            plant = _plant(run, correction, kept)
-        irreducible_gain = irreducible if isinstance(irreducible, KnowledgeAdvantage) else irreducible.result()
+        if not beside:  # a thread pool's tasks run CasADi in this process: done before the plant check
+            learnable.result()
+        plant = _plant(run, correction, kept) if ro.plant_check else None
+        if irreducible is None:
+            irreducible = _start_irreducible(run, fitted, kappa, pool)
+        if isinstance(irreducible, KnowledgeAdvantage):
+            irreducible_gain = irreducible
+        else:
+            # the verdict's own comparison (Findings.uncalibrated_verdict): NaN keeps it needed
+            decided = plant is not None and plant.gain >= run.settings.verdict.kappa_threshold
+            irreducible_gain = irreducible.result(needed=not decided)
         learnable_gain = learnable.result()
-    if ro.plant_check and plant is None:
-        plant = _plant(run, correction, kept)
     return Realised(correction, learnable_gain, irreducible_gain, plant, tuple(kept))
 
 

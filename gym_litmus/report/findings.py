@@ -256,6 +256,7 @@ def _load(tp: Any, value: Any, path: str, infinite_ok: bool = False) -> Any:
 ADDED_LATER = frozenset(
     {
         (KnowledgeAdvantage, "decided"),
+        (KnowledgeAdvantage, "not_needed"),
         (SolverStats, "n_c_episodes"),
         (SolverStats, "n_vm_episodes"),
         # lost loops (gym_litmus.control.lost): older reports ran without a bound

@@ -13,6 +13,7 @@ import math
 import textwrap
 from typing import TYPE_CHECKING
 
+from gym_litmus.measure.knowledge import DECISION_CLIP
 from gym_litmus.report.format import cost_change, fixed, fmt, pct
 from gym_litmus.runtime.wording import counted
 
@@ -216,9 +217,23 @@ def _kappa_lines(report: LitmusReport) -> list[str]:
             "foresight of the part no regression on state and input can predict would still be worth."
             + (
                 f" Sampling stopped after {counted(irr.n_scenarios, 'episode')}, before converging, because the "
-                f"estimate's {_decision_pct(report)} interval already lay wholly on one side of the threshold "
-                f"{pct(report.kappa_threshold)}: more episodes would not change the verdict."
+                f"estimate's {_decision_pct(report)} interval already lay wholly "
+                + (
+                    f"below the threshold {pct(report.kappa_threshold)} (each episode's figure counted at no less "
+                    f"than {pct(DECISION_CLIP)}, which can only raise the mean: one lost loop would otherwise "
+                    "widen the interval past any threshold)"
+                    if irr.kappa < report.kappa_threshold
+                    else f"above the threshold {pct(report.kappa_threshold)}"
+                )
+                + ": more episodes would not change the verdict."
                 if irr.decided
+                else ""
+            )
+            + (
+                f" Sampling stopped after {counted(irr.n_scenarios, 'episode')}, the batches always run, because "
+                f"the plant gain had already reached the threshold {pct(report.kappa_threshold)}: the verdict does "
+                "not depend on this figure, which has not converged."
+                if irr.not_needed
                 else ""
             )
         )
