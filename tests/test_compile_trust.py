@@ -209,6 +209,10 @@ queued = jit.compile_in_background(ca.Function("slow_second", [x], [y + 1]))
 _SLOW = (
     _TWO_SLOW_COMPILES
     + """
+import signal
+# Ctrl-C as at a terminal: a job a shell starts in the background inherits SIGINT ignored,
+# and Python then keeps it ignored (a CI started that way made the SIGINT case time out)
+signal.signal(signal.SIGINT, signal.default_int_handler)
 print("started", flush=True)
 from gym_litmus.runtime.workers import sigterm_as_interrupt
 with sigterm_as_interrupt():  # as check() runs: SIGTERM ends it as Ctrl-C does, then the interpreter exits
