@@ -130,20 +130,56 @@ def arithmetic_floor(model: CartPoleModel) -> float | None:
     return (time.perf_counter() - t0) / n
 
 
-#: The stages of the default check that bench_stages() times, in the order they run.
+def iterations_per_step(model: CartPoleModel, x0: np.ndarray, w: np.ndarray) -> float:
+    """The SQP iterations per control step of one nominal closed-loop episode (the loop's step, counted)."""
+    from gym_litmus.control.nlp import MPCProblem
+    from gym_litmus.model.approx import ModelFunctions
+
+    fns, task = ModelFunctions(model), model.task
+    prob = MPCProblem.build(fns, task)
+    step = sqp_step_function(prob, counts=True)
+    nx, N = model.nx, task.horizon
+    z = np.concatenate([np.tile(x0 / prob.sx, N + 1), prob.initial_guess(np.zeros(nx))[nx * (N + 1) :]])
+    lam_g, lam_x, x, total = np.zeros(prob.ng), np.zeros(prob.nz), np.asarray(x0, dtype=float), 0.0
+    for t in range(task.n_steps):
+        u, z, lam_g, lam_x, _, _, counts = step(x, z, lam_g, lam_x, np.zeros(prob.n_window), float(t == 0))
+        total += float(counts[0])
+        x = np.asarray(fns.f(x, u, w[t])).ravel()
+    return total / task.n_steps
+
+
+#: The stages of the default check that bench_stages() times, in the order they run:
+#: each is a function of gym_litmus.pipeline.stages (the names of STAGE_FUNCTIONS).
 STAGES = (
     "pre-flight",
     "collection",
     "identification",
-    "kappa",
+    "kappa (rho, fit beside)",
     "rho",
     "residual fit",
-    "kappa_irreducible",
-    "kappa_learnable",
+    "realisable split",
     "plant check",
+    "sanity",
     "figures",
     "report",
 )
+
+#: The function of gym_litmus.pipeline.stages behind each stage. kappa_rho_fit runs rho
+#: and the fit beside kappa's batches (with a process pool), realisable runs the plant
+#: check beside kappa_irreducible's and kappa_learnable's: their walls hold those.
+STAGE_FUNCTIONS = {
+    "preflight": "pre-flight",
+    "record": "collection",
+    "identify": "identification",
+    "kappa_rho_fit": "kappa (rho, fit beside)",
+    "learnability_of": "rho",
+    "fit": "residual fit",
+    "realisable": "realisable split",
+    "_plant": "plant check",
+    "sanity": "sanity",
+    "figures": "figures",
+    "report": "report",
+}
 
 
 class _StageClock:
@@ -198,26 +234,10 @@ def profile_check(make_env, make_model, check_kwargs=None) -> tuple[_StageClock,
 
     stages = importlib.import_module("gym_litmus.pipeline.stages")
     clock = _StageClock()
-    fixed = {
-        "check_model": "pre-flight",
-        "collect_trajectories": "collection",
-        "learnability": "rho",
-        "fit_residual_model": "residual fit",
-        "learnable_gain": "kappa_learnable",
-        "plant_gain": "plant check",
-        "build_figure_data": "figures",
-        "report": "report",
-    }
     saved = {}
-    for name, stage in fixed.items():
-        saved[name] = getattr(stages, name)
+    for name, stage in STAGE_FUNCTIONS.items():
+        saved[name] = getattr(stages, name)  # an AttributeError here: a stage was renamed, update STAGE_FUNCTIONS
         setattr(stages, name, clock.timed(lambda a, k, stage=stage: stage, saved[name]))
-    saved["knowledge_advantage"] = stages.knowledge_advantage
-    stages.knowledge_advantage = clock.timed(lambda a, k: k.get("name", "kappa"), saved["knowledge_advantage"])
-    saved["identify_disturbance_set"] = stages.identify_disturbance_set
-    stages.identify_disturbance_set = clock.timed(
-        lambda a, k: "identification" if clock.current is None else clock.current, saved["identify_disturbance_set"]
-    )
     run, trajectory = CompiledClosedLoop.run, closed_loop.ClosedLoopRunner.trajectory
 
     def counted_run(self, x0s, ws, oracle):
@@ -250,15 +270,20 @@ def profile_check(make_env, make_model, check_kwargs=None) -> tuple[_StageClock,
             )
         total = time.perf_counter() - t0
         # the model's closed loops run in worker processes: their counts come from the report
+        split = {"C": 0, "VM": 0, "stepwise": 0}
         for stage, result in (
-            ("kappa", report.knowledge),
-            ("kappa_irreducible", report.irreducible),
-            ("kappa_learnable", report.learnable),
+            ("kappa (rho, fit beside)", report.knowledge),
+            ("realisable split", report.irreducible),
+            ("realisable split", report.learnable),
         ):
-            if result is None or (stage == "kappa_irreducible" and result is report.knowledge):
+            if result is None or (stage == "realisable split" and result is report.knowledge):
                 continue
             st = result.solver
-            clock.episodes[stage] = {"C": st.n_c_episodes, "VM": st.n_vm_episodes, "stepwise": 2 * st.n_rerun}
+            counts = {"C": st.n_c_episodes, "VM": st.n_vm_episodes, "stepwise": 2 * st.n_rerun}
+            if stage == "realisable split":
+                split = {k: split[k] + v for k, v in counts.items()}
+                counts = split
+            clock.episodes[stage] = counts
     finally:
         for name, fn in saved.items():
             setattr(stages, name, fn)
@@ -329,14 +354,17 @@ def bench_stages(which: Sequence[str] = STAGE_CASES) -> None:
             print(f"  {len(pending)} compiles not done after 600 s: the timed run may use the VM for them")
         clock, total, report = profile_check(make_env, model_of, kwargs)
         print(f"\n{label}: {total:.1f} s, verdict {report.verdict}")
-        print(f"  {'stage':18s} {'wall s':>8s} {'CPU s':>8s} {'C':>6s} {'VM':>6s} {'stepwise':>8s}")
+        print(f"  {'stage':24s} {'wall s':>8s} {'CPU s':>8s} {'C':>6s} {'VM':>6s} {'stepwise':>8s}")
         for stage in STAGES:
             e = clock.episodes[stage]
             print(
-                f"  {stage:18s} {clock.wall[stage]:8.2f} {clock.cpu[stage]:8.2f} {e['C']:6d} {e['VM']:6d} "
+                f"  {stage:24s} {clock.wall[stage]:8.2f} {clock.cpu[stage]:8.2f} {e['C']:6d} {e['VM']:6d} "
                 f"{e['stepwise']:8d}"
             )
-        print("  (kappa ran beside rho and the fit, the plant check beside the kappa_* loops: their walls overlap)")
+        print(
+            "  (kappa's wall holds rho's and the fit's, the realisable split's (kappa_irreducible, kappa_learnable)"
+            " the plant check's: they ran beside)"
+        )
         share = clock.wall["figures"] / total
         target(
             f"{label}: default check, warm cache",
@@ -389,12 +417,13 @@ def bench_closed_loops(model: CartPoleModel, n_dompc: int, n_ours: int) -> None:
         floor = arithmetic_floor(model)
         if floor is not None:
             us = best / (2 * task.n_steps) * 1e6
+            k = iterations_per_step(model, x0s[0], ws[0])
             print(
                 f"one SQP iteration's arithmetic (QP data + Riccati sweep, generated C, timed alone through "
-                f"CasADi's buffer interface): {floor * 1e6:.1f} us; a converged warm step takes about two: "
-                f"floor ~{2 * floor * 1e6:.1f} us/step against {us:.1f} measured"
+                f"CasADi's buffer interface): {floor * 1e6:.1f} us; a step of the first nominal episode takes "
+                f"{k:.2f} iterations on average: floor ~{k * floor * 1e6:.1f} us/step against {us:.1f} measured"
             )
-            target("kappa loop time per control step", f"{us:.1f} us", f"floor ~{2 * floor * 1e6:.1f} us", None)
+            target("kappa loop time per control step", f"{us:.1f} us", f"floor ~{k * floor * 1e6:.1f} us", None)
 
 
 def bench_collection() -> None:

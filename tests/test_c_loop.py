@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import platform
 import stat
 from concurrent.futures import Future
 
@@ -174,3 +175,55 @@ def test_a_call_the_c_code_cannot_finish_runs_on_the_virtual_machine_and_is_coun
     np.testing.assert_array_equal(lanes(np.arange(3.0)), [0.0, 3.0, 6.0])
     assert call.n_vm_fallbacks == 2  # a mapped call's fallback is counted on its owner
     assert call.mapped(3) is lanes
+
+
+def _bits(values: list[ca.DM]) -> list[np.ndarray]:
+    """Each value's bits, NaN as one pattern (its payload is the compiler's business)."""
+    out = []
+    for v in values:
+        a = np.asarray(v, dtype=float).ravel()
+        out.append(np.where(np.isnan(a), np.nan, a).view(np.int64))
+    return out
+
+
+@pytest.mark.skipif(platform.machine() not in ("x86_64", "AMD64", "i686"), reason="fmax, fmin inlined on x86 only")
+def test_the_rewritten_helpers_apply_to_casadis_code_and_give_the_virtual_machines_bits(tmp_path, monkeypatch):
+    from gym_litmus.control.jit import HELPER_REWRITES, compile_function
+
+    monkeypatch.setenv("GYM_LITMUS_CACHE", str(tmp_path))
+    x, y, v = ca.MX.sym("x"), ca.MX.sym("y"), ca.MX.sym("v", 5)
+    inner = ca.Function("inner", [v], [2 * v, v])  # a nested call: its outputs are copied up
+    doubled, same = inner(v)
+    fn = ca.Function("helpers", [x, y, v], [ca.fmax(x, y), ca.fmin(x, y), doubled, same, ca.norm_inf(v * x)])
+    gen = ca.CodeGenerator("helpers.c", {"with_header": False})
+    gen.add(fn)
+    code = gen.dump()
+    # CasADi still generates the text the rewrites replace (else they silently stop applying)
+    assert [code.count(old) for old, _ in HELPER_REWRITES] == [1] * len(HELPER_REWRITES)
+    compiled = compile_function(fn)
+    special = [0.0, -0.0, 1.0, -2.5, np.inf, -np.inf, np.nan]
+    vec = np.array([1.0, -0.0, np.nan, -3.0, np.inf])
+    for a in special:
+        for b in special:
+            assert [(r == s).all() for r, s in zip(_bits(compiled(a, b, vec)), _bits(fn(a, b, vec)), strict=True)] == [
+                True
+            ] * 5, (a, b)
+
+
+def test_the_batched_inputs_are_each_steps_window_and_disturbance(scenarios):
+    # What each step of an episode sees, built entry by entry: the plan's window (zeros for the
+    # nominal plan, w_t .. w_{t+N-1} for the oracle), then the models' shared values.
+    model, task, _, x0s, ws = scenarios
+    loop = CompiledClosedLoop(model, task, jit=False)
+    loop._plan_values, loop._plant_values = np.array([1.5, -2.0]), np.array([7.0])
+    B, T, N, nw = len(x0s), task.n_steps, task.horizon, loop.nw_plan
+    for oracle in (False, True):
+        x0_arg, window_arg, now_arg = loop._arguments(x0s, ws, oracle)
+        windows = window_arg.reshape(B * T, -1)  # column-major: one column per (episode, step)
+        now = now_arg.reshape(B * T, -1)
+        np.testing.assert_array_equal(x0_arg.reshape(B, -1), x0s)
+        for b in range(B):
+            for t in range(T):
+                plan = ws[b, t : t + N, :nw].ravel() if oracle else np.zeros(N * nw)
+                np.testing.assert_array_equal(windows[b * T + t], np.concatenate([plan, [1.5, -2.0]]))
+                np.testing.assert_array_equal(now[b * T + t], np.concatenate([ws[b, t, : loop.nw_plant], [7.0]]))

@@ -70,6 +70,7 @@ from gym_litmus.control.riccati import (
 )
 from gym_litmus.errors import InvalidArgumentError
 from gym_litmus.model.approx import ApproxModel, ControlTask, ModelFunctions
+from gym_litmus.model.fastcall import evaluate_dense
 from gym_litmus.type_aliases import Array
 
 __all__ = ["CompiledClosedLoop", "packed_step_key", "sqp_step_function"]
@@ -1135,20 +1136,6 @@ class CompiledClosedLoop:
         c = self._compiled
         return self.jit and c is not None and c.done() and not c.cancelled() and self._compiled_pid == os.getpid()
 
-    def _windows(self, w: Array, oracle: bool) -> tuple[Array, Array]:
-        """The horizon window each step plans with, and the plant's disturbance, for one episode.
-
-        The models' shared parameters follow: the plans' after every window (the nominal
-        plan's included), the plant's after its ``w``.
-        """
-        T, N, nw = self.task.n_steps, self.problem.horizon, self.nw_plan
-        now = np.vstack([w[:T, : self.nw_plant].T, np.repeat(self._plant_values[:, None], T, axis=1)])
-        tail = np.repeat(self._plan_values[:, None], T, axis=1)
-        if not oracle:
-            return np.vstack([np.zeros((nw * N, T)), tail]), now
-        idx = np.arange(T)[:, None] + np.arange(N)[None, :]
-        return np.vstack([w[idx, :nw].reshape(T, N * nw).T, tail]), now
-
     def run(self, x0s: Array, ws: Array, oracle: bool) -> tuple[Array, Array, Array, Array]:
         """Episodes from ``x0s`` (B, nx) under ``ws`` (B, n_steps + N - 1, nw).
 
@@ -1170,11 +1157,10 @@ class CompiledClosedLoop:
             self._batched[in_c, B] = episode.map(B)
         if not in_c:
             self.n_vm_episodes += B
-        windows, now = zip(*(self._windows(w, oracle) for w in ws), strict=True)
-        args = (x0s.T, np.hstack(windows), np.hstack(now))
+        args = self._arguments(x0s, ws, oracle)
         t0 = time.perf_counter()
         try:
-            out = self._batched[in_c, B](*args)
+            out = evaluate_dense(self._batched[in_c, B], args)
             if not in_c and self.jit:
                 self._charge_vm(time.perf_counter() - t0)
         except RuntimeError:
@@ -1184,6 +1170,28 @@ class CompiledClosedLoop:
             # its error_on_fail; the virtual machine returns the same (flagged) results.
             self.n_vm_episodes += B
             self.last_in_c = False
-            out = self._episode.map(B)(*args)
-        J, flags, min_l, general = (np.asarray(o, dtype=float).ravel() for o in out)
+            out = evaluate_dense(self._episode.map(B), args)
+        J, flags, min_l, general = out
         return J, flags, min_l, general
+
+    def _arguments(self, x0s: Array, ws: Array, oracle: bool) -> list[Array]:
+        """The batched episode's inputs as CasADi stores them (column-major nonzeros), contiguous.
+
+        Each control step's column holds the horizon window its plan sees (zeros for the
+        nominal plan, the next N disturbances for the oracle) and the plant's disturbance
+        now. The models' shared parameters follow: the plans' after every window, the
+        plant's after its ``w``. A (rows, B * T) matrix's column-major nonzeros are a
+        row-major (B, T, rows) array.
+        """
+        B, T, N, nw = len(x0s), self.task.n_steps, self.problem.horizon, self.nw_plan
+        ws = np.asarray(ws, dtype=float)
+        n_plan, n_plant = len(self._plan_values), len(self._plant_values)
+        windows = np.zeros((B, T, N * nw + n_plan))
+        if oracle:  # step t plans with w_t .. w_{t+N-1}, in that order
+            sliding = np.lib.stride_tricks.sliding_window_view(ws[:, :, :nw], N, axis=1)  # (B, ., nw, N)
+            windows[:, :, : N * nw] = sliding[:, :T].transpose(0, 1, 3, 2).reshape(B, T, N * nw)
+        windows[:, :, N * nw :] = self._plan_values
+        now = np.empty((B, T, self.nw_plant + n_plant))
+        now[:, :, : self.nw_plant] = ws[:, :T, : self.nw_plant]
+        now[:, :, self.nw_plant :] = self._plant_values
+        return [np.ascontiguousarray(x0s, dtype=float).ravel(), windows.ravel(), now.ravel()]

@@ -94,6 +94,7 @@ __all__ = [
     "compile_function",
     "compile_in_background",
     "compiler",
+    "faster_helpers",
     "resolve_jit",
     "stop_compiles",
     "wait_at_exit",
@@ -127,6 +128,41 @@ _BUILD = "build-"
 #: change no rounding (inlining reorders no arithmetic). GCC's flags; clang accepts the
 #: first and ignores the second, with a warning.
 FLAGS = ("-ffp-contract=off", "-fno-semantic-interposition", "-finline-small-functions", "-shared", "-fPIC")
+
+#: CasADi's generic helpers rewritten with the same results (:func:`faster_helpers`): the
+#: text CasADi generates, and what replaces it. A closed loop's generated code copies its
+#: vectors hundreds of times per control step (every nested Function passes its outputs
+#: up), element by element; ``memmove`` does it in a few instructions per call. ``fmax``
+#: and ``fmin`` are calls into libm, thousands per step; on x86 they become the inline
+#: expression of CasADi's virtual machine (where one operand is NaN, the other; of two
+#: zeros, the first), whose signed zeros libm's maxsd/minsd did not match (the second).
+HELPER_REWRITES = (
+    ("      for (i=0; i<n; ++i) *y++ = *x++;\n", "      memmove(y, x, n * sizeof(casadi_real));\n"),
+    *(
+        (
+            f"  return {op}(x, y);\n",
+            "#if defined(__x86_64__) || defined(__i386__)\n"
+            f"  return y != y ? x : (x != x ? y : (x {cmp}= y ? x : y));\n"
+            f"#else\n  return {op}(x, y);\n#endif\n",
+        )
+        for op, cmp in (("fmax", ">"), ("fmin", "<"))
+    ),
+)
+
+#: Part of every cache key: a change to :data:`HELPER_REWRITES` compiles again.
+HELPERS_TAG = hashlib.sha256(repr(HELPER_REWRITES).encode()).hexdigest()[:12]
+
+
+def faster_helpers(code: str) -> str:
+    """``code`` (CasADi's generated C) with :data:`HELPER_REWRITES` applied where their text occurs once.
+
+    A helper CasADi generates differently (another version) is left as it is: slower, the same.
+    """
+    for old, new in HELPER_REWRITES:
+        if code.count(old) == 1:
+            code = code.replace(old, new)
+    return "#include <string.h>\n" + code if "memmove(" in code else code
+
 
 #: The environment variable that sets the optimisation level, 0 to 3 (default 1).
 OPT_LEVEL_VARIABLE = "GYM_LITMUS_OPT_LEVEL"
@@ -225,7 +261,8 @@ def cached_library(name: str, key: str) -> ca.Function | None:
 
 def _keyed(key: str, cc: str) -> str:
     """The stem's hash of a library filed under a caller's ``key``: the compiler, flags and CasADi added."""
-    return "k" + hashlib.sha256("\0".join([key, cc, *compile_flags(), ca.__version__]).encode()).hexdigest()[:19]
+    parts = [key, cc, *compile_flags(), ca.__version__, HELPERS_TAG]
+    return "k" + hashlib.sha256("\0".join(parts).encode()).hexdigest()[:19]
 
 
 def compile_in_background(fn: ca.Function, key: str | None = None) -> Future[ca.Function]:
@@ -431,8 +468,8 @@ class _Job:
             self.name = fn.name()
             gen = ca.CodeGenerator(f"{self.name}.c", {"with_header": False})
             gen.add(fn)
-            self.code = gen.dump()
-        if key is None:
+            self.code = faster_helpers(gen.dump())
+        if key is None:  # the code holds the rewritten helpers
             key = hashlib.sha256("\0".join([self.code, cc, *self.flags, ca.__version__]).encode()).hexdigest()[:20]
         self.folder = _trusted_cache()
         self.stem = f"{self.name}_{key}"

@@ -20,7 +20,7 @@ import numpy as np
 import scipy.linalg
 
 from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, InvalidModelError, InvalidTypeError
-from gym_litmus.model.fastcall import NumpyCall
+from gym_litmus.model.fastcall import NumpyCall, evaluate_dense
 from gym_litmus.type_aliases import Array, StageCost, Symbolic, TerminalCost
 
 __all__ = [
@@ -460,6 +460,7 @@ class ModelFunctions:
         self.g = ca.Function("g", [x, u, w], [y], ["x", "u", "w"], ["y"])
         self.jac_f_w = ca.Function("jac_f_w", [x, u, w], [ca.jacobian(x_next, w)])
         self._step = NumpyCall(ca.Function("f_dense", [x, u, w], [ca.densify(x_next)]))
+        self._g_dense = ca.Function("g_dense", [x, u, w], [ca.densify(y)])
         self.disturbance_matrix = self._additive_matrix(model, x_next, x, u, w)
         angles = getattr(model, "angle_states", ()) or ()
         try:
@@ -506,15 +507,18 @@ class ModelFunctions:
 
     def f_batch(self, X: Array, U: Array, W: Array) -> Array:
         """Numeric ``f`` for rows of ``X``, ``U``, ``W``; returns shape ``(n, nx)``."""
-        n = X.shape[0]
-        out = self.f.map(n)(X.T, U.T, W.T)
-        return np.asarray(out, dtype=float).T.reshape(n, self.nx)
+        return self._batch(self._step.fn, X, U, W)
 
     def g_batch(self, X: Array, U: Array, W: Array) -> Array:
         """Numeric ``g`` for rows; returns shape ``(n, ny)``."""
+        return self._batch(self._g_dense, X, U, W)
+
+    @staticmethod
+    def _batch(fn: ca.Function, X: Array, U: Array, W: Array) -> Array:
+        """``fn`` (dense output) mapped over the rows of ``X``, ``U``, ``W``, without converting them to ``DM``."""
         n = X.shape[0]
-        out = self.g.map(n)(X.T, U.T, W.T)
-        return np.asarray(out, dtype=float).T.reshape(n, self.ny)
+        # the rows of (n, k) arrays are the columns of the mapped inputs: their column-major nonzeros
+        return evaluate_dense(fn.map(n), [X, U, W])[0].reshape(n, fn.size1_out(0))
 
 
 def lqr_terminal_cost(

@@ -18,7 +18,31 @@ import numpy as np
 from gym_litmus.errors import InvalidArgumentError
 from gym_litmus.type_aliases import Array
 
-__all__ = ["NumpyCall", "SwitchingCall"]
+__all__ = ["NumpyCall", "SwitchingCall", "evaluate_dense"]
+
+
+def evaluate_dense(fn: ca.Function, args: list[Array]) -> list[Array]:
+    """``fn`` on its inputs' nonzeros (column-major), through the buffer interface: one flat array per output.
+
+    For a large call (a mapped function over thousands of samples, a batch of closed-loop
+    episodes): a plain call converts each numpy argument to a ``DM`` element by element
+    and allocates it afresh, which can cost more than the arithmetic. Buffers are made per
+    call, so one function may be evaluated in several threads.
+
+    Raises:
+        InvalidArgumentError: An argument holds another number of values than its input.
+    """
+    flat = [np.ascontiguousarray(a, dtype=float).ravel() for a in args]
+    res = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+    buffer, evaluate = fn.buffer()
+    for i, a in enumerate(flat):
+        if a.size != fn.nnz_in(i):
+            raise InvalidArgumentError(f"{fn.name()} input {i} takes {fn.nnz_in(i)} values, got {a.size}")
+        buffer.set_arg(i, memoryview(a))
+    for i, r in enumerate(res):
+        buffer.set_res(i, memoryview(r))
+    evaluate()
+    return res
 
 
 class NumpyCall:
