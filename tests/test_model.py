@@ -117,6 +117,24 @@ def test_casadi_symbols_and_numbers_give_the_same_cost():
     assert float(cost(ca.DM([2.0, 1.0]))) == pytest.approx(3.0)
 
 
+def test_evaluate_dense_matches_the_function_on_a_batch_and_refuses_wrong_arguments():
+    from gym_litmus import InvalidArgumentError
+    from gym_litmus.model.fastcall import evaluate_dense
+
+    x, u = ca.SX.sym("x", 3), ca.SX.sym("u")
+    f = ca.Function("f", [x, u], [ca.vertcat(ca.sin(x[0]) * u, x[1] + x[2]), ca.dot(x, x)]).map(4)
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(4, 3)).astype(np.float32)  # rows as the samples, float32 as envs give them
+    U = rng.normal(size=4)
+    ref = [np.asarray(o).ravel(order="F") for o in f(X.T.astype(float), U[None, :])]
+    for a, b in zip(evaluate_dense(f, [X, U]), ref, strict=True):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(InvalidArgumentError, match="takes 2 inputs, got 1"):
+        evaluate_dense(f, [X])
+    with pytest.raises(InvalidArgumentError, match="input 1 takes 4 values, got 3"):
+        evaluate_dense(f, [X, U[:3]])
+
+
 def test_numpy_call_matches_the_function_and_survives_pickling():
     import copy
     import pickle

@@ -30,19 +30,29 @@ def evaluate_dense(fn: ca.Function, args: list[Array]) -> list[Array]:
     call, so one function may be evaluated in several threads.
 
     Raises:
-        InvalidArgumentError: An argument holds another number of values than its input.
+        InvalidArgumentError: Not one argument per input, or one that holds another
+            number of values than its input.
     """
+    if len(args) != fn.n_in():
+        raise InvalidArgumentError(f"{fn.name()} takes {fn.n_in()} inputs, got {len(args)}")
     flat = [np.ascontiguousarray(a, dtype=float).ravel() for a in args]
-    res = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
-    buffer, evaluate = fn.buffer()
     for i, a in enumerate(flat):
         if a.size != fn.nnz_in(i):
             raise InvalidArgumentError(f"{fn.name()} input {i} takes {fn.nnz_in(i)} values, got {a.size}")
+    res = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+    _buffer, evaluate = _bound(fn, flat, res)
+    evaluate()
+    return res
+
+
+def _bound(fn: ca.Function, args: list[Array], res: list[Array]) -> tuple[Any, Callable[[], None]]:
+    """CasADi's buffer of ``fn`` reading ``args`` and writing ``res`` in place (keep the buffer alive)."""
+    buffer, evaluate = fn.buffer()
+    for i, a in enumerate(args):
         buffer.set_arg(i, memoryview(a))
     for i, r in enumerate(res):
         buffer.set_res(i, memoryview(r))
-    evaluate()
-    return res
+    return buffer, evaluate
 
 
 class NumpyCall:
@@ -66,11 +76,7 @@ class NumpyCall:
         fn = self.fn
         self._args = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
         self._res = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
-        self._buffer, self._evaluate = fn.buffer()
-        for i, a in enumerate(self._args):
-            self._buffer.set_arg(i, memoryview(a))
-        for i, r in enumerate(self._res):
-            self._buffer.set_res(i, memoryview(r))
+        self._buffer, self._evaluate = _bound(fn, self._args, self._res)
 
     def __call__(self, *args: Array | float) -> Array | list[Array]:
         """The outputs for ``args`` (each flattened into its input); one array, or a list for several."""
