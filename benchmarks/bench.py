@@ -239,6 +239,7 @@ def profile_check(make_env, make_model, check_kwargs=None) -> tuple[_StageClock,
         saved[name] = getattr(stages, name)  # an AttributeError here: a stage was renamed, update STAGE_FUNCTIONS
         setattr(stages, name, clock.timed(lambda a, k, stage=stage: stage, saved[name]))
     run, trajectory = CompiledClosedLoop.run, closed_loop.ClosedLoopRunner.trajectory
+    traced = closed_loop.ClosedLoopRunner.traced
 
     def counted_run(self, x0s, ws, oracle):
         clock.count("C" if self.compiled_ready else "VM", len(x0s))
@@ -248,6 +249,11 @@ def profile_check(make_env, make_model, check_kwargs=None) -> tuple[_StageClock,
         clock.count("stepwise", 1)
         return trajectory(self, *a, **k)
 
+    def counted_traced(self, x0s, *a, **k):
+        out = traced(self, x0s, *a, **k)
+        clock.count("C", sum(e is not None for e in out))  # the compiled step, the VM between steps
+        return out
+
     lockstep = realisable._episodes_lockstep
 
     def counted_lockstep(envs, *a, **k):
@@ -255,6 +261,7 @@ def profile_check(make_env, make_model, check_kwargs=None) -> tuple[_StageClock,
         return lockstep(envs, *a, **k)
 
     CompiledClosedLoop.run, closed_loop.ClosedLoopRunner.trajectory = counted_run, counted_trajectory
+    closed_loop.ClosedLoopRunner.traced = counted_traced
     realisable._episodes_lockstep = counted_lockstep
     try:
         env = make_env()
@@ -288,6 +295,7 @@ def profile_check(make_env, make_model, check_kwargs=None) -> tuple[_StageClock,
         for name, fn in saved.items():
             setattr(stages, name, fn)
         CompiledClosedLoop.run, closed_loop.ClosedLoopRunner.trajectory = run, trajectory
+        closed_loop.ClosedLoopRunner.traced = traced
         realisable._episodes_lockstep = lockstep
     return clock, total, report
 

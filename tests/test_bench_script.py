@@ -6,6 +6,7 @@ from pathlib import Path
 
 import gymnasium as gym
 
+from gym_litmus.control.closed_loop import ClosedLoopRunner
 from gym_litmus.pipeline import stages
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
@@ -25,6 +26,7 @@ def _bench():
 def test_the_stage_profile_times_every_stage_of_a_check_and_puts_the_stages_back():
     bench = _bench()
     originals = {name: getattr(stages, name) for name in bench.STAGE_FUNCTIONS}
+    replays = (ClosedLoopRunner.trajectory, ClosedLoopRunner.traced)
 
     def make_env():
         return gym.make("gym_litmus/CartPole-v0", scenario="constant-bias")
@@ -36,4 +38,7 @@ def test_the_stage_profile_times_every_stage_of_a_check_and_puts_the_stages_back
     assert [s for s in bench.STAGES if clock.wall[s] <= 0] == []
     assert clock.wall["plant check"] <= clock.wall["realisable split"] <= total
     assert clock.episodes["plant check"]["stepwise"] == 2 * report.plant.n_episodes
+    figures = clock.episodes["figures"]  # kappa's first three scenarios, both loops: traced in C or stepwise
+    assert figures["C"] + figures["stepwise"] == 2 * min(3, report.knowledge.n_scenarios)
     assert {name: getattr(stages, name) for name in bench.STAGE_FUNCTIONS} == originals
+    assert (ClosedLoopRunner.trajectory, ClosedLoopRunner.traced) == replays

@@ -227,3 +227,39 @@ def test_the_batched_inputs_are_each_steps_window_and_disturbance(scenarios):
                 plan = ws[b, t : t + N, :nw].ravel() if oracle else np.zeros(N * nw)
                 np.testing.assert_array_equal(windows[b * T + t], np.concatenate([plan, [1.5, -2.0]]))
                 np.testing.assert_array_equal(now[b * T + t], np.concatenate([ws[b, t, : loop.nw_plant], [7.0]]))
+
+
+def test_closed_loops_traced_in_one_call_are_the_stepwise_replay_bit_for_bit(scenarios, tmp_path, monkeypatch):
+    import time
+
+    from gym_litmus.control.closed_loop import ClosedLoopRunner
+
+    model, task, _, x0s, ws = scenarios
+    monkeypatch.setenv("GYM_LITMUS_CACHE", str(tmp_path))
+    assert ClosedLoopRunner(model, task, "compiled", jit=False).traced(x0s, ws, False) == [None] * len(x0s)  # no C
+    runner = ClosedLoopRunner(model, task, "compiled", jit=True)
+    deadline = time.monotonic() + 600
+    while not runner.mpc.compiled_ready and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert runner.mpc.compiled_ready
+    for oracle in (False, True):
+        traced = runner.traced(x0s, ws, oracle)
+        for j, got in enumerate(traced):
+            X, U, J = runner.trajectory(x0s[j], ws[j], oracle)
+            assert got is not None
+            assert np.array_equal(got[0], X) and np.array_equal(got[1], U) and got[2] == J
+    # where the stepwise replay could end otherwise, the episode is left to it
+    J0 = runner.trajectory(x0s[0], ws[0], True)[2]
+    assert runner.traced(x0s[:1], ws[:1], True, cost_bound=J0 * (1 + 1e-9)) == [None]  # it may stop at the bound
+    assert runner.traced(x0s[:1], ws[:1], True, cost_bound=J0 * 0.5) == [None]  # lost there
+    assert runner.traced(x0s[:1], ws[:1], True, cost_bound=J0 * 2)[0][2] == J0
+    real = runner.mpc.traced_episodes
+
+    def one_flagged(*args):
+        X, U, ok = real(*args)
+        ok[1, 7] = 0.0  # the stepwise MPC would retry this step with IPOPT
+        return [X, U, ok]
+
+    monkeypatch.setattr(runner.mpc, "traced_episodes", one_flagged)
+    flagged = runner.traced(x0s[:3], ws[:3], False)
+    assert flagged[1] is None and flagged[0] is not None and flagged[2] is not None

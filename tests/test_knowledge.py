@@ -1,3 +1,4 @@
+import threading
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
@@ -11,6 +12,7 @@ from gym_litmus import (
     knowledge_advantage,
 )
 from gym_litmus.control.closed_loop import ClosedLoopRunner
+from gym_litmus.measure.knowledge import start_knowledge_advantage
 
 
 def test_kappa_is_zero_for_a_model_with_zero_W(cartpole_model, short_cartpole_task):
@@ -85,6 +87,39 @@ def test_kappa_is_identical_serial_and_in_a_process_pool(double_integrator):
         parallel = knowledge_advantage(double_integrator, W, executor=pool, **kw)
     assert serial.kappa == parallel.kappa
     assert serial.history == parallel.history
+
+
+class _CountingPool(ProcessPoolExecutor):
+    """A process pool that says when it has been given ``target`` tasks."""
+
+    def __init__(self, target: int) -> None:
+        super().__init__(2)
+        self.n_submitted, self.target, self.reached = 0, target, threading.Event()
+        self._count_lock = threading.Lock()
+
+    def submit(self, *args, **kwargs):
+        with self._count_lock:
+            self.n_submitted += 1
+            if self.n_submitted >= self.target:
+                self.reached.set()
+        return super().submit(*args, **kwargs)
+
+
+def test_batches_the_estimate_will_need_run_before_result_is_called(double_integrator):
+    # a tol this small does not converge: every batch up to max_batches is needed. Two chunks a batch.
+    W = DisturbanceSet((-0.02, -0.05), (0.02, 0.05))
+    kw = dict(seed=7, batch_size=2, min_batches=2, max_batches=4, tol=1e-12)
+    serial = knowledge_advantage(double_integrator, W, **kw)
+    with _CountingPool(target=2 * kw["max_batches"]) as pool:
+        pending = start_knowledge_advantage(double_integrator, W, executor=pool, **kw)
+        assert pool.n_submitted == 4  # the first two batches, as before
+        # the caller works on: batches 2 and 3 go out as 0 and 1 finish, not when it asks
+        assert pool.reached.wait(timeout=120), f"only {pool.n_submitted} of 8 chunks submitted before result()"
+        parallel = pending.result()
+        assert pool.n_submitted == 8  # nothing past max_batches, nothing twice
+    assert parallel.n_scenarios == serial.n_scenarios == 8
+    assert parallel.kappa == serial.kappa
+    assert parallel.history == serial.history
 
 
 def test_negative_delta_is_counted_not_clipped():

@@ -12,6 +12,7 @@ under the same information as every other plan (our padding rule).
 
 from __future__ import annotations
 
+import math
 import pickle
 import threading
 import time
@@ -34,6 +35,7 @@ __all__ = [
     "ScenarioResult",
     "ClosedLoopRunner",
     "compile_here",
+    "packed_problem",
     "sample_scenario",
     "run_scenarios",
 ]
@@ -145,6 +147,53 @@ class ClosedLoopRunner:
             )
         return X, U, running.capped(float(costs.sum()))
 
+    def traced(
+        self, x0s: Array, ws: Array, oracle: bool, cost_bound: float = NO_BOUND
+    ) -> list[tuple[Array, Array, float] | None]:
+        """:meth:`trajectory` of several episodes in one call, where that gives its result; ``None`` elsewhere.
+
+        With the MPC's step running as C, the episodes run together
+        (:meth:`~gym_litmus.control.mpc.MPC.traced_episodes`: the same step, warm-started
+        as :meth:`trajectory`'s solves are, so the same bits, without Python between the
+        steps). An episode that call cannot stand for is ``None``, for :meth:`trajectory`
+        to run as before: one with a flagged step (the stepwise MPC retries it with IPOPT),
+        a state, input or stage cost that is not finite or not >= 0, or a cost within a
+        millionth of ``cost_bound`` (where :meth:`trajectory` may stop it).
+
+        Args:
+            x0s: Initial states, ``(B, nx)``.
+            ws: Each episode's disturbances, ``(B, n_steps + N - 1, nw)`` (:func:`sample_scenario`).
+            oracle: Plan with the true future ``w`` (else with ``w = 0``).
+            cost_bound: As :meth:`trajectory`'s.
+        """
+        n, N, B = self.task.n_steps, self.task.horizon, len(x0s)
+        ws = np.asarray(ws, dtype=float)
+        nw_plan = self.mpc.fns.nw - self.mpc.problem.n_shared
+        if B == 0 or (oracle and ws.shape[2] != nw_plan):
+            return [None] * B
+        if oracle:  # step k plans with w_k .. w_{k+N-1}, flattened as solve() flattens them
+            sliding = np.lib.stride_tricks.sliding_window_view(ws, N, axis=1)[:, :n]  # (B, n, nw, N)
+            windows = sliding.transpose(0, 1, 3, 2).reshape(B, n, N * nw_plan)
+        else:
+            windows = np.zeros((B, n, N * nw_plan))
+        try:
+            got = self.mpc.traced_episodes(self.fns.step_function, x0s, windows, ws[:, :n])
+        except RuntimeError:  # a general QP solver that failed inside the C code fails the call: run stepwise
+            return [None] * B
+        if got is None:
+            return [None] * B
+        X, U, ok = got
+        out: list[tuple[Array, Array, float] | None] = []
+        for j in range(B):
+            if not (np.all(ok[j] == 1.0) and np.isfinite(X[j]).all() and np.isfinite(U[j]).all()):
+                out.append(None)
+                continue
+            costs = np.asarray(self._cost(X[j].T, U[j].T)).ravel()
+            J = float(costs.sum())
+            near_bound = math.isfinite(cost_bound) and not J <= cost_bound * (1 - 1e-6)
+            out.append(None if near_bound or not np.all(costs >= 0) else (X[j], U[j], J))
+        return out
+
     def run(
         self, index: int, seed: np.random.SeedSequence, W: DisturbanceSet, cost_bound: float = NO_BOUND
     ) -> ScenarioResult:
@@ -206,6 +255,11 @@ def _pack(problem: Problem) -> Problem | bytes:
             return pickle.dumps(problem)
     except (pickle.PicklingError, AttributeError, TypeError):
         return problem
+
+
+def packed_problem(model: ApproxModel, task: ControlTask, solver: SolverName, jit: bool) -> Problem | bytes:
+    """What :class:`PendingScenarios` sends its workers for this problem (see ``packed`` there)."""
+    return _pack((model, task, solver, jit))
 
 
 def _runners(problem: Problem | bytes) -> _Runners:
@@ -329,7 +383,11 @@ def _run_chunk(
 
 
 class PendingScenarios:
-    """Scenarios submitted to an executor (or run at once without one); :meth:`result` waits."""
+    """Scenarios submitted to an executor (or run at once without one); :meth:`result` waits.
+
+    ``packed``: the problem as :func:`packed_problem` gives it, where the caller packed it
+    once (so that a thread that only submits never pickles a model).
+    """
 
     def __init__(
         self,
@@ -344,6 +402,7 @@ class PendingScenarios:
         executor: Executor | None = None,
         n_chunks: int = 1,
         cost_bound: float = NO_BOUND,
+        packed: Problem | bytes | None = None,
     ) -> None:
         if loop not in LOOPS:
             raise InvalidArgumentError(f"loop must be one of {LOOPS}, got {loop!r}")
@@ -356,8 +415,12 @@ class PendingScenarios:
         size = -(-len(jobs) // max(1, n_chunks))
         chunks = [jobs[i : i + size] for i in range(0, len(jobs), size)]
         self._done = None
-        problem = _pack((model, task, solver, jit))
+        problem = _pack((model, task, solver, jit)) if packed is None else packed
         self._futures = [executor.submit(_run_chunk, problem, loop, W, chunk, cost_bound) for chunk in chunks]
+
+    def done(self) -> bool:
+        """Whether every chunk has finished (or failed): :meth:`result` would not wait."""
+        return self._done is not None or all(f.done() for f in self._futures)
 
     def result(self) -> tuple[list[ScenarioResult], SolverStats]:
         """Results in the order of the jobs, and the merged solver stats."""

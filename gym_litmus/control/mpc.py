@@ -40,7 +40,7 @@ from gym_litmus.errors import (
 )
 from gym_litmus.model.approx import SYMBOLIC_LOCK, ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.model.diagnose import HINT, first_nonfinite
-from gym_litmus.model.fastcall import SwitchingCall
+from gym_litmus.model.fastcall import SwitchingCall, evaluate_dense
 from gym_litmus.type_aliases import SOLVERS, Array, SolverName, StateFn
 
 __all__ = ["MPC", "BatchSolve", "SolverStats"]
@@ -272,6 +272,8 @@ class MPC:
         self._solvers: dict[str, ca.Function] = {}
         self._compiled: SwitchingCall | None = None
         self._put_off_key: str | None = None
+        # traced_episodes' Function: (plant, n_steps, episodes, the step it calls, the Function)
+        self._traced: tuple[ca.Function, int, int, ca.Function, ca.Function] | None = None
         if self.solver_name == "compiled":
             # One packed input and output: each numpy <-> CasADi conversion costs more than the arithmetic.
             packed, compiled = _packed_step(prob, self.jit)
@@ -360,6 +362,80 @@ class MPC:
             self._n_retried += 1  # flagged: solve the same NLP with IPOPT
             return self._solve_nlp(x, w_flat, warm, slot, args, t0, after_compiled=True)
         return self._solve_nlp(x, w_flat, warm, slot, args, t0)
+
+    @property
+    def compiled_ready(self) -> bool:
+        """Whether the compiled step runs as C now (checked, and switched to, here)."""
+        return self._compiled is not None and self._compiled.in_c
+
+    def traced_episodes(self, plant: ca.Function, x0s: Array, windows: Array, w_now: Array) -> list[Array] | None:
+        """Closed-loop episodes of this MPC's compiled step on ``plant``, every step of all in one call.
+
+        Each episode starts cold, as :meth:`solve` does after :meth:`reset`, and each
+        later step is warm-started from the one before as :meth:`solve` warm-starts it:
+        the same compiled step on the same inputs, so lane for lane the same bits, with
+        CasADi's virtual machine instead of Python between the steps. Nothing is counted,
+        nothing retried: a flagged step (``ok`` 0), where :meth:`solve` would go on with
+        IPOPT, is only reported.
+
+        Args:
+            plant: ``(x, u, w) -> x+``, dense.
+            x0s: Initial states, ``(B, nx)``.
+            windows: Each step's horizon disturbances as :meth:`solve` flattens them
+                (zeros for the nominal plan), ``(B, n_steps, N * nw)``.
+            w_now: The plant's ``w`` at each step, ``(B, n_steps, plant's nw)``.
+
+        Returns:
+            ``[X, U, ok]``: the state before each step ``(B, n_steps, nx)``, the inputs
+            ``(B, n_steps, nu)`` and each step's flag ``(B, n_steps)``; ``None`` where the
+            step does not run as C (yet).
+        """
+        step = self._compiled
+        if step is None or not self.compiled_ready:
+            return None
+        B, T = windows.shape[:2]
+        nx, nu, nz, ng = self.fns.nx, self.fns.nu, self._nz, self._ng
+        kept = self._traced
+        if kept is None or kept[0] is not plant or kept[1:3] != (T, B) or kept[3] is not step.function:
+            with SYMBOLIC_LOCK:  # builds a graph; the MPC may run in a thread pool
+                mapped = self._traced_function(step.function, plant, T).map(B)
+                kept = self._traced = (plant, T, B, step.function, mapped)
+        traced = kept[4]
+        # column-major nonzeros: a (rows, B * T) input is a row-major (B, T, rows) array
+        cold = np.zeros((B, T))
+        cold[:, 0] = 1.0
+        args = [
+            np.asarray(x0s, dtype=float),
+            np.stack([self.problem.initial_guess(x) for x in x0s]),
+            np.zeros((B, ng)),
+            np.zeros((B, nz)),
+            np.concatenate([windows, np.broadcast_to(self._shared, (B, T, len(self._shared)))], axis=2),
+            w_now,
+            cold,
+        ]
+        X, U, ok = evaluate_dense(traced, args)
+        return [X.reshape(B, T, nx), U.reshape(B, T, nu), ok.reshape(B, T)]
+
+    def _traced_function(self, step: ca.Function, plant: ca.Function, n_steps: int) -> ca.Function:
+        """``(x0, z0, lam_g0, lam_x0, windows, w_now, cold) -> (X, U, ok)`` of :meth:`traced_episodes`."""
+        nx, nu, nz, ng = self.fns.nx, self.fns.nu, self._nz, self._ng
+        x, z, lam_g, lam_x = ca.MX.sym("x", nx), ca.MX.sym("z", nz), ca.MX.sym("lam_g", ng), ca.MX.sym("lam_x", nz)
+        window = ca.MX.sym("window", step.size1_in(0) - (nx + 2 * nz + ng + 1))
+        w_now, cold = ca.MX.sym("w_now", plant.size1_in(2)), ca.MX.sym("cold")
+        # as solve() starts: a warm start's first state is the state now (scaled), a cold one is the initial guess
+        start = ca.if_else(cold, z, ca.vertcat(x / ca.DM(self._sx), z[nx:]))
+        out = step(ca.vertcat(x, start, lam_g, lam_x, window, cold))
+        u = out[:nu]
+        warm = [out[nu : nu + nz], out[nu + nz : nu + nz + ng], out[nu + nz + ng : nu + 2 * nz + ng]]
+        one = ca.Function(
+            "traced_step",
+            [x, z, lam_g, lam_x, window, w_now, cold],
+            [plant(x, u, w_now), *warm, x, u, out[out.shape[0] - 2]],
+        )
+        episode = one.mapaccum("traced_episode", n_steps, 4)
+        ins = [ca.MX.sym(one.name_in(i), one.size1_in(i), 1 if i < 4 else n_steps) for i in range(7)]
+        outs = episode(*ins)
+        return ca.Function("traced", ins, outs[4:])
 
     def _charge_vm(self, seconds: float) -> None:
         """Charge the put-off compile of the step for a call on the virtual machine (:func:`charge_vm`)."""

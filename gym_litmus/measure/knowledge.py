@@ -10,6 +10,7 @@ of the seed, so kappa is the same whatever the executor or worker count.
 from __future__ import annotations
 
 import math
+import threading
 import warnings
 from concurrent.futures import Executor
 from dataclasses import dataclass
@@ -18,7 +19,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from gym_litmus.control.closed_loop import Loop, PendingScenarios, ScenarioResult, compile_here
+from gym_litmus.control.closed_loop import Loop, PendingScenarios, ScenarioResult, compile_here, packed_problem
 from gym_litmus.control.jit import resolve_jit
 from gym_litmus.control.lost import NO_BOUND
 from gym_litmus.control.mpc import SolverName, SolverStats
@@ -133,6 +134,9 @@ def decision_z(max_batches: int, alpha: float = 0.05) -> float:
     """
     return NormalDist().inv_cdf(1.0 - alpha / (2.0 * max(int(max_batches), 1)))
 
+
+#: Seconds between the advancer's looks at the batches under way (:meth:`PendingKnowledge._advance_loop`).
+ADVANCE_POLL_S = 0.005
 
 #: Where the test for "kappa lies below the threshold" clips each scenario's delta from
 #: below (an oracle twice as costly as the nominal MPC): see :func:`_decided`.
@@ -347,10 +351,17 @@ class PendingKnowledge:
         self._pending: dict[int, PendingScenarios] = {}
         self._compiled = False
         self._done: KnowledgeAdvantage | None = None
+        # The advancer thread submits batches until result() stops it, before it touches _pending.
+        self._stop_advancing = threading.Event()
+        self._advancer: threading.Thread | None = None
         if executor is not None:
+            self._packed = packed_problem(model, task, solver, jit)  # pickled here, once, not in the advancer
             self._submit_ahead(0)
             with progress_scope(progress):  # a one-time C compile in this process is announced
                 self._compile_here()
+            if store is None:  # a resumed run judges its stored batches in result()
+                self._advancer = threading.Thread(target=self._advance_loop, name=f"{name}-advance", daemon=True)
+                self._advancer.start()
 
     def _submit(self, b: int) -> PendingScenarios:
         jobs = [(i, scenario_seed(self.root, i)) for i in range(b * self.batch_size, (b + 1) * self.batch_size)]
@@ -365,6 +376,7 @@ class PendingKnowledge:
             executor=self.executor,
             n_chunks=self.n_chunks,
             cost_bound=self.cost_bound,
+            packed=getattr(self, "_packed", None),
         )
 
     def _submit_ahead(self, b: int, last: int | None = None) -> None:
@@ -374,6 +386,51 @@ class PendingKnowledge:
             stored = self.store is not None and self.store.has(batch)
             if batch < last and batch not in self._pending and not stored:
                 self._pending[batch] = self._submit(batch)
+
+    def _advance_loop(self) -> None:
+        """Until :meth:`result` takes over: keep the batches the convergence test will ask for under way.
+
+        The caller works on meanwhile (rho and the fit beside kappa, the plant check beside
+        kappa_irreducible), and without this the workers sat idle from the end of the first
+        two batches until it called :meth:`result`. Each look judges the finished batches in
+        order, as :meth:`result` will with ``needed=True``, and where they do not stop the
+        estimate puts the next two under way. It changes when batches run, never what they
+        give (each is a function of its seeds) or which are used: :meth:`result` judges
+        them again, and drops the ones it does not need as it drops a speculative batch.
+        """
+        looked: list[list[ScenarioResult]] = []
+        history: list[float] = []
+        while not self._stop_advancing.wait(ADVANCE_POLL_S):
+            try:
+                if not self._advance(looked, history):
+                    return
+            except Exception:  # a failed batch or a stopped pool: result() raises it where the caller sees it
+                return
+
+    def _advance(self, looked: list[list[ScenarioResult]], history: list[float]) -> bool:
+        """One look of :meth:`_advance_loop`; ``False`` once nothing more will be asked for."""
+        while len(looked) < self.max_batches:
+            b = len(looked)
+            pending = self._pending.get(b)
+            if pending is None or not pending.done():
+                self._submit_ahead(b)
+                return True
+            looked.append(pending.result()[0])
+            results = [r for batch in looked for r in batch]
+            history.append(float(np.mean([r.delta for r in results])))
+            if self._stops(b, results, history) is not None:
+                return False
+        return False
+
+    def _stops(self, b: int, results: list[ScenarioResult], history: list[float]) -> str | None:
+        """Why the estimate stops after batch ``b`` (``"converged"`` or ``"decided"``), or ``None``."""
+        if b + 1 < max(self.min_batches, 2):
+            return None
+        if abs(history[-1] - history[-2]) < self.tol:
+            return "converged"
+        if self.threshold is not None and _decided(results, self.threshold, decision_z(self.max_batches)):
+            return "decided"
+        return None
 
     def _compile_here(self) -> None:
         if not self._compiled and self.jit:
@@ -390,6 +447,9 @@ class PendingKnowledge:
                 from results that do not depend on timing, so that a seed gives one report.
         """
         if self._done is None:
+            if self._advancer is not None:
+                self._stop_advancing.set()
+                self._advancer.join()
             self._done = self._run(needed)
         return self._done
 
@@ -399,7 +459,6 @@ class PendingKnowledge:
         stats: list[SolverStats] = []
         history: list[float] = []
         converged = decided = False
-        z_decide = decision_z(self.max_batches)
         # No total: kappa usually converges long before max_batches, so a bar out of
         # max_batches would never fill; it counts scenarios and shows kappa with its interval.
         bar = progress_bar(None, self.name, self.progress, unit="scenario")
@@ -422,14 +481,11 @@ class PendingKnowledge:
                 history.append(float(np.mean([r.delta for r in results])))
                 bar.set_postfix_str(_kappa_postfix(results), refresh=False)  # drawn by the update
                 bar.update(len(batch))
-                enough = b + 1 >= max(self.min_batches, 2)
-                if enough and abs(history[-1] - history[-2]) < self.tol:
-                    converged = True
+                why = self._stops(b, results, history)
+                if why is not None:
+                    converged, decided = why == "converged", why == "decided"
                     break
-                if self.threshold is not None and enough and _decided(results, self.threshold, z_decide):
-                    decided = True
-                    break
-                if enough and not needed:
+                if not needed and b + 1 >= max(self.min_batches, 2):
                     break
         for rest in self._pending.values():
             rest.cancel()

@@ -505,6 +505,11 @@ class ModelFunctions:
         """Numeric ``f`` for one sample, as a flat float64 array."""
         return cast(Array, self._step(x, u, w))
 
+    @property
+    def step_function(self) -> ca.Function:
+        """The Function :meth:`step` evaluates, ``(x, u, w) -> x+`` dense (to call it inside another graph)."""
+        return self._step.fn
+
     def f_batch(self, X: Array, U: Array, W: Array) -> Array:
         """Numeric ``f`` for rows of ``X``, ``U``, ``W``; returns shape ``(n, nx)``."""
         return self._batch(self._step.fn, X, U, W)

@@ -143,6 +143,11 @@ class SwitchingCall:
             self._in_c = True
         return self._in_c
 
+    @property
+    def function(self) -> ca.Function:
+        """The function calls run now: the compiled one once :attr:`in_c`, else the virtual machine's."""
+        return self._call.fn
+
     def __call__(self, *args: Array | float) -> Array | list[Array]:
         """:meth:`NumpyCall.__call__` on the current function."""
         if not self.in_c:

@@ -258,13 +258,21 @@ def _replay(
     n_traces: int,
     cost_bound: float,
 ) -> tuple[list[ClosedLoopTrace], str]:
-    """The closed loops of kappa's first scenarios, and why some are missing (empty if none)."""
+    """The closed loops of kappa's first scenarios, and why some are missing (empty if none).
+
+    The episodes run together where the MPC's step is C (:meth:`ClosedLoopRunner.traced`,
+    the same bits); the ones that call cannot stand for run one by one, in order.
+    """
     traces: list[ClosedLoopTrace] = []
+    n = min(n_traces, knowledge.n_scenarios)
+    scenarios = [sample_scenario(scenario_seed(kappa_seed, i), task, draws) for i in range(n)]
     try:
-        for i in range(min(n_traces, knowledge.n_scenarios)):
-            x0, w = sample_scenario(scenario_seed(kappa_seed, i), task, draws)
+        if scenarios:
+            x0s, ws = np.stack([x0 for x0, _ in scenarios]), np.stack([w for _, w in scenarios])
+            together = {oracle: runner.traced(x0s, ws, oracle, cost_bound) for oracle in (False, True)}
+        for i, (x0, w) in enumerate(scenarios):
             for name, oracle in (("nominal", False), ("oracle", True)):
-                X, U, J = runner.trajectory(x0, w, oracle, None, cost_bound)
+                X, U, J = together[oracle][i] or runner.trajectory(x0, w, oracle, None, cost_bound)
                 traces.append(ClosedLoopTrace(i, name, _rows(X), _rows(U), J))
     except LitmusError as exc:  # a figure must not cost the report: say what is missing and why
         return traces, f"the replay of the closed loops stopped: {exc}"
