@@ -122,6 +122,18 @@ def test_batches_the_estimate_will_need_run_before_result_is_called(double_integ
     assert parallel.history == serial.history
 
 
+def test_an_estimate_given_up_submits_nothing_more(double_integrator):
+    W = DisturbanceSet((-0.02, -0.05), (0.02, 0.05))
+    with _CountingPool(target=10**6) as pool:
+        pending = start_knowledge_advantage(
+            double_integrator, W, executor=pool, seed=7, batch_size=2, min_batches=2, max_batches=40, tol=1e-12
+        )
+        pending.cancel()  # as a check does where the work beside the estimate failed
+        given_up = pool.n_submitted
+        pool.shutdown(wait=True)  # every chunk submitted has finished or was dropped
+        assert pool.n_submitted == given_up < 2 * 40
+
+
 def test_negative_delta_is_counted_not_clipped():
     res = [ScenarioResult(0, 1.0, 1.2), ScenarioResult(1, 2.0, 1.0), ScenarioResult(2, 0.0, 0.0)]
     assert [r.delta for r in res] == pytest.approx([-0.2, 0.5, 0.0])

@@ -437,6 +437,18 @@ class PendingKnowledge:
             compile_here(self.model, self.task, self.solver, self.loop, self.jit)  # while the workers run
         self._compiled = True
 
+    def cancel(self) -> None:
+        """Give the estimate up (the caller failed): stop submitting, and drop the batches not started."""
+        self._stop_advancer()
+        for pending in self._pending.values():
+            pending.cancel()
+
+    def _stop_advancer(self) -> None:
+        if self._advancer is not None:
+            self._stop_advancing.set()
+            self._advancer.join()
+            self._advancer = None
+
     def result(self, needed: bool = True) -> KnowledgeAdvantage:
         """Run the batches until kappa converges, is decided or reaches ``max_batches``; the estimate.
 
@@ -447,9 +459,7 @@ class PendingKnowledge:
                 from results that do not depend on timing, so that a seed gives one report.
         """
         if self._done is None:
-            if self._advancer is not None:
-                self._stop_advancing.set()
-                self._advancer.join()
+            self._stop_advancer()
             self._done = self._run(needed)
         return self._done
 

@@ -450,7 +450,8 @@ def kappa_rho_fit(
     with own_pool(eo.executor, eo.workers) as pool, run.timed("kappa"):
         pending = start_knowledge(run, identified, pool)
         # with a pool, kappa's first batches run on it while rho and the fit run here
-        beside = (learnability_of(run, recorded), fit(run, recorded)) if _in_processes(pool) else None
+        with _given_up_on_failure(pending):
+            beside = (learnability_of(run, recorded), fit(run, recorded)) if _in_processes(pool) else None
         kappa = pending.result()
     rho, fitted = beside if beside is not None else (learnability_of(run, recorded), fit(run, recorded))
     return kappa, rho, fitted
@@ -463,6 +464,21 @@ def _in_processes(pool: Executor | None) -> bool:
     call makes) is not thread-safe: beside them, this thread only waits, as before.
     """
     return pool is not None and not isinstance(pool, ThreadPoolExecutor)
+
+
+@contextlib.contextmanager
+def _given_up_on_failure(pending: object) -> Iterator[None]:
+    """Where the work beside an estimate under way fails, the estimate stops submitting batches.
+
+    (On a pool the caller keeps, a Dask cluster, it would otherwise go on to ``max_batches``
+    for a check that has already ended.)
+    """
+    try:
+        yield
+    except BaseException:
+        if isinstance(pending, PendingKnowledge):
+            pending.cancel()
+        raise
 
 
 def realisable(run: Run, kappa: KnowledgeAdvantage, fitted: Fitted | None) -> Realised:
@@ -488,10 +504,11 @@ def realisable(run: Run, kappa: KnowledgeAdvantage, fitted: Fitted | None) -> Re
     with own_pool(eo.executor, eo.workers) as pool, run.timed("realisable"):
         beside = _in_processes(pool)
         irreducible = _start_irreducible(run, fitted, kappa, pool) if beside else None
-        learnable = _start_learnable(run, fitted, kappa, pool)
-        if not beside:  # a thread pool's tasks run CasADi in this process: done before the plant check
-            learnable.result()
-        plant = _plant(run, correction, kept) if ro.plant_check else None
+        with _given_up_on_failure(irreducible):
+            learnable = _start_learnable(run, fitted, kappa, pool)
+            if not beside:  # a thread pool's tasks run CasADi in this process: done before the plant check
+                learnable.result()
+            plant = _plant(run, correction, kept) if ro.plant_check else None
         if irreducible is None:
             irreducible = _start_irreducible(run, fitted, kappa, pool)
         if isinstance(irreducible, KnowledgeAdvantage):
