@@ -508,7 +508,9 @@ def realisable(run: Run, kappa: KnowledgeAdvantage, fitted: Fitted | None) -> Re
             learnable = _start_learnable(run, fitted, kappa, pool)
             if not beside:  # a thread pool's tasks run CasADi in this process: done before the plant check
                 learnable.result()
-            plant = _plant(run, correction, kept) if ro.plant_check else None
+            # our own pool's workers run on this machine's cores meanwhile: fewer MPC threads here
+            beside_here = executor_workers(pool) if beside and eo.executor is None else 0
+            plant = _plant(run, correction, kept, beside_here) if ro.plant_check else None
         if irreducible is None:
             irreducible = _start_irreducible(run, fitted, kappa, pool)
         if isinstance(irreducible, KnowledgeAdvantage):
@@ -564,8 +566,15 @@ def _start_learnable(
     )
 
 
-def _plant(run: Run, correction: ResidualFit, kept: list[PlantEpisode]) -> PlantGain:
-    """The plant check: the nominal MPC against the one that plans with the fit, on the real env."""
+def _plant(run: Run, correction: ResidualFit, kept: list[PlantEpisode], workers_beside: int = 0) -> PlantGain:
+    """The plant check: the nominal MPC against the one that plans with the fit, on the real env.
+
+    ``workers_beside``: worker processes busy on this machine's cores meanwhile. The batched
+    MPC call then runs on the cores they leave: with more threads than cores, each of its
+    600 joins (one per step and controller) waits for a thread the scheduler has put aside
+    (the state-noise cart pole's plant check, 2 cores: median 1.15 s on one thread, 1.57 s
+    on two, five checks each, alternating). Any number of threads gives the same results.
+    """
     ro = run.settings.realisable
     with run.timed("plant"):
         envs, lockstep = None, run.settings.execution.lockstep
@@ -585,7 +594,7 @@ def _plant(run: Run, correction: ResidualFit, kept: list[PlantEpisode]) -> Plant
             jit=run.jit,
             true_model=run.true_model,
             envs=envs,
-            threads=mpc_threads(),
+            threads=max(1, mpc_threads() - workers_beside),
             cost_bound=run.cost_bound,
             on_episode=kept.append,
         )
