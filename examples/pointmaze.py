@@ -14,6 +14,12 @@ initial state", reports ``reset_method='none'`` and ``honours_initial_state=Fals
 the data would start wherever the env likes (anywhere in the maze). ``reset_fn`` below
 sets the state through ``point_env.set_state``.
 
+``check_model`` also warns that "model.f gets less than 3/4 of the change of x1 right on
+20 real transitions under random inputs". That is this model's real error, not a bug: from
+rest, a step's change of position is ``dt`` times the *new* velocity in MuJoCo and the old
+one (about zero) in explicit Euler, so the model misses most of it; over whole episodes the
+error is small, and the plant check below measures what it costs.
+
 With seed 0 the full run says model-based-sufficient: kappa 0.038 (95 % CI 0.022-0.055),
 rho 1.00 against a null of 0.11. That is plausible: on the real env an MPC with the
 exact model costs only 0.3 % less per step than one with this model.
