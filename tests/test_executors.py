@@ -181,9 +181,10 @@ def test_an_error_in_the_plant_check_stops_the_loops_beside_it(monkeypatch):
         raise RuntimeError("the env broke in the plant check")
 
     monkeypatch.setattr(stages, "_plant", broken)
+    before = set(multiprocessing.active_children())  # an earlier test's in this process are not this check's
     with pytest.raises(RuntimeError, match="the env broke"):
         _check(2)
-    assert multiprocessing.active_children() == []  # the pool was stopped, its workers ended
+    assert set(multiprocessing.active_children()) - before == set()  # the pool was stopped, its workers ended
 
 
 def _takes_the_symbolic_lock() -> int:

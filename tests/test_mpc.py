@@ -74,3 +74,45 @@ def test_compiled_step_matches_sqpmethod_in_closed_loop(cartpole_model, short_ca
         traj[solver] = np.array(xs)
         assert mpc.stats().n_failed == 0
     np.testing.assert_allclose(traj["compiled"], traj["sqp"], atol=1e-7)
+
+
+@pytest.mark.parametrize(
+    "warm_f, cold_f, applied",
+    [(2.0, 1.0, "cold"), (1.0, 2.0, "warm"), (None, 3.0, "cold"), (3.0, None, "warm")],
+)
+def test_a_flagged_step_applies_the_better_of_ipopts_warm_and_cold_plans(
+    cartpole_model, short_cartpole_task, monkeypatch, warm_f, cold_f, applied
+):
+    # None: that start's IPOPT solve fails. The cold start is the MPC's initial guess at x.
+    mpc = MPC(cartpole_model, short_cartpole_task, solver="compiled", jit=False)
+    x = np.array([0.1, 0.0, 0.05, 0.0])
+    mpc.solve(x)  # a real solve: slot 0 now holds a warm start
+    step = mpc._compiled
+
+    def flagged(packed):  # the compiled step's result with its ok flag (second to last) cleared
+        out = step(packed)
+        out[-2] = 0.0
+        return out
+
+    monkeypatch.setattr(mpc, "_compiled", flagged)
+    marker = {"warm": 0.125, "cold": 0.25}
+
+    def fake_ipopt(solver, args):
+        start = "cold" if np.array_equal(np.asarray(args["x0"]), mpc.problem.initial_guess(x)) else "warm"
+        f = warm_f if start == "warm" else cold_f
+        z = np.array(args["x0"], dtype=float)
+        z[mpc.problem.u0_slice] = marker[start]
+        sol = {
+            "x": z,
+            "f": np.inf if f is None else f,
+            "lam_x": np.zeros(mpc.problem.nz),
+            "lam_g": np.zeros(mpc.problem.ng),
+        }
+        return sol, f is not None
+
+    monkeypatch.setattr(mpc, "_call", fake_ipopt)
+    before = mpc.stats()
+    u = mpc.solve(x)
+    assert u[0] == pytest.approx(marker[applied] * mpc.problem.su[0])
+    after = mpc.stats()
+    assert after.n_retried == before.n_retried + 1 and after.n_failed == before.n_failed

@@ -8,7 +8,10 @@ buffer interface, 0.07 ms per cart-pole solve with its C code), or IPOPT. A solv
 fails falls back to IPOPT, and every event is counted. (A flagged compiled step goes to
 IPOPT directly: where the globalised compiled SQP fails, sqpmethod, a plainer SQP on the
 same QPs, failed too in what we measured, at 50 iterations and 1.5 s a solve on the CSTR
-with a learnt correction, where IPOPT took 11 ms.)
+with a learnt correction, where IPOPT took 11 ms. IPOPT solves such a step from the warm
+start and from the cold one, and the plan of lower cost is applied: a flagged step is
+where the plan is hard, nonconvex or nearly nonsmooth, and from the warm start alone IPOPT
+settled in whichever local optimum lay near.)
 """
 
 from __future__ import annotations
@@ -482,12 +485,18 @@ class MPC:
     ) -> Array:
         """The stepwise solve (sqpmethod, IPOPT on failure) of one state, counted as one solve begun at ``t0``.
 
-        ``after_compiled``: the compiled step was flagged on this state; IPOPT alone.
+        ``after_compiled``: the compiled step was flagged on this state; IPOPT alone, from
+        the warm start and (where there is one) from the cold start too, the plan of lower
+        cost taken (see the module docstring).
         """
         sol, ok = self._call(self._ipopt if after_compiled else self._primary, args)
         if not ok and self.solver_name != "ipopt" and not after_compiled:
             self._n_retried += 1
             sol, ok = self._call(self._ipopt, args)
+        if after_compiled and warm is not None:
+            cold, cold_ok = self._call(self._ipopt, self._nlp_args(x, w_flat, *self._start(x, None)))
+            if cold_ok and (not ok or float(cold["f"]) < float(sol["f"])):
+                sol, ok = cold, cold_ok
         self._times.append(time.perf_counter() - t0)
         self._n_solves += 1
         if not ok:
