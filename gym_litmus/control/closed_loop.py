@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gym_litmus.control.compiled import CompiledClosedLoop
+from gym_litmus.control.compiled import CompiledClosedLoop, oracle_windows
 from gym_litmus.control.lost import NO_BOUND, RunningCost, cap_costs
 from gym_litmus.control.mpc import MPC, SolverName, SolverStats
 from gym_litmus.errors import InvalidArgumentError, NegativeCostError, NonFiniteDataError
@@ -171,11 +171,7 @@ class ClosedLoopRunner:
         nw_plan = self.mpc.fns.nw - self.mpc.problem.n_shared
         if B == 0 or (oracle and ws.shape[2] != nw_plan):
             return [None] * B
-        if oracle:  # step k plans with w_k .. w_{k+N-1}, flattened as solve() flattens them
-            sliding = np.lib.stride_tricks.sliding_window_view(ws, N, axis=1)[:, :n]  # (B, n, nw, N)
-            windows = sliding.transpose(0, 1, 3, 2).reshape(B, n, N * nw_plan)
-        else:
-            windows = np.zeros((B, n, N * nw_plan))
+        windows = oracle_windows(ws, N, n, nw_plan) if oracle else np.zeros((B, n, N * nw_plan))
         try:
             got = self.mpc.traced_episodes(self.fns.step_function, x0s, windows, ws[:, :n])
         except RuntimeError:  # a general QP solver that failed inside the C code fails the call: run stepwise

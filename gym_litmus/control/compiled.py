@@ -73,7 +73,7 @@ from gym_litmus.model.approx import ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.model.fastcall import evaluate_dense
 from gym_litmus.type_aliases import Array
 
-__all__ = ["CompiledClosedLoop", "packed_step_key", "sqp_step_function"]
+__all__ = ["CompiledClosedLoop", "oracle_windows", "packed_step_key", "sqp_step_function"]
 
 
 def sqp_step_function(
@@ -933,6 +933,17 @@ def _repeat(step: ca.Function, n: int, n_accum: int) -> ca.Function:
     return ca.Function("repeat", ins + per_step, acc)
 
 
+def oracle_windows(ws: Array, horizon: int, n_steps: int, nw: int) -> Array:
+    """The oracle's horizon window at each step, ``(B, n_steps, horizon * nw)``, from ``ws``.
+
+    ``ws`` is ``(B, n_steps + horizon - 1, nw or more)``. Step ``t`` plans with
+    ``w_t .. w_{t+N-1}`` (the first ``nw`` entries of each), flattened row by row as
+    :meth:`~gym_litmus.control.mpc.MPC.solve` flattens its ``w``.
+    """
+    sliding = np.lib.stride_tricks.sliding_window_view(ws[:, :, :nw], horizon, axis=1)  # (B, ., nw, N)
+    return sliding[:, :n_steps].transpose(0, 1, 3, 2).reshape(len(ws), n_steps, horizon * nw)
+
+
 #: The modules whose code builds a closed loop's graph (part of the key its C code is filed under).
 _GRAPH_MODULES = (
     "gym_litmus.control.compiled",
@@ -1187,9 +1198,8 @@ class CompiledClosedLoop:
         ws = np.asarray(ws, dtype=float)
         n_plan, n_plant = len(self._plan_values), len(self._plant_values)
         windows = np.zeros((B, T, N * nw + n_plan))
-        if oracle:  # step t plans with w_t .. w_{t+N-1}, in that order
-            sliding = np.lib.stride_tricks.sliding_window_view(ws[:, :, :nw], N, axis=1)  # (B, ., nw, N)
-            windows[:, :, : N * nw] = sliding[:, :T].transpose(0, 1, 3, 2).reshape(B, T, N * nw)
+        if oracle:
+            windows[:, :, : N * nw] = oracle_windows(ws, N, T, nw)
         windows[:, :, N * nw :] = self._plan_values
         now = np.empty((B, T, self.nw_plant + n_plant))
         now[:, :, : self.nw_plant] = ws[:, :T, : self.nw_plant]

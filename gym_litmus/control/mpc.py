@@ -393,9 +393,9 @@ class MPC:
             ``(B, n_steps, nu)`` and each step's flag ``(B, n_steps)``; ``None`` where the
             step does not run as C (yet).
         """
-        step = self._compiled
-        if step is None or not self.compiled_ready:
+        if not self.compiled_ready:
             return None
+        step = cast(SwitchingCall, self._compiled)
         B, T = windows.shape[:2]
         nx, nu, nz, ng = self.fns.nx, self.fns.nu, self._nz, self._ng
         kept = self._traced

@@ -467,7 +467,7 @@ def _in_processes(pool: Executor | None) -> bool:
 
 
 @contextlib.contextmanager
-def _given_up_on_failure(pending: object) -> Iterator[None]:
+def _given_up_on_failure(pending: PendingKnowledge | KnowledgeAdvantage | None) -> Iterator[None]:
     """Where the work beside an estimate under way fails, the estimate stops submitting batches.
 
     (On a pool the caller keeps, a Dask cluster, it would otherwise go on to ``max_batches``
