@@ -5,7 +5,10 @@ For every case the expected answer was written down from the physics (``expected
 scenarios, the quadrotor, the gain error, the 2 N push, the MuJoCo pendulum, PointMaze)
 it was not blind. The ground truth is measured on the real
 env: the nominal MPC against an MPC that plans with the plant's true model, from the same
-initial states and env seeds (``report.plant.true_gain``). Training RL is worth it when
+initial states and env seeds (``report.plant.true_gain``). Where a gradient-based MPC
+cannot plan on the true model (a deadzone hides the effect of small forces), the truth is
+the better of that MPC and a controller that compensates the known nonlinearity
+(``Case.compensation``), which bounds what knowing the plant is worth from below. Training RL is worth it when
 knowing the plant exactly would cut the cost by at least the threshold (0.1); a case
 agrees when the verdict's decision (``report.passed``, i.e. "train RL") matches that.
 The paper's verdict is printed beside ours.
@@ -30,7 +33,8 @@ import gymnasium as gym
 import numpy as np
 
 import gym_litmus
-from gym_litmus_envs.cartpole import TAU, CartPoleModel
+from gym_litmus.control.lost import rest_cost
+from gym_litmus_envs.cartpole import FORCE_MAX, TAU, CartPoleModel
 from gym_litmus_envs.quadrotor2d import (
     ARM,
     C_GE,
@@ -91,11 +95,15 @@ class SensorNoise(gym.ObservationWrapper):
 
 
 class Deadzone(gym.ActionWrapper):
-    """Commands below ``DEADZONE`` newtons give no force; above, the deadzone is subtracted."""
+    """Commands below ``width`` (``DEADZONE`` newtons by default) give nothing; above, the width is subtracted."""
+
+    def __init__(self, env: gym.Env, width: float | None = None) -> None:
+        super().__init__(env)
+        self.width = DEADZONE if width is None else width
 
     def action(self, action):
         a = np.asarray(action, np.float32)
-        return (a - np.clip(a, -DEADZONE, DEADZONE)).astype(np.float32)
+        return (a - np.clip(a, -self.width, self.width)).astype(np.float32)
 
 
 class Asymmetric(gym.ActionWrapper):
@@ -107,6 +115,7 @@ class Asymmetric(gym.ActionWrapper):
 
 
 DEADZONE, ASYMMETRY, WALL = 1.0, 0.5, 0.35  # N, share of a negative command, m (cart position)
+MUJOCO_DEADZONE = 0.3  # of InvertedPendulum-v5's action range +-3, as 1 N is of the cart pole's +-10 N
 
 
 def wall(x, rng):
@@ -215,6 +224,75 @@ class QuadrotorTrue(Quadrotor2DModel):
         return (QuadrotorTrue, (self.scenario,))
 
 
+# --- a truth for plants a gradient-based MPC cannot plan on ---------------------------------------
+@dataclass(frozen=True)
+class Compensation:
+    """A controller that uses the plant's known nonlinearity where an MPC on the true model fails.
+
+    An MPC that plans with a deadzone's exact model sees no effect of a small force, so it
+    never pushes and loses the pole: its "gain" measures the planner, not what knowing the
+    plant is worth. A controller that knows the deadzone compensates it: the nominal MPC
+    plans the force ``v`` the cart should feel, within bounds that leave room for the
+    compensation, and commands ``v + d sign(v)``, which the deadzone turns back into ``v``.
+    What it gains over the nominal MPC is a lower bound on what knowing the plant is worth.
+    """
+
+    describe: str
+    task: Callable[[gym_litmus.ControlTask], gym_litmus.ControlTask]  # the planner's task
+    command: Callable[[np.ndarray], np.ndarray]  # planned input -> the command sent to the plant
+
+
+def compensated_gain(case: Case, n_episodes: int = 20, seed: int = 0) -> tuple[float, float, float]:
+    """``1 - mean J_compensated / mean J_nominal`` on the plant, and its paired 95 % interval.
+
+    Both controllers run from the same initial states with the same env seeds; ``J`` is the
+    task's stage cost of the state and of the command the plant receives, over the task's
+    steps, as in the check's plant check.
+    """
+    env, model, _, options = case.make()
+    task, comp = model.task, case.compensation
+    # the check's own way into X0 (MuJoCo ignores reset options)
+    setter = gym_litmus.InitialStateSetter(options.get("state_fn", lambda obs: obs), options.get("reset_fn"))
+    nominal, compensating = gym_litmus.MPC(model, task, jit=True), gym_litmus.MPC(model, comp.task(task), jit=True)
+    controllers = [(nominal, None), (compensating, comp)]
+    cost = task.stage_cost_function(int(model.nx), int(model.nu))
+    ss_x0, ss_env, ss_boot = np.random.SeedSequence(seed).spawn(3)
+    x0s = np.random.default_rng(ss_x0).uniform(task.array("x0_lb"), task.array("x0_ub"), (n_episodes, int(model.nx)))
+    env_seeds = [int(s) for s in ss_env.generate_state(n_episodes)]
+    J = np.zeros((n_episodes, 2))
+    for c, (mpc, compensation) in enumerate(controllers):
+        lb, ub = mpc.task.array("u_lb"), mpc.task.array("u_ub")
+        for i in range(n_episodes):
+            obs, _, from_x0 = setter.reset(env, x0s[i], seed=env_seeds[i])
+            if not from_x0:
+                raise RuntimeError(f"{case.name}: could not start the env in x0 = {x0s[i].tolist()}")
+            mpc.reset()
+            for k in range(task.n_steps):
+                x = np.asarray(setter.to_state(obs), dtype=float)
+                u = np.clip(mpc.solve(x), lb, ub)
+                if compensation is not None:
+                    u = compensation.command(u)
+                J[i, c] += float(cost(x, u))
+                obs, _, terminated, truncated, _ = env.step(u.astype(env.action_space.dtype))
+                if terminated:  # costed as the check costs it: the rest at the terminal state
+                    J[i, c] += rest_cost(cost, setter.to_state(obs), u, task.n_steps - (k + 1))
+                if terminated or truncated:
+                    break
+    idx = np.random.default_rng(ss_boot).integers(n_episodes, size=(2000, n_episodes))
+    boot = 1 - J[idx, 1].mean(axis=1) / J[idx, 0].mean(axis=1)
+    lo, hi = np.quantile(boot, [0.025, 0.975])
+    return float(1 - J[:, 1].mean() / J[:, 0].mean()), float(lo), float(hi)
+
+
+def deadzone_compensation(width: float, u_max: float) -> Compensation:
+    """Compensating a deadzone of ``width`` on a single input bounded by ``+-u_max``."""
+    return Compensation(
+        f"the nominal MPC within +-{u_max - width:g}, commanding v + {width:g} sign(v)",
+        lambda task: task.replace(u_lb=(width - u_max,), u_ub=(u_max - width,)),
+        lambda v: v + width * np.sign(v),
+    )
+
+
 # --- the cases -----------------------------------------------------------------------------------
 @dataclass
 class Case:
@@ -223,6 +301,8 @@ class Case:
     expected: bool  # train RL? decided from the physics before the verdict was seen
     why: str
     blind: bool = False  # the expectation was written before any run of the case
+    # The truth is the better of the true-model MPC and this controller, where given.
+    compensation: Compensation | None = None
 
 
 def cartpole(scenario="none", *wrappers):
@@ -297,6 +377,27 @@ def inverted_pendulum_asymmetric():
     env = Asymmetric(gym.make("InvertedPendulum-v5"))
     model = ipm.correct_model(env.unwrapped)
     return env, model, AsymmetricInput(model), {}
+
+
+def inverted_pendulum_deadzone():
+    ipm = example("inverted_pendulum")
+    env = Deadzone(gym.make("InvertedPendulum-v5"), MUJOCO_DEADZONE)
+    model = ipm.correct_model(env.unwrapped)
+    return env, model, DeadzoneInput(model, MUJOCO_DEADZONE), {}
+
+
+class DeadzoneInput(AsymmetricInput):
+    """``model`` with the plant's deadzone of ``width`` in front of its input (the true model)."""
+
+    def __init__(self, model, width):
+        super().__init__(model)
+        self.width = width
+
+    def f(self, x, u, w):
+        return self.inner.f(x, u - ca.fmin(ca.fmax(u, -self.width), self.width), w)
+
+    def __reduce__(self):
+        return (DeadzoneInput, (self.inner, self.width))
 
 
 def linear_away():
@@ -411,6 +512,7 @@ CASES = [
         lambda: (cartpole("none", Deadzone), CartPoleModel(), NonsmoothCartPole("deadzone"), {}),
         True,
         "the small corrective forces near the upright vanish; a learnt kink in u can add the deadzone back",
+        compensation=deadzone_compensation(DEADZONE, FORCE_MAX),
     ),
     Case(
         "asymmetric actuator (negative force at half strength)",
@@ -430,6 +532,15 @@ CASES = [
         True,
         "the same one-sided gain on a third-party plant: the model is right but for the actuator",
         blind=True,
+    ),
+    Case(
+        "MuJoCo InvertedPendulum-v5, deadzone of 10 % of the input range, correct model",
+        inverted_pendulum_deadzone,
+        True,
+        "near the upright the corrective commands fall inside the deadzone and vanish, so the pole and the cart "
+        "drift until the error calls for more; compensating the deadzone removes that for the whole episode",
+        blind=True,
+        compensation=deadzone_compensation(MUJOCO_DEADZONE, 3.0),
     ),
 ]
 
@@ -474,7 +585,13 @@ def main() -> int:
                 execution=gym_litmus.ExecutionOptions(progress=False),
                 **hooks,
             )
-        truth = report.plant.true_gain
+        truth, truth_lo, truth_hi = report.plant.true_gain, report.plant.true_ci_low, report.plant.true_ci_high
+        compensated = ""
+        if case.compensation is not None:
+            gain, lo, hi = compensated_gain(case, n_episodes=options.get("n_plant_episodes", 20))
+            compensated = f"; compensating ({case.compensation.describe}) gains {gain:.3f} [{lo:.3f}, {hi:.3f}]"
+            if gain > truth:
+                truth, truth_lo, truth_hi = gain, lo, hi
         rows.append((i, case, report, truth, time.perf_counter() - t0, len(caught)))
         agree = report.passed == (truth >= report.kappa_threshold)
         print(
@@ -482,8 +599,9 @@ def main() -> int:
             f"     kappa (paper) {report.kappa:.3f} -> {report.paper_verdict}; kappa_learnable "
             f"{report.kappa_learnable:.3f}, kappa_irreducible {report.kappa_irreducible:.3f}, plant gain "
             f"{report.plant_gain:.3f} -> {report.verdict}\n"
-            f"     truth: the true model's MPC gains {truth:.3f} [{report.plant.true_ci_low:.3f}, "
-            f"{report.plant.true_ci_high:.3f}] on the plant; expected {'train' if case.expected else 'do not train'}"
+            f"     the true model's MPC gains {report.plant.true_gain:.3f} [{report.plant.true_ci_low:.3f}, "
+            f"{report.plant.true_ci_high:.3f}] on the plant{compensated}; truth {truth:.3f} [{truth_lo:.3f}, "
+            f"{truth_hi:.3f}]; expected {'train' if case.expected else 'do not train'}"
             f" ({case.why}; {'blind' if case.blind else 'not blind'}); {'AGREES' if agree else 'DISAGREES'}; "
             f"{len(caught)} warnings; lost loops (kappa, learnt on the model, learnt on the plant) "
             f"{report.knowledge.n_lost_nominal}, {report.learnable.n_lost_learnt}, {report.plant.n_lost_learnt}; "

@@ -275,6 +275,7 @@ class LitmusCallback(BaseCallback):
             if value is not None:
                 self.logger.record(f"litmus/{key}", value)
         self.logger.record("litmus/passed", int(r.passed))
+        self.logger.record("litmus/doubts", len(r.doubts))
         self.logger.dump(step=self.num_timesteps)
         if not r.passed:
             self.aborted = True
@@ -282,6 +283,7 @@ class LitmusCallback(BaseCallback):
                 f"litmus verdict {r.verdict!r} (kappa={r.kappa:.4f}, rho={r.rho:.4f} vs null {r.rho_null:.4f}, "
                 f"bias={'yes' if r.bias_detected else 'no'}): training an RL agent is not expected to pay off. "
                 + r.explanation
+                + "".join(f" Doubt: {d}" for d in r.doubts)  # the gate says where its verdict may be wrong
             )
             if self.on_fail == "raise":
                 raise TrainingAborted(self.abort_reason, r)

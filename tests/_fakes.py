@@ -1,4 +1,4 @@
-"""Stand-ins the tests share: a report, a counting wrapper, a model of other equations, a fake check()."""
+"""Stand-ins the tests share: a report, wrappers (counting, ending early), a model of other equations, a fake check."""
 
 from __future__ import annotations
 
@@ -13,6 +13,23 @@ import gym_litmus
 from gym_litmus import cli
 
 COLUMNS = [c for c in cli.SUMMARY_COLUMNS if c != "scenario"] + ["env_id"]
+
+
+class EndsEarly(gym.Wrapper):
+    """Terminates every episode after ``after`` steps (the plant itself unchanged)."""
+
+    def __init__(self, env, after):
+        super().__init__(env)
+        self.after, self.k = after, 0
+
+    def reset(self, **kwargs):
+        self.k = 0
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        self.k += 1
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, terminated or self.k >= self.after, truncated, info
 
 
 class FakeReport:

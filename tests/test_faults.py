@@ -12,7 +12,7 @@ import casadi as ca
 import gymnasium as gym
 import numpy as np
 import pytest
-from _fakes import CountingEnv
+from _fakes import CountingEnv, EndsEarly
 
 import gym_litmus
 from gym_litmus import LitmusWrapper, errors
@@ -293,23 +293,6 @@ def test_every_deliberate_error_is_a_litmus_error():
         if bare.search(line)
     ]
     assert not found, found
-
-
-class EndsEarly(gym.Wrapper):
-    """Terminates every episode after a few steps, so the data budget is known only after collection."""
-
-    def __init__(self, env, after):
-        super().__init__(env)
-        self.after, self.k = after, 0
-
-    def reset(self, **kwargs):
-        self.k = 0
-        return self.env.reset(**kwargs)
-
-    def step(self, action):
-        self.k += 1
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        return obs, reward, terminated or self.k >= self.after, truncated, info
 
 
 def test_episodes_that_end_early_give_a_no_data_error_with_the_minimum(model):

@@ -20,6 +20,7 @@ from gym_litmus import ControlTask, DisturbanceSet, Model, QuadraticCost
 from gym_litmus.control.closed_loop import ClosedLoopRunner, run_scenarios
 from gym_litmus.control.lost import RunningCost, cap_costs, episode_cost_bound
 from gym_litmus.fit.correction import CorrectedModel, fit_residual_model, taper
+from gym_litmus.report.format import pct
 from gym_litmus.report.litmus_report import LitmusReport
 from gym_litmus.runtime.seeding import scenario_seed
 
@@ -218,3 +219,28 @@ def test_distrusted_kappa_loops_leave_the_verdict_to_the_plant():
     # learning that pays on the plant still decides, distrusted loops or not
     pays = dataclasses.replace(distrusted, plant=dataclasses.replace(plant, gain=0.3, ci_low=0.2, ci_high=0.4))
     assert pays.verdict == "rl-recommended"
+
+
+def test_an_mpc_that_fails_on_its_own_learnt_model_is_reported_as_a_doubt_not_a_measurement():
+    report = _golden("cartpole-constant-bias")
+    assert report.learnable is not None and report.correction is not None and not report.correction.null
+    assert not report.planner_fails_on_correction and report.doubts == ()
+    # worse than the nominal MPC on the learnt model, but within the threshold: horizon effects, noise
+    noise = dataclasses.replace(report.learnable, kappa=-0.05, ci_low=-0.09, ci_high=-0.01)
+    assert not dataclasses.replace(report, learnable=noise).planner_fails_on_correction
+    failing = dataclasses.replace(report.learnable, kappa=-42.5, ci_low=-50.0, ci_high=-35.0)
+    plant = dataclasses.replace(report.plant, gain=-0.005, ci_low=-0.02, ci_high=0.01)
+    doubtful = dataclasses.replace(report, learnable=failing, plant=plant)
+    assert doubtful.planner_fails_on_correction
+    # the verdict errs on the side the check can afford, and says why it may be wrong
+    assert doubtful.verdict != "rl-recommended" and not doubtful.passed
+    assert len(doubtful.doubts) == 1 and doubtful.doubts[0] in doubtful.warnings
+    assert "fails on the learnt model itself" in doubtful.headline and "believe" not in doubtful.explanation
+    assert "errs on the side of not training" in doubtful.explanation
+    assert "costs 43.5x what the nominal MPC costs" in doubtful.doubts[0]
+    assert f"the paper's kappa is {pct(report.kappa)}" in doubtful.doubts[0]
+    # learning that pays on the plant still decides, and needs no doubt on the first screen
+    pays = dataclasses.replace(doubtful, plant=dataclasses.replace(plant, gain=0.3, ci_low=0.2, ci_high=0.4))
+    assert pays.verdict == "rl-recommended" and "fails on the learnt model itself" not in pays.headline
+    again = LitmusReport.from_json(doubtful.to_json())
+    assert again.planner_fails_on_correction and again.warnings == doubtful.warnings

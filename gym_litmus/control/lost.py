@@ -23,6 +23,14 @@ stage cost of any recorded step. A controller that costs on average ``factor`` t
 the worst step the data hold, at every step, is somewhere the data never went; the
 default factor (100, ``KappaOptions.lost_cost_factor``) leaves every closed loop that
 stays near the data untouched.
+
+An episode on a real env can also end early: the env **terminates** it (MuJoCo's
+InvertedPendulum when the pole falls). Summed over the steps it ran, its ``J`` would be
+small because the controller failed early, and a controller that drops the pole at once
+would look the best. So the episode is costed for all ``n_steps``: the rest of it at its
+terminal state, with the last input held (:func:`rest_cost`), as if the plant stayed
+where the env left it. A termination at the target costs nearly nothing more; one at a
+failure costs what staying there would.
 """
 
 from __future__ import annotations
@@ -36,7 +44,7 @@ from gym_litmus.errors import InvalidArgumentError, SolverError
 from gym_litmus.model.approx import ControlTask
 from gym_litmus.type_aliases import Array
 
-__all__ = ["BLOCK", "NO_BOUND", "episode_cost_bound", "cap_costs", "RunningCost"]
+__all__ = ["BLOCK", "NO_BOUND", "episode_cost_bound", "cap_costs", "rest_cost", "RunningCost"]
 
 #: No bound: a non-finite loop raises as before (for direct calls of the loops).
 NO_BOUND = math.inf
@@ -67,6 +75,28 @@ def episode_cost_bound(task: ControlTask, X: Array, U: Array, factor: float) -> 
         finite = costs[np.isfinite(costs)]
         worst = float(finite.max()) if len(finite) else 0.0
     return float(factor) * task.n_steps * (worst if worst > 0 else 1.0)
+
+
+def rest_cost(stage_cost: Callable[[Array, Array], object], x: Array, u: Array, n_rest: int) -> float:
+    """What an episode the env terminated costs for its ``n_rest`` steps left: ``n_rest * l(x, u)``.
+
+    Args:
+        stage_cost: ``l(x, u)``, a CasADi function of one state and input.
+        x: The state the env terminated in (after the last step).
+        u: The last input applied.
+        n_rest: Steps of the task's episode left (``n_steps`` minus the steps run).
+
+    Returns:
+        The cost; ``inf`` where the terminal state or its stage cost is not finite (the
+        episode is then lost, as a loop whose state overflows is).
+    """
+    if n_rest <= 0:
+        return 0.0
+    x = np.asarray(x, dtype=float).ravel()
+    if not np.isfinite(x).all():
+        return math.inf
+    step = float(np.asarray(stage_cost(x, np.asarray(u, dtype=float).ravel())).ravel()[0])
+    return n_rest * step if math.isfinite(step) else math.inf
 
 
 def cap_costs(J: Array, bound: float) -> tuple[Array, Array]:

@@ -41,10 +41,10 @@ import numpy as np
 
 from gym_litmus.control.closed_loop import ClosedLoopRunner
 from gym_litmus.control.compiled import CompiledClosedLoop
-from gym_litmus.control.lost import NO_BOUND, RunningCost, cap_costs
+from gym_litmus.control.lost import NO_BOUND, RunningCost, cap_costs, rest_cost
 from gym_litmus.control.mpc import MPC, SolverName, SolverStats
 from gym_litmus.data.reset import InitialStateSetter
-from gym_litmus.errors import InvalidArgumentError, NegativeCostError
+from gym_litmus.errors import InvalidArgumentError, NegativeCostError, NonFiniteDataError
 from gym_litmus.fit.correction import CorrectedModel, ResidualFit
 from gym_litmus.model.approx import SYMBOLIC_LOCK, ApproxModel, ControlTask
 from gym_litmus.runtime.seeding import scenario_seed
@@ -440,7 +440,9 @@ def _episodes_lockstep(
     """Episodes of ``mpc`` from ``x0s``, env ``j`` running episode ``j``.
 
     Each is ``(J, steps, terminated, from_x0, lost, X, U)``, with the states and inputs
-    of its steps.
+    of its steps. An episode the env terminated is costed for all ``task.n_steps``, the
+    rest at its terminal state (:func:`~gym_litmus.control.lost.rest_cost`), and
+    ``steps`` counts them.
 
     Each step is one :meth:`~gym_litmus.control.mpc.MPC.solve_batch` call over the
     episodes still running, lane ``j`` on warm-start slot ``j``: lane for lane the
@@ -459,6 +461,7 @@ def _episodes_lockstep(
     X: list[list[Array]] = [[] for _ in range(n)]
     U: list[list[Array]] = [[] for _ in range(n)]
     terminated = [False] * n
+    rest = np.zeros(n)  # the cost of the steps a terminated episode did not run
     running_cost = RunningCost(cost, cost_bound, n_lanes=n, horizon=task.horizon)
     running = list(range(n))
     for _ in range(task.n_steps):
@@ -481,17 +484,24 @@ def _episodes_lockstep(
             if running_cost.add(batch[lane], u[lane], j):
                 continue
             obs[j], _, term, trunc, _ = envs[j].step(u[lane].astype(envs[j].action_space.dtype))
-            if term or trunc:
-                terminated[j] = bool(term)
-            else:
+            if term:
+                terminated[j] = True
+                x_end = np.asarray(setter.to_state(obs[j]), dtype=float)
+                rest[j] = rest_cost(cost, x_end, u[lane], task.n_steps - len(X[j]))
+            elif not trunc:
                 still.append(j)
         running = still
     out = []
     for j in range(n):
         Xj, Uj = np.array(X[j]).reshape(-1, x0s.shape[1]), np.array(U[j]).reshape(-1, len(lb))
         J = float(np.sum(np.asarray(cost.map(len(Xj))(Xj.T, Uj.T)))) if len(Xj) else 0.0
+        if terminated[j] and not running_cost.lost[j]:
+            J += float(rest[j])  # inf for a non-finite terminal state: lost below, as a loop's is
+            if not (np.isfinite(J) or running_cost.bounded):
+                raise NonFiniteDataError(f"episode {j} terminated in a non-finite state, and there is no cost bound")
         capped = running_cost.capped(J, j)  # decides lost for the steps since its last look
-        out.append((capped, len(X[j]), terminated[j], ok[j], bool(running_cost.lost[j]), Xj, Uj))
+        n_counted = task.n_steps if terminated[j] else len(X[j])
+        out.append((capped, n_counted, terminated[j], ok[j], bool(running_cost.lost[j]), Xj, Uj))
     return out
 
 

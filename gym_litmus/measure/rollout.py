@@ -22,6 +22,7 @@ from typing import Any, Protocol
 import gymnasium as gym
 import numpy as np
 
+from gym_litmus.control.lost import rest_cost
 from gym_litmus.data.reset import InitialStateSetter
 from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, NonFiniteDataError
 from gym_litmus.measure.realisable import N_BOOTSTRAP, _paired_gain
@@ -48,8 +49,10 @@ class Rollouts:
     """A policy's episodes from given initial states.
 
     Attributes:
-        costs: ``J`` per episode, in the order of the initial states.
-        steps: Steps per episode.
+        costs: ``J`` per episode, in the order of the initial states; an episode the env
+            terminated is costed for all ``task.n_steps``, the rest at its terminal state
+            (:func:`~gym_litmus.control.lost.rest_cost`), so that failing early is not cheap.
+        steps: Steps per episode the env ran.
         n_terminated: Episodes the env ended early.
         from_x0: Episodes that started in their initial state.
     """
@@ -129,9 +132,14 @@ def rollouts(
             X.append(setter.to_state(obs)), U.append(u)
             obs, _, terminated, truncated, _ = env.step(u.astype(dtype).reshape(env.action_space.shape))
             if terminated or truncated:
-                n_term += int(bool(terminated))
                 break
-        costs.append(float(np.sum(np.asarray(cost.map(len(X))(np.array(X).T, np.array(U).T)))))
+        J = float(np.sum(np.asarray(cost.map(len(X))(np.array(X).T, np.array(U).T))))
+        if terminated:
+            n_term += 1
+            J += rest_cost(cost, np.asarray(setter.to_state(obs), dtype=float), U[-1], task.n_steps - len(X))
+            if not np.isfinite(J):
+                raise NonFiniteDataError(f"the env terminated in a non-finite state after {len(X)} steps")
+        costs.append(J)
         steps.append(len(X))
     return Rollouts(tuple(costs), tuple(steps), n_term, from_x0)
 

@@ -236,7 +236,8 @@ def assess_sanity(
         )
     if n_terminated:
         doubts.append(
-            f"{counted(n_terminated, 'plant-check episode')} ended early (terminated): their J sums fewer steps, so "
-            "the plant gain compares controllers that did not run equally long"
+            f"{counted(n_terminated, 'plant-check episode')} ended early (terminated): each is costed for the "
+            "task's whole episode, the steps it did not run at the state the env ended it in (the last input held), "
+            "so that failing early is not cheap (an end at the task's target adds little)"
         )
     return Sanity(n_out, dist, plant, model, tuple(doubts), plant_cost_per_step, distrusted)

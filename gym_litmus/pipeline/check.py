@@ -335,6 +335,8 @@ def _run(
         warnings.warn(msg, LitmusWarning, stacklevel=3)
     figure_data = stages.figures(run, recorded, identified, kappa, rho, realised)
     report = stages.report(run, model_check, recorded, identified, kappa, rho, realised, sanity, figure_data)
+    for msg in report.doubts:
+        warnings.warn(msg, LitmusWarning, stacklevel=3)
     # what the report does not store, for handing over its fix (report.policy, report.corrected_model)
     base = wrapper.env
     attach(

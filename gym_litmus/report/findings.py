@@ -645,12 +645,28 @@ class Findings:
 
     @property
     def warnings(self) -> tuple[str, ...]:
-        """Every doubt the pre-flight and the sanity checks raised, in words."""
+        """Every doubt the pre-flight and the sanity checks raised, and the report's own, in words."""
         out: tuple[str, ...] = ()
         if self.model_check is not None:
             out += self.model_check.warnings
         if self.sanity is not None:
             out += self.sanity.warnings
+        return out + self.doubts
+
+    @property
+    def doubts(self) -> tuple[str, ...]:
+        """The report's own doubts about its verdict, in words (a part of :attr:`warnings`)."""
+        out: tuple[str, ...] = ()
+        if self.planner_fails_on_correction and self.learnable is not None:
+            out += (
+                f"The MPC that plans with the learnt correction costs {1 - self.learnable.kappa:.3g}x what the "
+                "nominal MPC costs on the learnt model itself (kappa_learnable's 95 % interval lies below "
+                f"-{_pct(self.kappa_threshold)}), the very dynamics it plans with: its solver fails on them, as it "
+                "does where a kink or flat region in the input (a deadzone) hides the effect of small inputs. The "
+                "gains measured with that MPC measure its solver, not what learning can realise: a learner, or a "
+                f"controller that compensates the nonlinearity, may realise more (the paper's kappa is "
+                f"{_pct(self.kappa)}).",
+            )
         return out
 
     @property
@@ -737,6 +753,24 @@ class Findings:
         return self.plant is not None and self.sanity is not None and self.sanity.loops_distrusted
 
     @property
+    def planner_fails_on_correction(self) -> bool:
+        """The MPC fails on the learnt model itself: the realisable gains are lower bounds.
+
+        In kappa_learnable's loops the plant is ``f + m̂ + e``, and the learnt MPC plans
+        with ``f + m̂``: it knows the very dynamics it runs on, up to the leftovers. An MPC
+        that finds its optimum there cannot cost more than the nominal one, which plans
+        with a wrong model, by more than horizon effects and noise; where it costs more by
+        the threshold's share, with 95 % confidence, its solver fails on the learnt
+        dynamics (a deadzone: inside it the model shows no effect of a small input, so
+        the plans never push). The MPC-based gains (kappa_learnable, kappa_irreducible,
+        the plant gain) then measure that solver, not what learning can realise. The
+        verdict still follows them, so the check errs on the side it can afford (not
+        recommending training); the report says so in its warnings and its first screen.
+        """
+        lg, fit = self.learnable, self.correction
+        return lg is not None and fit is not None and not fit.null and lg.ci_high < -self.kappa_threshold
+
+    @property
     def learnt_lost(self) -> str:
         """Where the learnt correction lost the system (its loops passed the cost bound), in words; "" if nowhere."""
         parts = []
@@ -789,6 +823,12 @@ class Findings:
                 f"The verdict follows what was measured on the real env: {learnt}. The kappa loops do not represent "
                 f"this plant{off}, so the paper's kappa ({_pct(self.kappa)}) and kappa_irreducible are not "
                 "meaningful here."
+            )
+        if self.planner_fails_on_correction and self.learnable is not None and self.verdict != "rl-recommended":
+            return (
+                f"The verdict follows what learning can realise as this check's MPC measures it: {learnt}, while "
+                f"{paper}; but that MPC fails on the learnt model itself (kappa_learnable {_pct(self.learnable.kappa)}"
+                "), so the figure measures its solver, and the verdict errs on the side of not training."
             )
         if self.paper_verdict != self.verdict:
             return (

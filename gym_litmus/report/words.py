@@ -156,6 +156,12 @@ def opening(report: LitmusReport) -> str:
             f" The paper's kappa ({pct(k.kappa)}) is not meaningful here: its simulated loops do not represent this "
             "plant (see the warnings), so the verdict rests on the gain measured on the real env."
         )
+    if report.planner_fails_on_correction and verdict != "rl-recommended":
+        out += (
+            " Doubtful: the MPC that plans with the learnt correction fails on the learnt model itself (see the "
+            "warnings), so this check cannot measure what learning would realise, and an RL agent may still gain "
+            f"(the paper's kappa is {pct(k.kappa)})."
+        )
     if not k.converged and not report.loops_distrusted:
         out += (
             f" Provisional: kappa had not settled after {counted(k.n_scenarios, 'scenario')} (the batch limit was "
