@@ -87,7 +87,8 @@ def test_a_terminated_episode_costs_nothing_more_at_a_cost_free_state_and_inf_at
     assert rest_cost(cost, np.array([np.nan, 0, 0, 0]), np.zeros(1), 3) == float("inf")
 
 
-def test_a_plant_episode_that_terminates_in_a_non_finite_state_is_lost(setting):
+@pytest.mark.parametrize("checking", [True, False], ids=["the wrapper's state map", "a state map that lets it through"])
+def test_a_plant_episode_that_terminates_in_a_non_finite_state_is_lost(setting, checking):
     _, model, task = setting
 
     class Overflows(gym.Wrapper):
@@ -100,8 +101,24 @@ def test_a_plant_episode_that_terminates_in_a_non_finite_state_is_lost(setting):
 
     cost = task.stage_cost_function(model.nx, model.nu)
     envs = [Overflows(gym.make("gym_litmus/CartPole-v0", scenario="none"))]
-    setter = InitialStateSetter(lambda obs: obs)  # a state map that lets the overflow through
+    # the wrapper's state map raises NonFiniteDataError on the overflow; the plant check must not
+    wrapper = gym_litmus.LitmusWrapper(envs[0], model)
+    setter = wrapper.initial_state_setter if checking else InitialStateSetter(np.asarray)
     ((J, _, terminated, _, lost, X, _),) = _episodes_lockstep(
         envs, setter, Constant(), np.zeros((1, 4)), [1], task, cost, 1, 1e9
     )
     assert terminated and lost and J == 1e9 and len(X) == 1
+
+
+def test_rollouts_that_end_in_a_non_finite_state_say_so_in_a_typed_error(setting):
+    _, model, task = setting
+
+    class Overflows(gym.Wrapper):
+        def step(self, action):
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            return np.full_like(obs, np.nan), reward, True, truncated, info
+
+    env = Overflows(gym.make("gym_litmus/CartPole-v0", scenario="none"))
+    setter = gym_litmus.LitmusWrapper(env, model).initial_state_setter
+    with pytest.raises(gym_litmus.NonFiniteDataError, match="terminated in a non-finite state after 1 steps"):
+        rollouts(env, Constant(), task, setter, np.zeros((1, 4)), [1])

@@ -107,7 +107,8 @@ def rollouts(
     Raises:
         InvalidArgumentError: Not one env seed per initial state.
         DimensionMismatchError: An action of the wrong size.
-        NonFiniteDataError: The policy returned a non-finite action.
+        NonFiniteDataError: The policy returned a non-finite action, or the env
+            terminated an episode in a non-finite state.
     """
     x0s = np.atleast_2d(np.asarray(x0s, dtype=float))
     if len(env_seeds) != len(x0s):
@@ -136,9 +137,16 @@ def rollouts(
         J = float(np.sum(np.asarray(cost.map(len(X))(np.array(X).T, np.array(U).T))))
         if terminated:
             n_term += 1
-            J += rest_cost(cost, np.asarray(setter.to_state(obs), dtype=float), U[-1], task.n_steps - len(X))
+            try:  # MuJoCo's InvertedPendulum terminates where its state stops being finite
+                x_end = np.asarray(setter.to_state(obs), dtype=float)
+            except NonFiniteDataError:
+                x_end = np.full(len(task.x0_lb), np.nan)
+            J += rest_cost(cost, x_end, U[-1], task.n_steps - len(X))
             if not np.isfinite(J):
-                raise NonFiniteDataError(f"the env terminated in a non-finite state after {len(X)} steps")
+                raise NonFiniteDataError(
+                    f"the env terminated in a non-finite state after {len(X)} steps of the episode from "
+                    f"x0 = {x0.tolist()}: the policy drove it to overflow, so its J is unbounded"
+                )
         costs.append(J)
         steps.append(len(X))
     return Rollouts(tuple(costs), tuple(steps), n_term, from_x0)
