@@ -238,9 +238,38 @@ def test_an_mpc_that_fails_on_its_own_learnt_model_is_reported_as_a_doubt_not_a_
     assert "fails on the learnt model itself" in doubtful.headline and "believe" not in doubtful.explanation
     assert "errs on the side of not training" in doubtful.explanation
     assert "costs 43.5x what the nominal MPC costs" in doubtful.doubts[0]
+    assert "compensate it in the env (an action wrapper that inverts it) and check again" in doubtful.doubts[0]
+    assert "plans with it costs 4250.0 % more than the nominal MPC" in " ".join(str(doubtful).split())
     assert f"the paper's kappa is {pct(report.kappa)}" in doubtful.doubts[0]
     # learning that pays on the plant still decides, and needs no doubt on the first screen
     pays = dataclasses.replace(doubtful, plant=dataclasses.replace(plant, gain=0.3, ci_low=0.2, ci_high=0.4))
     assert pays.verdict == "rl-recommended" and "fails on the learnt model itself" not in pays.headline
     again = LitmusReport.from_json(doubtful.to_json())
     assert again.planner_fails_on_correction and again.warnings == doubtful.warnings
+
+
+def test_a_rise_in_cost_is_given_with_the_interval_of_the_rise_not_of_the_gain():
+    report = _golden("cartpole-constant-bias")
+    plant = dataclasses.replace(report.plant, gain=-4.54, ci_low=-7.147, ci_high=-2.348)
+    worse = dataclasses.replace(report, plant=plant)
+    stated = "raises the cost by 454.0 % on the real env (95 % CI 234.8 % to 714.7 %)"
+    assert stated in worse.headline and stated in worse.explanation
+    assert "(95 % CI 234.8 % to 714.7 %; 20 episodes each" in " ".join(str(worse).split())  # the plant line
+    straddles = dataclasses.replace(report, plant=dataclasses.replace(plant, gain=-0.005, ci_low=-0.16, ci_high=0.196))
+    assert "raises the cost by 0.5 % on the real env (95 % CI -19.6 % to 16.0 %)" in straddles.headline
+    assert "cuts the cost by 19.7 % on the real env (95 % CI" in report.headline  # a cut: the gain's own interval
+
+
+def test_a_verdict_resting_on_an_unsettled_kappa_irreducible_is_provisional_and_negative_figures_read_plainly():
+    report = _golden("cartpole-state-noise")
+    irr = dataclasses.replace(report.irreducible, kappa=-38.1, converged=False, decided=False, not_needed=False)
+    unsettled = dataclasses.replace(report, irreducible=irr)
+    assert unsettled.verdict == "model-based-sufficient" and unsettled.irreducible_unsettled
+    assert "kappa_irreducible's side of the threshold" in unsettled.headline and "Provisional" in unsettled.headline
+    assert "would not cut the cost (kappa_irreducible -3810.0 %)" in unsettled.headline
+    assert "cut the cost by only -" not in unsettled.headline
+    # decided, or not needed because learning pays: the verdict does not rest on an open estimate
+    decided = dataclasses.replace(report, irreducible=dataclasses.replace(irr, decided=True))
+    assert not decided.irreducible_unsettled and "kappa_irreducible's side" not in decided.headline
+    pays = dataclasses.replace(unsettled, plant=dataclasses.replace(report.plant, gain=0.3, ci_low=0.2, ci_high=0.4))
+    assert pays.verdict == "rl-recommended" and not pays.irreducible_unsettled

@@ -338,7 +338,8 @@ def test_the_opening_says_the_verdict_what_it_means_and_the_number(report: Litmu
         number = r.irreducible.kappa
     # a negative gain reads "raises the cost by x %"
     assert pct(number) in text or (number < 0 and f"raises the cost by {pct(-number)}" in text)
-    assert ("Provisional" in text) == (not r.knowledge.converged)
+    assert ("Provisional" in text) == (not r.knowledge.converged or r.irreducible_unsettled)
+    assert ("kappa_irreducible's side of the threshold" in text) == r.irreducible_unsettled
     assert str(r).splitlines()[1].strip().startswith("Verdict:")
 
 

@@ -54,7 +54,7 @@ from gym_litmus.measure.sanity import Sanity
 from gym_litmus.model.disturbance import DisturbanceSet
 from gym_litmus.model.names import VariableNames
 from gym_litmus.report.figure_data import FigureData
-from gym_litmus.report.format import cost_change, pct
+from gym_litmus.report.format import change_interval, cost_change, pct
 from gym_litmus.type_aliases import Verdict
 
 __all__ = ["Findings", "NON_FINITE_FIELDS", "SCHEMA_VERSION", "VERDICTS", "check_correction", "parse_strict_json"]
@@ -665,7 +665,8 @@ class Findings:
                 "does where a kink or flat region in the input (a deadzone) hides the effect of small inputs. The "
                 "gains measured with that MPC measure its solver, not what learning can realise: a learner, or a "
                 f"controller that compensates the nonlinearity, may realise more (the paper's kappa is "
-                f"{_pct(self.kappa)}).",
+                f"{_pct(self.kappa)}). If you know the nonlinearity, compensate it in the env (an action wrapper "
+                "that inverts it) and check again; otherwise an RL agent is the way to find out.",
             )
         return out
 
@@ -753,6 +754,20 @@ class Findings:
         return self.plant is not None and self.sanity is not None and self.sanity.loops_distrusted
 
     @property
+    def irreducible_unsettled(self) -> bool:
+        """The verdict rests on kappa_irreducible's side of the threshold, which it neither settled nor decided.
+
+        True where the realisable gain is below the threshold, the kappa loops are trusted
+        (so kappa_irreducible chooses between ``"rl-unlikely-to-help"`` and
+        ``"model-based-sufficient"``), and its sampling hit ``max_batches`` without
+        converging or deciding its side: the headline then says the verdict is provisional.
+        """
+        irr, gain = self.irreducible, self.realisable_gain
+        if irr is None or gain is None or gain >= self.kappa_threshold or self.loops_distrusted:
+            return False
+        return not (irr.converged or irr.decided or irr.not_needed)
+
+    @property
     def planner_fails_on_correction(self) -> bool:
         """The MPC fails on the learnt model itself: the realisable gains are lower bounds.
 
@@ -807,7 +822,7 @@ class Findings:
         gain = self.realisable_gain
         change = cost_change(gain)
         learnt = f"a correction learnt from the recorded data {change} {where}" + (
-            f" (95 % CI {_pct(self.plant.ci_low)} to {_pct(self.plant.ci_high)})" if self.plant is not None else ""
+            f" ({change_interval(gain, self.plant.ci_low, self.plant.ci_high)})" if self.plant is not None else ""
         )
         paper = f"the paper's kappa, which prices perfect knowledge of i.i.d. draws from W, is {_pct(self.kappa)}"
         lost = self.learnt_lost

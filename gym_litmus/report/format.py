@@ -32,3 +32,16 @@ def pct(value: float, digits: int = 1) -> str:
 def cost_change(gain: float) -> str:
     """A gain ``1 - J_new / J_ref`` in words: ``cuts the cost by x %``, or ``raises the cost by x %``."""
     return f"cuts the cost by {pct(gain)}" if gain >= 0 else f"raises the cost by {pct(-gain)}"
+
+
+def change_interval(gain: float, low: float, high: float) -> str:
+    """The 95 % interval of a gain, in the sense :func:`cost_change` states the gain in.
+
+    A cut is given as the gain's interval; a rise as the rise's, ``-high`` to ``-low``, so
+    that "raises the cost by 454 %" is followed by "95 % CI 235 % to 715 %", not by the
+    gain's "-715 % to -235 %".
+    """
+    if not (math.isfinite(low) and math.isfinite(high)):
+        return "95 % interval undefined: too few samples"
+    lo, hi = (low, high) if gain >= 0 else (-high, -low)
+    return f"95 % CI {pct(lo)} to {pct(hi)}"

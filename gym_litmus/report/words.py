@@ -14,7 +14,7 @@ import textwrap
 from typing import TYPE_CHECKING
 
 from gym_litmus.measure.knowledge import DECISION_CLIP
-from gym_litmus.report.format import cost_change, fixed, fmt, pct
+from gym_litmus.report.format import change_interval, cost_change, fixed, fmt, pct
 from gym_litmus.runtime.wording import counted
 
 if TYPE_CHECKING:
@@ -121,7 +121,7 @@ def opening(report: LitmusReport) -> str:
     else:
         where = "on the real env" if report.plant is not None else "on the model"
         src = report.plant if report.plant is not None else report.learnable
-        ci = "" if src is None else f" ({_ci(src.ci_low, src.ci_high)})"
+        ci = "" if src is None else f" ({change_interval(gain, src.ci_low, src.ci_high)})"
         irr = report.irreducible.kappa
         nothing = report.correction is not None and report.correction.null
         learnt = (
@@ -146,9 +146,10 @@ def opening(report: LitmusReport) -> str:
                 "RL included, can realise it."
             )
         else:
+            cut = f"cut the cost by only {pct(irr)}" if irr >= 0 else f"not cut the cost (kappa_irreducible {pct(irr)})"
             body = (
-                f"{learnt}, and even an MPC that knew every future disturbance that learning leaves would cut the "
-                f"cost by only {pct(irr)}: below the {threshold} threshold, not enough to justify training RL."
+                f"{learnt}, and even an MPC that knew every future disturbance that learning leaves would {cut}: "
+                f"below the {threshold} threshold, not enough to justify training RL."
             )
     out = f"{head} {body}"
     if report.loops_distrusted:
@@ -166,6 +167,12 @@ def opening(report: LitmusReport) -> str:
         out += (
             f" Provisional: kappa had not settled after {counted(k.n_scenarios, 'scenario')} (the batch limit was "
             "reached), so rerun with more batches before acting on it."
+        )
+    if report.irreducible_unsettled and report.irreducible is not None:
+        out += (
+            " Provisional: the verdict rests on kappa_irreducible's side of the threshold, and it had neither "
+            f"settled nor decided its side after {counted(report.irreducible.n_scenarios, 'scenario')} (the batch "
+            "limit was reached), so rerun with more batches before acting on it."
         )
     return out
 
@@ -213,7 +220,11 @@ def _kappa_lines(report: LitmusReport) -> list[str]:
                 f"Learnt correction, on the model: {pct(lg.kappa)} ({_ci(lg.ci_low, lg.ci_high)}; "
                 f"{counted(lg.n_scenarios, 'episode')}). A regression of the one-step error on state and input "
                 f"predicts it on held-out episodes with R^2 {r2 or '1 (a constant)'} (1 = all of it); an MPC that "
-                "plans with it costs that much less than the nominal MPC."
+                + (
+                    "plans with it costs that much less than the nominal MPC."
+                    if lg.kappa >= 0
+                    else f"plans with it costs {pct(-lg.kappa)} more than the nominal MPC."
+                )
             )
     if report.irreducible is not None:
         irr = report.irreducible
@@ -247,8 +258,9 @@ def _kappa_lines(report: LitmusReport) -> list[str]:
         p = report.plant
         line = (
             f"On the real env (plant check): the MPC with the learnt correction {cost_change(p.gain)} "
-            f"({_ci(p.ci_low, p.ci_high)}; {counted(p.n_episodes, 'episode')} each, from the same initial states "
-            f"and env seeds: J {fmt(p.learnt_cost)} against {fmt(p.nominal_cost)} for the nominal MPC)"
+            f"({change_interval(p.gain, p.ci_low, p.ci_high)}; {counted(p.n_episodes, 'episode')} each, from the "
+            f"same initial states and env seeds: J {fmt(p.learnt_cost)} against {fmt(p.nominal_cost)} for the "
+            "nominal MPC)"
         )
         if p.n_terminated:
             line += f"; the env ended {counted(p.n_terminated, 'episode')} early"
