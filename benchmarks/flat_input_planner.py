@@ -32,7 +32,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import validity  # noqa: E402  (the cases and their compensating controllers)
 
 import gym_litmus  # noqa: E402
-from gym_litmus.control.lost import rest_cost  # noqa: E402
 from gym_litmus.fit.correction import CorrectedModel  # noqa: E402
 
 SAMPLES, ROUNDS, ELITE = 128, 3, 16  # the cross-entropy search per step
@@ -60,11 +59,17 @@ class SearchingPlanner:
         self.lb, self.ub = float(task.array("u_lb")[0]), float(task.array("u_ub")[0])
         self.spread, self.seed = spread, seed
 
-    def reset(self, episode: int) -> None:
-        self.plan = np.zeros(self.N)
-        self.rng = np.random.default_rng([self.seed, episode])
+        self.episode = -1
 
-    def __call__(self, x: np.ndarray) -> np.ndarray:
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        """SB3's ``predict`` for one observation (here the state itself); a new episode starts from a zero plan."""
+        if episode_start is not None and np.asarray(episode_start).any():
+            self.episode += 1
+            self.plan = np.zeros(self.N)
+            self.rng = np.random.default_rng([self.seed, self.episode])
+        return self._first_input(np.asarray(observation, dtype=float).ravel()), state
+
+    def _first_input(self, x: np.ndarray) -> np.ndarray:
         X = np.tile(x[:, None], (1, SAMPLES))
         mean, sd = self.plan.copy(), np.full(self.N, self.spread)
         best = self.plan.copy()
@@ -97,53 +102,20 @@ def measure(index: int, n_episodes: int) -> None:
             execution=gym_litmus.ExecutionOptions(progress=False),
         )
     task, fit, comp = model.task, report.correction, case.compensation
-    cost = task.stage_cost_function(int(model.nx), int(model.nu))
-    nominal, compensating = gym_litmus.MPC(model, task, jit=True), gym_litmus.MPC(model, comp.task(task), jit=True)
-    search = SearchingPlanner(
-        CorrectedModel(model, fit, task), task, spread=2 * float(fit.z_scale[int(model.nx)]), seed=0
-    )
-
-    def nominal_u(x, i):
-        return np.clip(nominal.solve(x, slot=i), task.array("u_lb"), task.array("u_ub"))
-
-    def compensating_u(x, i):
-        return comp.command(
-            np.clip(compensating.solve(x, slot=i), compensating.task.array("u_lb"), compensating.task.array("u_ub"))
-        )
-
-    def search_u(x, i):
-        return np.clip(search(x), task.array("u_lb"), task.array("u_ub"))
-
-    setter = gym_litmus.InitialStateSetter(options.get("state_fn", lambda obs: obs), options.get("reset_fn"))
-    ss_x0, ss_env, _ = np.random.SeedSequence(0).spawn(3)
-    x0s = np.random.default_rng(ss_x0).uniform(task.array("x0_lb"), task.array("x0_ub"), (n_episodes, int(model.nx)))
-    env_seeds = [int(s) for s in ss_env.generate_state(n_episodes)]
+    spread = 2 * float(fit.z_scale[int(model.nx)])  # twice the recorded inputs' standard deviation
+    compensated = validity.mpc_policy(model, comp.task(task), "compensated")
+    policies = {
+        "nominal MPC": validity.mpc_policy(model, task),
+        "compensating": validity.CompensatingPolicy(compensated, comp.command),
+        "search on f + m_hat": SearchingPlanner(CorrectedModel(model, fit, task), task, spread=spread, seed=0),
+    }
     print(f"[{index}] {case.name} (held-out R^2 of the fit {np.round(fit.cv_r2, 3).tolist()}):")
-    costs = {}
-    for name, control in (
-        ("nominal MPC", nominal_u),
-        ("compensating", compensating_u),
-        ("search on f + m_hat", search_u),
-    ):
-        t0, J = time.perf_counter(), np.zeros(n_episodes)
-        for i in range(n_episodes):
-            obs, _, _ = setter.reset(env, x0s[i], seed=env_seeds[i])
-            search.reset(i)
-            for k in range(task.n_steps):
-                x = np.asarray(setter.to_state(obs), dtype=float)
-                u = control(x, i)
-                J[i] += float(cost(x, u))
-                obs, _, terminated, truncated, _ = env.step(u.astype(env.action_space.dtype))
-                if terminated:  # costed as the check costs it
-                    J[i] += rest_cost(cost, setter.to_state(obs), u, task.n_steps - k - 1)
-                if terminated or truncated:
-                    break
-        costs[name] = J
+    t0 = time.perf_counter()
+    costs = validity.plant_policies_costs(env, task, options, policies, n_episodes)
+    for name, J in costs.items():
         gain = 1 - J.mean() / costs["nominal MPC"].mean()
-        print(
-            f"    {name:22s} mean J {J.mean():9.4f}   gain over the nominal MPC {gain:7.3f}   "
-            f"{time.perf_counter() - t0:5.0f} s"
-        )
+        print(f"    {name:22s} mean J {J.mean():9.4f}   gain over the nominal MPC {gain:7.3f}")
+    print(f"    ({time.perf_counter() - t0:.0f} s, the search nearly all of it)")
 
 
 def main() -> int:

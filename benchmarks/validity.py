@@ -33,7 +33,7 @@ import gymnasium as gym
 import numpy as np
 
 import gym_litmus
-from gym_litmus.control.lost import rest_cost
+from gym_litmus.measure.rollout import initial_states, paired_gain, rollouts
 from gym_litmus_envs.cartpole import FORCE_MAX, TAU, CartPoleModel
 from gym_litmus_envs.quadrotor2d import (
     ARM,
@@ -242,46 +242,57 @@ class Compensation:
     command: Callable[[np.ndarray], np.ndarray]  # planned input -> the command sent to the plant
 
 
+class CompensatingPolicy:
+    """A policy (SB3's ``predict``) that sends ``command`` of what ``policy`` plans."""
+
+    def __init__(self, policy: gym_litmus.MPCPolicy, command: Callable[[np.ndarray], np.ndarray]) -> None:
+        self.policy, self.command = policy, command
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        planned, state = self.policy.predict(observation, state, episode_start, deterministic)
+        return self.command(planned), state
+
+
+def plant_policies_costs(
+    env: gym.Env, task: gym_litmus.ControlTask, options: dict, policies: dict[str, Any], n_episodes: int, seed: int = 0
+) -> dict[str, np.ndarray]:
+    """Each policy's ``J`` per episode on ``env``, from the plant check's kind of X0 draws and env seeds.
+
+    :func:`gym_litmus.measure.rollout.rollouts`: the task's stage cost of the state and of
+    the input the plant receives, a terminated episode costed whole, as in the check.
+    ``options`` are the case's check options (their ``state_fn`` and ``reset_fn``).
+    """
+    # the check's own way into X0 (MuJoCo ignores reset options)
+    setter = gym_litmus.InitialStateSetter(options.get("state_fn", lambda obs: obs), options.get("reset_fn"))
+    x0s, env_seeds = initial_states(task, n_episodes, np.random.SeedSequence(seed))
+    costs = {}
+    for name, policy in policies.items():
+        rolled = rollouts(env, policy, task, setter, x0s, env_seeds)
+        if rolled.from_x0 < n_episodes:
+            raise RuntimeError(f"{name}: {n_episodes - rolled.from_x0} episodes did not start in their x0")
+        costs[name] = np.array(rolled.costs)
+    return costs
+
+
+def mpc_policy(model, task, kind: str = "nominal") -> gym_litmus.MPCPolicy:
+    """An MPC as a policy, its inputs in float64 (rollouts give the env its action dtype)."""
+    return gym_litmus.MPCPolicy(gym_litmus.MPC(model, task, jit=True), kind, action_dtype=np.float64)
+
+
 def compensated_gain(case: Case, n_episodes: int = 20, seed: int = 0) -> tuple[float, float, float]:
     """``1 - mean J_compensated / mean J_nominal`` on the plant, and its paired 95 % interval.
 
-    Both controllers run from the same initial states with the same env seeds; ``J`` is the
-    task's stage cost of the state and of the command the plant receives, over the task's
-    steps, as in the check's plant check.
+    Both controllers run from the same initial states with the same env seeds
+    (:func:`plant_policies_costs`); the interval is the plant check's paired bootstrap.
     """
     env, model, _, options = case.make()
     task, comp = model.task, case.compensation
-    # the check's own way into X0 (MuJoCo ignores reset options)
-    setter = gym_litmus.InitialStateSetter(options.get("state_fn", lambda obs: obs), options.get("reset_fn"))
-    nominal, compensating = gym_litmus.MPC(model, task, jit=True), gym_litmus.MPC(model, comp.task(task), jit=True)
-    controllers = [(nominal, None), (compensating, comp)]
-    cost = task.stage_cost_function(int(model.nx), int(model.nu))
-    ss_x0, ss_env, ss_boot = np.random.SeedSequence(seed).spawn(3)
-    x0s = np.random.default_rng(ss_x0).uniform(task.array("x0_lb"), task.array("x0_ub"), (n_episodes, int(model.nx)))
-    env_seeds = [int(s) for s in ss_env.generate_state(n_episodes)]
-    J = np.zeros((n_episodes, 2))
-    for c, (mpc, compensation) in enumerate(controllers):
-        lb, ub = mpc.task.array("u_lb"), mpc.task.array("u_ub")
-        for i in range(n_episodes):
-            obs, _, from_x0 = setter.reset(env, x0s[i], seed=env_seeds[i])
-            if not from_x0:
-                raise RuntimeError(f"{case.name}: could not start the env in x0 = {x0s[i].tolist()}")
-            mpc.reset()
-            for k in range(task.n_steps):
-                x = np.asarray(setter.to_state(obs), dtype=float)
-                u = np.clip(mpc.solve(x), lb, ub)
-                if compensation is not None:
-                    u = compensation.command(u)
-                J[i, c] += float(cost(x, u))
-                obs, _, terminated, truncated, _ = env.step(u.astype(env.action_space.dtype))
-                if terminated:  # costed as the check costs it: the rest at the terminal state
-                    J[i, c] += rest_cost(cost, setter.to_state(obs), u, task.n_steps - (k + 1))
-                if terminated or truncated:
-                    break
-    idx = np.random.default_rng(ss_boot).integers(n_episodes, size=(2000, n_episodes))
-    boot = 1 - J[idx, 1].mean(axis=1) / J[idx, 0].mean(axis=1)
-    lo, hi = np.quantile(boot, [0.025, 0.975])
-    return float(1 - J[:, 1].mean() / J[:, 0].mean()), float(lo), float(hi)
+    policies = {
+        "nominal": mpc_policy(model, task),
+        "compensating": CompensatingPolicy(mpc_policy(model, comp.task(task), "compensated"), comp.command),
+    }
+    J = plant_policies_costs(env, task, options, policies, n_episodes, seed)
+    return paired_gain(J["nominal"], J["compensating"], np.random.SeedSequence(seed).spawn(3)[2])
 
 
 def deadzone_compensation(width: float, u_max: float) -> Compensation:

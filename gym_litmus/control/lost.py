@@ -40,7 +40,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from gym_litmus.errors import InvalidArgumentError, SolverError
+from gym_litmus.errors import InvalidArgumentError, NonFiniteDataError, SolverError
 from gym_litmus.model.approx import ControlTask
 from gym_litmus.type_aliases import Array
 
@@ -77,22 +77,35 @@ def episode_cost_bound(task: ControlTask, X: Array, U: Array, factor: float) -> 
     return float(factor) * task.n_steps * (worst if worst > 0 else 1.0)
 
 
-def rest_cost(stage_cost: Callable[[Array, Array], object], x: Array, u: Array, n_rest: int) -> float:
+def rest_cost(
+    stage_cost: Callable[[Array, Array], object],
+    obs: object,
+    u: Array,
+    n_rest: int,
+    to_state: Callable[[object], Array] = np.asarray,
+) -> float:
     """What an episode the env terminated costs for its ``n_rest`` steps left: ``n_rest * l(x, u)``.
 
     Args:
         stage_cost: ``l(x, u)``, a CasADi function of one state and input.
-        x: The state the env terminated in (after the last step).
+        obs: What the env returned with the termination (after the last step).
         u: The last input applied.
         n_rest: Steps of the task's episode left (``n_steps`` minus the steps run).
+        to_state: Maps ``obs`` to the model state ``x`` (the state is the observation by
+            default); one that refuses a non-finite state (:class:`NonFiniteDataError`,
+            as a :class:`~gym_litmus.data.wrapper.LitmusWrapper`'s does) counts as one.
 
     Returns:
         The cost; ``inf`` where the terminal state or its stage cost is not finite (the
-        episode is then lost, as a loop whose state overflows is).
+        episode is then lost, as a loop whose state overflows is). MuJoCo's
+        InvertedPendulum terminates where its state stops being finite.
     """
     if n_rest <= 0:
         return 0.0
-    x = np.asarray(x, dtype=float).ravel()
+    try:
+        x = np.asarray(to_state(obs), dtype=float).ravel()
+    except NonFiniteDataError:
+        return math.inf
     if not np.isfinite(x).all():
         return math.inf
     step = float(np.asarray(stage_cost(x, np.asarray(u, dtype=float).ravel())).ravel()[0])

@@ -486,11 +486,7 @@ def _episodes_lockstep(
             obs[j], _, term, trunc, _ = envs[j].step(u[lane].astype(envs[j].action_space.dtype))
             if term:
                 terminated[j] = True
-                try:  # MuJoCo's InvertedPendulum terminates where its state stops being finite
-                    x_end = np.asarray(setter.to_state(obs[j]), dtype=float)
-                except NonFiniteDataError:
-                    x_end = np.full(x0s.shape[1], np.nan)
-                rest[j] = rest_cost(cost, x_end, u[lane], task.n_steps - len(X[j]))
+                rest[j] = rest_cost(cost, obs[j], u[lane], task.n_steps - len(X[j]), setter.to_state)
             elif not trunc:
                 still.append(j)
         running = still

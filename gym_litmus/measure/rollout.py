@@ -137,11 +137,7 @@ def rollouts(
         J = float(np.sum(np.asarray(cost.map(len(X))(np.array(X).T, np.array(U).T))))
         if terminated:
             n_term += 1
-            try:  # MuJoCo's InvertedPendulum terminates where its state stops being finite
-                x_end = np.asarray(setter.to_state(obs), dtype=float)
-            except NonFiniteDataError:
-                x_end = np.full(len(task.x0_lb), np.nan)
-            J += rest_cost(cost, x_end, U[-1], task.n_steps - len(X))
+            J += rest_cost(cost, obs, U[-1], task.n_steps - len(X), setter.to_state)
             if not np.isfinite(J):
                 raise NonFiniteDataError(
                     f"the env terminated in a non-finite state after {len(X)} steps of the episode from "
