@@ -10,8 +10,10 @@ the plan of lower cost is applied. It prints, side by side on the same episodes 
 real env, the nominal MPC, the controller that compensates the deadzone (the validity
 benchmark's truth) and this planner, with their gains over the nominal MPC.
 
-It is a measurement, not part of the check: the search costs about 50 ms a step on
-CasADi's virtual machine.
+It was the measurement that led to the check's own searching planner
+(:class:`gym_litmus.control.search.SearchingMPC`, run where the MPC fails on its learnt
+model: the same search, refined by the MPC's SQP rather than IPOPT, as C); it stays as
+that measurement, with IPOPT, about 50 ms a step on CasADi's virtual machine.
 
     python benchmarks/flat_input_planner.py              # both deadzone cases, 6 episodes each
     python benchmarks/flat_input_planner.py --cases 14 --episodes 20

@@ -570,6 +570,12 @@ REFUSALS = [
 ]
 
 
+def _stage_seconds(report: gym_litmus.LitmusReport) -> str:
+    """The report's slowest stages, in seconds."""
+    slow = sorted(((v, k) for k, v in report.timings.items() if k != "total"), reverse=True)[:3]
+    return ", ".join(f"{k} {v:.0f} s" for v, k in slow)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small settings: a smoke test, not a result")
@@ -605,18 +611,22 @@ def main() -> int:
                 truth, truth_lo, truth_hi = gain, lo, hi
         rows.append((i, case, report, truth, time.perf_counter() - t0, len(caught)))
         agree = report.passed == (truth >= report.kappa_threshold)
+        ps = report.plant_searched
+        searched = (
+            "" if ps is None else f", with a planner that searches {ps.gain:.3f} [{ps.ci_low:.3f}, {ps.ci_high:.3f}]"
+        )
         print(
             f"[{i:2d}] {case.name}\n"
             f"     kappa (paper) {report.kappa:.3f} -> {report.paper_verdict}; kappa_learnable "
             f"{report.kappa_learnable:.3f}, kappa_irreducible {report.kappa_irreducible:.3f}, plant gain "
-            f"{report.plant_gain:.3f} -> {report.verdict}\n"
+            f"{report.plant_gain:.3f}{searched} -> {report.verdict}\n"
             f"     the true model's MPC gains {report.plant.true_gain:.3f} [{report.plant.true_ci_low:.3f}, "
             f"{report.plant.true_ci_high:.3f}] on the plant{compensated}; truth {truth:.3f} [{truth_lo:.3f}, "
             f"{truth_hi:.3f}]; expected {'train' if case.expected else 'do not train'}"
             f" ({case.why}; {'blind' if case.blind else 'not blind'}); {'AGREES' if agree else 'DISAGREES'}; "
             f"{len(caught)} warnings; lost loops (kappa, learnt on the model, learnt on the plant) "
             f"{report.knowledge.n_lost_nominal}, {report.learnable.n_lost_learnt}, {report.plant.n_lost_learnt}; "
-            f"{time.perf_counter() - t0:.0f} s",
+            f"{time.perf_counter() - t0:.0f} s ({_stage_seconds(report)})",
             flush=True,
         )
     for name, make, expected_error in REFUSALS if not args.only else []:

@@ -319,6 +319,36 @@ class MPC:
         else:
             self._warm.pop(slot, None)
 
+    def start_from(self, slot: int, x: Array, inputs: Array) -> None:
+        """Make the plan that applies ``inputs`` (shape ``(N * nu,)``, step by step) from ``x`` the slot's next start.
+
+        Its states are the nominal rollout of the model (``x`` repeated where it stops
+        being finite) and its multipliers 0, so the next solve counts as a cold one.
+        """
+        U = np.asarray(inputs, dtype=float).reshape(self.horizon, self.fns.nu)
+        w = np.concatenate([np.zeros(self.fns.nw - len(self._shared)), self._shared])
+        states = [np.asarray(x, dtype=float).ravel()]
+        for u in U:
+            nxt = np.asarray(self.fns.step(states[-1], u, w), dtype=float).ravel()
+            states.append(nxt if np.isfinite(nxt).all() else states[0])
+        z = np.concatenate([(np.array(states) / self._sx).ravel(), (U / self._su).ravel()])
+        self._warm[slot] = {"z": z, "lam_g": np.zeros(self._ng), "lam_x": np.zeros(self._nz), "cold": np.ones(1)}
+
+    def planned_inputs(self, slot: int) -> Array | None:
+        """The inputs of the slot's next start (after a solve: its plan shifted by a step), or None."""
+        warm = self._warm.get(slot)
+        if warm is None:
+            return None
+        return np.asarray(warm["z"][self.problem.u0_slice.start :], dtype=float) * np.tile(self._su, self.horizon)
+
+    def copy_slot(self, source: int, target: int) -> None:
+        """Give slot ``target`` the next start of slot ``source`` (or none, where it has none)."""
+        warm = self._warm.get(source)
+        if warm is None:
+            self._warm.pop(target, None)
+        else:
+            self._warm[target] = warm
+
     def solve(self, x: Array, w: Array | None = None, *, slot: int = 0) -> Array:
         """The first input of the optimal plan from state ``x``.
 
@@ -348,7 +378,8 @@ class MPC:
         t0 = time.perf_counter()
         if self._compiled is not None:
             nu, nz, ng = self.fns.nu, self._nz, self._ng
-            cold = 1.0 if warm is None else 0.0  # a first solve may take more SQP iterations
+            # a first solve (or one from a start without multipliers) may take more SQP iterations
+            cold = 1.0 if warm is None or "cold" in warm else 0.0
             out = cast(Array, self._compiled(np.concatenate([x, z0, lam_g0, lam_x0, w_flat, [cold]])))
             if self._put_off_key is not None:
                 self._charge_vm(time.perf_counter() - t0)
@@ -611,7 +642,8 @@ class MPC:
                 entry = rows.setdefault(id(warm.out), (warm.out, [], []))
                 entry[1].append(j)
                 entry[2].append(warm.row)
-            else:  # left by solve() or a fallback
+            else:  # left by solve(), a fallback or start_from()
+                packed[j, -1] = 1.0 if "cold" in warm else 0.0
                 packed[j, nx : nx + nz] = warm["z"]
                 packed[j, nx + nz : nx + nz + ng] = warm["lam_g"]
                 packed[j, nx + nz + ng : nx + 2 * nz + ng] = warm["lam_x"]

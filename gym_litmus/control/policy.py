@@ -30,6 +30,7 @@ from typing import Any, Literal
 import numpy as np
 
 from gym_litmus.control.mpc import MPC, SolverStats
+from gym_litmus.control.search import SearchingMPC
 from gym_litmus.errors import InvalidArgumentError, InvalidTypeError
 
 __all__ = ["MPCPolicy", "PolicyKind"]
@@ -48,15 +49,21 @@ class MPCPolicy:
             and ``"nominal"``; e.g. ``"true model"`` for an MPC with the plant's own model).
         action_dtype: The dtype of the actions it returns (the env's action space's;
             SB3's float32 by default).
+        search: Where given, a :class:`~gym_litmus.control.search.SearchingMPC` around
+            ``mpc`` that every solve goes through (a report's policy where its plant check
+            had to search: ``report.plant_searched``).
 
     Attributes:
         mpc: The MPC.
         kind: The label.
     """
 
-    def __init__(self, mpc: MPC, kind: str, action_dtype: Any = np.float32) -> None:
+    def __init__(self, mpc: MPC, kind: str, action_dtype: Any = np.float32, search: SearchingMPC | None = None) -> None:
         if not isinstance(mpc, MPC):
             raise InvalidTypeError(f"mpc must be an MPC, got {type(mpc).__name__}")
+        if search is not None and (not isinstance(search, SearchingMPC) or search.mpc is not mpc):
+            raise InvalidArgumentError("search must be a SearchingMPC around this policy's mpc")
+        self.search = search
         if not isinstance(kind, str) or not kind:
             raise InvalidArgumentError(f"kind must be a non-empty str, got {kind!r}")
         self.mpc, self.kind = mpc, kind
@@ -64,11 +71,12 @@ class MPCPolicy:
         self._lb, self._ub = mpc.task.array("u_lb"), mpc.task.array("u_ub")
 
     def __repr__(self) -> str:
-        return f"MPCPolicy(kind={self.kind!r}, horizon={self.mpc.horizon}, solver={self.mpc.solver_name!r})"
+        searching = ", searching" if self.search is not None else ""
+        return f"MPCPolicy(kind={self.kind!r}, horizon={self.mpc.horizon}, solver={self.mpc.solver_name!r}{searching})"
 
     def reset(self) -> None:
         """Forget every env's warm start (the next step of each is a cold start)."""
-        self.mpc.reset()
+        (self.mpc if self.search is None else self.search).reset()
 
     def stats(self) -> SolverStats:
         """The MPC's solve counts and median solve time so far."""
@@ -110,8 +118,10 @@ class MPCPolicy:
                     f"episode_start must have one entry per env ({n}), got shape {np.shape(episode_start)}"
                 )
             for i in np.flatnonzero(starts):
-                self.mpc.reset(int(i))
-        if n == 1:  # one env: a plain solve (solve_batch's lane 0 is the same arithmetic)
+                (self.mpc if self.search is None else self.search).reset(int(i))
+        if self.search is not None:  # the plant check's call: every env in one batch
+            u = self.search.solve_batch(batch, slots=list(range(n))).u
+        elif n == 1:  # one env: a plain solve (solve_batch's lane 0 is the same arithmetic)
             u = self.mpc.solve(batch[0], slot=0)[None, :]
         else:
             u = self.mpc.solve_batch(batch, slots=list(range(n))).u

@@ -43,6 +43,7 @@ from gym_litmus.control.closed_loop import ClosedLoopRunner
 from gym_litmus.control.compiled import CompiledClosedLoop
 from gym_litmus.control.lost import NO_BOUND, RunningCost, cap_costs, rest_cost
 from gym_litmus.control.mpc import MPC, SolverName, SolverStats
+from gym_litmus.control.search import SearchingMPC
 from gym_litmus.data.reset import InitialStateSetter
 from gym_litmus.errors import InvalidArgumentError, NegativeCostError, NonFiniteDataError
 from gym_litmus.fit.correction import CorrectedModel, ResidualFit
@@ -58,6 +59,9 @@ __all__ = [
     "PlantGain",
     "learnable_gain",
     "plant_gain",
+    "planner_fails",
+    "search_seed",
+    "search_spread",
     "start_learnable_gain",
 ]
 
@@ -138,6 +142,34 @@ class PlantGain:
     cost_bound: float | None = None
     n_lost_nominal: int = 0
     n_lost_learnt: int = 0
+
+
+def planner_fails(learnable: LearnableGain, fit: ResidualFit, threshold: float) -> bool:
+    """Whether the MPC fails on the learnt model itself: kappa_learnable's 95 % interval lies below ``-threshold``.
+
+    In kappa_learnable's loops the plant is ``f + m_hat + e``, and the learnt MPC plans
+    with ``f + m_hat``: it knows the very dynamics it runs on, up to the leftovers. An MPC
+    that finds its optimum there cannot cost more than the nominal one, which plans with
+    a wrong model, by more than horizon effects and noise; where it costs more by the
+    threshold's share, with 95 % confidence, its solver fails on the learnt dynamics (a
+    deadzone: inside it the model shows no effect of a small input, so the plans never
+    push). Never for an empty fit (the two MPCs are the same).
+    """
+    return not fit.null and learnable.ci_high < -threshold
+
+
+def search_spread(fit: ResidualFit, nx: int, nu: int) -> Array:
+    """The searched plant check's first-round spread of each input: twice the recorded inputs' standard deviation.
+
+    Wide enough that the search crosses a flat region the recorded inputs sat in, and
+    clipped to the input bounds anyway; a column the data never varied has scale 1.
+    """
+    return 2.0 * np.asarray(fit.z_scale, dtype=float)[nx : nx + nu]
+
+
+def search_seed(seed: np.random.SeedSequence) -> np.random.SeedSequence:
+    """The seed of the search's perturbations in the plant check seeded ``seed`` (its child 3)."""
+    return scenario_seed(seed, 3)
 
 
 def _normal_ci(deltas: Array) -> tuple[float, float]:
@@ -429,7 +461,7 @@ class PlantEpisode:
 def _episodes_lockstep(
     envs: list[gym.Env[Any, Any]],
     setter: InitialStateSetter,
-    mpc: MPC,
+    mpc: MPC | SearchingMPC,
     x0s: Array,
     env_seeds: list[int],
     task: ControlTask,
@@ -529,6 +561,7 @@ def plant_gain(
     threads: int = 1,
     cost_bound: float = NO_BOUND,
     on_episode: Callable[[PlantEpisode], None] | None = None,
+    search: Array | None = None,
 ) -> PlantGain:
     """The learnt correction's gain on the real env (see the module docstring).
 
@@ -556,10 +589,17 @@ def plant_gain(
             by controller and episode by episode (the check keeps the first few for its
             figures). Where nothing was learnt the corrected MPC is the nominal one: its
             episodes are reported once, as ``"nominal"``.
+        search: Where given, the nominal and the corrected MPC both search
+            (:class:`~gym_litmus.control.search.SearchingMPC`, with this spread of each
+            input and the same perturbations), in the same episodes as without; the true
+            model's MPC does not.
     """
     if not (isinstance(n_episodes, (int, np.integer)) and n_episodes >= 1):
         raise InvalidArgumentError(f"n_episodes must be an int >= 1, got {n_episodes!r}")
-    ss_x0, ss_env, ss_boot = seed.spawn(3)
+    # seed's children 0-2, as seed.spawn(3) gives them, without spawning: a second call with the
+    # same seed runs the same episodes
+    ss_x0, ss_env, ss_boot = (scenario_seed(seed, i) for i in range(3))
+    ss_search = search_seed(seed)
     x0s = np.random.default_rng(ss_x0).uniform(
         task.array("x0_lb"), task.array("x0_ub"), size=(int(n_episodes), len(task.x0_lb))
     )
@@ -568,7 +608,10 @@ def plant_gain(
     twin = None if fit.null else CorrectedModel(model, fit, task).parametric()
     learnt = nominal if twin is None else MPC(twin, task, solver=solver, jit=jit)
     true = [] if true_model is None else [MPC(true_model, task, solver=solver, jit=jit)]
-    controllers = [nominal, learnt, *true]
+    controllers: list[MPC | SearchingMPC] = [nominal, learnt, *true]
+    if search is not None:
+        controllers[0] = SearchingMPC(nominal, search, ss_search)
+        controllers[1] = controllers[0] if twin is None else SearchingMPC(learnt, search, ss_search)
     cost = task.stage_cost_function(int(model.nx), int(model.nu))
     J = np.empty((int(n_episodes), len(controllers)))
     steps, n_term, from_x0 = 0, 0, 0

@@ -43,7 +43,9 @@ from gym_litmus.measure.realisable import (
     PendingLearnableGain,
     PlantEpisode,
     PlantGain,
+    planner_fails,
     plant_gain,
+    search_spread,
     start_learnable_gain,
 )
 from gym_litmus.measure.sanity import Sanity, assess_sanity
@@ -97,6 +99,7 @@ STAGE_WORDS = {
     "fit": "residual fit",
     "realisable": "learnt correction (kappa_learnable, kappa_irreducible)",
     "plant": "plant check",
+    "plant_searched": "plant check with a planner that searches",
     "figures": "figure data",
 }
 
@@ -402,6 +405,8 @@ class Realised:
     plant: PlantGain | None = None
     #: The plant check's episodes, as they ran (the figures keep the first few of each controller).
     plant_episodes: tuple[PlantEpisode, ...] = ()
+    #: The plant check again with a planner that searches, where the MPC fails on the learnt model.
+    plant_searched: PlantGain | None = None
 
 
 @dataclass(frozen=True)
@@ -491,8 +496,15 @@ def realisable(run: Run, kappa: KnowledgeAdvantage, fitted: Fitted | None) -> Re
     cores are not idle while this process steps the env. The plant check's time is then
     part of this stage's.
 
-    Where the plant gain reaches the threshold, the verdict is ``"rl-recommended"``
-    whatever kappa_irreducible is, so it runs only the batches always run and says so
+    Where the MPC fails on the learnt model itself (kappa_learnable's interval wholly
+    below minus the threshold: :func:`~gym_litmus.measure.realisable.planner_fails`), the
+    plant check runs again with both MPCs searching
+    (:class:`~gym_litmus.control.search.SearchingMPC`), in the same episodes, and the
+    verdict follows that gain.
+
+    Where the plant gain reaches the threshold, or the searched plant check ran (the
+    kappa_irreducible loops plan with the MPC that fails), the verdict does not depend on
+    kappa_irreducible, so it runs only the batches always run and says so
     (``not_needed``); the plant gain is a function of its seed, so the same seed still
     gives the same report.
     """
@@ -511,16 +523,23 @@ def realisable(run: Run, kappa: KnowledgeAdvantage, fitted: Fitted | None) -> Re
             # our own pool's workers run on this machine's cores meanwhile: fewer MPC threads here
             beside_here = executor_workers(pool) if beside and eo.executor is None else 0
             plant = _plant(run, correction, kept, beside_here) if ro.plant_check else None
+            learnable_gain = learnable.result()
+            threshold = run.settings.verdict.kappa_threshold
+            # the MPC fails on its learnt model: the plant check searches, and the verdict follows it alone
+            search = plant is not None and planner_fails(learnable_gain, correction, threshold)
+            irreducible_gain = None
+            if search and isinstance(irreducible, PendingKnowledge):  # stopped first: the cores are the search's
+                irreducible_gain = irreducible.result(needed=False)
+            searched = _plant(run, correction, [], searching=True) if search else None
         if irreducible is None:
             irreducible = _start_irreducible(run, fitted, kappa, pool)
         if isinstance(irreducible, KnowledgeAdvantage):
             irreducible_gain = irreducible
-        else:
+        elif irreducible_gain is None:
             # the verdict's own comparison (Findings.uncalibrated_verdict): NaN keeps it needed
-            decided = plant is not None and plant.gain >= run.settings.verdict.kappa_threshold
+            decided = search or (plant is not None and plant.gain >= threshold)
             irreducible_gain = irreducible.result(needed=not decided)
-        learnable_gain = learnable.result()
-    return Realised(correction, learnable_gain, irreducible_gain, plant, tuple(kept))
+    return Realised(correction, learnable_gain, irreducible_gain, plant, tuple(kept), searched)
 
 
 def _start_irreducible(
@@ -566,8 +585,13 @@ def _start_learnable(
     )
 
 
-def _plant(run: Run, correction: ResidualFit, kept: list[PlantEpisode], workers_beside: int = 0) -> PlantGain:
+def _plant(
+    run: Run, correction: ResidualFit, kept: list[PlantEpisode], workers_beside: int = 0, searching: bool = False
+) -> PlantGain:
     """The plant check: the nominal MPC against the one that plans with the fit, on the real env.
+
+    ``searching``: both MPCs search (:class:`~gym_litmus.control.search.SearchingMPC`, with
+    :func:`~gym_litmus.measure.realisable.search_spread`), in the same episodes (the same seed).
 
     ``workers_beside``: worker processes busy on this machine's cores meanwhile. The batched
     MPC call then runs on the cores they leave: with more threads than cores, each of its
@@ -576,7 +600,8 @@ def _plant(run: Run, correction: ResidualFit, kept: list[PlantEpisode], workers_
     on two, five checks each, alternating). Any number of threads gives the same results.
     """
     ro = run.settings.realisable
-    with run.timed("plant"):
+    spread = search_spread(correction, run.fns.nx, run.fns.nu) if searching else None
+    with run.timed("plant_searched" if searching else "plant"):
         envs, lockstep = None, run.settings.execution.lockstep
         # lockstep=True (or an int of 2 or more) runs the episodes together, on copies of the
         # env where the collection would (copies that step apart), else one after another
@@ -592,11 +617,12 @@ def _plant(run: Run, correction: ResidualFit, kept: list[PlantEpisode], workers_
             seed=run.seeds["plant"],
             solver=run.settings.kappa.solver,
             jit=run.jit,
-            true_model=run.true_model,
+            true_model=None if searching else run.true_model,  # the truth is the first run's
             envs=envs,
             threads=max(1, mpc_threads() - workers_beside),
             cost_bound=run.cost_bound,
             on_episode=kept.append,
+            search=spread,
         )
 
 
@@ -694,6 +720,7 @@ def report(
         learnable=realised.learnable,
         irreducible=realised.irreducible,
         plant=realised.plant,
+        plant_searched=realised.plant_searched,
         figures=figure_data,
         model_fingerprint=model_fingerprint(run.model),
         env_identity=env_identity(run.wrapper.env),

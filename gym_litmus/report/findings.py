@@ -49,7 +49,7 @@ from gym_litmus.measure.identify import BoxConcentration
 from gym_litmus.measure.knowledge import KnowledgeAdvantage
 from gym_litmus.measure.learnability import Learnability, ResidualColumn
 from gym_litmus.measure.preflight import ModelCheck
-from gym_litmus.measure.realisable import LearnableGain, PlantGain
+from gym_litmus.measure.realisable import LearnableGain, PlantGain, planner_fails
 from gym_litmus.measure.sanity import Sanity
 from gym_litmus.model.disturbance import DisturbanceSet
 from gym_litmus.model.names import VariableNames
@@ -283,6 +283,21 @@ ADDED_LATER = frozenset(
 )
 
 
+#: Fields of the report itself (:class:`Findings` and its subclasses) added after schema /2
+#: was first written, as :data:`ADDED_LATER`'s.
+REPORT_ADDED_LATER = frozenset(
+    {
+        # the searched plant check (gym_litmus.control.search): older reports never ran one
+        "plant_searched",
+    }
+)
+
+
+def _added_later(cls: type, name: str) -> bool:
+    """Whether field ``name`` of ``cls`` may be missing from a report written before it existed."""
+    return (cls, name) in ADDED_LATER or (name in REPORT_ADDED_LATER and issubclass(cls, Findings))
+
+
 def _load_dataclass(cls: type, value: Any, path: str, extra: frozenset[str] = frozenset()) -> Any:
     """An instance of dataclass ``cls`` from a dict with exactly its init fields (plus ``extra``, ignored)."""
     if not isinstance(value, dict):
@@ -293,7 +308,7 @@ def _load_dataclass(cls: type, value: Any, path: str, extra: frozenset[str] = fr
     if unknown:
         raise _fail(_join(path, str(unknown[0])), f"unknown field of {cls.__name__}")
     # a field added within schema /2 may be missing from reports written before it: it takes its default
-    missing = [name for name in names if name not in value and (cls, name) not in ADDED_LATER]
+    missing = [name for name in names if name not in value and not _added_later(cls, name)]
     if missing:
         raise _fail(_join(path, missing[0]), f"missing field of {cls.__name__}")
     present = [(name, tp, infinite_ok) for name, tp, infinite_ok in fields if name in value]
@@ -544,6 +559,10 @@ class Findings:
         learnable: ``kappa_learnable``: the learnt correction's gain on the model.
         irreducible: ``kappa_irreducible``: the paper's kappa on what the fit leaves.
         plant: The learnt correction's gain on the real env (the plant check).
+        plant_searched: The plant check again, in the same episodes, with both MPCs
+            searching (:class:`~gym_litmus.control.search.SearchingMPC`): run where the MPC
+            fails on the learnt model itself (:attr:`planner_fails_on_correction`), and
+            then the figure the verdict follows.
         figures: What the figures need beyond the numbers (a sample of the data, the
             replayed closed loops, the names of states and inputs;
             :class:`~gym_litmus.report.figure_data.FigureData`); left out of equality, so that
@@ -588,6 +607,7 @@ class Findings:
     learnable: LearnableGain | None = None
     irreducible: KnowledgeAdvantage | None = None
     plant: PlantGain | None = None
+    plant_searched: PlantGain | None = None
     figures: FigureData | None = field(default=None, compare=False)
     calibration: CalibrationSummary | None = None
     calibrated: Findings | None = None
@@ -656,19 +676,31 @@ class Findings:
     @property
     def doubts(self) -> tuple[str, ...]:
         """The report's own doubts about its verdict, in words (a part of :attr:`warnings`)."""
-        out: tuple[str, ...] = ()
-        if self.planner_fails_on_correction and self.learnable is not None:
-            out += (
-                f"The MPC that plans with the learnt correction costs {1 - self.learnable.kappa:.3g}x what the "
-                "nominal MPC costs on the learnt model itself (kappa_learnable's 95 % interval lies below "
-                f"-{_pct(self.kappa_threshold)}), the very dynamics it plans with: its solver fails on them, as it "
-                "does where a kink or flat region in the input (a deadzone) hides the effect of small inputs. The "
-                "gains measured with that MPC measure its solver, not what learning can realise: a learner, or a "
-                f"controller that compensates the nonlinearity, may realise more (the paper's kappa is "
-                f"{_pct(self.kappa)}). If you know the nonlinearity, compensate it in the env (an action wrapper "
-                "that inverts it) and check again; otherwise an RL agent is the way to find out.",
+        if not (self.planner_fails_on_correction and self.learnable is not None):
+            return ()
+        fails = (
+            f"The MPC that plans with the learnt correction costs {1 - self.learnable.kappa:.3g}x what the nominal "
+            "MPC costs on the learnt model itself (kappa_learnable's 95 % interval lies below "
+            f"-{_pct(self.kappa_threshold)}), the very dynamics it plans with: its solver fails on them, as it does "
+            "where a kink or flat region in the input (a deadzone) hides the effect of small inputs."
+        )
+        p = self.plant_searched
+        if p is not None:
+            return (
+                f"{fails} So the plant check ran again, in the same episodes, with a planner that searches (each "
+                "solve also starts from the best of a cross-entropy search over input sequences on the same model, "
+                f"for the nominal and the corrected MPC alike): there the learnt correction {cost_change(p.gain)} "
+                f"({change_interval(p.gain, p.ci_low, p.ci_high)}; with the check's MPC it "
+                f"{cost_change(self.plant_gain or 0.0)}), and the verdict follows that figure. kappa_learnable and "
+                "kappa_irreducible measure the failing solver and do not enter it; a controller that plans better "
+                "still may realise more.",
             )
-        return out
+        return (
+            f"{fails} The gains measured with that MPC measure its solver, not what learning can realise: a learner, "
+            "or a controller that compensates the nonlinearity, may realise more (the paper's kappa is "
+            f"{_pct(self.kappa)}). If you know the nonlinearity, compensate it in the env (an action wrapper that "
+            "inverts it) and check again; otherwise an RL agent is the way to find out.",
+        )
 
     @property
     def n_scenarios(self) -> int:
@@ -699,16 +731,23 @@ class Findings:
         return None if self.plant is None else self.plant.gain
 
     @property
+    def realisable_plant(self) -> PlantGain | None:
+        """The plant check the verdict follows: the searched one where it ran, else the plant check."""
+        return self.plant_searched if self.plant_searched is not None else self.plant
+
+    @property
     def realisable_gain(self) -> float | None:
-        """What learning could realise: the plant gain where measured, else ``kappa_learnable``."""
-        return self.plant_gain if self.plant is not None else self.kappa_learnable
+        """What learning could realise: :attr:`realisable_plant`'s gain where measured, else ``kappa_learnable``."""
+        plant = self.realisable_plant
+        return plant.gain if plant is not None else self.kappa_learnable
 
     @property
     def verdict(self) -> Verdict:
         """What to do, from what a learner could realise (the paper's verdict without the split).
 
         ``"rl-recommended"`` when the realisable gain (the plant gain, else
-        ``kappa_learnable``) reaches ``kappa_threshold``: learning from (x, u) pays.
+        ``kappa_learnable``; the searched plant gain where the MPC fails on the learnt
+        model) reaches ``kappa_threshold``: learning from (x, u) pays.
         Otherwise ``"rl-unlikely-to-help"`` when ``kappa_irreducible`` does: knowing
         the future would pay, but what is left after learning cannot be learnt. Otherwise
         ``"model-based-sufficient"``.
@@ -716,7 +755,9 @@ class Findings:
         Where the kappa loops do not represent the plant (:attr:`loops_distrusted`), the
         verdict follows the gain measured on the plant alone: ``"rl-recommended"`` when it
         reaches the threshold, else ``"model-based-sufficient"`` (kappa_irreducible comes
-        from the same distrusted loops, so it cannot make ``"rl-unlikely-to-help"``).
+        from the same distrusted loops, so it cannot make ``"rl-unlikely-to-help"``). So
+        too where the searched plant check ran: kappa_irreducible's loops plan with the
+        MPC that fails on the learnt model.
 
         With a calibration (``check(..., calibrate=True)``) the test on the calibrated
         model decides; when it says ``"model-based-sufficient"`` and the model as given
@@ -739,7 +780,7 @@ class Findings:
             return self.paper_verdict
         if realisable >= self.kappa_threshold:
             return "rl-recommended"
-        if self.loops_distrusted:
+        if self.loops_distrusted or self.plant_searched is not None:
             return "model-based-sufficient"
         if self.irreducible.kappa >= self.kappa_threshold:
             return "rl-unlikely-to-help"
@@ -765,6 +806,8 @@ class Findings:
         irr, gain = self.irreducible, self.realisable_gain
         if irr is None or gain is None or gain >= self.kappa_threshold or self.loops_distrusted:
             return False
+        if self.plant_searched is not None:
+            return False
         return not (irr.converged or irr.decided or irr.not_needed)
 
     @property
@@ -783,7 +826,7 @@ class Findings:
         recommending training); the report says so in its warnings and its first screen.
         """
         lg, fit = self.learnable, self.correction
-        return lg is not None and fit is not None and not fit.null and lg.ci_high < -self.kappa_threshold
+        return lg is not None and fit is not None and planner_fails(lg, fit, self.kappa_threshold)
 
     @property
     def learnt_lost(self) -> str:
@@ -819,10 +862,10 @@ class Findings:
                 "kappa); the verdict is the paper's."
             )
         where = "on the real env" if self.plant is not None else "on the model"
-        gain = self.realisable_gain
+        gain, plant = self.realisable_gain, self.realisable_plant
         change = cost_change(gain)
         learnt = f"a correction learnt from the recorded data {change} {where}" + (
-            f" ({change_interval(gain, self.plant.ci_low, self.plant.ci_high)})" if self.plant is not None else ""
+            f" ({change_interval(gain, plant.ci_low, plant.ci_high)})" if plant is not None else ""
         )
         paper = f"the paper's kappa, which prices perfect knowledge of i.i.d. draws from W, is {_pct(self.kappa)}"
         lost = self.learnt_lost
@@ -838,6 +881,13 @@ class Findings:
                 f"The verdict follows what was measured on the real env: {learnt}. The kappa loops do not represent "
                 f"this plant{off}, so the paper's kappa ({_pct(self.kappa)}) and kappa_irreducible are not "
                 "meaningful here."
+            )
+        if self.plant_searched is not None and self.learnable is not None:
+            return (
+                f"The verdict follows what was measured on the real env with a planner that searches: {learnt}, "
+                f"while {paper}. The check's MPC fails on the learnt model itself (kappa_learnable "
+                f"{_pct(self.learnable.kappa)}), so the figures measured with it (kappa_learnable, kappa_irreducible, "
+                "the first plant check) measure its solver, not what learning can realise."
             )
         if self.planner_fails_on_correction and self.learnable is not None and self.verdict != "rl-recommended":
             return (
@@ -877,6 +927,7 @@ class Findings:
             "kappa_learnable": self.kappa_learnable,
             "kappa_irreducible": self.kappa_irreducible,
             "plant_gain": self.plant_gain,
+            "plant_gain_searched": None if self.plant_searched is None else self.plant_searched.gain,
             "explanation": self.explanation,
             "warnings": list(self.warnings),
         }

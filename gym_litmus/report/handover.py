@@ -47,6 +47,7 @@ import numpy as np
 
 from gym_litmus.control.mpc import MPC
 from gym_litmus.control.policy import MPCPolicy, PolicyKind
+from gym_litmus.control.search import SearchingMPC
 from gym_litmus.data.recording import atomic_write, model_fingerprint
 from gym_litmus.data.reset import ResetFn
 from gym_litmus.errors import (
@@ -57,8 +58,10 @@ from gym_litmus.errors import (
     ReportFormatError,
 )
 from gym_litmus.fit.correction import CorrectedModel, ResidualFit
+from gym_litmus.measure.realisable import search_seed, search_spread
 from gym_litmus.model.approx import ApproxModel, ControlTask, validate_model
 from gym_litmus.report.findings import _load_dataclass, _to_json_value, check_correction, parse_strict_json
+from gym_litmus.runtime.seeding import phase_seed
 from gym_litmus.type_aliases import SOLVERS, SolverName, StateFn
 
 if TYPE_CHECKING:
@@ -265,7 +268,11 @@ def policy(
     if jit is None:  # as the check ran: C where it did (and a compiler is found here), else the VM
         jit = None if report.jit else False
     mpc = MPC(planner, task, solver=solver, state_fn=state_fn, observation_space=observation_space, jit=jit)
-    return MPCPolicy(mpc, kind, np.float32 if dtype is None else dtype)
+    search = None
+    if report.plant_searched is not None:  # the verdict's plant check searched: so does its policy
+        spread = search_spread(_fit_of(report), int(base.nx), int(base.nu))  # the plant check's, and its draws
+        search = SearchingMPC(mpc, spread, search_seed(phase_seed(report.seed, "plant")))
+    return MPCPolicy(mpc, kind, np.float32 if dtype is None else dtype, search)
 
 
 # --- the file --------------------------------------------------------------------------

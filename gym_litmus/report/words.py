@@ -68,6 +68,7 @@ _TIMING_WORDS = {
     "fit": "residual fit",
     "realisable": "learnt correction",
     "plant": "plant check",
+    "plant_searched": "plant check with a planner that searches",
     "figures": "figure data",
 }
 
@@ -120,8 +121,10 @@ def opening(report: LitmusReport) -> str:
             )
     else:
         where = "on the real env" if report.plant is not None else "on the model"
-        src = report.plant if report.plant is not None else report.learnable
+        src = report.realisable_plant if report.plant is not None else report.learnable
         ci = "" if src is None else f" ({change_interval(gain, src.ci_low, src.ci_high)})"
+        if report.plant_searched is not None:
+            ci += ", planned by an MPC that searches, because the check's own MPC fails on the learnt model"
         irr = report.irreducible.kappa
         nothing = report.correction is not None and report.correction.null
         learnt = (
@@ -137,7 +140,7 @@ def opening(report: LitmusReport) -> str:
                 f"{learnt}: above the {threshold} threshold, so learning from state and input data pays here "
                 "(an RL agent, or an MPC with a learnt model)."
             )
-        elif report.loops_distrusted:
+        elif report.loops_distrusted or report.plant_searched is not None:
             body = f"{learnt}: below the {threshold} threshold, not enough to justify training RL."
         elif verdict == "rl-unlikely-to-help":
             body = (
@@ -157,7 +160,7 @@ def opening(report: LitmusReport) -> str:
             f" The paper's kappa ({pct(k.kappa)}) is not meaningful here: its simulated loops do not represent this "
             "plant (see the warnings), so the verdict rests on the gain measured on the real env."
         )
-    if report.planner_fails_on_correction and verdict != "rl-recommended":
+    if report.planner_fails_on_correction and verdict != "rl-recommended" and report.plant_searched is None:
         out += (
             " Doubtful: the MPC that plans with the learnt correction fails on the learnt model itself (see the "
             "warnings), so this check cannot measure what learning would realise, and an RL agent may still gain "
@@ -248,8 +251,13 @@ def _kappa_lines(report: LitmusReport) -> list[str]:
             )
             + (
                 f" Sampling stopped after {counted(irr.n_scenarios, 'episode')}, the batches always run, because "
-                f"the plant gain had already reached the threshold {pct(report.kappa_threshold)}: the verdict does "
-                "not depend on this figure, which has not converged."
+                + (
+                    "its loops plan with the MPC that fails on the learnt model, and the verdict follows the plant "
+                    "check with a planner that searches"
+                    if report.plant_searched is not None
+                    else f"the plant gain had already reached the threshold {pct(report.kappa_threshold)}"
+                )
+                + ": the verdict does not depend on this figure, which has not converged."
                 if irr.not_needed
                 else ""
             )
@@ -269,6 +277,16 @@ def _kappa_lines(report: LitmusReport) -> list[str]:
             if p.true_ci_low is not None and p.true_ci_high is not None:
                 line += f" ({_ci(p.true_ci_low, p.true_ci_high)})"
         lines.append(line + ".")
+    if report.plant_searched is not None:
+        p = report.plant_searched
+        lines.append(
+            "On the real env, with a planner that searches (the check's MPC fails on the learnt model; each solve "
+            "also starts from the best of a cross-entropy search over input sequences on the same model, for the "
+            f"nominal and the corrected model alike): the MPC with the learnt correction {cost_change(p.gain)} "
+            f"({change_interval(p.gain, p.ci_low, p.ci_high)}; the same {counted(p.n_episodes, 'episode')}: J "
+            f"{fmt(p.learnt_cost)} against {fmt(p.nominal_cost)} for the nominal MPC). The verdict follows this "
+            "figure."
+        )
     lines.append(f"Why this verdict: {report.explanation}")
     if report.paper_verdict != report.verdict:
         lines.append(f"The paper's test alone would say: {report.paper_verdict}.")
