@@ -20,8 +20,11 @@ import gym_litmus
 from gym_litmus import ControlTask, Model, QuadraticCost
 from gym_litmus.control.mpc import MPC
 from gym_litmus.control.search import SearchingMPC
+from gym_litmus.data.reset import InitialStateSetter, make_to_state
+from gym_litmus.measure.rollout import initial_states, rollouts
 from gym_litmus.pipeline import stages
 from gym_litmus.report.litmus_report import LitmusReport
+from gym_litmus.runtime.seeding import phase_seed
 
 WIDTH = 0.5  # of the deadzone, on inputs in [-1, 1]
 
@@ -204,13 +207,18 @@ def test_the_verdict_follows_the_searched_gain_not_the_check_mpcs(searched_repor
 
 
 def test_the_handed_over_policy_searches_as_the_verdicts_plant_check_did(searched_report):
-    policy = searched_report.policy("corrected")
-    assert policy.search is not None and "searching" in repr(policy)
-    plain = searched_report.policy("corrected")
-    plain.search = None
-    x = np.array([0.3, 0.0])
-    assert policy.predict(x, episode_start=np.array([True]))[0].shape == (1,)
-    assert policy.stats().n_solves >= 1 and plain.predict(x)[0].shape == (1,)
+    """The searched plant check's episodes again, through the policies: the same costs."""
+    r = searched_report
+    s, task = r.plant_searched, r.handover.task
+    corrected = r.policy("corrected")
+    assert corrected.search is not None and "searching" in repr(corrected)
+    x0s, env_seeds = initial_states(task, s.n_episodes, phase_seed(r.seed, "plant"))  # the plant check's draws
+    setter = InitialStateSetter(make_to_state(None))
+    got = {
+        kind: rollouts(DeadPoleEnv(), r.policy(kind), task, setter, x0s, env_seeds) for kind in ("nominal", "corrected")
+    }
+    assert got["nominal"].mean_cost == pytest.approx(s.nominal_cost, rel=1e-9)
+    assert got["corrected"].mean_cost == pytest.approx(s.learnt_cost, rel=1e-9)
 
 
 def test_a_report_written_before_the_searched_plant_check_loads_without_one(searched_report):

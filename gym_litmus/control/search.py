@@ -47,12 +47,14 @@ class SearchingMPC:
     """``mpc`` with a second start per solve from a cross-entropy search on its own model.
 
     It offers :meth:`reset`, :meth:`solve_batch` and :meth:`stats` as :class:`MPC` does, so
-    the plant check's episodes run it unchanged. Each solve costs two of ``mpc``'s solves
-    (counted in its stats) and :data:`SEARCH_ROUNDS` mapped rollouts.
+    the plant check's episodes run it unchanged. Each step costs one of ``mpc``'s solves,
+    :data:`SEARCH_ROUNDS` mapped rollouts of :data:`SEARCH_SAMPLES` sequences per lane and,
+    where the search found a cheaper sequence, a second solve (counted in ``mpc``'s stats).
 
     Args:
-        mpc: The MPC (its model, task and solver); its warm-start slots ``[0, n)`` are the
-            loops', ``[n, 2n)`` the searched starts', for ``n`` lanes.
+        mpc: The MPC (its model, task and solver). The loops' warm starts are its slots;
+            the searched starts use the slots above the highest a batch names, and are
+            dropped after each step.
         spread: Standard deviation of the first round's perturbation of each input, shape
             ``(nu,)``: the inputs' scale (the recorded inputs' standard deviation, say).
         seed: Seeds the perturbations, drawn once.
