@@ -38,7 +38,7 @@ import gym_litmus
 from gym_litmus import DisturbanceSet, knowledge_advantage, rdc_permutation_null
 from gym_litmus.control.closed_loop import run_scenarios, sample_scenario
 from gym_litmus.control.compiled import CompiledClosedLoop, sqp_step_function
-from gym_litmus.control.jit import compiler
+from gym_litmus.control.jit import OPT_LEVEL_VARIABLE, compiler
 from gym_litmus.control.mpc import MPC
 from gym_litmus.runtime.seeding import scenario_seed
 from gym_litmus_envs.cartpole import CartPoleModel
@@ -105,7 +105,7 @@ def section(title: str) -> None:
 
 def arithmetic_floor(model: CartPoleModel) -> float | None:
     """Seconds of one SQP iteration's arithmetic (QP data and Riccati sweep) as generated C, per call."""
-    from gym_litmus.control.jit import compile_function
+    from gym_litmus.control.jit import EAGER_OPT_LEVEL, compile_function
     from gym_litmus.control.nlp import MPCProblem
     from gym_litmus.model.approx import ModelFunctions
 
@@ -114,7 +114,7 @@ def arithmetic_floor(model: CartPoleModel) -> float | None:
         qp_data = sqp_step_function(prob).find_function("qp_data")
     except RuntimeError:
         return None
-    compiled = compile_function(qp_data)
+    compiled = compile_function(qp_data, opt_level=EAGER_OPT_LEVEL)  # as the closed loop's
     # CasADi's buffer interface on the nonzeros: no conversion, no densified copies of H and A
     args = [prob.initial_guess(np.zeros(model.nx))] + [np.zeros(compiled.nnz_in(i)) for i in (1, 2, 3)]
     res = [np.zeros(compiled.nnz_out(i)) for i in range(compiled.n_out())]
@@ -395,17 +395,42 @@ def bench_closed_loops(model: CartPoleModel, n_dompc: int, n_ours: int) -> None:
     k_dompc = float(np.mean([1 - o / n for n, o in ref]))
     rows: list[tuple[str, float, float]] = [("do-mpc loop (IPOPT)", t_dompc, k_dompc)]
     has_cc = compiler() is not None
-    # the whole closed loop in C, and the same graph on the VM: one call per batch of scenarios
-    for name, iterations in (("compiled", 4), ("rti", 1)):
-        for jit in (True, False) if has_cc else (False,):
+    # The last row: the same C at -O1, the level of every compile before jit.EAGER_OPT_LEVEL.
+    configurations = [("compiled", 4, True, None), ("compiled", 4, False, None), ("rti", 1, True, None)]
+    configurations += [("rti", 1, False, None), ("compiled", 4, True, "1")]
+    if not has_cc:
+        configurations = [c for c in configurations if not c[2]]
+    if os.environ.get(OPT_LEVEL_VARIABLE):  # it sets every level: nothing to compare
+        configurations = [c for c in configurations if c[3] is None]
+    built = []
+    for name, iterations, jit, level in configurations:
+        if level is not None:
+            os.environ[OPT_LEVEL_VARIABLE] = level
+        try:
             loop = CompiledClosedLoop(model, task, iterations=iterations, jit=jit, wait_for_compile=True)
-            loop.run(x0s[:1], ws[:1], False)  # built and compiled outside the timing
-            t0 = time.perf_counter()
-            J_nom = loop.run(x0s, ws, False)[0]
-            J_or = loop.run(x0s, ws, True)[0]
-            per = (time.perf_counter() - t0) / n_ours
-            kappa = float(np.mean(1 - J_or[:n_dompc] / J_nom[:n_dompc]))
-            rows.append((f"ours, {name}, {'C (whole loop)' if jit else 'CasADi VM'}", per, kappa))
+        finally:
+            if level is not None:
+                del os.environ[OPT_LEVEL_VARIABLE]
+        loop.run(x0s[:1], ws[:1], False)  # built and compiled outside the timing
+        built.append((name, jit, level, loop, [], []))
+    # Best of three calls, as the kappa stage's later batches run (the first call of a batch
+    # size also touches its memory for the first time: printed beside), the C loops' calls
+    # in turn so that a busy minute slows each alike; the VM's once.
+    for r in range(3):
+        for _, jit, _, loop, calls, kappas in built:
+            if jit or r == 0:
+                t0 = time.perf_counter()
+                J_nom = loop.run(x0s, ws, False)[0]
+                J_or = loop.run(x0s, ws, True)[0]
+                calls.append((time.perf_counter() - t0) / n_ours)
+                kappas.append(float(np.mean(1 - J_or[:n_dompc] / J_nom[:n_dompc])))
+    for name, jit, level, _, calls, kappas in built:
+        per = min(calls)
+        where = ("C (whole loop)" + (f", -O{level}" if level else "")) if jit else "CasADi VM"
+        if jit:
+            print(f"ours, {name}, {where}: {calls[0] * 1e3:.2f} ms per scenario in the first call, ", end="")
+            print(f"{per * 1e3:.2f} the best of 3")
+        rows.append((f"ours, {name}, {where}", per, kappas[-1]))
     run_scenarios(model, task, W_STATE_NOISE, jobs[:1], loop="stepwise", jit=has_cc)  # built outside the timing
     if has_cc:  # and its step's C compile (shared by every MPC of the problem) finished
         MPC(model, task, solver="compiled", jit=True)._compiled._future.result()
@@ -413,11 +438,11 @@ def bench_closed_loops(model: CartPoleModel, n_dompc: int, n_ours: int) -> None:
     res, _ = run_scenarios(model, task, W_STATE_NOISE, jobs[:n_dompc], loop="stepwise", jit=has_cc)
     per = (time.perf_counter() - t0) / n_dompc
     rows.append(("ours, stepwise (MPC from Python)", per, float(np.mean([r.delta for r in res]))))
-    head = f"{'configuration':34s} {'s/scenario':>11s} {'us/step':>8s} {'vs do-mpc':>10s}"
+    head = f"{'configuration':38s} {'s/scenario':>11s} {'us/step':>8s} {'vs do-mpc':>10s}"
     print(f"{head} {'kappa (same scenarios)':>23s} {'|dk|':>9s}")
     for name, per, k in rows:
         us = per / (2 * task.n_steps) * 1e6
-        print(f"{name:34s} {per:11.5f} {us:8.1f} {t_dompc / per:9.0f}x {k:23.12f} {abs(k - k_dompc):9.1e}")
+        print(f"{name:38s} {per:11.5f} {us:8.1f} {t_dompc / per:9.0f}x {k:23.12f} {abs(k - k_dompc):9.1e}")
     _, best, kappa = rows[1]
     target("kappa loops vs do-mpc (converged, C)", f"{t_dompc / best:.0f}x", ">= 1000x", t_dompc / best >= 1000)
     target("kappa difference to do-mpc", f"{abs(kappa - k_dompc):.1e}", "<= 1e-10", abs(kappa - k_dompc) <= 1e-10)

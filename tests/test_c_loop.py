@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from gym_litmus import CompilationError, DisturbanceSet, InvalidArgumentError, knowledge_advantage
+from gym_litmus.control import jit
 from gym_litmus.control.closed_loop import sample_scenario
 from gym_litmus.control.compiled import CompiledClosedLoop
 from gym_litmus.control.jit import compile_flags, compile_in_background, compiler
@@ -50,20 +51,33 @@ def test_the_c_closed_loop_gives_the_virtual_machines_results(scenarios, tmp_pat
 
 
 def test_every_optimisation_level_gives_the_same_closed_loops_bit_for_bit(scenarios, tmp_path, monkeypatch):
-    # The suite compiles at -O0 (conftest: 6x faster to compile); users run -O1 code.
+    # The suite compiles at -O0 (conftest: 6x faster to compile); users run a plain model's
+    # loops at jit.EAGER_OPT_LEVEL (-O2), the variable unset, and a learnt correction's at -O1.
     model, task, _, x0s, ws = scenarios
     monkeypatch.setenv("GYM_LITMUS_CACHE", str(tmp_path))
     results, libraries = {}, set()
-    for level in ("0", "1"):
-        monkeypatch.setenv("GYM_LITMUS_OPT_LEVEL", level)
+    for level in ("0", None):
+        if level is None:
+            monkeypatch.delenv("GYM_LITMUS_OPT_LEVEL")
+        else:
+            monkeypatch.setenv("GYM_LITMUS_OPT_LEVEL", level)
         loop = CompiledClosedLoop(model, task, jit=True, wait_for_compile=True)
         results[level] = [loop.run(x0s, ws, oracle) for oracle in (False, True)]
         assert loop.n_vm_episodes == 0 and loop.compiled_ready
         libraries |= {p.name for p in tmp_path.glob("closed_loop_episode_*.so")}
     assert len(libraries) == 2  # each level has its own library in the cache
-    for at_o0, at_o1 in zip(results["0"], results["1"], strict=True):
-        for a, b in zip(at_o0, at_o1, strict=True):
+    eager = f"closed_loop_episode_{jit._keyed(loop._graph_key(), compiler(), jit.EAGER_OPT_LEVEL)}.so"
+    assert eager in libraries  # unset, the plain model's loop was compiled at the eager level
+    for at_o0, at_o2 in zip(results["0"], results[None], strict=True):
+        for a, b in zip(at_o0, at_o2, strict=True):
             assert np.array_equal(a, b)
+
+
+def test_an_opt_level_argument_other_than_0_to_3_is_refused(monkeypatch):
+    monkeypatch.delenv("GYM_LITMUS_OPT_LEVEL", raising=False)
+    assert compile_flags(2)[0] == "-O2" and compile_flags()[0] == f"-O{jit.DEFAULT_OPT_LEVEL}"
+    with pytest.raises(InvalidArgumentError, match=r"opt_level must be 0, 1, 2 or 3.*got 4"):
+        compile_flags(4)
 
 
 def test_an_optimisation_level_other_than_0_to_3_is_refused_by_name(monkeypatch):

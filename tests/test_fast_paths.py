@@ -112,8 +112,8 @@ def test_a_library_planted_under_a_key_is_not_loaded(tmp_path, monkeypatch):
 
     def plant(key: str):
         # a copy filed under another key, never loaded here (changing a loaded library would crash the process)
-        source = cache / f"keyed_probe_{jit._keyed('a key of my own', jit.compiler())}"
-        target = cache / f"keyed_probe_{jit._keyed(key, jit.compiler())}"
+        source = cache / f"keyed_probe_{jit._keyed('a key of my own', jit.compiler(), jit.DEFAULT_OPT_LEVEL)}"
+        target = cache / f"keyed_probe_{jit._keyed(key, jit.compiler(), jit.DEFAULT_OPT_LEVEL)}"
         for suffix in (".so", ".json"):
             shutil.copy2(source.with_suffix(suffix), target.with_suffix(suffix))
         return target.with_suffix(".so")

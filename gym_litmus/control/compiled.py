@@ -49,6 +49,8 @@ import casadi as ca
 import numpy as np
 
 from gym_litmus.control.jit import (
+    DEFAULT_OPT_LEVEL,
+    EAGER_OPT_LEVEL,
     cache_dir,
     cached_library,
     charge_vm,
@@ -1019,6 +1021,8 @@ class CompiledClosedLoop:
         self.jit, self.wait_for_compile = jit, wait_for_compile
         shared = bool(len(self._plan_values) or len(self._plant_values))
         self._later = shared if compile_later is None else compile_later
+        # a learnt correction's loops at the default level: -O2 would pay little for a longer compile
+        self._opt_level = DEFAULT_OPT_LEVEL if shared else EAGER_OPT_LEVEL
         self._graph: ca.Function | None = None
         self._compiled: Future[ca.Function] | None = None
         self._compiled_pid = 0
@@ -1106,16 +1110,17 @@ class CompiledClosedLoop:
 
     def _request_compile(self) -> Future[ca.Function] | None:
         key = self._graph_key()
-        cached = cached_library("closed_loop_episode", key)
+        level = self._opt_level
+        cached = cached_library("closed_loop_episode", key, opt_level=level)
         if cached is not None:  # no graph to build: the C code of the same graph is in the cache
             self._compiled = Future()
             self._compiled.set_result(cached)
         elif self._later:
             self._compiled = None
             self._put_off_key = key
-            compile_later("closed_loop_episode", key, lambda: self._episode)
+            compile_later("closed_loop_episode", key, lambda: self._episode, opt_level=level)
         else:
-            self._compiled = compile_in_background(self._episode, key=key)
+            self._compiled = compile_in_background(self._episode, key=key, opt_level=level)
         self._compiled_pid = os.getpid()
         return self._compiled
 

@@ -94,6 +94,7 @@ __all__ = [
     "compile_function",
     "compile_in_background",
     "compiler",
+    "compile_flags",
     "faster_helpers",
     "resolve_jit",
     "stop_compiles",
@@ -167,25 +168,43 @@ def faster_helpers(code: str) -> str:
 #: The environment variable that sets the optimisation level, 0 to 3 (default 1).
 OPT_LEVEL_VARIABLE = "GYM_LITMUS_OPT_LEVEL"
 
-#: -O1 (with :data:`FLAGS`' inlining) compiles in a few seconds and runs as fast as -O2,
-#: which compiles 4x longer, on this code; -O0 compiles about 6x faster and its code runs
-#: about 2x slower (a cart-pole closed loop: 5 s against 31 s to compile on a loaded core;
-#: a state-noise check 12.1 s against 6.5 s to run).
+#: The level of code whose compile is put off (:func:`compile_later`: a learnt correction's
+#: closed loops and MPC step) and of code compiled without a level. -O1 with :data:`FLAGS`'
+#: inlining: -O2 runs such code only 1.04-1.12x faster and compiles it 1.4-1.7x longer (a
+#: cart pole's corrected closed loop, 81,000 lines of C: 27 s against 19 s), at the exit
+#: the next run waits for. -O0 compiles about 6x faster and its code runs about 2x slower
+#: (a state-noise check 12.1 s against 6.5 s).
 DEFAULT_OPT_LEVEL = 1
+
+#: The level of the code a check compiles at once, in the background while it runs on the
+#: virtual machine, and then runs most: the plain model's closed loop (the kappa loops)
+#: and MPC step (the plant check, the stepwise loops). -O2 runs them 1.17-1.20x faster than
+#: -O1 (a cart pole's closed loop 1.99 ms against 2.38 ms per episode, best of six rounds
+#: of ``benchmarks/bench_inlining.py --compare opt-level``) and compiles each of their
+#: 30,000 lines of C in 15-20 s instead of 9-11 s, beside the check. The same results bit
+#: for bit at every level (tested).
+EAGER_OPT_LEVEL = 2
 
 #: The environment variable that opts in to a cache shared with the folder's group.
 SHARED_CACHE_VARIABLE = "GYM_LITMUS_SHARED_CACHE"
 
 
-def compile_flags() -> tuple[str, ...]:
-    """The compiler's flags: ``-O<level>`` from ``$GYM_LITMUS_OPT_LEVEL`` (default 1), then :data:`FLAGS`.
+def compile_flags(opt_level: int = DEFAULT_OPT_LEVEL) -> tuple[str, ...]:
+    """The compiler's flags: ``-O<level>``, then :data:`FLAGS`.
+
+    Args:
+        opt_level: The level asked for (:data:`DEFAULT_OPT_LEVEL`, :data:`EAGER_OPT_LEVEL`);
+            ``$GYM_LITMUS_OPT_LEVEL``, where set, wins for every compile.
 
     Raises:
-        InvalidArgumentError: The variable is set to anything but 0, 1, 2 or 3.
+        InvalidArgumentError: The variable is set to anything but 0, 1, 2 or 3, or
+            ``opt_level`` is not one of them.
     """
     raw = os.environ.get(OPT_LEVEL_VARIABLE, "").strip()
     if not raw:
-        return (f"-O{DEFAULT_OPT_LEVEL}", *FLAGS)
+        if isinstance(opt_level, bool) or opt_level not in (0, 1, 2, 3):
+            raise InvalidArgumentError(f"opt_level must be 0, 1, 2 or 3 (the C compiler's -O level), got {opt_level!r}")
+        return (f"-O{opt_level}", *FLAGS)
     if raw not in ("0", "1", "2", "3"):
         raise InvalidArgumentError(
             f"{OPT_LEVEL_VARIABLE} must be 0, 1, 2 or 3 (the C compiler's -O level), got {raw!r}"
@@ -222,7 +241,7 @@ def cache_dir() -> Path:
     return Path(base) / "gym_litmus"
 
 
-def compile_function(fn: ca.Function) -> ca.Function:
+def compile_function(fn: ca.Function, *, opt_level: int = DEFAULT_OPT_LEVEL) -> ca.Function:
     """``fn`` compiled to C and loaded back (from the cache when the same code was compiled before).
 
     A cached library is loaded only if it matches its record (size and SHA-256) and passes
@@ -231,6 +250,7 @@ def compile_function(fn: ca.Function) -> ca.Function:
 
     Args:
         fn: The function; its name names the files in the cache.
+        opt_level: The compiler's level (:func:`compile_flags`).
 
     Returns:
         The compiled function, loaded with ``casadi.external``.
@@ -239,33 +259,36 @@ def compile_function(fn: ca.Function) -> ca.Function:
         CompilationError: No C compiler was found, it failed (its output is included), the
             cache cannot be read or written, or the compiled library cannot be loaded.
     """
-    return _Job(fn).build_and_load()
+    return _Job(fn, opt_level=opt_level).build_and_load()
 
 
-def cached_library(name: str, key: str) -> ca.Function | None:
+def cached_library(name: str, key: str, *, opt_level: int = DEFAULT_OPT_LEVEL) -> ca.Function | None:
     """The library compiled under ``key`` (:func:`compile_in_background`'s ``key``), loaded, or ``None``.
 
     It is loaded only if it passes the checks of any cached library (ownership, its
     record's size and SHA-256); a caller that finds nothing builds its graph and compiles
-    it. With no C compiler or an untrusted cache it is ``None`` as well.
+    it. With no C compiler or an untrusted cache it is ``None`` as well. ``opt_level`` is
+    the level it was compiled at (part of its key, see :func:`compile_flags`).
     """
     cc = compiler()
     if cc is None:
         return None
     try:
-        job = _Job(None, name=name, key=_keyed(key, cc))
+        job = _Job(None, name=name, key=_keyed(key, cc, opt_level), opt_level=opt_level)
         return job.load() if job.cached() else None
     except CompilationError:
         return None
 
 
-def _keyed(key: str, cc: str) -> str:
+def _keyed(key: str, cc: str, opt_level: int) -> str:
     """The stem's hash of a library filed under a caller's ``key``: the compiler, flags and CasADi added."""
-    parts = [key, cc, *compile_flags(), ca.__version__, HELPERS_TAG]
+    parts = [key, cc, *compile_flags(opt_level), ca.__version__, HELPERS_TAG]
     return "k" + hashlib.sha256("\0".join(parts).encode()).hexdigest()[:19]
 
 
-def compile_in_background(fn: ca.Function, key: str | None = None) -> Future[ca.Function]:
+def compile_in_background(
+    fn: ca.Function, key: str | None = None, *, opt_level: int = DEFAULT_OPT_LEVEL
+) -> Future[ca.Function]:
     """``fn`` compiled to C as :func:`compile_function` does, without waiting for the compiler.
 
     A library already in the cache is loaded at once (the future is done on return);
@@ -282,6 +305,7 @@ def compile_in_background(fn: ca.Function, key: str | None = None) -> Future[ca.
             closed loop's graph costs more than loading its C code). The key must
             determine the graph: whatever it is built from, the code that builds it
             included (:func:`source_key`).
+        opt_level: The compiler's level (:func:`compile_flags`).
 
     Raises:
         CompilationError: At once if there is no C compiler or the cache cannot be read;
@@ -291,9 +315,9 @@ def compile_in_background(fn: ca.Function, key: str | None = None) -> Future[ca.
         cc = compiler()
         if cc is None:
             raise CompilationError(f"no C compiler found (CC={os.environ.get('CC', 'cc')!r}); pass jit=False")
-        job = _Job(fn, key=_keyed(key, cc))
+        job = _Job(fn, key=_keyed(key, cc, opt_level), opt_level=opt_level)
     else:
-        job = _Job(fn)
+        job = _Job(fn, opt_level=opt_level)
     if job.cached():
         done: Future[ca.Function] = Future()
         with contextlib.suppress(CompilationError):  # a library that does not load is rebuilt below
@@ -319,8 +343,8 @@ def source_key(*modules: str) -> str:
     return _SOURCE_KEYS[modules]
 
 
-#: Compiles put off until the C code can pay (see :func:`compile_later`): (key, name, build) per entry.
-_LATER: dict[str, tuple[str, Callable[[], ca.Function]]] = {}
+#: Compiles put off until the C code can pay (see :func:`compile_later`): key -> (name, build, level).
+_LATER: dict[str, tuple[str, Callable[[], ca.Function], int]] = {}
 _LATER_LOCK = threading.Lock()
 _LATER_PID = [os.getpid()]
 
@@ -344,7 +368,7 @@ def _own_lists() -> None:
         _LATER_PID[0] = os.getpid()
 
 
-def compile_later(name: str, key: str, build: Callable[[], ca.Function]) -> None:
+def compile_later(name: str, key: str, build: Callable[[], ca.Function], *, opt_level: int = DEFAULT_OPT_LEVEL) -> None:
     """File the compile of ``build()`` (a function called ``name``) under ``key``, to start later.
 
     For code whose first use is short (a learnt correction's loops on a fresh cache: a
@@ -358,11 +382,12 @@ def compile_later(name: str, key: str, build: Callable[[], ca.Function]) -> None
     Where the first use turns out long (loops re-run stepwise, a model whose solves fall
     back), the callers charge the virtual machine's time to the key (:func:`charge_vm`),
     and the compile starts once that time reaches what the compile would cost.
+    ``opt_level`` is the compiler's level then (:func:`compile_flags`).
     """
     with _LATER_LOCK:
         _own_lists()
         if key not in _STARTED:
-            _LATER.setdefault(key, (name, build))
+            _LATER.setdefault(key, (name, build, opt_level))
 
 
 def charge_vm(key: str, seconds: float) -> Future[ca.Function] | None:
@@ -388,25 +413,25 @@ def charge_vm(key: str, seconds: float) -> Future[ca.Function] | None:
         spent = _VM_SPENT[key] = _VM_SPENT.get(key, 0.0) + seconds
         if spent < PUT_OFF_VM_SECONDS:
             return None
-        name, build = _LATER.pop(key)
-    future = _start_put_off(name, key, build)
+        name, build, level = _LATER.pop(key)
+    future = _start_put_off(name, key, build, level)
     with _LATER_LOCK:
         if future is not None:
             _STARTED[key] = future
     return future
 
 
-def _start_put_off(name: str, key: str, build: Callable[[], ca.Function]) -> Future[ca.Function] | None:
+def _start_put_off(name: str, key: str, build: Callable[[], ca.Function], level: int) -> Future[ca.Function] | None:
     """The compile of a put-off function started (or its cached library loaded); ``None`` if it cannot start."""
     try:
-        cached = cached_library(name, key)
+        cached = cached_library(name, key, opt_level=level)
         if cached is not None:
             done: Future[ca.Function] = Future()
             done.set_result(cached)
             return done
         with SYMBOLIC_LOCK:
             fn = build()
-        return compile_in_background(fn, key=key)
+        return compile_in_background(fn, key=key, opt_level=level)
     except Exception as exc:  # noqa: BLE001  (speed only: the code runs on the VM instead)
         _log.warning("the put-off compile of %s was not started: %r", name, exc)
         return None
@@ -419,8 +444,8 @@ def start_later_compiles() -> int:
         later = list(_LATER.items())
         _LATER.clear()
     n = 0
-    for key, (name, build) in later:
-        future = _start_put_off(name, key, build)
+    for key, (name, build, level) in later:
+        future = _start_put_off(name, key, build, level)
         if future is not None:
             with _LATER_LOCK:  # so that a caller still on the virtual machine switches too (charge_vm)
                 _STARTED[key] = future
@@ -457,11 +482,18 @@ def stop_compiles() -> int:
 class _Job:
     """One function's generated code, its key in the cache, and the steps to build and load it."""
 
-    def __init__(self, fn: ca.Function | None, *, name: str | None = None, key: str | None = None) -> None:
+    def __init__(
+        self,
+        fn: ca.Function | None,
+        *,
+        name: str | None = None,
+        key: str | None = None,
+        opt_level: int = DEFAULT_OPT_LEVEL,
+    ) -> None:
         cc = compiler()
         if cc is None:
             raise CompilationError(f"no C compiler found (CC={os.environ.get('CC', 'cc')!r}); pass jit=False")
-        self.cc, self.flags = cc, compile_flags()
+        self.cc, self.flags = cc, compile_flags(opt_level)
         if fn is None:  # a lookup by key only (cached_library): nothing to build
             self.name, self.code = str(name), ""
         else:

@@ -29,7 +29,15 @@ import casadi as ca
 import numpy as np
 
 from gym_litmus.control.compiled import packed_step_key, sqp_step_function
-from gym_litmus.control.jit import cached_library, charge_vm, compile_in_background, compile_later, resolve_jit
+from gym_litmus.control.jit import (
+    DEFAULT_OPT_LEVEL,
+    EAGER_OPT_LEVEL,
+    cached_library,
+    charge_vm,
+    compile_in_background,
+    compile_later,
+    resolve_jit,
+)
 from gym_litmus.control.nlp import MPCProblem
 from gym_litmus.errors import (
     DimensionMismatchError,
@@ -111,11 +119,13 @@ def _packed_step(
     a call. Every MPC of a problem in a process shares one.
     """
     key = packed_step_key(prob) if jit else None
+    # a learnt correction's step at the default level (its compile is put off, below): -O2 pays little there
+    level = DEFAULT_OPT_LEVEL if prob.n_shared else EAGER_OPT_LEVEL
     if key is not None:
         with _PACKED_LOCK:
             done = _LOADED.get(key)
         if done is None:
-            cached = cached_library("sqp_step_packed", key)
+            cached = cached_library("sqp_step_packed", key, opt_level=level)
             if cached is not None:
                 done = Future()
                 done.set_result(cached)
@@ -128,7 +138,7 @@ def _packed_step(
         if prob.n_shared:
             # a learnt correction's step: its compile waits for the next check or the exit,
             # or until its time on the virtual machine pays for it (MPC charges it)
-            compile_later("sqp_step_packed", key, lambda: _packed_graph(sqp_step_function(prob)))
+            compile_later("sqp_step_packed", key, lambda: _packed_graph(sqp_step_function(prob)), opt_level=level)
             return _packed_graph(sqp_step_function(prob)), None
     step = sqp_step_function(prob)
     with _PACKED_LOCK:
@@ -139,7 +149,7 @@ def _packed_step(
             if (hit[2] is not None and not stopped) or not jit:
                 return hit[1], hit[2] if jit else None
     packed = _packed_graph(step)
-    compiled = compile_in_background(packed, key=key) if jit else None
+    compiled = compile_in_background(packed, key=key, opt_level=level) if jit else None
     with _PACKED_LOCK:
         _PACKED[id(step)] = (step, packed, compiled)
         while len(_PACKED) > 8:
