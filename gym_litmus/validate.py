@@ -14,12 +14,11 @@ import dataclasses
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any, SupportsFloat
+from typing import TYPE_CHECKING, Any, SupportsFloat
 
 import casadi as ca
 import gymnasium as gym
 import numpy as np
-import pandas as pd
 
 from gym_litmus.control.mpc import MPC
 from gym_litmus.data.envspec import remake_env
@@ -29,6 +28,9 @@ from gym_litmus.measure.rollout import Predictor, rollouts
 from gym_litmus.model.approx import ApproxModel, ControlTask, ModelFunctions
 from gym_litmus.runtime.progress import showing
 from gym_litmus.type_aliases import Array, StateFn
+
+if TYPE_CHECKING:  # pandas only where a frame is made: a check needs none (0.4 s to import)
+    import pandas as pd
 
 __all__ = ["CostReward", "ValidationResult", "validate"]
 
@@ -114,6 +116,8 @@ class ValidationResult:
 
     def to_frame(self) -> pd.DataFrame:
         """One row per evaluation scenario: RL and MPC cost side by side."""
+        import pandas as pd
+
         return pd.DataFrame(
             {"scenario": range(len(self.rl_costs)), "rl_cost": self.rl_costs, "mpc_cost": self.mpc_costs}
         )

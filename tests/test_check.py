@@ -154,6 +154,24 @@ def test_import_does_not_pull_in_torch_or_sb3():
     assert out.strip() == "[]"
 
 
+def test_a_check_imports_no_pandas_or_plotting():
+    # pandas (with pyarrow) took 0.4 s of a first check in a fresh process; only frames need it
+    code = (
+        "import sys, gymnasium as gym, gym_litmus\n"
+        "env = gym.make('gym_litmus/CartPole-v0', scenario='constant-bias')\n"
+        "r = gym_litmus.check(env, env.unwrapped.approx_model, seed=0,\n"
+        "    options=gym_litmus.CheckOptions.of(n_trajectories=4, min_batches=1, max_batches=1, batch_size=4),\n"
+        "    execution=gym_litmus.ExecutionOptions(jit=False, n_workers=1))\n"
+        "heavy = {'pandas', 'pyarrow', 'matplotlib', 'torch', 'stable_baselines3'} & set(sys.modules)\n"
+        "print(r.verdict, sorted(heavy))\n"
+        "import pandas\n"
+        "assert len(r.to_frame()) == 1\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=300)
+    verdict, heavy = out.stdout.strip().split(" ", 1)
+    assert verdict in gym_litmus.VERDICTS and heavy == "[]"
+
+
 def test_cli_quick_run_prints_a_report_for_each_scenario(tmp_path):
     out = subprocess.run(
         [sys.executable, "-m", "gym_litmus.cli", "--quick", "--json", str(tmp_path)],

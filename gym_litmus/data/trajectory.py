@@ -4,14 +4,16 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 
 from gym_litmus.errors import DimensionMismatchError, NoDataError, NonFiniteDataError
 from gym_litmus.model.approx import ModelFunctions
 from gym_litmus.type_aliases import Array
+
+if TYPE_CHECKING:  # pandas only where a frame is made: a check needs none (0.4 s to import)
+    import pandas as pd
 
 __all__ = ["Trajectory", "Transitions", "episode_folds", "output_residuals", "state_residuals", "trajectories_to_frame"]
 
@@ -95,6 +97,8 @@ class Transitions:
 
 def trajectories_to_frame(trajectories: Sequence[Trajectory]) -> pd.DataFrame:
     """One row per transition: episode, step, ``x_i``, ``u_j``, ``x_next_i``, reward, flags."""
+    import pandas as pd
+
     frames = []
     for i, t in enumerate(trajectories):
         T = len(t)

@@ -5,11 +5,10 @@ from __future__ import annotations
 import os
 import warnings
 from pathlib import Path
-from typing import Any, SupportsFloat
+from typing import TYPE_CHECKING, Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
-import pandas as pd
 
 from gym_litmus.data.recording import check_identity, read_episodes, write_episodes
 from gym_litmus.data.reset import InitialStateSetter, ResetFn
@@ -26,6 +25,9 @@ from gym_litmus.errors import (
 )
 from gym_litmus.model.approx import ApproxModel, validate_model
 from gym_litmus.type_aliases import Array, StateFn
+
+if TYPE_CHECKING:  # pandas only where a frame is made: a check needs none (0.4 s to import)
+    import pandas as pd
 
 __all__ = ["LitmusWrapper"]
 

@@ -37,9 +37,7 @@ import types
 import typing
 from contextvars import ContextVar
 from dataclasses import dataclass, field
-from typing import Any, Literal, TypeVar, Union
-
-import pandas as pd
+from typing import TYPE_CHECKING, Any, Literal, TypeVar, Union
 
 from gym_litmus.control.mpc import SolverStats
 from gym_litmus.errors import ReportFormatError
@@ -56,6 +54,9 @@ from gym_litmus.model.names import VariableNames
 from gym_litmus.report.figure_data import FigureData
 from gym_litmus.report.format import change_interval, cost_change, pct
 from gym_litmus.type_aliases import Verdict
+
+if TYPE_CHECKING:  # pandas only where a frame is made: a check needs none (0.4 s to import)
+    import pandas as pd
 
 __all__ = ["Findings", "NON_FINITE_FIELDS", "SCHEMA_VERSION", "VERDICTS", "check_correction", "parse_strict_json"]
 
@@ -1009,6 +1010,8 @@ class Findings:
 
     def to_frame(self) -> pd.DataFrame:
         """One row of headline figures; ``pd.concat`` several reports into a table."""
+        import pandas as pd
+
         k, lr = self.knowledge, self.learnability
         return pd.DataFrame(
             [
