@@ -520,7 +520,9 @@ def bench_main_job() -> None:
     section("5. the main job: gym-litmus (three cart-pole checks), wall seconds from a shell, warm cache")
     # through this interpreter, so that a venv whose bin is not on PATH is measured too
     command = [sys.executable, "-m", "gym_litmus"]
-    subprocess.run(command, capture_output=True, cwd=tempfile.mkdtemp())  # warms the cache
+    # warms the cache: its exit waits for every compile, as a 60 s default wait may leave one for the timed run
+    warm_env = dict(os.environ, GYM_LITMUS_EXIT_COMPILE_WAIT="600")
+    subprocess.run(command, capture_output=True, cwd=tempfile.mkdtemp(), env=warm_env)
     t0 = time.perf_counter()
     done = subprocess.run(command, capture_output=True, text=True, cwd=tempfile.mkdtemp())
     wall = time.perf_counter() - t0

@@ -577,6 +577,30 @@ def _write(path: Path, text: str) -> bool:
     return True
 
 
+def _cell(value: Any, scientific: bool) -> str:
+    """One figure of :func:`summary_table`."""
+    if isinstance(value, float):
+        return f"{value:.4e}" if scientific else f"{value:.4f}"
+    return "-" if value is None else str(value)
+
+
+def summary_table(rows: list[dict[str, Any]], columns: list[str]) -> str:
+    """``rows``' ``columns`` as a text table: right-aligned, a float to 4 decimals, ``-`` for a missing figure.
+
+    A column with a float below 1e-3 or from 1e6 on shows them all in scientific
+    notation. Plain Python: the main job needs no pandas (0.4 s to import) for it.
+    """
+    cells = []
+    for c in columns:
+        floats = [abs(r[c]) for r in rows if isinstance(r.get(c), float) and math.isfinite(r[c]) and r[c] != 0]
+        scientific = any(v < 1e-3 or v >= 1e6 for v in floats)
+        cells.append([c, *(_cell(r.get(c), scientific) for r in rows)])
+    widths = [max(len(x) for x in col) for col in cells]
+    return "\n".join(
+        " ".join(col[i].rjust(w) for col, w in zip(cells, widths, strict=True)) for i in range(len(rows) + 1)
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the ``gym-litmus`` command.
 
@@ -742,9 +766,8 @@ def _run(
         report = gym_litmus.check(env, model, **options)  # type: ignore[arg-type]
         print(report)
         print(f"  wall            {time.perf_counter() - t0:.1f}s\n", flush=True)
-        frame = report.to_frame()
-        frame.insert(1, "scenario", scenario)
-        rows.append(frame)
+        row = report.summary_row()
+        rows.append({"env_id": row.pop("env_id"), "scenario": scenario, **row})
         reports.append(report)
         labels.append(label)
         # After one failed write the rest would fail the same way: stop trying, keep checking.
@@ -763,15 +786,11 @@ def _run(
                 f"error: cannot write {args.html}: {e.strerror or e} (the reports are printed above)", file=sys.stderr
             )
             html_ok = False
-    import pandas as pd  # here: --help and a usage error need no pandas
-
-    table = pd.concat(rows, ignore_index=True)
     # an env without scenarios has none to show: no column of None
     columns = [c for c in SUMMARY_COLUMNS if c != "scenario" or any(s is not None for s in scenarios)]
-    with pd.option_context("display.width", 160, "display.max_columns", 20, "display.precision", 4):
-        print(table[columns].to_string(index=False))
+    print(summary_table(rows, columns))
     if args.json is not None and json_ok:
-        summary = json.dumps(table.to_dict(orient="records"), indent=2, default=str)
+        summary = json.dumps(rows, indent=2, default=str)
         json_ok = _write(args.json / "summary.json", summary)
     if not json_ok:
         print(f"error: the JSON reports in {args.json} are incomplete", file=sys.stderr)

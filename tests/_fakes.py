@@ -6,7 +6,6 @@ import json
 from typing import Any
 
 import gymnasium as gym
-import pandas as pd
 import pytest
 
 import gym_litmus
@@ -38,8 +37,8 @@ class FakeReport:
     def __str__(self) -> str:
         return "FakeReport"
 
-    def to_frame(self) -> pd.DataFrame:
-        return pd.DataFrame([{c: 0 for c in COLUMNS}])
+    def summary_row(self) -> dict[str, Any]:
+        return {c: 0 for c in COLUMNS}
 
     def to_json(self) -> str:
         return json.dumps({"fake": True})

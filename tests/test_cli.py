@@ -291,3 +291,24 @@ def test_the_main_job_waits_at_exit_for_its_compiles_and_quick_does_not(
     assert jit._exit_wait() == cli.EXIT_COMPILE_WAIT == 60  # the job that is run again
     monkeypatch.setenv(jit.EXIT_WAIT_VARIABLE, "0")
     assert jit._exit_wait() == 0.0  # the variable wins
+
+
+def test_the_summary_table_aligns_its_columns_and_marks_missing_figures() -> None:
+    rows = [
+        {"scenario": "a", "plant_gain": 0.0, "kappa": 0.03205, "rho": None, "bias_detected": False, "n_scenarios": 40},
+        {
+            "scenario": "bb",
+            "plant_gain": 6.4057e-05,
+            "kappa": 0.3321,
+            "rho": 0.5,
+            "bias_detected": True,
+            "n_scenarios": 200,
+        },
+    ]
+    columns = ["scenario", "plant_gain", "kappa", "rho", "bias_detected", "n_scenarios"]
+    lines = cli.summary_table(rows, columns).splitlines()
+    assert lines[0].split() == columns
+    assert lines[1].split() == ["a", "0.0000e+00", "0.0321", "-", "False", "40"]  # a tiny figure: the column in e
+    assert lines[2].split() == ["bb", "6.4057e-05", "0.3321", "0.5000", "True", "200"]
+    assert len({len(line) for line in lines}) == 1  # right-aligned to one width
+    assert lines[1].index("0.0321") == lines[2].index("0.3321")

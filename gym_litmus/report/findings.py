@@ -39,6 +39,8 @@ from contextvars import ContextVar
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Literal, TypeVar, Union
 
+import numpy as np
+
 from gym_litmus.control.mpc import SolverStats
 from gym_litmus.errors import ReportFormatError
 from gym_litmus.fit.calibration import CalibrationSummary
@@ -1009,48 +1011,51 @@ class Findings:
         return cls.from_dict(parse_strict_json(text))
 
     def to_frame(self) -> pd.DataFrame:
-        """One row of headline figures; ``pd.concat`` several reports into a table."""
+        """One row of headline figures (:meth:`summary_row`); ``pd.concat`` several reports into a table."""
         import pandas as pd
 
+        return pd.DataFrame([self.summary_row()])
+
+    def summary_row(self) -> dict[str, Any]:
+        """The headline figures by name, as plain Python values (None where a stage did not run)."""
         k, lr = self.knowledge, self.learnability
-        return pd.DataFrame(
-            [
-                {
-                    "env_id": self.env_id,
-                    "verdict": self.verdict,
-                    "passed": self.passed,
-                    "paper_verdict": self.paper_verdict,
-                    "kappa": k.kappa,
-                    "kappa_learnable": self.kappa_learnable,
-                    "kappa_irreducible": self.kappa_irreducible,
-                    "plant_gain": self.plant_gain,
-                    "kappa_ci_low": k.ci_low,
-                    "kappa_ci_high": k.ci_high,
-                    "kappa_converged": k.converged,
-                    "n_scenarios": k.n_scenarios,
-                    "n_negative_delta": k.n_negative,
-                    "nominal_cost": k.nominal_cost,
-                    "oracle_cost": k.oracle_cost,
-                    "rho": lr.rho,
-                    "rho_null": lr.rho_null,
-                    "rho_p_value": lr.p_value,
-                    "naive_rho": lr.naive_rho,
-                    "bias_detected": lr.bias_detected,
-                    "n_trajectories": self.n_trajectories,
-                    "n_samples": self.n_samples,
-                    "solver_failures": k.solver.n_failed,
-                    "median_solve_ms": k.solver.median_solve_ms,
-                    "jit": self.jit,
-                    "residuals": lr.residuals,
-                    "reset_method": self.reset_method,
-                    "w_quantile": self.w_quantile,
-                    "w_conformance": self.w_conformance,
-                    "n_warnings": len(self.warnings),
-                    "seconds": self.timings["total"],
-                    "seed": self.seed,
-                }
-            ]
-        )
+        return {
+            name: value.item() if isinstance(value, np.generic) else value
+            for name, value in {
+                "env_id": self.env_id,
+                "verdict": self.verdict,
+                "passed": self.passed,
+                "paper_verdict": self.paper_verdict,
+                "kappa": k.kappa,
+                "kappa_learnable": self.kappa_learnable,
+                "kappa_irreducible": self.kappa_irreducible,
+                "plant_gain": self.plant_gain,
+                "kappa_ci_low": k.ci_low,
+                "kappa_ci_high": k.ci_high,
+                "kappa_converged": k.converged,
+                "n_scenarios": k.n_scenarios,
+                "n_negative_delta": k.n_negative,
+                "nominal_cost": k.nominal_cost,
+                "oracle_cost": k.oracle_cost,
+                "rho": lr.rho,
+                "rho_null": lr.rho_null,
+                "rho_p_value": lr.p_value,
+                "naive_rho": lr.naive_rho,
+                "bias_detected": lr.bias_detected,
+                "n_trajectories": self.n_trajectories,
+                "n_samples": self.n_samples,
+                "solver_failures": k.solver.n_failed,
+                "median_solve_ms": k.solver.median_solve_ms,
+                "jit": self.jit,
+                "residuals": lr.residuals,
+                "reset_method": self.reset_method,
+                "w_quantile": self.w_quantile,
+                "w_conformance": self.w_conformance,
+                "n_warnings": len(self.warnings),
+                "seconds": self.timings["total"],
+                "seed": self.seed,
+            }.items()
+        }
 
     # --- in words, in figures, in HTML ----------------------------------------------
     @property
