@@ -165,7 +165,8 @@ def faster_helpers(code: str) -> str:
     return "#include <string.h>\n" + code if "memmove(" in code else code
 
 
-#: The environment variable that sets the optimisation level, 0 to 3 (default 1).
+#: The environment variable that sets one optimisation level, 0 to 3, for every compile (unset:
+#: :data:`EAGER_OPT_LEVEL` or :data:`DEFAULT_OPT_LEVEL`, by what is compiled).
 OPT_LEVEL_VARIABLE = "GYM_LITMUS_OPT_LEVEL"
 
 #: The level of code whose compile is put off (:func:`compile_later`: a learnt correction's
