@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import subprocess
 import sys
@@ -182,3 +183,23 @@ def test_cli_quick_run_prints_a_report_for_each_scenario(tmp_path):
     ).stdout
     assert out.count("LitmusReport for gym_litmus/CartPole-v0") == 3
     assert len(list(tmp_path.glob("*.json"))) == 4
+
+
+def test_the_report_says_why_loops_ran_on_the_virtual_machine_only_where_some_did():
+    env = gym.make("gym_litmus/CartPole-v0", scenario="constant-bias")
+    report = gym_litmus.check(
+        env,
+        env.unwrapped.approx_model,
+        seed=0,
+        options=gym_litmus.CheckOptions.of(n_trajectories=4, min_batches=1, max_batches=1, batch_size=4),
+        execution=gym_litmus.ExecutionOptions(jit=False, n_workers=1),
+    )
+
+    def line(r):  # the sentence, unwrapped
+        return " ".join(str(r).split()).split("Closed loops on the model: ")[1].split(" Time: ")[0]
+
+    assert report.knowledge.solver.n_vm_episodes > 0 and "virtual machine (jit off: no C code;" in line(report)
+    solver = dataclasses.replace(report.knowledge.solver, n_c_episodes=8, n_vm_episodes=0)
+    in_c = dataclasses.replace(report, jit=True, knowledge=dataclasses.replace(report.knowledge, solver=solver))
+    in_c = dataclasses.replace(in_c, irreducible=None, learnable=None)
+    assert line(in_c) == "8 episodes ran as compiled C."

@@ -496,10 +496,10 @@ def _data_lines(report: LitmusReport) -> list[str]:
     stats += [x.solver for x in (report.irreducible, report.learnable) if x is not None and x is not report.knowledge]
     n_c, n_vm = sum(x.n_c_episodes for x in stats), sum(x.n_vm_episodes for x in stats)
     if n_c + n_vm:
-        lines.append(
-            f"Closed loops on the model: {counted(n_c, 'episode')} ran as compiled C, {n_vm} on CasADi's virtual "
-            "machine (while their C code was compiled, once per machine; the same results either way)."
-        )
+        # the virtual machine ran them while the C code compiled, or for good with jit off
+        why = "while their C code was compiled, once per machine" if report.jit else "jit off: no C code"
+        on_vm = f", {n_vm} on CasADi's virtual machine ({why}; the same results either way)" if n_vm else ""
+        lines.append(f"Closed loops on the model: {counted(n_c, 'episode')} ran as compiled C{on_vm}.")
     t = report.timings
     parts = [f"{_TIMING_WORDS.get(name, name)} {sec:.1f} s" for name, sec in t.items() if name != "total"]
     if "total" in t:
