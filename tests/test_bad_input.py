@@ -344,3 +344,18 @@ def test_an_input_the_task_pins_at_its_held_value_needs_no_warning() -> None:
     )
     model, messages = _fit(_transitions(held={1: 0.3}), task=task)
     assert not messages and model.fit.unidentified_inputs == (1,)
+
+
+def test_collecting_with_an_mpc_of_another_model_or_a_non_mpc_is_refused_before_any_episode():
+    from gym_litmus.control.mpc import MPC
+    from gym_litmus.data.collect import collect_trajectories
+
+    env = gym.make("gym_litmus/CartPole-v0")
+    model = env.unwrapped.approx_model
+    wrapper = gym_litmus.LitmusWrapper(env, model)
+    other = MPC(CartPoleModel(), model.task, solver="compiled", jit=False)
+    with pytest.raises(gym_litmus.InvalidArgumentError, match="mpc must plan with env.model"):
+        collect_trajectories(wrapper, model.task, 2, seed=np.random.SeedSequence(0), mpc=other)
+    with pytest.raises(gym_litmus.InvalidTypeError, match="mpc must be an MPC or None, got str"):
+        collect_trajectories(wrapper, model.task, 2, seed=np.random.SeedSequence(0), mpc="mpc")
+    assert wrapper.trajectories == [] and wrapper.collection_index == 0

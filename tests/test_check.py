@@ -173,6 +173,38 @@ def test_a_check_imports_no_pandas_or_plotting():
     assert verdict in gym_litmus.VERDICTS and heavy == "[]"
 
 
+def test_a_check_builds_one_nominal_mpc_for_the_collection_the_plant_check_and_the_figures(monkeypatch):
+    import gymnasium as gym
+
+    from gym_litmus.control import mpc as mpc_module
+
+    env = gym.make("gym_litmus/CartPole-v0", scenario="constant-bias")
+    model = env.unwrapped.approx_model
+    built = []
+    real = mpc_module.MPC.__init__
+
+    def counting(self, planned, *args, **kwargs):
+        real(self, planned, *args, **kwargs)
+        if planned is model:
+            built.append(self)
+
+    monkeypatch.setattr(mpc_module.MPC, "__init__", counting)
+    r = gym_litmus.check(
+        env,
+        model,
+        seed=0,
+        options=gym_litmus.CheckOptions.of(n_trajectories=4, min_batches=1, max_batches=1, batch_size=4),
+        execution=gym_litmus.ExecutionOptions(jit=False, n_workers=1),
+    )
+    assert r.plant is not None and r.figures is not None and r.figures.traces  # every stage ran
+    assert len(built) == 1
+    # and it solved for each: the collection's episodes, the plant check's, the replay's (none is C without jit)
+    assert r.collection_solver.n_solves > 0 and r.plant.solver.n_solves > 0
+    replayed = sum(len(t.u) for t in r.figures.traces)  # stepwise: one solve per step
+    # the plant check's counts are the nominal and the corrected MPC's, in episodes of the same length here
+    assert built[0].stats().n_solves == r.collection_solver.n_solves + r.plant.solver.n_solves // 2 + replayed
+
+
 def test_cli_quick_run_prints_a_report_for_each_scenario(tmp_path):
     out = subprocess.run(
         [sys.executable, "-m", "gym_litmus.cli", "--quick", "--json", str(tmp_path)],

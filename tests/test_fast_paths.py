@@ -25,9 +25,12 @@ import pytest
 import gym_litmus
 from gym_litmus import DisturbanceSet, ModelFunctions, Transitions
 from gym_litmus.control import jit
-from gym_litmus.control.compiled import CompiledClosedLoop
+from gym_litmus.control.compiled import CompiledClosedLoop, stepped
+from gym_litmus.control.mpc import MPC
+from gym_litmus.errors import InvalidArgumentError, InvalidTypeError
 from gym_litmus.fit.correction import CorrectedModel, fit_residual_model
 from gym_litmus.measure.knowledge import decision_z, knowledge_advantage
+from gym_litmus_envs.cartpole import CartPoleModel
 
 
 def _fit(fns: ModelFunctions, effect, seed: int = 1):
@@ -299,6 +302,17 @@ def test_the_plant_check_in_lockstep_gives_the_sequential_costs(cost_bound):
     assert copies is not None, why
     lockstep = plant_gain(*seq, seed=np.random.SeedSequence(5), envs=copies, threads=2, **kw)
     assert lockstep == sequential  # every cost and count (timings aside), to the bit
+    # a check's nominal MPC has collected before: the same episodes, its solves counted from there
+    shared = MPC(model, model.task, solver="compiled", jit=False)
+    shared.solve(np.full(4, 0.1))
+    shared.solve(np.full(4, 0.05))
+    reused = plant_gain(*seq, seed=np.random.SeedSequence(5), envs=copies, threads=2, nominal=shared, **kw)
+    assert reused == sequential and shared.stats().n_solves > 2  # its two earlier solves are not the check's
+    other = MPC(CartPoleModel(), model.task, solver="compiled", jit=False)
+    with pytest.raises(InvalidArgumentError, match="nominal must plan with model"):
+        plant_gain(*seq, seed=np.random.SeedSequence(5), nominal=other, **kw)
+    with pytest.raises(InvalidTypeError, match="nominal must be an MPC"):
+        plant_gain(*seq, seed=np.random.SeedSequence(5), nominal="mpc", **kw)
     if cost_bound == float("inf"):
         assert sequential.gain > 0.05  # the correction of the bias pays, so the loops did differ
     else:  # lanes stopped at the bound, each at its own step, alike in lockstep and one by one
@@ -400,3 +414,19 @@ def test_a_put_off_compile_starts_once_the_virtual_machine_has_cost_as_much(
     mpc.reset()
     assert mpc._compiled.in_c
     np.testing.assert_array_equal(mpc.solve(x), u_vm)
+
+
+@pytest.mark.parametrize("n", [1, 3, 16, 17, 200])
+def test_nested_steps_give_every_step_of_a_flat_mapaccum_to_the_bit(n):
+    # the figures' replay runs 200 steps as two nested mapaccums (about 2 sqrt(n) calls to build, not n)
+    x, a, p = ca.MX.sym("x", 2), ca.MX.sym("a"), ca.MX.sym("p", 3)
+    f = ca.Function(
+        "f", [x, a, p], [ca.vertcat(ca.sin(x[0]) * p[0] + x[1], 0.9 * x[0] + p[1]), a + p[2], x * p[2], ca.cos(x[1])]
+    )
+    rng = np.random.default_rng(n)
+    x0, a0, P = rng.normal(size=2), rng.normal(), 0.5 * rng.normal(size=(3, n))
+    flat = [np.asarray(v) for v in f.mapaccum("flat", n, 2)(x0, a0, P)]
+    nested = [np.asarray(v) for v in stepped(f, n, 2)(x0, a0, P)]
+    assert nested[2].shape == (2, n) and nested[3].shape == (1, n)
+    assert np.array_equal(nested[0].ravel(), flat[0][:, -1]) and np.array_equal(nested[1].ravel(), flat[1][:, -1])
+    assert np.array_equal(nested[2], flat[2]) and np.array_equal(nested[3], flat[3])

@@ -75,12 +75,25 @@ class ClosedLoopRunner:
     A model with a learnt correction (one with a ``parametric`` twin,
     :class:`~gym_litmus.fit.correction.CorrectedModel`) is planned with by its twin,
     whose C code serves every fit (compiled once per model), and is the plant as itself.
+    ``mpc``, where given, is the MPC to plan with (one a check has built already; it must
+    plan with ``model``, or its twin, for ``task``).
     """
 
-    def __init__(self, model: ApproxModel, task: ControlTask, solver: SolverName = "sqp", jit: bool = False) -> None:
+    def __init__(
+        self,
+        model: ApproxModel,
+        task: ControlTask,
+        solver: SolverName = "sqp",
+        jit: bool = False,
+        mpc: MPC | None = None,
+    ) -> None:
         self.model, self.task, self.solver = model, task, solver
         parametric = getattr(model, "parametric", None)
-        self.mpc = MPC(parametric() if callable(parametric) else model, task, solver=solver, jit=jit)
+        if mpc is None:
+            mpc = MPC(parametric() if callable(parametric) else model, task, solver=solver, jit=jit)
+        elif mpc.task is not task or not (mpc.model is model or callable(parametric)):
+            raise InvalidArgumentError("mpc must plan with model for task (MPC(model, task, ...))")
+        self.mpc = mpc
         self.fns = ModelFunctions(model) if callable(parametric) else self.mpc.fns
         self._stage = task.stage_cost_function(self.fns.nx, self.fns.nu)
         self._cost = self._stage.map(task.n_steps)

@@ -907,32 +907,40 @@ def _warm_or_cold_step(
     )
 
 
-def _repeat(step: ca.Function, n: int, n_accum: int) -> ca.Function:
-    """``step`` applied ``n`` times to its first ``n_accum`` inputs; returns only the final values.
+def stepped(step: ca.Function, n: int, n_accum: int, name: str = "stepped") -> ca.Function:
+    """``step`` applied ``n`` times as ``step.mapaccum(n, n_accum)``: the last accumulated values, all other outputs.
 
-    ``mapaccum`` keeps every step's outputs (1 MB of work memory for a 200-step cart-pole
-    episode, which two workers then fight over in the shared cache); nesting two of
-    them, about ``sqrt(n)`` steps each, keeps about ``2 sqrt(n)`` steps' worth.
+    Inputs: the first ``n_accum`` of ``step``'s (the start), then the others with ``n``
+    columns (one per step). Outputs: the ``n_accum`` accumulated values after the last
+    step, then ``step``'s other outputs with ``n`` columns (none where ``step`` has only
+    the accumulated ones: a closed loop's cost).
+
+    Two nested ``mapaccum`` of about ``sqrt(n)`` steps each, the same evaluations in the
+    same order: a flat one keeps every step's accumulated values (1 MB of work memory
+    for a 200-step cart-pole episode, which two workers then fight over in the shared
+    cache), and it is a graph of ``n`` calls, which CasADi takes about 0.1 ms per step to
+    build (11 ms of the figures' replay of three 200-step episodes, each check anew).
     """
     inner_n = max(1, int(round(np.sqrt(n))))
     blocks, rest = divmod(n, inner_n)
 
-    def last_only(f: ca.Function, name: str) -> ca.Function:
+    def carry_last(f: ca.Function, name: str) -> ca.Function:
         ins = [ca.MX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
         outs = f(*ins)
-        return ca.Function(name, ins, [o[:, -1] for o in outs])
+        return ca.Function(name, ins, [o[:, -1] for o in outs[:n_accum]] + list(outs[n_accum:]))
 
-    inner = last_only(step.mapaccum(f"{step.name()}_x{inner_n}", inner_n, n_accum), f"block{inner_n}")
-    parts = [(last_only(inner.mapaccum(f"block_x{blocks}", blocks, n_accum), "blocks"), blocks * inner_n)]
+    inner = carry_last(step.mapaccum(f"{step.name()}_x{inner_n}", inner_n, n_accum), f"block{inner_n}")
+    parts = [(carry_last(inner.mapaccum(f"block_x{blocks}", blocks, n_accum), "blocks"), blocks * inner_n)]
     if rest:
-        parts.append((last_only(step.mapaccum(f"{step.name()}_x{rest}", rest, n_accum), "rest"), rest))
+        parts.append((carry_last(step.mapaccum(f"{step.name()}_x{rest}", rest, n_accum), "rest"), rest))
     ins = [ca.MX.sym(step.name_in(i), step.sparsity_in(i)) for i in range(n_accum)]
     per_step = [ca.MX.sym(step.name_in(i), step.size1_in(i), n) for i in range(n_accum, step.n_in())]
-    acc, col = list(ins), 0
+    acc, outs, col = list(ins), [], 0
     for f, m in parts:
-        acc = f(*acc, *(v[:, col : col + m] for v in per_step))
-        col += m
-    return ca.Function("repeat", ins + per_step, acc)
+        got = f(*acc, *(v[:, col : col + m] for v in per_step))
+        acc, col = got[:n_accum], col + m
+        outs.append(got[n_accum:])
+    return ca.Function(name, ins + per_step, [*acc, *(ca.horzcat(*o) for o in zip(*outs, strict=True))])
 
 
 def oracle_windows(ws: Array, horizon: int, n_steps: int, nw: int) -> Array:
@@ -1093,7 +1101,7 @@ class CompiledClosedLoop:
         idle = ca.Function("flagged_step", step_ins, step_ins[:8])
         step = ca.Function.conditional("maybe_step", [active], idle)
         flagged_steps = ca.Function("closed_loop_step_or_skip", step_ins, step(ca.fmin(flags, 1), *step_ins))
-        loop = _repeat(flagged_steps, task.n_steps, 8)
+        loop = stepped(flagged_steps, task.n_steps, 8, name="repeat")
         x0 = ca.MX.sym("x0", nx)
         W_window = ca.MX.sym("W_window", prob.n_window, task.n_steps)
         W_now = ca.MX.sym("W_now", plant_fns.nw, task.n_steps)

@@ -28,7 +28,7 @@ from typing import Any, NamedTuple, cast
 import casadi as ca
 import numpy as np
 
-from gym_litmus.control.compiled import packed_step_key, sqp_step_function
+from gym_litmus.control.compiled import packed_step_key, sqp_step_function, stepped
 from gym_litmus.control.jit import (
     DEFAULT_OPT_LEVEL,
     EAGER_OPT_LEVEL,
@@ -476,7 +476,7 @@ class MPC:
             [x, z, lam_g, lam_x, window, w_now, cold],
             [plant(x, u, w_now), *warm, x, u, out[out.shape[0] - 2]],
         )
-        episode = one.mapaccum("traced_episode", n_steps, 4)
+        episode = stepped(one, n_steps, 4)
         ins = [ca.MX.sym(one.name_in(i), one.size1_in(i), 1 if i < 4 else n_steps) for i in range(7)]
         outs = episode(*ins)
         return ca.Function("traced", ins, outs[4:])

@@ -86,9 +86,13 @@ class SearchingMPC:
         else:
             self._plans.pop(slot, None)
 
-    def stats(self) -> SolverStats:
-        """The MPC's counts: two solves per step."""
-        return self.mpc.stats()
+    def mark(self) -> tuple[int, ...]:
+        """The MPC's :meth:`~gym_litmus.control.mpc.MPC.mark`."""
+        return self.mpc.mark()
+
+    def stats(self, since: tuple[int, ...] | None = None) -> SolverStats:
+        """The MPC's counts (since a :meth:`mark`): two solves per step."""
+        return self.mpc.stats(since)
 
     def _costs(self, X: Array, U: Array) -> tuple[Array, Array]:
         """Rollout cost and state-bound violation of plans ``U`` (columns) from states ``X`` (columns)."""

@@ -703,6 +703,7 @@ def collect_trajectories(
     progress: bool | None = None,
     on_episode: Callable[[Trajectory], None] | None = None,
     lockstep: bool | int = True,
+    mpc: MPC | None = None,
 ) -> CollectionSummary:
     """Record ``n_episodes`` more episodes in ``env``.
 
@@ -739,14 +740,22 @@ def collect_trajectories(
         on_episode: Called with each finished episode, in index order (a checkpoint writes it).
         lockstep: ``True`` runs up to :data:`MAX_LOCKSTEP` episodes per batch, an int
             ``B >= 1`` up to ``B``, ``False`` (or 1) one episode after another.
+        mpc: For ``behaviour="mpc"``, the MPC to collect with (one planning with
+            ``env.model`` for ``task``, which a check shares with its later stages);
+            ``None`` builds one with ``solver`` and ``jit``. Its warm starts are reset
+            before each episode and its solves counted from where they stand.
 
     Raises:
         EnvStepError: The env raised in ``reset`` or ``step``; the episodes finished
             before are kept, the one in progress is dropped.
         InvalidArgumentError: A bad ``n_episodes``, ``exploration_noise``, ``behaviour``
             or ``lockstep`` (below 1).
-        InvalidTypeError: ``lockstep`` is neither a bool nor an int.
+        InvalidTypeError: ``lockstep`` is neither a bool nor an int, or ``mpc`` is not an MPC.
     """
+    if mpc is not None and not isinstance(mpc, MPC):
+        raise InvalidTypeError(f"mpc must be an MPC or None, got {type(mpc).__name__}")
+    if mpc is not None and (mpc.model is not env.model or mpc.task is not task):
+        raise InvalidArgumentError("mpc must plan with env.model for task (MPC(env.model, task, ...))")
     if isinstance(n_episodes, bool) or not (isinstance(n_episodes, (int, np.integer)) and n_episodes >= 0):
         raise InvalidArgumentError(f"n_episodes must be an int >= 0, got {n_episodes!r}")
     if not (np.isfinite(exploration_noise) and exploration_noise >= 0):
@@ -756,7 +765,10 @@ def collect_trajectories(
     batch = _lockstep_size(lockstep, n_episodes)
     max_steps = task.n_steps if max_steps is None else max_steps
     with progress_scope(progress):  # a one-time C compile is announced where the bar would be
-        mpc = MPC(env.model, task, solver=solver, jit=jit) if behaviour == "mpc" else None
+        if behaviour != "mpc":
+            mpc = None
+        elif mpc is None:
+            mpc = MPC(env.model, task, solver=solver, jit=jit)
     bar = progress_bar(n_episodes, "collecting", progress)
     run = _Collection(
         env, task, seed, behaviour, exploration_noise, mpc, max_steps, on_episode, bar, threads=mpc_threads()

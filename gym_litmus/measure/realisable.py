@@ -45,7 +45,7 @@ from gym_litmus.control.lost import NO_BOUND, RunningCost, cap_costs, rest_cost
 from gym_litmus.control.mpc import MPC, SolverName, SolverStats
 from gym_litmus.control.search import SearchingMPC
 from gym_litmus.data.reset import InitialStateSetter
-from gym_litmus.errors import InvalidArgumentError, NegativeCostError, NonFiniteDataError
+from gym_litmus.errors import InvalidArgumentError, InvalidTypeError, NegativeCostError, NonFiniteDataError
 from gym_litmus.fit.correction import CorrectedModel, ResidualFit
 from gym_litmus.model.approx import SYMBOLIC_LOCK, ApproxModel, ControlTask
 from gym_litmus.runtime.seeding import scenario_seed
@@ -562,6 +562,7 @@ def plant_gain(
     cost_bound: float = NO_BOUND,
     on_episode: Callable[[PlantEpisode], None] | None = None,
     search: Array | None = None,
+    nominal: MPC | None = None,
 ) -> PlantGain:
     """The learnt correction's gain on the real env (see the module docstring).
 
@@ -593,6 +594,9 @@ def plant_gain(
             (:class:`~gym_litmus.control.search.SearchingMPC`, with this spread of each
             input and the same perturbations), in the same episodes as without; the true
             model's MPC does not.
+        nominal: The nominal MPC (one planning with ``model`` for ``task``, which a check
+            shares between its stages); ``None`` builds one with ``solver`` and ``jit``.
+            Its warm starts are reset and its solves counted from where they stand.
     """
     if not (isinstance(n_episodes, (int, np.integer)) and n_episodes >= 1):
         raise InvalidArgumentError(f"n_episodes must be an int >= 1, got {n_episodes!r}")
@@ -604,7 +608,12 @@ def plant_gain(
         task.array("x0_lb"), task.array("x0_ub"), size=(int(n_episodes), len(task.x0_lb))
     )
     env_seeds = [int(s) for s in ss_env.generate_state(int(n_episodes))]
-    nominal = MPC(model, task, solver=solver, jit=jit)
+    if nominal is None:
+        nominal = MPC(model, task, solver=solver, jit=jit)
+    elif not isinstance(nominal, MPC):
+        raise InvalidTypeError(f"nominal must be an MPC or None, got {type(nominal).__name__}")
+    elif nominal.model is not model or nominal.task is not task:
+        raise InvalidArgumentError("nominal must plan with model for task (MPC(model, task, ...))")
     twin = None if fit.null else CorrectedModel(model, fit, task).parametric()
     learnt = nominal if twin is None else MPC(twin, task, solver=solver, jit=jit)
     true = [] if true_model is None else [MPC(true_model, task, solver=solver, jit=jit)]
@@ -612,6 +621,8 @@ def plant_gain(
     if search is not None:
         controllers[0] = SearchingMPC(nominal, search, ss_search)
         controllers[1] = controllers[0] if twin is None else SearchingMPC(learnt, search, ss_search)
+    unique = list({id(m): m for m in controllers}.values())
+    marks = [m.mark() for m in unique]  # a shared nominal MPC has solved before
     cost = task.stage_cost_function(int(model.nx), int(model.nu))
     J = np.empty((int(n_episodes), len(controllers)))
     steps, n_term, from_x0 = 0, 0, 0
@@ -654,7 +665,7 @@ def plant_gain(
         nominal_cost_per_step=float(J[:, 0].sum() / max(steps, 1)),
         n_terminated=n_term,
         from_x0=from_x0,
-        solver=SolverStats.merge([m.stats() for m in ({id(m): m for m in controllers}).values()]),
+        solver=SolverStats.merge([m.stats(since=k) for m, k in zip(unique, marks, strict=True)]),
         true_gain=None if true is None else true[0],
         true_ci_low=None if true is None else true[1],
         true_ci_high=None if true is None else true[2],

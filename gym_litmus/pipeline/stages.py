@@ -27,6 +27,7 @@ import numpy as np
 
 from gym_litmus.control.jit import resolve_jit
 from gym_litmus.control.lost import NO_BOUND, episode_cost_bound
+from gym_litmus.control.mpc import MPC
 from gym_litmus.data.checkpoint import Checkpoint, call_fingerprint
 from gym_litmus.data.collect import CollectionSummary, collect_trajectories, env_copies, mpc_threads
 from gym_litmus.data.recording import env_identity, model_fingerprint
@@ -49,7 +50,7 @@ from gym_litmus.measure.realisable import (
     start_learnable_gain,
 )
 from gym_litmus.measure.sanity import Sanity, assess_sanity
-from gym_litmus.model.approx import ApproxModel, ControlTask, ModelFunctions, validate_model
+from gym_litmus.model.approx import SYMBOLIC_LOCK, ApproxModel, ControlTask, ModelFunctions, validate_model
 from gym_litmus.model.disturbance import DisturbanceSet
 from gym_litmus.model.names import variable_names
 from gym_litmus.model.params import declared_params
@@ -57,7 +58,7 @@ from gym_litmus.model.sampling import disturbance_sampler
 from gym_litmus.pipeline.options import Settings
 from gym_litmus.report.figure_data import FigureData, build_figure_data
 from gym_litmus.report.litmus_report import LitmusReport
-from gym_litmus.runtime.progress import stage_done, stage_started
+from gym_litmus.runtime.progress import progress_scope, stage_done, stage_started
 from gym_litmus.runtime.seeding import SEED_PHASES, phase_seed
 from gym_litmus.runtime.wording import counted
 from gym_litmus.runtime.workers import executor_workers, own_pool
@@ -152,6 +153,20 @@ class Run:
     timings: dict[str, float] = field(default_factory=dict)
     started: float = field(default_factory=time.perf_counter)
     cost_bound: float = NO_BOUND
+    _nominal_mpc: MPC | None = field(default=None, init=False, repr=False)
+
+    def nominal_mpc(self) -> MPC:
+        """The MPC that plans with the model, built on first use for every stage that calls it from Python.
+
+        The collection, the plant check and the figures' replay each reset its warm
+        starts and count its solves from a mark, so sharing it changes no result. Each
+        had built its own, the same NLP and compiled step: 13-40 ms a time for the cart
+        pole, a sixth of the figures' share of a 1.2 s check.
+        """
+        if self._nominal_mpc is None:
+            with progress_scope(self.settings.execution.progress), SYMBOLIC_LOCK:  # a first compile is announced
+                self._nominal_mpc = MPC(self.model, self.task, solver=self.settings.kappa.solver, jit=self.jit)
+        return self._nominal_mpc
 
     @classmethod
     def open(
@@ -324,6 +339,7 @@ def record(run: Run) -> Recorded:
                 jit=run.jit,
                 progress=eo.progress,
                 lockstep=eo.lockstep,
+                mpc=run.nominal_mpc() if co.behaviour == "mpc" else None,
                 on_episode=None
                 if store is None
                 else (lambda t: store.save_episode(len(wrapper.trajectories) - 1 + wrapper.n_dropped, t)),
@@ -623,6 +639,7 @@ def _plant(
             cost_bound=run.cost_bound,
             on_episode=kept.append,
             search=spread,
+            nominal=run.nominal_mpc(),
         )
 
 
@@ -677,6 +694,7 @@ def figures(
             solver=run.settings.kappa.solver,
             jit=run.jit,
             cost_bound=run.cost_bound,
+            mpc=run.nominal_mpc(),
         )
 
 

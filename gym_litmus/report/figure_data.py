@@ -35,7 +35,7 @@ import numpy as np
 
 from gym_litmus.control.closed_loop import ClosedLoopRunner, sample_scenario
 from gym_litmus.control.lost import NO_BOUND
-from gym_litmus.control.mpc import SolverName
+from gym_litmus.control.mpc import MPC, SolverName
 from gym_litmus.data.trajectory import Transitions, output_residuals, state_residuals
 from gym_litmus.errors import DimensionMismatchError, LitmusError
 from gym_litmus.measure.identify import TAIL_FRACTION, Identification
@@ -296,6 +296,7 @@ def build_figure_data(
     max_points: int = MAX_POINTS,
     n_traces: int = N_TRACES,
     cost_bound: float = NO_BOUND,
+    mpc: MPC | None = None,
 ) -> FigureData:
     """The :class:`FigureData` of a finished check (see the module docstring).
 
@@ -317,6 +318,7 @@ def build_figure_data(
         n_traces: kappa scenarios to replay, and plant episodes to keep.
         cost_bound: A replayed loop whose cost passes it is lost: its trace ends there
             (:mod:`gym_litmus.control.lost`).
+        mpc: The nominal MPC to replay with (the check's, built already); ``None`` builds one.
 
     Returns:
         The figure data. A replay that fails (a solver or non-finite error) does not
@@ -324,7 +326,7 @@ def build_figure_data(
     """
     names = variable_names(model)
     with SYMBOLIC_LOCK:
-        runner = ClosedLoopRunner(model, task, solver, jit)
+        runner = ClosedLoopRunner(model, task, solver, jit, mpc=mpc)
     fns = runner.fns
     if learn.residuals == "output":
         r = output_residuals(fns, data)
