@@ -229,7 +229,10 @@ _CHOICES: dict[str, tuple[str, ...]] = {
 
 #: Help where the option's docstring speaks of what a command line cannot give.
 _CLI_HELP = {
-    "behaviour": "The policy that collects the measured trajectories: mpc (the nominal MPC plus noise) or random"
+    "behaviour": "The policy that collects the measured trajectories: mpc (the nominal MPC plus noise) or random",
+    # the command line always has a model (the env's or --model's); only check(env, None, task=...) identifies one
+    "identify": "The kind of model check(env, None, task=...) identifies in Python; refused here, where the "
+    "env's model or --model's is checked",
 }
 
 
@@ -648,6 +651,11 @@ def _main(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         settings = options_from_args(args)  # every option checked before any env is made
     except LitmusError as e:
         parser.error(str(e))
+    if args.option_identify is not None:  # a flag that would change nothing is refused, not ignored
+        parser.error(
+            f"argument --identify: {args.option_identify!r} chooses the model check(env, None, task=...) identifies "
+            "in Python; the command line checks the env's model or --model's, so leave --identify out"
+        )
     # A module:Id id names the same env as Id once the module is imported, so it gets its defaults.
     scenarios = args.scenario or DEFAULT_SCENARIOS.get(args.env.rpartition(":")[2], (None,))
     # Every env is made now, so that a bad id or scenario is a usage error before hours of

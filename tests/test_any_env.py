@@ -456,3 +456,31 @@ def test_a_disturbance_that_cannot_reach_every_state_fails_in_the_pre_flight():
 def test_a_state_fn_returning_none_is_named():
     with pytest.raises(gym_litmus.InvalidArgumentError, match="state_fn returned None"):
         gym_litmus.check_model(gym.make("Pendulum-v1"), PendulumModel(), state_fn=lambda obs: None)
+
+
+def test_an_exact_model_of_a_float32_env_learns_no_round_off_and_is_not_told_of_measurement_noise():
+    # Pendulum-v1's observations are float32: the exact model's residuals are their round-off
+    # (about 1e-9), whose lag-1 autocorrelation of -1/2 is measurement noise's signature
+    env = gym.make("Pendulum-v1", max_episode_steps=60)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        r = gym_litmus.check(env, PendulumModel(), state_fn=pendulum_angle, **{**SMALL, "n_trajectories": 8})
+    c = r.correction
+    assert max(c.residual_std) < 1e-7 and min(c.lag1) < -0.3  # round-off with the noise's signature
+    assert c.measurement_noise == (False, False) and c.null  # neither flagged nor learnt
+    assert not any("measurement noise" in w for w in r.sanity.warnings)
+    assert not any("measurement noise" in str(m.message) for m in caught)
+    assert r.verdict == "model-based-sufficient"
+
+
+def test_the_fit_refuses_a_round_off_that_is_not_a_fraction():
+    from gym_litmus.fit.correction import fit_residual_model
+
+    fns = gym_litmus.ModelFunctions(PendulumModel())
+    rng = np.random.default_rng(0)
+    x, u = rng.uniform(-0.2, 0.2, size=(40, 2)), rng.uniform(-1, 1, size=(40, 1))
+    x_next = fns.f_batch(x, u, np.zeros((40, 2)))
+    data = gym_litmus.Transitions(x=x, u=u, x_next=x_next, y_next=x_next, episode=np.repeat(np.arange(4), 10))
+    for bad in (-1e-9, 1.0, float("nan"), "1e-6"):
+        with pytest.raises(gym_litmus.InvalidArgumentError, match="roundoff must be a number in"):
+            fit_residual_model(fns, data, roundoff=bad)

@@ -235,3 +235,14 @@ def test_the_report_says_why_loops_ran_on_the_virtual_machine_only_where_some_di
     in_c = dataclasses.replace(report, jit=True, knowledge=dataclasses.replace(report.knowledge, solver=solver))
     in_c = dataclasses.replace(in_c, irreducible=None, learnable=None)
     assert line(in_c) == "8 episodes ran as compiled C."
+
+    def mpc(r):  # where the MPC line says the kappa loops' solves ran
+        return " ".join(str(r).split()).split(" in the kappa loops, median ")[1].split(")")[0].split("(")[1]
+
+    assert mpc(report) == "CasADi virtual machine" and mpc(in_c) == "compiled C"
+    first_run = dataclasses.replace(solver, n_c_episodes=0, n_vm_episodes=8)  # every loop before its C was ready
+    on_vm = dataclasses.replace(in_c, knowledge=dataclasses.replace(in_c.knowledge, solver=first_run))
+    assert mpc(on_vm) == "CasADi virtual machine"
+    both = dataclasses.replace(solver, n_c_episodes=4, n_vm_episodes=4)
+    mixed = dataclasses.replace(in_c, knowledge=dataclasses.replace(in_c.knowledge, solver=both))
+    assert mpc(mixed) == "compiled C, and the virtual machine while it compiled"

@@ -78,6 +78,8 @@ def _usage_error(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:
         # --quick must not paper over a bad value the user gave
         (["--quick", "--workers", "0"], "argument --workers: must be an int >= 1, got '0'"),
         (["--quick", "--n-trajectories", "0"], "argument --n-trajectories: must be an int >= 1, got '0'"),
+        # the command line always has a model: a flag that would change nothing is refused, not ignored
+        (["--identify", "quadratic"], "argument --identify: 'quadratic' chooses the model check(env, None, task=...)"),
     ],
 )
 def test_bad_value_is_a_usage_error_before_any_check(

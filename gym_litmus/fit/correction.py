@@ -54,6 +54,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from gym_litmus.data.reset import FLOAT64_ROUNDOFF
 from gym_litmus.data.trajectory import Transitions, episode_folds, state_residuals
 from gym_litmus.errors import InvalidArgumentError
 from gym_litmus.model.approx import ApproxModel, ControlTask, ModelFunctions
@@ -317,6 +318,7 @@ def fit_residual_model(
     seed: np.random.SeedSequence | int = 0,
     n_bumps: int = 16,
     n_folds: int = 5,
+    roundoff: float = FLOAT64_ROUNDOFF,
 ) -> ResidualFit:
     """Fit ``m_hat(x, u)`` to the one-step state residuals by cross-validated ridge regression.
 
@@ -326,11 +328,17 @@ def fit_residual_model(
         seed: Seeds the choice of bump centres.
         n_bumps: Gaussian bumps (0: polynomial features only).
         n_folds: Cross-validation folds (over episodes where there are at least two).
+        roundoff: A state's residual whose spread is at most this much of the state's
+            largest magnitude (or of 1) is round-off, never measurement noise: the
+            default is a float64 model's own; a check passes its observations' round-off
+            (:func:`~gym_litmus.data.reset.residual_roundoff`: 7.6e-6 for float32).
     """
     if not (isinstance(n_bumps, int) and n_bumps >= 0):
         raise InvalidArgumentError(f"n_bumps must be an int >= 0, got {n_bumps!r}")
     if not (isinstance(n_folds, int) and n_folds >= 2):
         raise InvalidArgumentError(f"n_folds must be an int >= 2, got {n_folds!r}")
+    if not (isinstance(roundoff, (int, float)) and 0 <= roundoff < 1):
+        raise InvalidArgumentError(f"roundoff must be a number in [0, 1), got {roundoff!r}")
     rng = np.random.default_rng(seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed))
     R = state_residuals(fns, data)
     Zraw = np.hstack([data.x, data.u])
@@ -369,9 +377,13 @@ def fit_residual_model(
     beats_null = np.array([_richer_helps(null_losses[:, j], fit_losses[:, j]) for j in range(R.shape[1])])
     coef[:, constant] = 0.0
     coef[0, constant] = R.mean(axis=0)[constant]
-    # a "constant" that is round-off of the state's own size is nothing to learn
-    roundoff = constant & (np.abs(R.mean(axis=0)) <= 1e-12 * np.maximum(np.abs(data.x_next).max(axis=0), 1.0))
-    keep = (((r2 > 0) & beats_null) | constant) & ~roundoff
+    magnitude = np.maximum(np.abs(data.x_next).max(axis=0), 1.0)
+    # a "constant" that is round-off of the state's own size is nothing to learn, nor is a
+    # residual whose mean and spread are both round-off (an exact model of a float32 env)
+    constant_roundoff = constant & (np.abs(R.mean(axis=0)) <= 1e-12 * magnitude)
+    tiny = r_std <= roundoff * magnitude  # round-off is neither an effect nor noise
+    idle = tiny & (np.abs(R.mean(axis=0)) <= roundoff * magnitude)
+    keep = (((r2 > 0) & beats_null) | constant) & ~constant_roundoff & ~idle
     coef[:, ~keep] = 0.0
     # Features that change no prediction by more than 1e-6 of its spread are dropped, so
     # that the MPC's graph carries only what matters (a bias leaves the intercept alone).
@@ -384,7 +396,6 @@ def fit_residual_model(
     # smooth error a positive value. A fit to it learns the noise of x_k (errors in
     # variables), which would make control worse: such a state gets no correction.
     lag1 = lag1_autocorrelation(R - Phi @ coef, data.episode)
-    tiny = r_std <= 1e-9 * np.maximum(np.abs(data.x_next).max(axis=0), 1.0)  # round-off is not noise
     measured = (lag1 <= MEASUREMENT_NOISE_LAG1) & (r2 <= MEASUREMENT_NOISE_MAX_R2) & ~constant & ~tiny
     coef[:, measured] = 0.0
     leftover = R - Phi @ coef

@@ -230,8 +230,7 @@ def assess_sanity(
         doubts.append(
             "the residuals of "
             + ", ".join(f"{_name(state_names, j)} (lag-1 autocorrelation {lag1[j]:.2f})" for j in noisy)
-            + " have the signature of measurement noise (-0.5; process noise gives 0; so do the round-off "
-            "residuals of an exact model, a float32 observation's above all): their learnt correction "
+            + " have the signature of measurement noise (-0.5; process noise gives 0): their learnt correction "
             "is dropped and only their process part is drawn in the kappa_irreducible loops; the paper's kappa "
             "still treats all of it as process noise"
         )

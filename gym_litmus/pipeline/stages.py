@@ -31,6 +31,7 @@ from gym_litmus.control.mpc import MPC
 from gym_litmus.data.checkpoint import Checkpoint, call_fingerprint
 from gym_litmus.data.collect import CollectionSummary, collect_trajectories, env_copies, mpc_threads
 from gym_litmus.data.recording import env_identity, model_fingerprint
+from gym_litmus.data.reset import observation_dtype, residual_roundoff
 from gym_litmus.data.trajectory import Trajectory, Transitions, state_residuals
 from gym_litmus.data.wrapper import LitmusWrapper
 from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, NoDataError
@@ -443,7 +444,9 @@ def fit(run: Run, recorded: Recorded) -> Fitted | None:
         return None
     fns, data = run.fns, recorded.data
     with run.timed("fit"):
-        correction = fit_residual_model(fns, data, seed=run.seeds["fit"])
+        # an exact model of a float32 env leaves round-off whose signature is measurement noise's
+        roundoff = residual_roundoff(observation_dtype(run.wrapper))
+        correction = fit_residual_model(fns, data, seed=run.seeds["fit"], roundoff=roundoff)
         # measurement noise is kept out of the plant: only the process part of e is drawn
         share = process_share(correction)
         leftovers = (state_residuals(fns, data) - correction.predict(data.x, data.u)) * share

@@ -476,9 +476,16 @@ def _data_lines(report: LitmusReport) -> list[str]:
     if report.model_source != "given":
         lines.append(f"Model: none was given; the test ran on a model {report.model_source}.")
     s = report.knowledge.solver
+    # where the loops ran, by their own counts (a first run's ran on the VM while their C compiled)
+    if not report.jit or (s.n_vm_episodes and not s.n_c_episodes):
+        where = "CasADi virtual machine"
+    elif s.n_vm_episodes:
+        where = "compiled C, and the virtual machine while it compiled"
+    else:
+        where = "compiled C"
     mpc = (
         f"MPC: {counted(s.n_solves, 'solve')} in the kappa loops, median {fmt(s.median_solve_ms, 2)} ms each"
-        f" ({'compiled C' if report.jit else 'CasADi virtual machine'}); {s.n_retried} needed a fallback solver and "
+        f" ({where}); {s.n_retried} needed a fallback solver and "
         f"{s.n_failed} failed (then the previous plan was applied)"
     )
     if s.n_rerun:
