@@ -473,6 +473,24 @@ def test_an_exact_model_of_a_float32_env_learns_no_round_off_and_is_not_told_of_
     assert r.verdict == "model-based-sufficient"
 
 
+class _ConstantPush(gym.ActionWrapper):
+    """A constant extra torque, kept within Pendulum-v1's clip at 2 for the model's inputs of +-1.5."""
+
+    def action(self, action):
+        return (np.asarray(action) + 0.3).astype(np.float32)
+
+
+def test_a_float32_envs_constant_bias_is_learnt_as_a_constant_on_every_state_it_moves():
+    # its residual's spread is the observations' round-off about a mean that is not: a constant
+    env = _ConstantPush(gym.make("Pendulum-v1", max_episode_steps=60))
+    r = small_check(env, PendulumModel(), state_fn=pendulum_angle, **{**SMALL, "n_trajectories": 8})
+    c = r.correction
+    assert max(c.residual_std) < 1e-7 and c.learnt == (True, True) and c.cv_r2 == (1.0, 1.0)
+    push = 3.0 * 0.3 * PendulumModel.dt  # thdot's bias per step; theta gets dt of it
+    assert np.allclose(c.predict(np.zeros((1, 2)), np.zeros((1, 1)))[0], [push * PendulumModel.dt, push], rtol=1e-3)
+    assert r.plant is not None and r.plant.gain > 0.1 and r.verdict == "rl-recommended"
+
+
 def test_the_fit_refuses_a_round_off_that_is_not_a_fraction():
     from gym_litmus.fit.correction import fit_residual_model
 

@@ -372,17 +372,18 @@ def fit_residual_model(
     # chance, as richer features must beat simpler ones: the best of
     # the ridge grid on noise has a positive held-out R^2 often enough (1e-4 on a cart
     # pole's white state noise), and a correction of noise only costs the MPC's graph.
-    constant = r_std <= 1e-12 * np.maximum(np.abs(R).max(axis=0), 1e-300)
+    magnitude = np.maximum(np.abs(data.x_next).max(axis=0), 1.0)
+    tiny = r_std <= roundoff * magnitude  # a spread of round-off is neither an effect nor noise
+    # nor is a residual whose mean is round-off too (an exact model of a float32 env)
+    idle = tiny & (np.abs(R.mean(axis=0)) <= roundoff * magnitude)
+    # a spread of round-off about a mean that is not: a constant (a float32 env's bias)
+    constant = (r_std <= 1e-12 * np.maximum(np.abs(R).max(axis=0), 1e-300)) | (tiny & ~idle)
     fit_losses, null_losses = _state_fold_losses(Phi, Rs, folds, lam)
     beats_null = np.array([_richer_helps(null_losses[:, j], fit_losses[:, j]) for j in range(R.shape[1])])
     coef[:, constant] = 0.0
     coef[0, constant] = R.mean(axis=0)[constant]
-    magnitude = np.maximum(np.abs(data.x_next).max(axis=0), 1.0)
-    # a "constant" that is round-off of the state's own size is nothing to learn, nor is a
-    # residual whose mean and spread are both round-off (an exact model of a float32 env)
+    # a "constant" that is round-off of the state's own size is nothing to learn
     constant_roundoff = constant & (np.abs(R.mean(axis=0)) <= 1e-12 * magnitude)
-    tiny = r_std <= roundoff * magnitude  # round-off is neither an effect nor noise
-    idle = tiny & (np.abs(R.mean(axis=0)) <= roundoff * magnitude)
     keep = (((r2 > 0) & beats_null) | constant) & ~constant_roundoff & ~idle
     coef[:, ~keep] = 0.0
     # Features that change no prediction by more than 1e-6 of its spread are dropped, so
