@@ -166,7 +166,9 @@ def _parser() -> argparse.ArgumentParser:
         metavar="N",
         help=f"measured trajectories (default 50; {QUICK_N_TRAJECTORIES} with --quick)",
     )
-    p.add_argument("--w-center", choices=("identified", "zero"), default="identified", help="centre of W")
+    p.add_argument(
+        "--w-center", choices=("identified", "zero"), default="identified", help="centre of W (default identified)"
+    )
     p.add_argument(
         "--w-quantile",
         type=_quantile,
@@ -181,7 +183,12 @@ def _parser() -> argparse.ArgumentParser:
         metavar="N",
         help=f"processes for the kappa loops (default: all cores; {QUICK_WORKERS} with --quick)",
     )
-    p.add_argument("--loop", choices=("compiled", "rti", "stepwise"), default="compiled", help="kappa closed loops")
+    p.add_argument(
+        "--loop",
+        choices=("compiled", "rti", "stepwise"),
+        default="compiled",
+        help="kappa closed loops (default compiled)",
+    )
     p.add_argument("--no-jit", action="store_true", help="do not compile the MPC to C (slower, same result)")
     p.add_argument(
         "--quick",
