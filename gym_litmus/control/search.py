@@ -91,7 +91,7 @@ class SearchingMPC:
         return self.mpc.mark()
 
     def stats(self, since: tuple[int, ...] | None = None) -> SolverStats:
-        """The MPC's counts (since a :meth:`mark`): two solves per step."""
+        """The MPC's counts (since a :meth:`mark`): one solve per step, two where the search won."""
         return self.mpc.stats(since)
 
     def _costs(self, X: Array, U: Array) -> tuple[Array, Array]:

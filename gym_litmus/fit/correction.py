@@ -328,16 +328,17 @@ def fit_residual_model(
         seed: Seeds the choice of bump centres.
         n_bumps: Gaussian bumps (0: polynomial features only).
         n_folds: Cross-validation folds (over episodes where there are at least two).
-        roundoff: A state's residual whose spread is at most this much of the state's
-            largest magnitude (or of 1) is round-off, never measurement noise: the
-            default is a float64 model's own; a check passes its observations' round-off
+        roundoff: A residual spread of at most this much of the state's largest
+            magnitude (or of 1) is round-off: never measurement noise, about a mean
+            of round-off too nothing to learn, about a larger mean a constant. The
+            default is a float64 model's own; a check passes its observations'
             (:func:`~gym_litmus.data.reset.residual_roundoff`: 7.6e-6 for float32).
     """
     if not (isinstance(n_bumps, int) and n_bumps >= 0):
         raise InvalidArgumentError(f"n_bumps must be an int >= 0, got {n_bumps!r}")
     if not (isinstance(n_folds, int) and n_folds >= 2):
         raise InvalidArgumentError(f"n_folds must be an int >= 2, got {n_folds!r}")
-    if not (isinstance(roundoff, (int, float)) and 0 <= roundoff < 1):
+    if isinstance(roundoff, bool) or not (isinstance(roundoff, (int, float)) and 0 <= roundoff < 1):
         raise InvalidArgumentError(f"roundoff must be a number in [0, 1), got {roundoff!r}")
     rng = np.random.default_rng(seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed))
     R = state_residuals(fns, data)
