@@ -201,10 +201,10 @@ def compile_flags(opt_level: int = DEFAULT_OPT_LEVEL) -> tuple[str, ...]:
         InvalidArgumentError: The variable is set to anything but 0, 1, 2 or 3, or
             ``opt_level`` is not one of them.
     """
+    if isinstance(opt_level, bool) or opt_level not in (0, 1, 2, 3):  # checked whether or not the variable wins
+        raise InvalidArgumentError(f"opt_level must be 0, 1, 2 or 3 (the C compiler's -O level), got {opt_level!r}")
     raw = os.environ.get(OPT_LEVEL_VARIABLE, "").strip()
     if not raw:
-        if isinstance(opt_level, bool) or opt_level not in (0, 1, 2, 3):
-            raise InvalidArgumentError(f"opt_level must be 0, 1, 2 or 3 (the C compiler's -O level), got {opt_level!r}")
         return (f"-O{opt_level}", *FLAGS)
     if raw not in ("0", "1", "2", "3"):
         raise InvalidArgumentError(

@@ -65,23 +65,6 @@ def observation_dtype(env_or_space: gym.Env[Any, Any] | gym.Space[Any]) -> np.dt
     return max(dtypes, key=lambda d: float(np.finfo(d).eps))
 
 
-#: The spread of a one-step residual, against its state's largest magnitude, that a float64
-#: model's own arithmetic stays below: round-off, not noise.
-FLOAT64_ROUNDOFF = 1e-9
-
-
-def residual_roundoff(dtype: np.dtype[Any]) -> float:
-    """The relative spread of one-step residuals that is round-off of observations of ``dtype``.
-
-    64 units of the dtype's round-off (a residual holds the rounding of two observations,
-    and a state computed from several entries, an angle from a cosine and a sine, more),
-    and at least :data:`FLOAT64_ROUNDOFF`: 7.6e-6 for float32, 1e-9 for float64. An exact
-    model of a float32 env leaves residuals of about 1e-9 to 1e-8, whose lag-1
-    autocorrelation of -1/2 is that of measurement noise: they are round-off.
-    """
-    return max(FLOAT64_ROUNDOFF, 64.0 * float(np.finfo(dtype).eps))
-
-
 def state_tolerance(x0: Array, dtype: np.dtype[Any]) -> float:
     """How far an observed state may differ from ``x0`` and still count as ``x0``.
 

@@ -50,11 +50,11 @@ no causal learner that sees (x, u) can predict it.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
 
-from gym_litmus.data.reset import FLOAT64_ROUNDOFF
 from gym_litmus.data.trajectory import Transitions, episode_folds, state_residuals
 from gym_litmus.errors import InvalidArgumentError
 from gym_litmus.model.approx import ApproxModel, ControlTask, ModelFunctions
@@ -63,6 +63,8 @@ from gym_litmus.type_aliases import Array, Symbolic
 __all__ = [
     "ResidualFit",
     "fit_residual_model",
+    "residual_roundoff",
+    "FLOAT64_ROUNDOFF",
     "CorrectedModel",
     "ParametricCorrectedModel",
     "RIDGE_GRID",
@@ -311,6 +313,23 @@ def _ridge_solve(gram: Array, rhs: Array, lam: float, n: int) -> Array:
     return np.linalg.lstsq(gram + np.diag(penalty), rhs, rcond=None)[0]
 
 
+#: The spread of a one-step residual, against its state's largest magnitude, that a float64
+#: model's own arithmetic stays below: round-off, not noise.
+FLOAT64_ROUNDOFF = 1e-9
+
+
+def residual_roundoff(dtype: np.dtype[Any]) -> float:
+    """The relative spread of one-step residuals that is round-off of observations of ``dtype``.
+
+    64 units of the dtype's round-off (a residual holds the rounding of two observations,
+    and a state computed from several entries, an angle from a cosine and a sine, more),
+    and at least :data:`FLOAT64_ROUNDOFF`: 7.6e-6 for float32, 1e-9 for float64. An exact
+    model of a float32 env leaves residuals of about 1e-9 to 1e-8, whose lag-1
+    autocorrelation of -1/2 is that of measurement noise: they are round-off.
+    """
+    return max(FLOAT64_ROUNDOFF, 64.0 * float(np.finfo(dtype).eps))
+
+
 def fit_residual_model(
     fns: ModelFunctions,
     data: Transitions,
@@ -332,7 +351,7 @@ def fit_residual_model(
             magnitude (or of 1) is round-off: never measurement noise, about a mean
             of round-off too nothing to learn, about a larger mean a constant. The
             default is a float64 model's own; a check passes its observations'
-            (:func:`~gym_litmus.data.reset.residual_roundoff`: 7.6e-6 for float32).
+            (:func:`residual_roundoff`: 7.6e-6 for float32).
     """
     if not (isinstance(n_bumps, int) and n_bumps >= 0):
         raise InvalidArgumentError(f"n_bumps must be an int >= 0, got {n_bumps!r}")

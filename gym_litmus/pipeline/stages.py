@@ -31,11 +31,17 @@ from gym_litmus.control.mpc import MPC
 from gym_litmus.data.checkpoint import Checkpoint, call_fingerprint
 from gym_litmus.data.collect import CollectionSummary, collect_trajectories, env_copies, mpc_threads
 from gym_litmus.data.recording import env_identity, model_fingerprint
-from gym_litmus.data.reset import observation_dtype, residual_roundoff
+from gym_litmus.data.reset import observation_dtype
 from gym_litmus.data.trajectory import Trajectory, Transitions, state_residuals
 from gym_litmus.data.wrapper import LitmusWrapper
 from gym_litmus.errors import DimensionMismatchError, InvalidArgumentError, NoDataError
-from gym_litmus.fit.correction import CorrectedModel, ResidualFit, fit_residual_model, process_share
+from gym_litmus.fit.correction import (
+    CorrectedModel,
+    ResidualFit,
+    fit_residual_model,
+    process_share,
+    residual_roundoff,
+)
 from gym_litmus.measure.identify import Identification, identify_disturbance_set
 from gym_litmus.measure.knowledge import KnowledgeAdvantage, PendingKnowledge, start_knowledge_advantage
 from gym_litmus.measure.learnability import Learnability, learnability
